@@ -1,0 +1,1 @@
+"""BOLD (line-segment descriptors) + generalized Hough + rigid RANSAC baseline for LOOP."""

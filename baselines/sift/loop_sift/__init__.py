@@ -1,0 +1,1 @@
+"""SIFT + generalized Hough + rigid RANSAC baseline for LOOP."""

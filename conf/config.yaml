@@ -1,0 +1,19 @@
+# The configuration every `loop` command starts from (each command's conf/<command>.yaml lists
+# this file first in its defaults). Plain on purpose: what you read here is what runs.
+# Override anything from the command line, e.g. `loop train codec.angle_step=20 seed=1`.
+defaults:
+  - dataset: demo        # conf/dataset/*.yaml: which data (and, for synthetic data, how to make it)
+  - codec: default       # conf/codec/*.yaml: angle step, symmetry handling, u2o method
+  - _self_
+
+seed: 0                  # one seed for numpy, torch and the generator
+runs_dir: runs           # Hydra writes each run's resolved config and log below this folder
+
+hydra:
+  job:
+    chdir: false         # commands never change the working directory; paths are as you type them
+  run:
+    dir: ${runs_dir}/${hydra.job.name}/${now:%Y%m%d-%H%M%S}
+  sweep:
+    dir: ${runs_dir}/${hydra.job.name}-multirun/${now:%Y%m%d-%H%M%S}
+    subdir: ${hydra.job.num}

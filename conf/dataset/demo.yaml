@@ -1,0 +1,3 @@
+# The small embedded default: generated on first use by `loop synth` (see conf/synth.yaml).
+name: demo
+root: data/demo

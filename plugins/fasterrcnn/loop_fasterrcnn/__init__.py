@@ -1,0 +1,1 @@
+"""torchvision Faster R-CNN (ResNet50-FPN, MobileNetV3-320-FPN) for LOOP."""

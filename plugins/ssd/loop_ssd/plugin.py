@@ -1,0 +1,8 @@
+"""Entry point of the `ssd` detector plugin (group `loop.plugins`)."""
+
+from loop_core.hookspecs import hookimpl
+
+
+@hookimpl
+def loop_register_plugins(registry):
+    """Registers nothing yet: the detector arrives with its issue."""

@@ -1,0 +1,1 @@
+"""YOLOv3 (our own PyTorch implementation) for LOOP."""
