@@ -125,3 +125,232 @@ def transform_obbs(obb, matrix) -> np.ndarray:
     turn = np.arctan2(m[1, 0], m[0, 0])
     theta = normalize_angle(obb[:, 4] + turn)
     return np.column_stack([centre, obb[:, 2:4] * scale, theta])
+
+
+# --------------------------------------------------------------------------------------------
+# Exact IoU of oriented boxes (convex polygon intersection, no rasterisation)
+# --------------------------------------------------------------------------------------------
+
+# Pairs clipped per vectorised step: bounds the temporary arrays to a few tens of MB.
+_PAIR_CHUNK = 32768
+# Cells of the (N, M) AABB-overlap mask built per step.
+_MASK_CELLS = 1 << 22
+# Relative tolerance (in units of the pair's size) of the inside / on-segment tests.
+_REL_TOL = 1e-10
+
+
+def _checked_obbs(obb, name: str) -> np.ndarray:
+    """``as_obbs`` plus the checks every metric needs: finite values, non-negative sizes."""
+    arr = as_obbs(obb)
+    if not np.isfinite(arr).all():
+        bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
+        raise ValueError(f"{name}: row {bad} is not finite ({arr[bad].tolist()}); "
+                         "drop or repair boxes with NaN/inf before computing IoU")
+    if (arr[:, 2:4] < 0).any():
+        bad = int(np.flatnonzero((arr[:, 2:4] < 0).any(axis=1))[0])
+        raise ValueError(f"{name}: row {bad} has a negative width or height ({arr[bad].tolist()}); "
+                         "sizes must be >= 0")
+    return arr
+
+
+def obb_area(obb) -> np.ndarray:
+    """Area ``w * h`` of each OBB: ``(N, 5)`` -> ``(N,)`` square pixels."""
+    obb = as_obbs(obb)
+    return obb[:, 2] * obb[:, 3]
+
+
+def _cross(ax, ay, bx, by):
+    return ax * by - ay * bx
+
+
+def _intersection_area(ca: np.ndarray, cb: np.ndarray) -> np.ndarray:
+    """Exact area of the intersection of paired convex quadrilaterals.
+
+    :param ca: ``(P, 4, 2)`` corners of the first polygons, counter-clockwise in (x, y) maths
+        orientation (which is clockwise on a y-down screen: the order of :func:`obb_to_corners`).
+    :param cb: ``(P, 4, 2)`` corners of the second polygons, same order.
+    :returns: ``(P,)`` intersection areas (square pixels), >= 0.
+
+    The intersection of two convex polygons is the convex hull of three point sets, all on its
+    boundary: the corners of A inside B, the corners of B inside A and the crossings of A's edges
+    with B's edges. The points are sorted by a pseudo-angle about their centroid and fed to the
+    shoelace formula. Coordinates are taken relative to A's centre (precision), and the inside /
+    on-segment tests accept a tolerance of ``1e-10`` of the pair's size, so coincident corners and
+    collinear edges (identical, contained, touching boxes) are neither lost nor doubled: duplicate
+    points only add zero-length edges.
+    """
+    origin = ca.mean(axis=1, keepdims=True)
+    ca = ca - origin
+    cb = cb - origin
+    scale = np.maximum(np.abs(ca).max(axis=(1, 2)), np.abs(cb).max(axis=(1, 2)))  # (P,)
+    tol = (_REL_TOL * np.maximum(scale, 1e-300))[:, None, None]
+
+    ax, ay = ca[..., 0], ca[..., 1]  # (P, 4)
+    bx, by = cb[..., 0], cb[..., 1]
+    eax, eay = np.roll(ax, -1, axis=1) - ax, np.roll(ay, -1, axis=1) - ay  # edge i: p_i -> p_i+1
+    ebx, eby = np.roll(bx, -1, axis=1) - bx, np.roll(by, -1, axis=1) - by
+    la = np.hypot(eax, eay)  # (P, 4) edge lengths
+    lb = np.hypot(ebx, eby)
+
+    # Corner i of A against edge j of B: signed distance * |e_j| >= -tol * |e_j| means inside.
+    a_in_b = (
+        _cross(ebx[:, None, :], eby[:, None, :], ax[:, :, None] - bx[:, None, :],
+               ay[:, :, None] - by[:, None, :]) >= -tol * lb[:, None, :]
+    ).all(axis=2)  # (P, 4)
+    b_in_a = (
+        _cross(eax[:, None, :], eay[:, None, :], bx[:, :, None] - ax[:, None, :],
+               by[:, :, None] - ay[:, None, :]) >= -tol * la[:, None, :]
+    ).all(axis=2)
+
+    # Edge i of A (p + t r) against edge j of B (q + u s): (P, 4, 4).
+    rx, ry = eax[:, :, None], eay[:, :, None]
+    sx, sy = ebx[:, None, :], eby[:, None, :]
+    qpx, qpy = bx[:, None, :] - ax[:, :, None], by[:, None, :] - ay[:, :, None]
+    denom = _cross(rx, ry, sx, sy)
+    lens = la[:, :, None] * lb[:, None, :]
+    crossing = np.abs(denom) > 1e-12 * lens  # parallel edges: their overlap ends are corners
+    safe = np.where(crossing, denom, 1.0)
+    t = _cross(qpx, qpy, sx, sy) / safe
+    u = _cross(qpx, qpy, rx, ry) / safe
+    eps_t = tol / np.maximum(la[:, :, None], 1e-300)
+    eps_u = tol / np.maximum(lb[:, None, :], 1e-300)
+    crossing &= (t >= -eps_t) & (t <= 1 + eps_t) & (u >= -eps_u) & (u <= 1 + eps_u)
+    t = np.clip(t, 0.0, 1.0)
+    ix = (ax[:, :, None] + t * rx).reshape(-1, 16)
+    iy = (ay[:, :, None] + t * ry).reshape(-1, 16)
+
+    px = np.concatenate([ax, bx, ix], axis=1)  # (P, 24)
+    py = np.concatenate([ay, by, iy], axis=1)
+    mask = np.concatenate([a_in_b, b_in_a, crossing.reshape(-1, 16)], axis=1)
+    count = mask.sum(axis=1)
+    n_safe = np.maximum(count, 1)
+    gx = np.where(mask, px, 0.0).sum(axis=1) / n_safe
+    gy = np.where(mask, py, 0.0).sum(axis=1) / n_safe
+    dx, dy = px - gx[:, None], py - gy[:, None]
+    norm = np.abs(dx) + np.abs(dy)
+    pseudo = np.divide(dy, norm, out=np.zeros_like(dy), where=norm > 0)  # in [-1, 1]
+    pseudo = np.where(dx < 0, 2.0 - pseudo, pseudo)  # monotone in the angle, range (-1, 3)
+    pseudo = np.where(mask, pseudo, np.inf)
+    order = np.argsort(pseudo, axis=1)
+    sx_ = np.take_along_axis(dx, order, axis=1)
+    sy_ = np.take_along_axis(dy, order, axis=1)
+    k = np.arange(px.shape[1])[None, :]
+    nxt = np.where(k + 1 < count[:, None], k + 1, 0)
+    nx = np.take_along_axis(sx_, nxt, axis=1)
+    ny = np.take_along_axis(sy_, nxt, axis=1)
+    area = 0.5 * np.where(k < count[:, None], _cross(sx_, sy_, nx, ny), 0.0).sum(axis=1)
+    return np.where(count >= 3, np.maximum(area, 0.0), 0.0)
+
+
+def _pair_iou(ca, cb, area_a, area_b) -> np.ndarray:
+    """IoU of paired polygons ``(P,4,2)`` with known areas ``(P,)``; 0 where the union is 0."""
+    out = np.zeros(len(ca))
+    for start in range(0, len(ca), _PAIR_CHUNK):
+        sl = slice(start, start + _PAIR_CHUNK)
+        inter = _intersection_area(ca[sl], cb[sl])
+        inter = np.minimum(inter, np.minimum(area_a[sl], area_b[sl]))
+        union = area_a[sl] + area_b[sl] - inter
+        out[sl] = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+    return out
+
+
+def iou_matrix(a, b) -> np.ndarray:
+    """Exact IoU of every OBB of ``a`` with every OBB of ``b``: ``(N,5), (M,5) -> (N,M)`` float64.
+
+    The intersection is computed by exact convex-polygon clipping (no rasterisation). Only pairs
+    whose axis-aligned hulls overlap with positive area are clipped (others are 0), in chunks, so
+    memory stays bounded for large inputs. Degenerate boxes (zero width or height) and pairs with
+    an empty union give 0, never NaN; empty inputs give an ``(N, 0)`` or ``(0, M)`` array.
+
+    :raises ValueError: wrong shapes, non-finite values or negative sizes.
+    """
+    a = _checked_obbs(a, "iou_matrix(a)")
+    b = _checked_obbs(b, "iou_matrix(b)")
+    out = np.zeros((len(a), len(b)))
+    if len(a) == 0 or len(b) == 0:
+        return out
+    box_a, box_b = obb_to_aabb(a), obb_to_aabb(b)
+    area_a, area_b = obb_area(a), obb_area(b)
+    live_a, live_b = area_a > 0, area_b > 0
+    rows = []
+    cols = []
+    step = max(1, _MASK_CELLS // len(b))
+    for start in range(0, len(a), step):
+        ra = box_a[start:start + step]
+        cand = ((ra[:, None, 0] < box_b[None, :, 2]) & (box_b[None, :, 0] < ra[:, None, 2])
+                & (ra[:, None, 1] < box_b[None, :, 3]) & (box_b[None, :, 1] < ra[:, None, 3])
+                & live_a[start:start + step, None] & live_b[None, :])
+        ii, jj = np.nonzero(cand)
+        rows.append(ii + start)
+        cols.append(jj)
+    ii, jj = np.concatenate(rows), np.concatenate(cols)
+    if len(ii):
+        ca, cb = obb_to_corners(a), obb_to_corners(b)
+        out[ii, jj] = _pair_iou(ca[ii], cb[jj], area_a[ii], area_b[jj])
+    return out
+
+
+def iou_pairs(a, b) -> np.ndarray:
+    """Exact IoU of paired OBBs, row ``i`` of ``a`` with row ``i`` of ``b``: ``(N,5),(N,5) -> (N,)``.
+
+    Same algorithm and guarantees as :func:`iou_matrix` (degenerate boxes give 0, never NaN).
+    """
+    a = _checked_obbs(a, "iou_pairs(a)")
+    b = _checked_obbs(b, "iou_pairs(b)")
+    if len(a) != len(b):
+        raise ValueError(f"iou_pairs: a and b must have the same number of rows, "
+                         f"got {len(a)} and {len(b)}")
+    out = np.zeros(len(a))
+    if len(a) == 0:
+        return out
+    box_a, box_b = obb_to_aabb(a), obb_to_aabb(b)
+    area_a, area_b = obb_area(a), obb_area(b)
+    cand = ((box_a[:, 0] < box_b[:, 2]) & (box_b[:, 0] < box_a[:, 2])
+            & (box_a[:, 1] < box_b[:, 3]) & (box_b[:, 1] < box_a[:, 3])
+            & (area_a > 0) & (area_b > 0))
+    idx = np.flatnonzero(cand)
+    if len(idx):
+        out[idx] = _pair_iou(obb_to_corners(a[idx]), obb_to_corners(b[idx]), area_a[idx],
+                             area_b[idx])
+    return out
+
+
+def _checked_period(period, n: int, name: str) -> np.ndarray:
+    """A scalar or ``(n,)`` period (radians, >= 0) as a float64 ``(n,)`` array."""
+    p = np.asarray(period, dtype=np.float64)
+    if p.ndim == 0:
+        p = np.full(n, float(p))
+    elif p.shape != (n,):
+        raise ValueError(f"{name}: period must be a scalar or have shape ({n},) (one per row of a), "
+                         f"got shape {p.shape}")
+    if not np.isfinite(p).all() or (p < 0).any():
+        raise ValueError(f"{name}: period must be finite and >= 0 (0 = round class), got {p}")
+    return p
+
+
+def oiou_matrix(a, b, period=TWO_PI) -> np.ndarray:
+    """Oriented IoU ``IoU * max(cos(dtheta), 0)``: ``(N,5), (M,5) -> (N,M)`` float64.
+
+    ``dtheta`` is the heading difference reduced modulo ``period`` (radians), into
+    ``[0, period/2]``. ``period`` is a scalar or an ``(N,)`` array, one per row of ``a`` (the class
+    period ``2*pi/s`` of each ground truth); ``2*pi`` is the paper's raw OIoU, ``pi`` forgives a
+    half turn, and 0 (a round class) applies no angle penalty.
+    """
+    a = _checked_obbs(a, "oiou_matrix(a)")
+    b = _checked_obbs(b, "oiou_matrix(b)")
+    p = _checked_period(period, len(a), "oiou_matrix")
+    iou = iou_matrix(a, b)
+    dtheta = angle_difference(a[:, 4, None], b[None, :, 4], p[:, None])
+    return iou * np.maximum(np.cos(dtheta), 0.0)
+
+
+def oiou_pairs(a, b, period=TWO_PI) -> np.ndarray:
+    """Paired oriented IoU, row ``i`` of ``a`` with row ``i`` of ``b``: ``(N,5),(N,5) -> (N,)``.
+
+    ``period`` as in :func:`oiou_matrix` (scalar or ``(N,)``).
+    """
+    a = _checked_obbs(a, "oiou_pairs(a)")
+    b = _checked_obbs(b, "oiou_pairs(b)")
+    p = _checked_period(period, len(a), "oiou_pairs")
+    iou = iou_pairs(a, b)
+    return iou * np.maximum(np.cos(angle_difference(a[:, 4], b[:, 4], p)), 0.0)

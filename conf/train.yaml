@@ -1,0 +1,14 @@
+# `loop train`: train a LOOP model (detector plugin + angle codec) on a labelled dataset.
+#   loop train detector=ssd codec.angle_step=20 out=runs/ssd_20
+defaults:
+  - config
+  - detector: yolov3_tiny   # any installed plugin or conf/detector preset (`loop plugins`)
+  - train: cpu
+  - wrapper: default
+  - _self_
+  - optional experiment: null
+
+out: runs/models/${detector.name}_${codec.angle_step}   # checkpoints, history.json, meta.json
+scenes: null              # scene names to train on (default: every scene whose split is train)
+resume: false             # continue a killed run from out/last.ckpt
+progress: true

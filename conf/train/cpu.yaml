@@ -1,0 +1,9 @@
+# The paper's schedule squeezed into a CPU budget (the demo's): same freeze/lr, fewer epochs,
+# cosine decay over the wall-clock budget.
+defaults:
+  - paper
+  - _self_
+epochs: 30
+lr_schedule: cosine
+warmup_steps: 50
+time_budget_min: 12

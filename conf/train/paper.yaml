@@ -1,0 +1,25 @@
+# The paper's schedule (section 4.B): backbone frozen for 2 epochs, then all layers, lr 1e-3.
+epochs: 52
+freeze_backbone_epochs: 2
+lr: 1.0e-3
+weight_decay: 0.0
+lr_schedule: constant
+min_lr_factor: 0.05
+warmup_steps: 0
+batch_size: 8
+time_budget_min: null     # minutes; training stops (with a checkpoint) when it runs out
+val_fraction: 0.2         # the paper's 80/20 split of the training scenes' frames
+val_max_frames: 200
+num_workers: 0
+grad_clip: 10.0
+visibility_threshold: 0.5 # instances less visible than this are not targets
+augment:
+  rotate: true            # random turn in [0, 360): every angle bin gets examples
+  rotate_prob: 1.0
+  scale: [0.8, 1.2]
+  translate: 0.05
+  brightness: 25.0
+  contrast: 0.2
+  saturation: 0.3
+  hue: 4.0
+  min_visibility: 0.6

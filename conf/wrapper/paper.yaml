@@ -1,0 +1,6 @@
+# The paper's original post-processing, for the ablation: NMS per expanded class, no refinement.
+defaults:
+  - default
+  - _self_
+nms: per_expanded_class
+refine: false

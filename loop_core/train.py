@@ -1,0 +1,372 @@
+"""The one training loop of LOOP, shared by every detector plugin.
+
+A detector plugin's module follows torchvision's detection contract (see
+``loop_core.hookspecs``); this loop feeds it o2u targets, freezes its backbone for the first
+epochs (the paper's schedule), shows a progress bar with the losses, validates mAP in oriented
+space each epoch, writes atomic checkpoints each epoch and resumes a killed run. Launched with
+``torchrun --nproc-per-node N``, it trains with ``torch.distributed`` (gloo on the CPU, nccl on
+GPUs).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Callable, Iterable
+
+import cv2
+import numpy as np
+import torch
+
+from loop_core.augment import AugmentConfig, augment
+from loop_core.data.model import Dataset
+from loop_core.io import atomic_save_torch, atomic_write_json
+from loop_core.wrapper import LoopWrapper
+
+CHECKPOINT_LAST = "last.ckpt"
+CHECKPOINT_BEST = "best.ckpt"
+
+
+@dataclass
+class TrainConfig:
+    """The schedule (``conf/train/*.yaml``); defaults are the paper's (section 4.B).
+
+    :param epochs: epochs in all (the paper: 2 frozen + 50).
+    :param freeze_backbone_epochs: epochs that train only the detection layers.
+    :param lr: learning rate (Adam). :param weight_decay: L2 weight decay.
+    :param lr_schedule: ``constant`` or ``cosine`` (decays to ``lr * min_lr_factor``; with a
+        time budget, the decay follows the elapsed fraction of the budget).
+    :param warmup_steps: linear warm-up steps at the start.
+    :param batch_size: images per step (per process when distributed).
+    :param time_budget_min: stop after this many minutes of training (None: no limit).
+    :param val_fraction: every ``round(1/val_fraction)``-th frame of the training scenes is held
+        out for validation (the paper's 80/20 split); 0 disables validation.
+    :param val_max_frames: at most this many validation frames (evenly spaced).
+    :param num_workers: DataLoader worker processes.
+    :param grad_clip: clip the gradient norm to this (0: off).
+    :param visibility_threshold: instances less visible than this are not targets.
+    :param augment: :class:`loop_core.augment.AugmentConfig` fields, or ``None`` for none.
+    """
+
+    epochs: int = 52
+    freeze_backbone_epochs: int = 2
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    lr_schedule: str = "constant"
+    min_lr_factor: float = 0.05
+    warmup_steps: int = 0
+    batch_size: int = 8
+    time_budget_min: float | None = None
+    val_fraction: float = 0.2
+    val_max_frames: int = 200
+    num_workers: int = 0
+    grad_clip: float = 10.0
+    visibility_threshold: float = 0.5
+    augment: dict | None = field(default_factory=dict)
+
+    @classmethod
+    def from_mapping(cls, mapping) -> "TrainConfig":
+        data = dict(mapping or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown train option(s) {unknown}; valid: {sorted(known)}")
+        if data.get("augment") is not None:
+            data["augment"] = dict(data["augment"])
+        return cls(**data)
+
+
+# -- data ------------------------------------------------------------------------------------
+
+def bgr_to_tensor(image: np.ndarray) -> torch.Tensor:
+    """HxWx3 uint8 BGR -> float32 (3,H,W) RGB in [0,1] (the detectors' input)."""
+    rgb = np.ascontiguousarray(image[:, :, ::-1])
+    return torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
+
+
+def read_image(path: Path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise FileNotFoundError(f"cannot read image {path} (missing or not an image)")
+    return image
+
+
+def split_frames(dataset: Dataset, val_fraction: float, val_max_frames: int):
+    """Every ``round(1/val_fraction)``-th frame of each scene to validation, the rest to training.
+
+    :return: ``(train_items, val_items)``: lists of ``(scene_index, frame_index)``.
+    """
+    stride = round(1.0 / val_fraction) if val_fraction > 0 else 0
+    train, val = [], []
+    for si, scene in enumerate(dataset.scenes):
+        for fi in range(len(scene.frames)):
+            (val if stride and fi % stride == stride // 2 else train).append((si, fi))
+    if len(val) > val_max_frames:
+        val = [val[i] for i in np.linspace(0, len(val) - 1, val_max_frames).round().astype(int)]
+    return train, val
+
+
+class DetectionSamples(torch.utils.data.Dataset):
+    """Frames of a LOOP dataset as detector samples: ``(image tensor, {"boxes", "labels"})``.
+
+    Augmentation (when given) is drawn from a generator seeded by ``(seed, epoch, index)``, so a
+    run is reproducible whatever the number of workers; call :meth:`set_epoch` each epoch.
+    """
+
+    def __init__(self, dataset: Dataset, items, wrapper: LoopWrapper,
+                 augment_cfg: AugmentConfig | None, seed: int, visibility_threshold: float):
+        self.dataset, self.items, self.wrapper = dataset, list(items), wrapper
+        self.augment_cfg, self.seed, self.epoch = augment_cfg, seed, 0
+        self.visibility_threshold = visibility_threshold
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def frame(self, index: int):
+        si, fi = self.items[index]
+        return self.dataset.scenes[si].frames[fi]
+
+    def __getitem__(self, index: int):
+        frame = self.frame(index).visible(self.visibility_threshold)
+        image = read_image(self.dataset.image_path(frame))
+        obb, cls = frame.obb, frame.cls
+        if self.augment_cfg is not None:
+            rng = np.random.default_rng([self.seed, self.epoch, index])
+            image, obb, cls = augment(image, obb, cls, rng, self.augment_cfg)
+        boxes, labels = self.wrapper.encode_targets(obb, cls)
+        h, w = image.shape[:2]
+        boxes = np.clip(boxes, 0, [w, h, w, h]) if len(boxes) else boxes.reshape(0, 4)
+        ok = (boxes[:, 2] - boxes[:, 0] > 1) & (boxes[:, 3] - boxes[:, 1] > 1)
+        target = {"boxes": torch.as_tensor(boxes[ok], dtype=torch.float32).reshape(-1, 4),
+                  "labels": torch.as_tensor(labels[ok], dtype=torch.int64)}
+        return bgr_to_tensor(image), target
+
+
+def collate(batch):
+    images, targets = zip(*batch)
+    return list(images), list(targets)
+
+
+# -- distributed -----------------------------------------------------------------------------
+
+def distributed_setup() -> tuple[int, int]:
+    """Join the process group when launched by ``torchrun``; ``(rank, world_size)``."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), world
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+
+
+# -- the loop --------------------------------------------------------------------------------
+
+@dataclass
+class TrainState:
+    epoch: int = 0                 # epochs completed
+    step: int = 0
+    elapsed_s: float = 0.0
+    best_map: float = -1.0
+    history: list = field(default_factory=list)
+
+
+def _set_backbone_trainable(model: torch.nn.Module, trainable: bool) -> None:
+    params = getattr(model, "backbone_parameters", None)
+    if params is None:
+        return
+    for p in params():
+        p.requires_grad_(trainable)
+
+
+def _lr_factor(cfg: TrainConfig, state: TrainState, total_steps: int) -> float:
+    warm = min(1.0, (state.step + 1) / cfg.warmup_steps) if cfg.warmup_steps else 1.0
+    if cfg.lr_schedule == "constant":
+        return warm
+    progress = state.step / max(1, total_steps)
+    if cfg.time_budget_min:
+        progress = max(progress, state.elapsed_s / (60.0 * cfg.time_budget_min))
+    progress = min(1.0, progress)
+    cosine = cfg.min_lr_factor + (1 - cfg.min_lr_factor) * 0.5 * (1 + math.cos(math.pi * progress))
+    return warm * cosine
+
+
+@torch.no_grad()
+def predict_oriented(model: torch.nn.Module, wrapper: LoopWrapper, images: Iterable[np.ndarray],
+                     batch_size: int = 8) -> list[dict]:
+    """Oriented predictions of a detector for BGR uint8 images (one dict per image)."""
+    model.eval()
+    out, batch = [], []
+
+    def flush():
+        for raw in model([bgr_to_tensor(im) for im in batch]):
+            out.append(wrapper.decode(raw["boxes"].cpu().numpy(), raw["labels"].cpu().numpy(),
+                                      raw["scores"].cpu().numpy()))
+        batch.clear()
+
+    for image in images:
+        batch.append(image)
+        if len(batch) == batch_size:
+            flush()
+    if batch:
+        flush()
+    return out
+
+
+def validate(model, wrapper: LoopWrapper, dataset: Dataset, items, visibility_threshold: float,
+             batch_size: int = 8) -> dict:
+    """mAP (and the full result) of the model on frames ``items`` of ``dataset``."""
+    from loop_core.evaluation import evaluate
+
+    frames = [dataset.scenes[si].frames[fi].visible(visibility_threshold) for si, fi in items]
+    preds = predict_oriented(model, wrapper, (read_image(dataset.image_path(f)) for f in frames),
+                             batch_size)
+    gts = [{"obb": f.obb, "cls": f.cls} for f in frames]
+    return evaluate(gts, preds, dataset.num_classes, symmetry=wrapper.codec.symmetry,
+                    class_names=dataset.class_names, textured=dataset.textured)
+
+
+def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: TrainConfig,
+        out_dir: str | Path, meta: dict, seed: int = 0, resume: bool = False,
+        progress: bool = True, log: Callable[[str], None] = print) -> TrainState:
+    """Train ``model`` on ``dataset`` (oriented labels), checkpointing to ``out_dir``.
+
+    :param meta: what rebuilds the model from a checkpoint alone (detector name and config,
+        codec, class table, wrapper config); stored in every checkpoint.
+    :param resume: continue from ``out_dir/last.ckpt`` when it exists.
+    :return: the final :class:`TrainState` (history of losses and validation mAP per epoch).
+    """
+    from tqdm.auto import tqdm
+
+    rank, world = distributed_setup()
+    seed_everything(seed + rank)
+    out_dir = Path(out_dir)
+    state = TrainState()
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    last = out_dir / CHECKPOINT_LAST
+    if resume and last.is_file():
+        ckpt = torch.load(last, map_location="cpu", weights_only=False)
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        state = TrainState(**ckpt["state"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        if rank == 0:
+            log(f"resumed from {last} after epoch {state.epoch} (step {state.step})")
+    if state.epoch >= cfg.epochs:
+        return state
+
+    train_items, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
+    aug = AugmentConfig(**cfg.augment) if cfg.augment is not None else None
+    samples = DetectionSamples(dataset, train_items, wrapper, aug, seed, cfg.visibility_threshold)
+    sampler = None
+    if world > 1:
+        sampler = torch.utils.data.distributed.DistributedSampler(samples, world, rank, seed=seed)
+    generator = torch.Generator().manual_seed(seed)
+    loader = torch.utils.data.DataLoader(
+        samples, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler,
+        num_workers=cfg.num_workers, collate_fn=collate, generator=generator, drop_last=False)
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+    total_steps = cfg.epochs * len(loader)
+    budget_s = 60.0 * cfg.time_budget_min if cfg.time_budget_min else math.inf
+
+    for epoch in range(state.epoch, cfg.epochs):
+        frozen = epoch < cfg.freeze_backbone_epochs
+        if world == 1:  # DDP needs a fixed set of trainable parameters: it drops their grads instead
+            _set_backbone_trainable(model, not frozen)
+        samples.set_epoch(epoch)
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+        # The generator is reseeded per epoch so a resumed run shuffles as the uninterrupted one.
+        generator.manual_seed(seed * 1000 + epoch)
+        model.train()
+        sums: dict[str, float] = {}
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}" + (" (backbone frozen)" if frozen else ""),
+                   disable=not progress or rank != 0, leave=False, dynamic_ncols=True)
+        started = time.perf_counter()
+        out_of_time = False
+        for images, targets in bar:
+            factor = _lr_factor(cfg, state, total_steps)
+            for group in optimizer.param_groups:
+                group["lr"] = cfg.lr * factor
+            losses = net(images, targets)
+            loss = sum(losses.values())
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite loss at epoch {epoch + 1}, step {state.step}: "
+                                         f"{ {k: float(v) for k, v in losses.items()} }")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if world > 1 and frozen:
+                _drop_backbone_grads(model)
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            optimizer.step()
+            state.step += 1
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v)
+            bar.set_postfix(loss=f"{float(loss):.3f}", lr=f"{cfg.lr * factor:.1e}")
+            if state.elapsed_s + time.perf_counter() - started > budget_s:
+                out_of_time = True
+                break
+        state.elapsed_s += time.perf_counter() - started
+        state.epoch = epoch + 1
+        record = {"epoch": state.epoch, "steps": state.step, "elapsed_s": round(state.elapsed_s, 1),
+                  "losses": {k: v / max(1, len(loader)) for k, v in sums.items()}}
+        if rank == 0:
+            if val_items:
+                result = validate(model, wrapper, dataset, val_items, cfg.visibility_threshold)
+                record["val_mAP"] = float(result["mAP"])
+            state.history.append(record)
+            _save(out_dir, model, optimizer, state, meta, record.get("val_mAP"))
+            log(f"epoch {state.epoch}/{cfg.epochs}: "
+                + ", ".join(f"{k} {v:.3f}" for k, v in record["losses"].items())
+                + (f", val mAP {record['val_mAP']:.3f}" if "val_mAP" in record else "")
+                + f" ({state.elapsed_s / 60:.1f} min)")
+        if out_of_time:
+            if rank == 0:
+                log(f"time budget of {cfg.time_budget_min} min reached after epoch {state.epoch}")
+            break
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+    return state
+
+
+def _drop_backbone_grads(model) -> None:
+    """Freeze the backbone under DDP: its gradients are dropped, so Adam leaves it untouched."""
+    if hasattr(model, "backbone_parameters"):
+        for p in model.backbone_parameters():
+            p.grad = None
+
+
+def _save(out_dir: Path, model, optimizer, state: TrainState, meta: dict, val_map) -> None:
+    ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "state": asdict(state), "meta": meta, "torch_rng": torch.get_rng_state()}
+    atomic_save_torch(ckpt, out_dir / CHECKPOINT_LAST)
+    if val_map is not None and val_map > state.best_map:
+        state.best_map = float(val_map)
+        ckpt["state"] = asdict(state)
+        atomic_save_torch({k: v for k, v in ckpt.items() if k != "optimizer"},
+                          out_dir / CHECKPOINT_BEST)
+    elif val_map is None:
+        atomic_save_torch({k: v for k, v in ckpt.items() if k != "optimizer"},
+                          out_dir / CHECKPOINT_BEST)
+    atomic_write_json(out_dir / "history.json", state.history)
+    atomic_write_json(out_dir / "meta.json", json.loads(json.dumps(meta, default=str)))

@@ -1,0 +1,164 @@
+"""The LOOP wrapper: turns any axis-aligned detector into an oriented one (paper sections 3.A-B).
+
+* Targets: ``o2u`` maps each OBB to its AABB and expanded class (base class x angle bin).
+* Outputs: NMS across **all bins of one base class** (the original code's per-expanded-class NMS
+  let one part survive twice in neighbouring bins), then angle refinement: the score-weighted
+  circular mean of the suppressed neighbours' angles within +-``refine_bins`` bins of the keeper,
+  for sub-bin accuracy; then ``u2o`` rebuilds the OBB from the AABB, the angle and the class ratio.
+* ``nms="per_expanded_class"`` reproduces the paper's behaviour (no refinement), for comparison.
+
+Only this module and ``loop_core.codec`` / ``loop_core.geometry`` touch angles; the detector
+itself sees AABBs and expanded labels only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from loop_core.codec import AngleCodec, fit_obbs, o2u
+
+NMS_MODES = ("per_base_class", "per_expanded_class")
+
+
+@dataclass
+class WrapperConfig:
+    """Options of the wrapper (``conf/wrapper/default.yaml``).
+
+    :param nms: ``per_base_class`` (LOOP) or ``per_expanded_class`` (the paper's original code).
+    :param nms_iou: IoU of AABBs above which a detection suppresses another.
+    :param refine: refine the angle with the suppressed neighbours (only with ``per_base_class``).
+    :param refine_bins: neighbours within this many bins (circularly) of the keeper take part.
+    :param score_threshold: detections below this score are dropped before NMS.
+    :param max_detections: at most this many oriented predictions per image.
+    :param u2o: ``lsq`` or ``paper`` (see ``loop_core.codec.u2o``).
+    """
+
+    nms: str = "per_base_class"
+    nms_iou: float = 0.5
+    refine: bool = True
+    refine_bins: int = 2
+    score_threshold: float = 0.01
+    max_detections: int = 100
+    u2o: str = "lsq"
+
+    def __post_init__(self):
+        if self.nms not in NMS_MODES:
+            raise ValueError(f"wrapper.nms must be one of {NMS_MODES}, got {self.nms!r}")
+
+
+def aabb_iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of axis-aligned boxes: ``(N,4), (M,4) -> (N,M)`` (0 where the union is empty)."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
+    area_a = np.prod(np.clip(a[:, 2:] - a[:, :2], 0, None), axis=1)
+    area_b = np.prod(np.clip(b[:, 2:] - b[:, :2], 0, None), axis=1)
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
+def greedy_nms(boxes: np.ndarray, scores: np.ndarray, groups: np.ndarray,
+               iou_threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy NMS within groups.
+
+    :param boxes: ``(N, 4)`` xyxy. :param scores: ``(N,)``. :param groups: ``(N,)`` int; boxes of
+        different groups never suppress each other.
+    :return: ``keep`` indices in descending score, and ``owner`` ``(N,)``: for every box the index
+        of the kept box that suppressed it (itself for kept boxes).
+    """
+    n = len(scores)
+    order = np.argsort(-scores, kind="stable")
+    owner = np.full(n, -1, dtype=np.int64)
+    iou = aabb_iou_matrix(boxes, boxes)
+    same = groups[:, None] == groups[None, :]
+    keep = []
+    for i in order:
+        if owner[i] >= 0:
+            continue
+        owner[i] = i
+        keep.append(i)
+        victims = (owner < 0) & same[i] & (iou[i] > iou_threshold)
+        owner[victims] = i
+    return np.asarray(keep, dtype=np.int64), owner
+
+
+def circular_mean(angles: np.ndarray, weights: np.ndarray, period: float) -> float:
+    """Weighted circular mean of ``angles`` (radians) modulo ``period`` (> 0), in ``[0, period)``."""
+    phase = angles * (2.0 * np.pi / period)
+    z = np.sum(weights * np.exp(1j * phase))
+    return float(np.mod(np.angle(z), 2.0 * np.pi) * period / (2.0 * np.pi))
+
+
+class LoopWrapper:
+    """o2u for training targets, bin-aware NMS + refinement + u2o for detector outputs.
+
+    :param codec: the :class:`loop_core.codec.AngleCodec` of the model.
+    :param ratios: ``(num_classes,)`` class ratios ``w / h``.
+    :param config: :class:`WrapperConfig` (or a mapping with its fields).
+    """
+
+    def __init__(self, codec: AngleCodec, ratios, config: WrapperConfig | dict | None = None):
+        self.codec = codec
+        self.ratios = np.asarray(ratios, dtype=np.float64)
+        if isinstance(config, WrapperConfig):
+            self.config = config
+        else:
+            self.config = WrapperConfig(**dict(config or {}))
+        if len(self.ratios) != codec.num_classes:
+            raise ValueError(f"{len(self.ratios)} ratios for a codec of {codec.num_classes} classes")
+
+    @property
+    def num_expanded(self) -> int:
+        return self.codec.num_expanded
+
+    def encode_targets(self, obb: np.ndarray, cls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Oriented labels -> detector targets: ``(N,5),(N,) -> aabbs (N,4), expanded (N,)``."""
+        return o2u(obb, cls, self.codec)
+
+    def decode(self, boxes, labels, scores) -> dict:
+        """One image's detector output -> oriented predictions.
+
+        :param boxes: ``(M, 4)`` xyxy pixels. :param labels: ``(M,)`` expanded classes.
+        :param scores: ``(M,)``.
+        :return: ``{"obb": (K,5), "cls": (K,), "score": (K,), "aabb": (K,4), "expanded": (K,)}``
+            sorted by descending score.
+        """
+        cfg = self.config
+        boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+        labels = np.asarray(labels, dtype=np.int64).reshape(-1)
+        scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+        ok = scores >= cfg.score_threshold
+        boxes, labels, scores = boxes[ok], labels[ok], scores[ok]
+        if len(scores) == 0:
+            return _empty_prediction()
+        base, bins = self.codec.split(labels)
+        thetas = self.codec.decode(labels)[1]
+        groups = base if cfg.nms == "per_base_class" else labels
+        keep, owner = greedy_nms(boxes, scores, groups, cfg.nms_iou)
+        keep = keep[: cfg.max_detections]
+        refined = thetas[keep].copy()
+        if cfg.nms == "per_base_class" and cfg.refine:
+            k_per_class = self.codec.bins_per_class
+            periods = self.codec.period(base)
+            for j, i in enumerate(keep):
+                k = k_per_class[base[i]]
+                if k <= 1 or periods[i] <= 0:
+                    continue
+                members = np.flatnonzero(owner == i)
+                dbin = np.abs(bins[members] - bins[i])
+                dbin = np.minimum(dbin, k - dbin)
+                members = members[dbin <= cfg.refine_bins]
+                if len(members) > 1:
+                    refined[j] = circular_mean(thetas[members], scores[members], periods[i])
+        obb = fit_obbs(boxes[keep], refined, self.ratios[base[keep]], method=cfg.u2o)
+        return {"obb": obb, "cls": base[keep], "score": scores[keep], "aabb": boxes[keep],
+                "expanded": labels[keep]}
+
+
+def _empty_prediction() -> dict:
+    return {"obb": np.zeros((0, 5)), "cls": np.zeros(0, np.int64), "score": np.zeros(0),
+            "aabb": np.zeros((0, 4)), "expanded": np.zeros(0, np.int64)}
