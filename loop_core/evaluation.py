@@ -51,9 +51,11 @@ Aggregates:
   ``"global"`` (always): for each metric, the mean of their classes' values, skipping ``None``
   (macro average, as in the paper's tables); counts are summed.
 * ``micro``: the pooled counts of every class and the P/R/F/IoU/OIoU computed from them.
-* ``pr_curve``: per class and per group, precision and recall at the confidence thresholds
-  0.00, 0.05, ..., 1.00 (the paper's precision/recall figure), with the same rules as above
-  (a group's point is the mean of its classes' points).
+* ``pr_curve``: ``thresholds`` (0.00, 0.05, ..., 1.00, the paper's precision/recall figure);
+  ``per_class[c]`` with ``precision``, ``recall``, ``tp``, ``num_pred`` (one entry per threshold:
+  the metrics over the predictions with ``score >= t``, same rules as above) and ``num_gt``;
+  ``groups[name]`` (and ``global``, the same as ``groups["global"]``) with ``precision``,
+  ``recall`` (a group's point is the mean of its classes' points) and ``num_pred``.
 
 Every value in the result is a plain ``int``/``float``/``str``/``bool``/``None``/list/dict, so
 ``json.dumps(result, allow_nan=False)`` works.
@@ -358,6 +360,7 @@ class OBBEvaluator:
 
         groups = self._group_members()
         result_groups = {name: _group_row(per_class, members) for name, members in groups.items()}
+        curve_groups = {name: _group_curve(curves, members) for name, members in groups.items()}
         ap_values = [r["ap"] for r in per_class if r["ap"] is not None]
         keep = score >= self.score_threshold
         micro = _metric_row(int(tp[keep].sum()), int(keep.sum()), int(num_gt.sum()),
@@ -379,7 +382,8 @@ class OBBEvaluator:
             "pr_curve": {
                 "thresholds": list(PR_THRESHOLDS),
                 "per_class": curves,
-                "groups": {name: _group_curve(curves, members) for name, members in groups.items()},
+                "groups": curve_groups,
+                "global": curve_groups["global"],
             },
         }
 
@@ -450,6 +454,8 @@ def _group_curve(curves: list[dict], members: list[int]) -> dict:
     for key in ("precision", "recall"):
         out[key] = [_mean_defined(curves[c][key][t] for c in members)
                     for t in range(len(PR_THRESHOLDS))]
+    out["num_pred"] = [int(sum(curves[c]["num_pred"][t] for c in members))
+                       for t in range(len(PR_THRESHOLDS))]
     return out
 
 
