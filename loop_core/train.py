@@ -319,7 +319,7 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
             optimizer.step()
             state.step += 1
             for k, v in losses.items():
-                sums[k] = sums.get(k, 0.0) + float(v)
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
             bar.set_postfix(loss=f"{float(loss):.3f}", lr=f"{cfg.lr * factor:.1e}")
             if state.elapsed_s + time.perf_counter() - started > budget_s:
                 out_of_time = True
@@ -331,7 +331,8 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
         if rank == 0:
             if val_items:
                 result = validate(model, wrapper, dataset, val_items, cfg.visibility_threshold)
-                record["val_mAP"] = float(result["mAP"])
+                if result["mAP"] is not None:  # None when no validation frame has a part
+                    record["val_mAP"] = float(result["mAP"])
             state.history.append(record)
             _save(out_dir, model, optimizer, state, meta, record.get("val_mAP"))
             log(f"epoch {state.epoch}/{cfg.epochs}: "

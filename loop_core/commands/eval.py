@@ -1,0 +1,44 @@
+"""``loop eval``: the paper's protocol for one method on held-out scenes."""
+
+from __future__ import annotations
+
+HELP = "evaluate a trained model or a baseline on held-out scenes (P/R/F/IoU/OIoU/mAP tables)"
+
+
+def main(cfg) -> int:
+    from pathlib import Path
+
+    from loop_core import report
+    from loop_core.data.formats.native import read_dataset
+    from loop_core.methods import (baseline_predictor, first_frames, loop_predictor,
+                                   predict_frames, scene_frames, score)
+
+    if (cfg.checkpoint is None) == (cfg.method is None):
+        raise SystemExit("give exactly one of checkpoint=PATH (a LOOP model) or method=NAME "
+                         "(a baseline plugin, see `loop plugins`)")
+    dataset = read_dataset(cfg.dataset.root)
+    split = dataset.split()
+    scenes = list(cfg.scenes) if cfg.scenes else split.get("simple", []) + split.get("hard", [])
+    if not scenes:
+        raise SystemExit(f"no held-out scenes in {cfg.dataset.root}: pass scenes=[...]")
+    if cfg.checkpoint is not None:
+        predictor, _ = loop_predictor(cfg.checkpoint)
+        name = Path(cfg.checkpoint).parent.name
+    else:
+        fit = first_frames(dataset, split.get("train", []), cfg.visibility_threshold)
+        predictor = baseline_predictor(cfg.method, None, fit)
+        name = cfg.method
+    results = {}
+    for scene in scenes:
+        frames = scene_frames(dataset, [scene], cfg.visibility_threshold, int(cfg.every))
+        preds = predict_frames(predictor, dataset, frames, progress=f"{name} on {scene}")
+        results[scene] = score(dataset, frames, preds, iou_threshold=cfg.iou_threshold,
+                               score_threshold=cfg.score_threshold)
+        print(f"\n## {name} on {scene} (mAP {results[scene]['mAP'] or 0:.3f})\n")
+        print(report.to_markdown(report.metrics_table({name: results[scene]})))
+    if cfg.out:
+        out = Path(cfg.out)
+        for scene, result in results.items():
+            report.write_report(out / scene, {name: result}, name=scene)
+        print(f"\nwrote {out}")
+    return 0

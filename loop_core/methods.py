@@ -1,0 +1,121 @@
+"""Methods under evaluation, behind one interface: a trained LOOP model or a baseline plugin.
+
+A *predictor* maps a list of BGR uint8 images to one oriented prediction dict per image
+(``{"obb": (N,5), "cls": (N,), "score": (N,)}``; LOOP models add the detector's unoriented
+``"aabb"``). :func:`evaluate_scenes` runs one over held-out scenes and scores it with the
+paper's protocol (``loop_core.evaluation``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from loop_core.data.model import Dataset, Frame
+from loop_core.evaluation import evaluate
+
+Predictor = Callable[[Sequence[np.ndarray]], list]
+
+
+def loop_predictor(checkpoint: str | Path, batch_size: int = 8, u2o: str | None = None):
+    """``(predictor, meta)`` of a checkpoint written by ``loop train``."""
+    import torch
+
+    from loop_core.model_io import load_model
+    from loop_core.train import predict_oriented
+
+    model, wrapper, meta = load_model(checkpoint, u2o=u2o)
+
+    def predict(images):
+        with torch.inference_mode():
+            return predict_oriented(model, wrapper, images, batch_size)
+
+    return predict, meta
+
+
+def baseline_predictor(name: str, cfg, fit_dataset: Dataset, cache: str | Path | None = None):
+    """A baseline plugin fitted on ``fit_dataset`` (its templates cached at ``cache``)."""
+    from loop_core.model_io import to_plain
+    from loop_core.plugins import default_registry
+
+    entry = default_registry().get(name)
+    if entry.kind != "baseline":
+        raise ValueError(f"{name!r} is a {entry.kind}; train it with `loop train detector={name}`")
+    config = {**entry.config, **to_plain(cfg or {})}
+    baseline = entry.factory(fit_dataset.num_classes, config)
+    if cache is not None and Path(cache).is_file() and hasattr(baseline, "load"):
+        baseline.load(cache)
+    else:
+        baseline.fit(fit_dataset, config)
+        if cache is not None and hasattr(baseline, "save"):
+            baseline.save(cache)
+    return baseline.predict
+
+
+def first_frames(dataset: Dataset, scene_names: Sequence[str], visibility: float = 0.5) -> Dataset:
+    """One labelled frame per scene (its first): what a user labels by hand."""
+    from loop_core.data.model import Scene
+
+    scenes = [Scene(s.name, [s.frames[0].visible(visibility)], dict(s.meta))
+              for s in (dataset.scene(n) for n in scene_names)]
+    return Dataset(dataset.classes, scenes, dataset.root, dataset.name)
+
+
+def scene_frames(dataset: Dataset, scene_names: Sequence[str], visibility: float,
+                 every: int = 1) -> list[Frame]:
+    """Frames of the named scenes, every ``every``-th, instances filtered by visibility."""
+    frames = []
+    for name in scene_names:
+        frames += [f.visible(visibility) for f in dataset.scene(name).frames[::every]]
+    return frames
+
+
+def predict_frames(predictor: Predictor, dataset: Dataset, frames: Sequence[Frame],
+                   batch: int = 8, progress: str | None = None) -> list[dict]:
+    """Run ``predictor`` over frames (images read from ``dataset.root``), ``batch`` at a time."""
+    from tqdm.auto import tqdm
+
+    from loop_core.train import read_image
+
+    out = []
+    bar = tqdm(total=len(frames), desc=progress, disable=progress is None, leave=False,
+               dynamic_ncols=True)
+    for start in range(0, len(frames), batch):
+        chunk = frames[start:start + batch]
+        out += predictor([read_image(dataset.image_path(f)) for f in chunk])
+        bar.update(len(chunk))
+    bar.close()
+    return out
+
+
+def score(dataset: Dataset, frames: Sequence[Frame], preds: Sequence[dict], **kwargs) -> dict:
+    """The paper's protocol on aligned frames and predictions."""
+    gts = [{"obb": f.obb, "cls": f.cls} for f in frames]
+    return evaluate(gts, [{"obb": p["obb"], "cls": p["cls"], "score": p["score"]} for p in preds],
+                    dataset.num_classes, symmetry=dataset.symmetry,
+                    class_names=dataset.class_names, textured=dataset.textured, **kwargs)
+
+
+def predictions_to_json(frames: Sequence[Frame], preds: Sequence[dict]) -> list[dict]:
+    """Per-frame predictions as JSON-ready records (image path, obb, cls, score, aabb)."""
+    rows = []
+    for f, p in zip(frames, preds):
+        row = {"image": f.image, "obb": np.asarray(p["obb"]).tolist(),
+               "cls": np.asarray(p["cls"]).tolist(), "score": np.asarray(p["score"]).tolist()}
+        if "aabb" in p:
+            row["aabb"] = np.asarray(p["aabb"]).tolist()
+        rows.append(row)
+    return rows
+
+
+def predictions_from_json(rows: Sequence[dict]) -> list[dict]:
+    out = []
+    for r in rows:
+        p = {"obb": np.asarray(r["obb"], float).reshape(-1, 5),
+             "cls": np.asarray(r["cls"], np.int64), "score": np.asarray(r["score"], float)}
+        if "aabb" in r:
+            p["aabb"] = np.asarray(r["aabb"], float).reshape(-1, 4)
+        out.append(p)
+    return out

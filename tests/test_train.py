@@ -1,0 +1,133 @@
+"""Training loop end to end on a toy dataset with a tiny third-party-style detector."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
+from toydata import make_toy_dataset  # noqa: E402
+
+from loop_core.codec import AngleCodec  # noqa: E402
+from loop_core.data.formats.native import read_dataset  # noqa: E402
+from loop_core.model_io import load_model, make_meta  # noqa: E402
+from loop_core.plugins import default_registry  # noqa: E402
+from loop_core.train import TrainConfig, fit, predict_oriented, read_image, split_frames  # noqa: E402
+from loop_core.wrapper import LoopWrapper  # noqa: E402
+
+NAME = "fcos_tiny_inprocess"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def registered():
+    registry = default_registry()
+    if NAME not in registry:
+        registry.add(NAME, build_fcos_tiny, CONFIG)
+    torch.set_num_threads(2)
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    return make_toy_dataset(tmp_path_factory.mktemp("toy"))
+
+
+def _setup(toy, step=30.0):
+    codec = AngleCodec(toy.num_classes, step_deg=step, symmetry=toy.symmetry)
+    wrapper = LoopWrapper(codec, toy.ratios, {"score_threshold": 0.0})
+    detector_cfg = {**CONFIG, "name": NAME, "kind": "detector"}
+    meta = make_meta(detector_cfg, codec, toy.classes, wrapper)
+    return codec, wrapper, meta
+
+
+def _train(toy, out, epochs, resume=False, seed=0):
+    codec, wrapper, meta = _setup(toy)
+    torch.manual_seed(seed)
+    model = build_fcos_tiny(codec.num_expanded, CONFIG)
+    cfg = TrainConfig(epochs=epochs, freeze_backbone_epochs=1, batch_size=2, val_fraction=0.5,
+                      val_max_frames=2)
+    state = fit(model, wrapper, toy.subset(["toy_00"]), cfg, out, meta, seed=seed, resume=resume,
+                progress=False, log=lambda *_: None)
+    return model, state
+
+
+def test_split_frames_holds_out_every_fifth():
+    from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
+
+    ds = Dataset([ClassInfo("a", 1.0)], [Scene("s", [Frame(f"{i}.jpg", 4, 4) for i in range(10)])])
+    train, val = split_frames(ds, 0.2, 100)
+    assert len(val) == 2 and len(train) == 8 and not set(train) & set(val)
+
+
+def test_fit_writes_checkpoints_history_and_validates(toy, tmp_path):
+    model, state = _train(toy, tmp_path, epochs=2)
+    assert state.epoch == 2 and len(state.history) == 2
+    assert (tmp_path / "last.ckpt").is_file() and (tmp_path / "best.ckpt").is_file()
+    assert all(np.isfinite(v) for h in state.history for v in h["losses"].values())
+    assert "val_mAP" in state.history[0]
+
+
+def test_frozen_backbone_does_not_move_in_the_first_epoch(toy, tmp_path):
+    codec, wrapper, meta = _setup(toy)
+    torch.manual_seed(0)
+    model = build_fcos_tiny(codec.num_expanded, CONFIG)
+    before = [p.detach().clone() for p in model.backbone_parameters()]
+    head_before = [p.detach().clone() for p in model.head.parameters()]
+    cfg = TrainConfig(epochs=1, freeze_backbone_epochs=1, batch_size=2, val_fraction=0)
+    fit(model, wrapper, toy.subset(["toy_00"]), cfg, tmp_path, meta, progress=False,
+        log=lambda *_: None)
+    conv = [p for p in model.backbone_parameters()]
+    assert all(torch.equal(a, b) for a, b in zip(before, conv))
+    assert any(not torch.equal(a, b) for a, b in zip(head_before, model.head.parameters()))
+
+
+def test_resume_continues_a_killed_run_exactly(toy, tmp_path):
+    full, _ = _train(toy, tmp_path / "full", epochs=2)
+    _train(toy, tmp_path / "killed", epochs=1)            # "killed" after epoch 1
+    resumed, state = _train(toy, tmp_path / "killed", epochs=2, resume=True)
+    assert state.epoch == 2
+    for (k, a), b in zip(full.state_dict().items(), resumed.state_dict().values()):
+        assert torch.allclose(a.float(), b.float(), atol=1e-6), k
+
+
+def test_same_seed_same_run(toy, tmp_path):
+    a, _ = _train(toy, tmp_path / "a", epochs=1)
+    b, _ = _train(toy, tmp_path / "b", epochs=1)
+    for x, y in zip(a.state_dict().values(), b.state_dict().values()):
+        assert torch.equal(x, y)
+
+
+def test_checkpoint_rebuilds_the_model_and_predicts_oriented(toy, tmp_path):
+    model, _ = _train(toy, tmp_path, epochs=1)
+    loaded, wrapper, meta = load_model(tmp_path / "last.ckpt")
+    frame = toy.scene("toy_01").frames[0]
+    image = read_image(toy.image_path(frame))
+    a = predict_oriented(model, wrapper, [image])[0]
+    b = predict_oriented(loaded, wrapper, [image])[0]
+    assert a["obb"].shape[1] == 5 and np.allclose(a["obb"], b["obb"])
+    assert set(np.unique(a["cls"])).issubset({0, 1})
+
+
+def test_export_onnx_matches_pytorch(toy, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from loop_core.commands.export import compare_with_onnxruntime
+    from loop_core.export import export_onnx, load_sidecar
+
+    _train(toy, tmp_path, epochs=1)
+    model, _, meta = load_model(tmp_path / "last.ckpt")
+    model.score_thresh = 0.0  # keep every candidate so the comparison has boxes to compare
+    path = export_onnx(model, meta, tmp_path / "model.onnx", height=96, width=128)
+    assert load_sidecar(path)["codec"] == meta["codec"]
+    diff, count = compare_with_onnxruntime(model, path, meta, 96, 128)
+    assert count > 0 and diff < 1e-3
+
+
+def test_dataset_round_trip_of_toy(toy):
+    again = read_dataset(toy.root)
+    assert [s.name for s in again.scenes] == ["toy_00", "toy_01"]

@@ -1,0 +1,46 @@
+"""A tiny labelled dataset made on the fly (coloured plates with a heading notch), for tests."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from loop_core.data.formats import native
+from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
+from loop_core.geometry import obb_to_corners
+
+CLASSES = [ClassInfo("plate", 2.0, 1, False), ClassInfo("tile", 1.0, 1, True)]
+COLOURS = [(40, 90, 220), (200, 160, 30)]
+
+
+def make_toy_dataset(root: Path, scenes: int = 2, frames: int = 6, size=(128, 96),
+                     seed: int = 0) -> Dataset:
+    """``scenes`` scenes of ``frames`` frames, two parts each, written in the native format."""
+    rng = np.random.default_rng(seed)
+    width, height = size
+    out = []
+    for s in range(scenes):
+        name = f"toy_{s:02d}"
+        split = "train" if s < scenes - 1 else "simple"
+        fr = []
+        for i in range(frames):
+            image = np.full((height, width, 3), 235, np.uint8)
+            obb = np.array([[32 + rng.uniform(-4, 4), 48 + rng.uniform(-4, 4), 40, 20,
+                             rng.uniform(0, 2 * np.pi)],
+                            [92 + rng.uniform(-4, 4), 48 + rng.uniform(-4, 4), 24, 24,
+                             rng.uniform(0, 2 * np.pi)]])
+            for c, box in enumerate(obb):
+                pts = np.round(obb_to_corners(box)[0]).astype(np.int32)
+                cv2.fillPoly(image, [pts], COLOURS[c])
+                tip = np.round(box[:2] + 0.35 * box[2] * np.array([np.cos(box[4]), np.sin(box[4])]))
+                cv2.circle(image, tuple(int(v) for v in tip), 3, (255, 255, 255), -1)
+            rel = native.image_path(name, i)
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(root / rel), image)
+            fr.append(Frame(rel, width, height, obb, [0, 1]))
+        out.append(Scene(name, fr, {"split": split, "background": "homogeneous"}))
+    dataset = Dataset(CLASSES, out, root, "toy")
+    native.write_dataset(dataset)
+    return dataset
