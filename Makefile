@@ -26,6 +26,12 @@ $(VENV)/.loop-installed: $(VENV)/.requirements pyproject.toml $(addsuffix /pypro
 	$(PIP) install -q --no-deps --no-build-isolation -e . $(addprefix -e ,$(PLUGINS))
 	touch $@
 
+# The main job: generate the demo data, auto-label its training scenes from their first frames,
+# train LOOP_10 with the default CPU detector, run SIFT and BOLD, evaluate on the held-out Simple
+# and Hard scenes, print the comparison and write the report (runs/demo/report/). Resumable.
+demo: install
+	$(VENV)/bin/loop compare experiment=demo $(DEMO_ARGS)
+
 test: install
 	$(PY) -m pytest $(PYTEST_ARGS)
 

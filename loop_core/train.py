@@ -350,6 +350,41 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
     return state
 
 
+def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cfg, out_dir,
+                seed: int = 0, resume: bool = False, progress: bool = True,
+                log: Callable[[str], None] = print) -> TrainState:
+    """Build the plugin's detector, codec and wrapper from configs and :func:`fit` it.
+
+    A finished run (``out_dir/done.json``) is not trained again when ``resume`` is set: its
+    state is returned as it is, so a rerun of a comparison skips finished models.
+    """
+    from loop_core.model_io import (build_detector, make_codec, make_meta, make_wrapper,
+                                    to_plain, training_boxes_wh)
+
+    out_dir = Path(out_dir)
+    done = out_dir / "done.json"
+    if resume and done.is_file():
+        state = TrainState(**json.loads(done.read_text()))
+        log(f"{out_dir}: already trained ({state.epoch} epochs); skipped")
+        return state
+    seed_everything(seed)
+    codec = make_codec(dataset.classes, codec_cfg)
+    wrapper = make_wrapper(dataset.classes, codec, wrapper_cfg)
+    cfg = TrainConfig.from_mapping(to_plain(train_cfg))
+    model = build_detector(detector_cfg, codec.num_expanded)
+    if hasattr(model, "prepare"):  # e.g. YOLOv3's anchors from k-means on the training AABBs
+        model.prepare(training_boxes_wh(dataset, wrapper, cfg.visibility_threshold))
+    meta = make_meta(detector_cfg, codec, dataset.classes, wrapper)
+    log(f"training {meta['detector']['name']} x LOOP_{codec.step_deg:g} ({codec.num_expanded} "
+        f"expanded classes) on {len(dataset.scenes)} scenes, "
+        f"{sum(len(s) for s in dataset.scenes)} frames -> {out_dir}")
+    state = fit(model, wrapper, dataset, cfg, out_dir, meta, seed=seed, resume=resume,
+                progress=progress, log=log)
+    if int(os.environ.get("RANK", "0")) == 0:
+        atomic_write_json(done, asdict(state))
+    return state
+
+
 def _drop_backbone_grads(model) -> None:
     """Freeze the backbone under DDP: its gradients are dropped, so Adam leaves it untouched."""
     if hasattr(model, "backbone_parameters"):

@@ -32,8 +32,8 @@ def test_group_option_composes(compose, group, option):
     if group == "experiment":
         text = (CONF / group / f"{option}.yaml").read_text()
         assert "# @package _global_" in text, "experiments are global patches"
-        host = text.split("host:", 1)[1].split()[0] if "host:" in text else "train"
-        cfg = compose(host, [f"+experiment={option}"])
+        host = text.split("# host:", 1)[1].split()[0] if "# host:" in text else "train"
+        cfg = compose(host, [f"experiment={option}"])
         assert cfg is not None
         return
     host = GROUP_HOST.get(group)

@@ -1,0 +1,30 @@
+# `loop compare`: the paper's comparison (section 4) end to end, resumable cell by cell.
+#   loop compare                                   # LOOP_5..45, LOOP_10^S, SIFT, BOLD on the demo data
+#   loop compare experiment=demo                  # the demo (what `make demo` runs)
+#   loop compare -m detector=yolov3_tiny,ssdlite   # one comparison per detector (Hydra multirun)
+#   loop compare rerun=[loop_10]                   # redo one cell
+defaults:
+  - config
+  - detector: yolov3_tiny
+  - train: cpu
+  - wrapper: default
+  - _self_
+  - optional experiment: null
+
+out: runs/compare/${dataset.name}/${detector.name}
+steps: [5, 10, 20, 30, 45]      # LOOP_<step> models (degrees per angle bin)
+synthetic: true                 # also LOOP_<synthetic_step>^S, trained on the stitched variant
+synthetic_step: 10
+baselines: [sift, bold]
+train_on: auto_labels           # auto_labels: labels propagated from each scene's first frame (the
+                                # paper); ground_truth: the generator's exact labels (an upper bound)
+only: null                      # run only these cells/methods, e.g. [loop_10, sift]
+rerun: null                     # redo these cells, e.g. [loop_10]
+iou_threshold: 0.5
+visibility_threshold: 0.5       # ground truth less visible than this is not counted
+every: 1                        # evaluate every n-th frame of the held-out scenes
+qualitative: 2                  # side-by-side images per held-out scene
+progress: true
+label:                          # auto-labelling of the training scenes (see conf/label.yaml)
+  workers: null
+  propagate: {}                 # overrides of loop_core.labeling's options

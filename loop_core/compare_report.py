@@ -1,0 +1,160 @@
+"""The report folder of ``loop compare``: the paper's tables and figures, from the cells' results.
+
+``<out>/report/``::
+
+    table1_simple.{md,tex,csv}   per-part P/R/F/IoU/OIoU, LOOP vs baselines, Simple scene
+    table2_hard.{md,tex,csv}     the same on the Hard scene
+    table3_map.{md,tex,csv}      mAP per LOOP model: Simple, Hard, Overall
+    pr_steps_<scene>.png         precision/recall per angle step (the paper's figure, left column)
+    pr_parts_<scene>.png         precision/recall per part of the best model (right column)
+    qualitative_<scene>_<i>.jpg  the detector's unoriented boxes beside the oriented result
+    labels.md                    label-propagation quality of the training scenes
+    summary.md                   the terminal table: LOOP vs SIFT vs BOLD, per group
+    results.json                 every number and the resolved config
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from loop_core import report
+from loop_core.data.model import Dataset
+from loop_core.draw import draw_aabbs, draw_obbs
+from loop_core.io import atomic_write_bytes, atomic_write_json, atomic_write_text
+
+GROUP_METRICS = ("precision", "recall", "fscore", "iou", "oiou")
+
+
+def _load(evals: dict) -> dict[str, dict]:
+    return {name: json.loads(Path(e["results"]).read_text()) for name, e in evals.items()}
+
+
+def main_loop_method(results: dict[str, dict]) -> str | None:
+    """The LOOP model of the tables 1-2: LOOP_10 if present, else the best overall mAP."""
+    loops = [m for m in results if m.startswith("loop_") and not m.endswith("_S")]
+    if "loop_10" in loops:
+        return "loop_10"
+    return max(loops, key=lambda m: results[m]["Overall"]["mAP"] or 0, default=None)
+
+
+def summary_table(results: dict[str, dict], methods: list[str], scene: str) -> str:
+    """Group rows (Untextured, Textured, global) x metrics, one column per method (Markdown)."""
+    from loop_core.compare import method_label
+
+    head = "| group | metric | " + " | ".join(method_label(m) for m in methods) + " |"
+    lines = [f"**{scene} scene**", "", head, "|" + " --- |" * (len(methods) + 2)]
+    for group in ("Untextured", "Textured", "global"):
+        for metric in GROUP_METRICS:
+            vals = [results[m][scene]["groups"].get(group, {}).get(metric) for m in methods]
+            best = max((v for v in vals if v is not None), default=None)
+            cells = ["-" if v is None else (f"**{v:.2f}**" if v == best and len(methods) > 1
+                                            else f"{v:.2f}") for v in vals]
+            lines.append(f"| {group} | {report.METRIC_LABELS[metric]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def label_quality_table(quality: dict) -> str:
+    lines = ["| scene | background | accepted | mean IoU | IoU < 0.8 | last-frame corner error (px) |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for name, q in quality.items():
+        fmt = lambda v, d=3: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
+        lines.append(f"| {name} | {q['background']} | {q['accepted']}/{q['frames']} | "
+                     f"{fmt(q['mean_iou'])} | {fmt(q['under_0.8'] and 100 * q['under_0.8'], 2)}% | "
+                     f"{fmt(q['last_frame_corner_error_px'], 2)} |")
+    return "\n".join(lines)
+
+
+def qualitative(dataset: Dataset, prediction_file: Path, out: Path, scene: str, count: int,
+                score_threshold: float = 0.3) -> list[str]:
+    """Side-by-side images: detector's unoriented boxes | oriented predictions (paper's last figure)."""
+    if not prediction_file.is_file() or count <= 0:
+        return []
+    rows = json.loads(prediction_file.read_text())
+    written = []
+    for i in np.linspace(0, len(rows) - 1, min(count, len(rows))).round().astype(int):
+        row = rows[i]
+        image = cv2.imread(str(dataset.root / row["image"]))
+        if image is None:
+            continue
+        score = np.asarray(row["score"])
+        keep = score >= score_threshold
+        left = image.copy()
+        if "aabb" in row:
+            draw_aabbs(left, np.asarray(row["aabb"]).reshape(-1, 4)[keep], (0, 220, 255), 2)
+        right = draw_obbs(image.copy(), np.asarray(row["obb"]).reshape(-1, 5)[keep],
+                          np.asarray(row["cls"])[keep], dataset.class_names, score[keep])
+        ok, buf = cv2.imencode(".jpg", np.hstack([left, right]), [cv2.IMWRITE_JPEG_QUALITY, 88])
+        path = out / f"qualitative_{scene.lower()}_{len(written)}.jpg"
+        atomic_write_bytes(path, buf.tobytes())
+        written.append(path.name)
+    return written
+
+
+def write_compare_report(out: Path, dataset: Dataset, plan, labels: dict, evals: dict, cfg,
+                         log: Callable[[str], None] = print) -> dict:
+    from omegaconf import OmegaConf
+
+    from loop_core.compare import latex_label, method_label
+
+    rdir = Path(out) / "report"
+    results = _load(evals)
+    main = main_loop_method(results)
+    table_methods = [m for m in [*plan.baselines, main, *(m for m in results if m.endswith("_S"))]
+                     if m in results]
+    labels_by = {method_label(m): latex_label(m) for m in results}
+    summaries = []
+    for number, scene in ((1, "Simple"), (2, "Hard")):
+        if not table_methods or scene not in results[table_methods[0]]:
+            continue
+        per = {method_label(m): results[m][scene] for m in table_methods}
+        table = report.metrics_table(per, method_labels=labels_by)
+        stem = f"table{number}_{scene.lower()}"
+        report.write_text(rdir / f"{stem}.md", report.to_markdown(table) + "\n")
+        report.write_text(rdir / f"{stem}.tex", report.to_latex(
+            table, caption=f"Per-part results on the {scene} scene.", label=f"tab:{stem}") + "\n")
+        report.write_text(rdir / f"{stem}.csv", report.to_csv(table))
+        summaries.append(summary_table(results, table_methods, scene))
+    loops = [m for m in results if m.startswith("loop_")]
+    if loops:
+        table3 = report.map_table({method_label(m): results[m] for m in loops},
+                                  model_labels=labels_by)
+        report.write_text(rdir / "table3_map.md", report.to_markdown(table3) + "\n")
+        report.write_text(rdir / "table3_map.tex", report.to_latex(table3) + "\n")
+        report.write_text(rdir / "table3_map.csv", report.to_csv(table3))
+    figures, images = [], []
+    for scene in ("Simple", "Hard", "Overall"):
+        if not results or scene not in next(iter(results.values())):
+            continue
+        if loops:
+            fig = report.pr_figure_methods({method_label(m): results[m][scene] for m in loops},
+                                           title=f"{scene}: LOOP models")
+            report.write_figure(rdir / f"pr_steps_{scene.lower()}.png", fig)
+            figures.append(f"pr_steps_{scene.lower()}.png")
+        if main:
+            fig = report.pr_figure_parts(results[main][scene], title=f"{scene}: {method_label(main)} per part")
+            report.write_figure(rdir / f"pr_parts_{scene.lower()}.png", fig)
+            figures.append(f"pr_parts_{scene.lower()}.png")
+        if main and scene != "Overall":
+            images += qualitative(dataset, Path(out) / "methods" / main / f"predictions_{scene}.json",
+                                  rdir, scene, int(cfg.qualitative))
+    label_md = label_quality_table(labels.get("quality", {}))
+    report.write_text(rdir / "labels.md", label_md + "\n")
+    summary = "\n\n".join(summaries)
+    report.write_text(rdir / "summary.md", summary + "\n")
+    everything = {
+        "methods": {m: {"results": results[m], **{k: v for k, v in evals[m].items() if k != "results"}}
+                    for m in results},
+        "main_loop_model": main, "labels": labels,
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "files": {"figures": figures, "qualitative": images},
+    }
+    atomic_write_json(rdir / "results.json", everything)
+    log("\n" + summary + "\n")
+    log(f"label propagation on the training scenes:\n{label_md}\n")
+    log(f"report: {rdir}")
+    return everything
