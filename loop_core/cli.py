@@ -73,7 +73,7 @@ def run_hydra(name: str, args: list[str]) -> int:
 
     task.__name__ = name
     saved = sys.argv
-    sys.argv = [f"loop {name}", *args, f"hydra.job.name={name}"]
+    sys.argv = [f"loop {name}", f"hydra.job.name={name}", *args]
     try:
         hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name=name)(task)()
     except SystemExit as exc:  # Hydra exits on composition errors

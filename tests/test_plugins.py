@@ -129,10 +129,14 @@ def installed_fixture_plugin():
     """Install tests/fixture_plugin into this environment for real; uninstall afterwards."""
     result = _pip("install", "-q", "--no-deps", "--no-build-isolation", "-e", str(FIXTURE_PLUGIN))
     assert result.returncode == 0, result.stderr
+    # This process started before the install: let it import the package too, should anything
+    # here load the entry points while it is installed.
+    sys.path.insert(0, str(FIXTURE_PLUGIN))
     try:
         yield "fcos_tiny"
     finally:
         _pip("uninstall", "-y", "-q", "loop-fcos-tiny")
+        sys.path.remove(str(FIXTURE_PLUGIN))
 
 
 def _loop(*args, timeout=300):
@@ -140,7 +144,7 @@ def _loop(*args, timeout=300):
                           timeout=timeout)
 
 
-def test_fixture_plugin_is_listed_and_selectable(installed_fixture_plugin, compose):
+def test_fixture_plugin_is_listed_and_selectable(installed_fixture_plugin):
     name = installed_fixture_plugin
     out = _loop("plugins")
     assert out.returncode == 0, out.stderr
