@@ -131,11 +131,11 @@ def transform_obbs(obb, matrix) -> np.ndarray:
 # Exact IoU of oriented boxes (convex polygon intersection, no rasterisation)
 # --------------------------------------------------------------------------------------------
 
-# Pairs clipped per vectorised step: bounds the temporary arrays to a few tens of MB.
-_PAIR_CHUNK = 32768
+# Pairs clipped per vectorised step (bounds the temporaries; ~8k pairs is also the fastest).
+_PAIR_CHUNK = 8192
 # Cells of the (N, M) AABB-overlap mask built per step.
-_MASK_CELLS = 1 << 22
-# Relative tolerance (in units of the pair's size) of the inside / on-segment tests.
+_MASK_CELLS = 1 << 20
+# Relative tolerance (in units of the pair's size) within which a vertex lies on a clipping line.
 _REL_TOL = 1e-10
 
 
@@ -159,108 +159,92 @@ def obb_area(obb) -> np.ndarray:
     return obb[:, 2] * obb[:, 3]
 
 
-def _cross(ax, ay, bx, by):
-    return ax * by - ay * bx
-
-
 def _intersection_area(ca: np.ndarray, cb: np.ndarray) -> np.ndarray:
     """Exact area of the intersection of paired convex quadrilaterals.
 
     :param ca: ``(P, 4, 2)`` corners of the first polygons, counter-clockwise in (x, y) maths
         orientation (which is clockwise on a y-down screen: the order of :func:`obb_to_corners`).
-    :param cb: ``(P, 4, 2)`` corners of the second polygons, same order.
+    :param cb: ``(P, 4, 2)`` corners of the second polygons, same order (the clipping polygons).
     :returns: ``(P,)`` intersection areas (square pixels), >= 0.
 
-    The intersection of two convex polygons is the convex hull of three point sets, all on its
-    boundary: the corners of A inside B, the corners of B inside A and the crossings of A's edges
-    with B's edges. The points are sorted by a pseudo-angle about their centroid and fed to the
-    shoelace formula. Coordinates are taken relative to A's centre (precision), and the inside /
-    on-segment tests accept a tolerance of ``1e-10`` of the pair's size, so coincident corners and
-    collinear edges (identical, contained, touching boxes) are neither lost nor doubled: duplicate
-    points only add zero-length edges.
+    Sutherland-Hodgman clipping, vectorised over the pairs: A is clipped by the four half-planes
+    of B in turn; a convex polygon gains at most one vertex per clip, so the vertex buffers have
+    fixed widths 4, 5, 6, 7, 8 and are compacted with a cumulative sum (no sort). The area is the
+    shoelace formula of the result. Coordinates are taken relative to A's centre (precision), and
+    a vertex within ``1e-10`` of the pair's size of a clipping line counts as on it (inside, no
+    crossing emitted), so coincident corners and collinear edges (identical, contained, touching
+    boxes) neither lose nor double area and rounding noise cannot create spurious crossings.
     """
     origin = ca.mean(axis=1, keepdims=True)
     ca = ca - origin
     cb = cb - origin
+    n_pairs = len(ca)
     scale = np.maximum(np.abs(ca).max(axis=(1, 2)), np.abs(cb).max(axis=(1, 2)))  # (P,)
-    tol = (_REL_TOL * np.maximum(scale, 1e-300))[:, None, None]
-
-    ax, ay = ca[..., 0], ca[..., 1]  # (P, 4)
-    bx, by = cb[..., 0], cb[..., 1]
-    eax, eay = np.roll(ax, -1, axis=1) - ax, np.roll(ay, -1, axis=1) - ay  # edge i: p_i -> p_i+1
-    ebx, eby = np.roll(bx, -1, axis=1) - bx, np.roll(by, -1, axis=1) - by
-    la = np.hypot(eax, eay)  # (P, 4) edge lengths
-    lb = np.hypot(ebx, eby)
-
-    # Corner i of A against edge j of B: signed distance * |e_j| >= -tol * |e_j| means inside.
-    a_in_b = (
-        _cross(ebx[:, None, :], eby[:, None, :], ax[:, :, None] - bx[:, None, :],
-               ay[:, :, None] - by[:, None, :]) >= -tol * lb[:, None, :]
-    ).all(axis=2)  # (P, 4)
-    b_in_a = (
-        _cross(eax[:, None, :], eay[:, None, :], bx[:, :, None] - ax[:, None, :],
-               by[:, :, None] - ay[:, None, :]) >= -tol * la[:, None, :]
-    ).all(axis=2)
-
-    # Edge i of A (p + t r) against edge j of B (q + u s): (P, 4, 4).
-    rx, ry = eax[:, :, None], eay[:, :, None]
-    sx, sy = ebx[:, None, :], eby[:, None, :]
-    qpx, qpy = bx[:, None, :] - ax[:, :, None], by[:, None, :] - ay[:, :, None]
-    denom = _cross(rx, ry, sx, sy)
-    lens = la[:, :, None] * lb[:, None, :]
-    crossing = np.abs(denom) > 1e-12 * lens  # parallel edges: their overlap ends are corners
-    safe = np.where(crossing, denom, 1.0)
-    t = _cross(qpx, qpy, sx, sy) / safe
-    u = _cross(qpx, qpy, rx, ry) / safe
-    eps_t = tol / np.maximum(la[:, :, None], 1e-300)
-    eps_u = tol / np.maximum(lb[:, None, :], 1e-300)
-    crossing &= (t >= -eps_t) & (t <= 1 + eps_t) & (u >= -eps_u) & (u <= 1 + eps_u)
-    t = np.clip(t, 0.0, 1.0)
-    ix = (ax[:, :, None] + t * rx).reshape(-1, 16)
-    iy = (ay[:, :, None] + t * ry).reshape(-1, 16)
-
-    px = np.concatenate([ax, bx, ix], axis=1)  # (P, 24)
-    py = np.concatenate([ay, by, iy], axis=1)
-    mask = np.concatenate([a_in_b, b_in_a, crossing.reshape(-1, 16)], axis=1)
-    count = mask.sum(axis=1)
-    n_safe = np.maximum(count, 1)
-    gx = np.where(mask, px, 0.0).sum(axis=1) / n_safe
-    gy = np.where(mask, py, 0.0).sum(axis=1) / n_safe
-    dx, dy = px - gx[:, None], py - gy[:, None]
-    norm = np.abs(dx) + np.abs(dy)
-    pseudo = np.divide(dy, norm, out=np.zeros_like(dy), where=norm > 0)  # in [-1, 1]
-    pseudo = np.where(dx < 0, 2.0 - pseudo, pseudo)  # monotone in the angle, range (-1, 3)
-    pseudo = np.where(mask, pseudo, np.inf)
-    order = np.argsort(pseudo, axis=1)
-    sx_ = np.take_along_axis(dx, order, axis=1)
-    sy_ = np.take_along_axis(dy, order, axis=1)
-    k = np.arange(px.shape[1])[None, :]
+    qx, qy = cb[..., 0], cb[..., 1]  # (P, 4) clipping polygon
+    ex, ey = np.roll(qx, -1, axis=1) - qx, np.roll(qy, -1, axis=1) - qy  # edge j: q_j -> q_j+1
+    tol = _REL_TOL * scale[:, None] * np.hypot(ex, ey)  # (P, 4), units of d below
+    xs, ys = ca[..., 0], ca[..., 1]  # (P, K) subject polygon, K = buffer width
+    count = np.full(n_pairs, 4)
+    rows = np.arange(n_pairs)[:, None]
+    for j in range(4):
+        width = xs.shape[1]
+        k = np.arange(width)[None, :]
+        valid = k < count[:, None]
+        # d > 0: strictly inside edge j's half-plane (left of q_j -> q_j+1 in maths orientation).
+        d = ex[:, j, None] * (ys - qy[:, j, None]) - ey[:, j, None] * (xs - qx[:, j, None])
+        d = np.where(np.abs(d) <= tol[:, j, None], 0.0, d)
+        nxt = np.where(k + 1 < count[:, None], k + 1, 0)
+        d_next = np.take_along_axis(d, nxt, axis=1)
+        x_next = np.take_along_axis(xs, nxt, axis=1)
+        y_next = np.take_along_axis(ys, nxt, axis=1)
+        keep = valid & (d >= 0)
+        crossing = valid & (((d > 0) & (d_next < 0)) | ((d < 0) & (d_next > 0)))
+        t = np.divide(d, d - d_next, out=np.zeros_like(d), where=crossing)
+        # Slot 2k holds vertex k if kept, slot 2k+1 the crossing of edge k -> k+1 if any.
+        emit = np.stack([keep, crossing], axis=2).reshape(n_pairs, 2 * width)
+        vx = np.stack([xs, xs + t * (x_next - xs)], axis=2).reshape(n_pairs, 2 * width)
+        vy = np.stack([ys, ys + t * (y_next - ys)], axis=2).reshape(n_pairs, 2 * width)
+        cap = width + 1
+        pos = np.where(emit, np.minimum(np.cumsum(emit, axis=1) - 1, cap), cap)  # cap = bin
+        new_x = np.zeros((n_pairs, cap + 1))
+        new_y = np.zeros((n_pairs, cap + 1))
+        new_x[rows, pos] = vx
+        new_y[rows, pos] = vy
+        xs, ys = new_x[:, :cap], new_y[:, :cap]
+        count = np.minimum(emit.sum(axis=1), cap)
+    k = np.arange(xs.shape[1])[None, :]
     nxt = np.where(k + 1 < count[:, None], k + 1, 0)
-    nx = np.take_along_axis(sx_, nxt, axis=1)
-    ny = np.take_along_axis(sy_, nxt, axis=1)
-    area = 0.5 * np.where(k < count[:, None], _cross(sx_, sy_, nx, ny), 0.0).sum(axis=1)
+    x_next = np.take_along_axis(xs, nxt, axis=1)
+    y_next = np.take_along_axis(ys, nxt, axis=1)
+    area = 0.5 * np.where(k < count[:, None], xs * y_next - ys * x_next, 0.0).sum(axis=1)
     return np.where(count >= 3, np.maximum(area, 0.0), 0.0)
 
 
-def _pair_iou(ca, cb, area_a, area_b) -> np.ndarray:
-    """IoU of paired polygons ``(P,4,2)`` with known areas ``(P,)``; 0 where the union is 0."""
-    out = np.zeros(len(ca))
-    for start in range(0, len(ca), _PAIR_CHUNK):
-        sl = slice(start, start + _PAIR_CHUNK)
-        inter = _intersection_area(ca[sl], cb[sl])
-        inter = np.minimum(inter, np.minimum(area_a[sl], area_b[sl]))
-        union = area_a[sl] + area_b[sl] - inter
-        out[sl] = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
-    return out
+def _indexed_iou(ca, cb, area_a, area_b, ii, jj, out) -> None:
+    """Write into ``out[k]`` the IoU of polygon ``ii[k]`` of ``ca`` with ``jj[k]`` of ``cb``.
+
+    :param ca: ``(N, 4, 2)`` corners; :param cb: ``(M, 4, 2)`` corners;
+    :param area_a: ``(N,)``, :param area_b: ``(M,)`` areas; :param ii, jj: ``(P,)`` indices;
+    :param out: ``(P,)`` float64 output. Pairs are gathered and clipped ``_PAIR_CHUNK`` at a
+        time, so the temporaries stay bounded whatever ``P`` is; an empty union gives 0.
+    """
+    for start in range(0, len(ii), _PAIR_CHUNK):
+        ia, ib = ii[start:start + _PAIR_CHUNK], jj[start:start + _PAIR_CHUNK]
+        aa, ab = area_a[ia], area_b[ib]
+        inter = np.minimum(_intersection_area(ca[ia], cb[ib]), np.minimum(aa, ab))
+        union = aa + ab - inter
+        out[start:start + len(ia)] = np.divide(inter, union, out=np.zeros_like(inter),
+                                               where=union > 0)
 
 
 def iou_matrix(a, b) -> np.ndarray:
     """Exact IoU of every OBB of ``a`` with every OBB of ``b``: ``(N,5), (M,5) -> (N,M)`` float64.
 
     The intersection is computed by exact convex-polygon clipping (no rasterisation). Only pairs
-    whose axis-aligned hulls overlap with positive area are clipped (others are 0), in chunks, so
-    memory stays bounded for large inputs. Degenerate boxes (zero width or height) and pairs with
-    an empty union give 0, never NaN; empty inputs give an ``(N, 0)`` or ``(0, M)`` array.
+    whose axis-aligned hulls overlap with positive area are clipped (others are 0), a block of
+    rows and a chunk of pairs at a time, so the temporaries stay bounded (a few tens of MB) for
+    large inputs. Degenerate boxes (zero width or height) and pairs with an empty union give 0,
+    never NaN or a warning; empty inputs give an ``(N, 0)`` or ``(0, M)`` array.
 
     :raises ValueError: wrong shapes, non-finite values or negative sizes.
     """
@@ -272,8 +256,7 @@ def iou_matrix(a, b) -> np.ndarray:
     box_a, box_b = obb_to_aabb(a), obb_to_aabb(b)
     area_a, area_b = obb_area(a), obb_area(b)
     live_a, live_b = area_a > 0, area_b > 0
-    rows = []
-    cols = []
+    ca, cb = obb_to_corners(a), obb_to_corners(b)
     step = max(1, _MASK_CELLS // len(b))
     for start in range(0, len(a), step):
         ra = box_a[start:start + step]
@@ -281,17 +264,16 @@ def iou_matrix(a, b) -> np.ndarray:
                 & (ra[:, None, 1] < box_b[None, :, 3]) & (box_b[None, :, 1] < ra[:, None, 3])
                 & live_a[start:start + step, None] & live_b[None, :])
         ii, jj = np.nonzero(cand)
-        rows.append(ii + start)
-        cols.append(jj)
-    ii, jj = np.concatenate(rows), np.concatenate(cols)
-    if len(ii):
-        ca, cb = obb_to_corners(a), obb_to_corners(b)
-        out[ii, jj] = _pair_iou(ca[ii], cb[jj], area_a[ii], area_b[jj])
+        if len(ii):
+            ii += start
+            vals = np.empty(len(ii))
+            _indexed_iou(ca, cb, area_a, area_b, ii, jj, vals)
+            out[ii, jj] = vals
     return out
 
 
 def iou_pairs(a, b) -> np.ndarray:
-    """Exact IoU of paired OBBs, row ``i`` of ``a`` with row ``i`` of ``b``: ``(N,5),(N,5) -> (N,)``.
+    """Exact IoU of paired OBBs (row ``i`` of ``a`` with row ``i`` of ``b``): ``(N,5),(N,5)->(N,)``.
 
     Same algorithm and guarantees as :func:`iou_matrix` (degenerate boxes give 0, never NaN).
     """
@@ -310,8 +292,9 @@ def iou_pairs(a, b) -> np.ndarray:
             & (area_a > 0) & (area_b > 0))
     idx = np.flatnonzero(cand)
     if len(idx):
-        out[idx] = _pair_iou(obb_to_corners(a[idx]), obb_to_corners(b[idx]), area_a[idx],
-                             area_b[idx])
+        vals = np.empty(len(idx))
+        _indexed_iou(obb_to_corners(a), obb_to_corners(b), area_a, area_b, idx, idx, vals)
+        out[idx] = vals
     return out
 
 
@@ -321,8 +304,8 @@ def _checked_period(period, n: int, name: str) -> np.ndarray:
     if p.ndim == 0:
         p = np.full(n, float(p))
     elif p.shape != (n,):
-        raise ValueError(f"{name}: period must be a scalar or have shape ({n},) (one per row of a), "
-                         f"got shape {p.shape}")
+        raise ValueError(f"{name}: period must be a scalar or have shape ({n},) (one per row "
+                         f"of a), got shape {p.shape}")
     if not np.isfinite(p).all() or (p < 0).any():
         raise ValueError(f"{name}: period must be finite and >= 0 (0 = round class), got {p}")
     return p

@@ -320,7 +320,7 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
             state.step += 1
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach())
-            bar.set_postfix(loss=f"{float(loss):.3f}", lr=f"{cfg.lr * factor:.1e}")
+            bar.set_postfix(loss=f"{float(loss.detach()):.3f}", lr=f"{cfg.lr * factor:.1e}")
             if state.elapsed_s + time.perf_counter() - started > budget_s:
                 out_of_time = True
                 break
