@@ -1,9 +1,12 @@
 """Image motion between two frames of a tabletop video: ORB features, ratio-test matching and a
 RANSAC similarity (rotation + uniform scale + translation), refined on its inliers.
 
-Units: pixels of the full-resolution frame everywhere. Features may be detected on a reduced copy
-of the frame (``detect_scale`` < 1, a speed-up); their positions are mapped back to full-resolution
-pixel coordinates, so every motion returned here is in full-resolution pixels.
+Units: pixels of the full-resolution frame everywhere, in continuous coordinates: pixel ``(i, j)``
+covers ``[i, i+1) x [j, j+1)``, so the centre of the top-left pixel is ``(0.5, 0.5)`` (the
+convention of ``loop_core.synth``, COCO and torchvision boxes; OpenCV's keypoints put pixel
+centres on integers and are shifted here). Features may be detected on a reduced copy of the frame
+(``detect_scale`` < 1, a speed-up); their positions are mapped back to full-resolution pixels, so
+every motion returned here is in full-resolution pixels.
 
 A motion is a ``(3, 3)`` float64 matrix ``[[s*R, t], [0, 0, 1]]`` mapping a point ``(x, y, 1)`` of
 the source frame to the destination frame (x right, y down). Its 2x3 top is what
@@ -74,7 +77,7 @@ class FeatureExtractor:
     :param mask: optional ``(H, W)`` uint8/bool full-resolution mask; zero = never detect there.
     """
 
-    def __init__(self, nfeatures: int = 1000, scale_factor: float = 1.2, nlevels: int = 8,
+    def __init__(self, nfeatures: int = 600, scale_factor: float = 1.2, nlevels: int = 8,
                  detect_scale: float = 0.5, fast_threshold: int = 12,
                  mask: np.ndarray | None = None):
         if not 0 < detect_scale <= 1:
@@ -84,6 +87,7 @@ class FeatureExtractor:
         if nfeatures < 10:
             raise ValueError(f"nfeatures must be at least 10, got {nfeatures}")
         self.detect_scale = float(detect_scale)
+        self._factor = float(scale_factor)
         edge = max(8, int(round(31 * detect_scale)))
         self._orb = cv2.ORB_create(nfeatures=int(nfeatures), scaleFactor=float(scale_factor),
                                    nlevels=int(nlevels), edgeThreshold=edge, patchSize=31,
@@ -122,9 +126,23 @@ class FeatureExtractor:
         if not kps or desc is None:
             return Features(np.zeros((0, 2)), None, shape)
         pts = np.array([kp.pt for kp in kps], dtype=np.float64)
-        # pixel-centre convention: small pixel i covers full pixels [i*f, (i+1)*f)
-        pts = (pts + 0.5) * np.array([fx, fy]) - 0.5
+        level = np.array([kp.octave & 0xFF for kp in kps], dtype=np.int64)
+        pts = self._to_full(pts, level, small.shape[:2]) * np.array([fx, fy])
         return Features(pts, desc, shape)
+
+    def _to_full(self, pts: np.ndarray, level: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """Continuous coordinates in the detection image from ORB's keypoints.
+
+        ORB reports ``pt_level * factor**level`` with ``pt_level`` on the integer grid of a level
+        resized to ``round(W / factor**level)``; that pixel's centre is, continuously,
+        ``(pt_level + 0.5) * W / W_level`` (the plain product is off by up to half a level
+        pixel, a bias that does not average out)."""
+        h, w = shape
+        nominal = self._factor ** level
+        w_l = np.maximum(np.round(w / nominal), 1.0)
+        h_l = np.maximum(np.round(h / nominal), 1.0)
+        ratio = np.column_stack([w / w_l, h / h_l])
+        return (pts / nominal[:, None] + 0.5) * ratio
 
 
 class Matcher:
@@ -238,17 +256,19 @@ def inside_fraction(matrix: np.ndarray, pts: np.ndarray, shape: tuple[int, int])
         return 0.0
     q = apply(matrix, pts)
     h, w = shape
-    ok = (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1)
+    ok = (q[:, 0] >= 0) & (q[:, 0] <= w) & (q[:, 1] >= 0) & (q[:, 1] <= h)
     return float(ok.mean())
 
 
-def homography_gain(src: np.ndarray, dst: np.ndarray, threshold: float = 3.0) -> float:
-    """How much better a homography explains the matches than the similarity.
+def homography_gain(src: np.ndarray, dst: np.ndarray, residuals: np.ndarray,
+                    threshold: float = 3.0) -> float:
+    """How many more matches a homography explains than the similarity: ``n_H / n_S``.
 
-    Fits a RANSAC homography to all matches, then compares, over the homography's inliers, the
-    RMS residual of a least-squares similarity with that of the homography. About 1 when the similarity
-    hypothesis holds (camera parallel to the table); large when the camera is tilted.
-    Returns ``nan`` when a homography cannot be fitted.
+    ``n_S`` counts the matches whose ``residuals`` under the similarity are below ``threshold``
+    pixels; ``n_H`` the inliers of a RANSAC homography fitted to all matches at the same
+    threshold. About 1 when the similarity hypothesis holds (camera parallel to the table: the
+    homography's extra freedom buys nothing); well above 1 when the camera is tilted, since the
+    similarity then only fits a part of the image. ``nan`` when no homography can be fitted.
     """
     if len(src) < 8:
         return float("nan")
@@ -256,13 +276,5 @@ def homography_gain(src: np.ndarray, dst: np.ndarray, threshold: float = 3.0) ->
                                    float(threshold))
     if hom is None or mask is None or mask.sum() < 8:
         return float("nan")
-    inl = mask.ravel().astype(bool)
-    s, d = src[inl], dst[inl]
-    ph = np.c_[s, np.ones(len(s))] @ hom.T
-    ph = ph[:, :2] / ph[:, 2:3]
-    rms_h = np.sqrt(np.mean(np.sum((ph - d) ** 2, axis=1)))
-    sim = fit_similarity(s, d)
-    if sim is None:
-        return float("nan")
-    rms_s = np.sqrt(np.mean(np.sum((apply(sim, s) - d) ** 2, axis=1)))
-    return float(rms_s / max(rms_h, 0.25))
+    n_s = int((residuals < threshold).sum())
+    return float(mask.sum() / max(n_s, 1))

@@ -1,7 +1,8 @@
 """Propagate the hand-made labels of frame 0 through a video (paper section 3.C).
 
 The camera only rotates about its optical axis and lifts along it, so the image motion from
-frame 0 to frame t is a similarity ``T_t`` (3x3, frame-0 pixels -> frame-t pixels) and the boxes
+frame 0 to frame t is a similarity ``T_t`` (3x3, frame-0 pixels -> frame-t pixels, continuous
+coordinates: the top-left pixel's centre is (0.5, 0.5), as in ``loop_core.synth``) and the boxes
 of frame t are ``transform_obbs(obb0, T_t)``.
 
 How ``T_t`` is found (one ORB detection per frame; features of earlier frames are kept, never
@@ -21,7 +22,8 @@ recomputed):
    inliers (``motion.estimate_similarity``).
 5. Trust: too few inliers, a poor inlier ratio, a large reprojection RMS or an implausible jump
    from the last accepted frame rejects the frame (``None``); the state is left as it was, so
-   the next good frame re-anchors on the last good keyframe.
+   the next good frame re-anchors on the last good keyframe (or on frame 0 when neither the
+   keyframe nor the last accepted frame matches any more).
 """
 
 from __future__ import annotations
@@ -45,16 +47,20 @@ class Options:
     ORB: ``nfeatures``, ``scale_factor``, ``nlevels``, ``fast_threshold``, ``detect_scale``
     (detect on a frame resized by this factor, a speed-up; motions stay in full-resolution
     pixels). Matching: ``ratio`` (Lowe). RANSAC: ``ransac_threshold`` / ``refine_threshold``
-    (pixels), ``max_iters``. Keyframes: refresh when inliers fall under ``refresh_inliers`` or
-    the overlap (fraction of the keyframe's keypoints mapped inside the frame) under
-    ``refresh_overlap``. Refinement against frame 0: every ``anchor_every`` frames (0 = never)
+    (pixels), ``max_iters``. Keyframes: refresh when inliers fall under ``refresh_inliers``, or under
+    ``refresh_ratio`` times the inliers of the first frame matched to the keyframe, or the
+    overlap (fraction of the keyframe's keypoints mapped inside the frame) under
+    ``refresh_overlap``. Keyframes are kept as long as they hold because FAST corners sit on
+    whole pixels: matching frames a fraction of a pixel apart is biased towards no motion, so
+    chaining every consecutive pair would drift. Refinement against frame 0: every ``anchor_every`` frames (0 = never)
     while frame 0 overlaps at least ``anchor_overlap``; accepted when it has at least
     ``anchor_inliers`` inliers. Hypothesis checks: a homography is fitted every
-    ``homography_every`` accepted frames (0 = never). ``mask``: an optional ``(H, W)``
+    ``homography_every`` accepted frames (0 = never); every ``look_every`` accepted frames (0 =
+    never) the content of each box is compared with frame 0's (a moved part). ``mask``: an optional ``(H, W)``
     full-resolution mask where features may be detected (nonzero), default everywhere.
     """
 
-    nfeatures: int = 1000
+    nfeatures: int = 600
     scale_factor: float = 1.2
     nlevels: int = 8
     fast_threshold: int = 12
@@ -63,12 +69,14 @@ class Options:
     ransac_threshold: float = 3.0
     refine_threshold: float = 2.0
     max_iters: int = 2000
-    refresh_inliers: int = 120
+    refresh_inliers: int = 40
+    refresh_ratio: float = 0.5
     refresh_overlap: float = 0.6
     anchor_every: int = 5
     anchor_overlap: float = 0.5
     anchor_inliers: int = 60
     homography_every: int = 10
+    look_every: int = 5
     mask: np.ndarray | None = None
 
     @classmethod
@@ -87,16 +95,20 @@ class Options:
 
 @dataclass
 class _Key:
-    """A frame kept for matching: its index, features and motion from frame 0 (3x3)."""
+    """A frame kept for matching: its index, features, motion from frame 0 (3x3) and the
+    inliers of the first frame matched against it (``baseline``, 0 until then)."""
 
     index: int
     features: motion.Features
     transform: np.ndarray
+    baseline: int = 0
 
 
 def to_gray(frame: np.ndarray, index: int) -> np.ndarray:
     """A BGR ``(H, W, 3)`` (or grey ``(H, W)``) uint8 frame as grey; a bad array is a ValueError
     naming the frame index."""
+    if frame is None:
+        raise ValueError(f"frame {index}: no image (the file or video frame could not be decoded)")
     arr = np.asarray(frame)
     if arr.dtype != np.uint8:
         raise ValueError(f"frame {index}: expected a uint8 image, got dtype {arr.dtype}")
@@ -143,14 +155,20 @@ class Propagator:
             raise ValueError(f"frame 0 (the labelled frame) has only {len(feats)} ORB keypoints; "
                              "the scene needs texture, or lower fast_threshold")
         self.anchor = _Key(0, feats, np.eye(3))
+        self.look_ref = None
+        if o.look_every and len(self.obb0):
+            self.look_ref = quality.box_samples(quality.appearance_image(gray), self.obb0)
         self.key = self.anchor
         self.prev = self.anchor
         self.sharp_ref = sharp
         self.index = 0
         self.accepted_since_h = 0
+        self.accepted = 0
         self.first_record = QualityRecord(
-            0, LABELLED, "", mean, sharp, len(feats), 0, len(feats), len(feats), 1.0, 0.0, 1.0,
-            0.0, 1.0, 0.0, 1.0, 0.0, seconds=time.perf_counter() - t0)
+            0, LABELLED, mean_intensity=mean, sharpness=sharp, keypoints=len(feats), reference=0,
+            matches=len(feats), inliers=len(feats), inlier_ratio=1.0, rms=0.0, overlap=1.0,
+            step_rotation_deg=0.0, step_scale=1.0, step_translation=0.0, scale=1.0,
+            rotation_deg=0.0, seconds=time.perf_counter() - t0)
 
     # -- matching helpers ----------------------------------------------------------------------
     def _estimate(self, ref: _Key, feats: motion.Features) -> motion.MotionEstimate:
@@ -181,7 +199,7 @@ class Propagator:
         try:
             gray = to_gray(frame, rec.index)
         except ValueError as exc:  # not an image: reject this frame, keep tracking
-            rec.reason = str(exc)
+            rec.reason = f"unreadable {exc}"
             return None
         if gray.shape != self.shape:
             rec.reason = f"frame size {gray.shape[::-1]} differs from frame 0's {self.shape[::-1]}"
@@ -202,13 +220,19 @@ class Propagator:
         est = self._estimate(ref, feats)
         overlap = self._overlap(ref, est.matrix) if est.matrix is not None else 0.0
         refreshed = False
-        weak = est.inliers < o.refresh_inliers or overlap < o.refresh_overlap
+        floor = max(o.refresh_inliers, o.refresh_ratio * ref.baseline)
+        weak = est.inliers < floor or overlap < o.refresh_overlap
         if weak and self.prev.index != ref.index:
             alt = self._estimate(self.prev, feats)
             if alt.inliers > est.inliers:
                 ref, est, refreshed = self.prev, alt, True
                 overlap = self._overlap(ref, est.matrix)
-        if (o.anchor_every and ref is not self.anchor and est.matrix is not None
+        if est.inliers < rules.min_inliers and ref is not self.anchor:
+            alt = self._estimate(self.anchor, feats)  # lost: try frame 0 before giving up
+            if alt.inliers > est.inliers:
+                ref, est, refreshed = self.anchor, alt, True
+                overlap = self._overlap(ref, est.matrix)
+        elif (o.anchor_every and ref is not self.anchor and est.matrix is not None
                 and rec.index % o.anchor_every == 0):
             guess = est.matrix @ ref.transform
             if self._overlap(self.anchor, guess) >= o.anchor_overlap:
@@ -240,20 +264,28 @@ class Propagator:
         # accepted
         boxes = transform_obbs(self.obb0, total[:2])
         rec.status, rec.keyframe_refreshed = ACCEPTED, refreshed
+        if ref.baseline == 0 and ref is not self.anchor:  # frame 0 keeps the absolute floor
+            ref.baseline = est.inliers
         self.key = ref
         self.prev = _Key(rec.index, feats, total)
         self.sharp_ref = 0.9 * self.sharp_ref + 0.1 * rec.sharpness
         if len(boxes):
-            rec.part_index, rec.part_outlier_ratio = quality.part_outliers(
-                est.dst, est.inlier_mask, obb_to_corners(boxes))
+            rec.part_index, rec.part_outlier_ratio, rec.part_support = quality.moved_part(
+                est.src, est.dst, est.residuals, obb_to_corners(boxes), o.ransac_threshold)
         self.accepted_since_h += 1
+        self.accepted += 1
+        if self.look_ref is not None and self.accepted % o.look_every == 0:
+            cur = quality.box_samples(quality.appearance_image(gray), boxes)
+            change = quality.appearance_change(*self.look_ref, *cur)
+            rec.look_part, rec.look_change, rec.look_ratio = quality.odd_box(change)
         if o.homography_every and self.accepted_since_h >= o.homography_every:
             self.accepted_since_h = 0
-            rec.homography_gain = motion.homography_gain(est.src, est.dst, o.ransac_threshold)
+            rec.homography_gain = motion.homography_gain(est.src, est.dst, est.residuals,
+                                                         o.ransac_threshold)
         return boxes
 
     def _centre(self) -> np.ndarray:
-        return np.array([(self.shape[1] - 1) / 2.0, (self.shape[0] - 1) / 2.0])
+        return np.array([self.shape[1] / 2.0, self.shape[0] / 2.0])
 
 
 def propagate_with_quality(frames: Iterable[np.ndarray], obb0, cls0=None,

@@ -12,7 +12,8 @@ from __future__ import annotations
 import csv
 import io
 import math
-from dataclasses import asdict, dataclass, field, fields
+import re
+from dataclasses import asdict, dataclass, fields
 
 import cv2
 import numpy as np
@@ -29,8 +30,12 @@ class QualityRecord:
 
     ``step_*`` describe the motion from the last accepted frame to this one; ``reference`` is the
     frame that this one was matched against (a keyframe, or 0 when matched to the labelled frame).
-    ``part_outlier_ratio`` is the largest fraction of outliers among the matches inside one box,
-    ``part_index`` that box (``-1`` when no box holds enough matches).
+    ``part_index`` is the box holding the most matches off the camera motion (``-1``: none holds
+    enough), ``part_outlier_ratio`` the off fraction of its matches and ``part_support`` how many
+    of those agree on a motion of their own (a moved part). ``look_*``: the appearance check
+    (every few frames): the box whose content differs most from frame 0's (``look_part``), by
+    how much (``look_change``, see :func:`appearance_change`) and its ratio to the other boxes'
+    median (``look_ratio``).
     """
 
     index: int
@@ -53,6 +58,10 @@ class QualityRecord:
     homography_gain: float = float("nan")
     part_index: int = -1
     part_outlier_ratio: float = float("nan")
+    part_support: int = 0
+    look_part: int = -1
+    look_change: float = float("nan")
+    look_ratio: float = float("nan")
     keyframe_refreshed: bool = False
     seconds: float = 0.0
 
@@ -139,48 +148,143 @@ def motion_problem(rec: QualityRecord, gap: int, diagonal: float, rules: Rules) 
     return ""
 
 
-def part_outliers(points: np.ndarray, inlier_mask: np.ndarray, corners: np.ndarray,
-                  min_points: int = 8) -> tuple[int, float]:
-    """The box whose matches are most often outliers of the global motion.
+def moved_part(src: np.ndarray, dst: np.ndarray, residuals: np.ndarray, corners: np.ndarray,
+               off_threshold: float = 3.0, min_points: int = 8) -> tuple[int, float, int]:
+    """The box whose matches most look like a part that moved on its own.
 
-    :param points: ``(M, 2)`` matched points in the current frame; ``inlier_mask`` ``(M,)`` bool.
+    A match is *off* when the global motion misses it by more than ``off_threshold`` pixels.
+    The box holding the most off matches is the candidate; its off matches are then tested for
+    a motion of their own (RANSAC similarity, 2 px): a moved part's matches agree with one
+    another, random mismatches do not.
+
+    :param src: ``(M, 2)`` matched points in the reference frame; ``dst`` ``(M, 2)`` in the
+        current frame; ``residuals`` ``(M,)`` their errors under the global motion, pixels.
     :param corners: ``(N, 4, 2)`` the boxes in the current frame (convex, clockwise).
-    :returns: ``(box index, outlier fraction)``; ``(-1, nan)`` when no box holds ``min_points``.
+    :returns: ``(box index, off fraction of its matches, matches agreeing on its own motion)``;
+        ``(-1, nan, 0)`` when no box holds ``min_points`` off matches.
     """
-    if len(points) == 0 or len(corners) == 0:
-        return -1, float("nan")
+    none = (-1, float("nan"), 0)
+    if len(dst) == 0 or len(corners) == 0:
+        return none
     edges = np.roll(corners, -1, axis=1) - corners                      # (N, 4, 2)
-    rel = points[None, None, :, :] - corners[:, :, None, :]             # (N, 4, M, 2)
+    rel = dst[None, None, :, :] - corners[:, :, None, :]                # (N, 4, M, 2)
     cross = edges[:, :, None, 0] * rel[..., 1] - edges[:, :, None, 1] * rel[..., 0]
     inside = (cross >= 0).all(axis=1) | (cross <= 0).all(axis=1)       # (N, M)
-    counts = inside.sum(axis=1)
-    out = (inside & ~inlier_mask[None, :]).sum(axis=1)
-    ratio = np.where(counts >= min_points, out / np.maximum(counts, 1), -1.0)
-    best = int(np.argmax(ratio))
-    if ratio[best] < 0:
-        return -1, float("nan")
-    return best, float(ratio[best])
+    off = inside & (residuals > off_threshold)[None, :]
+    n_off = off.sum(axis=1)
+    best = int(np.argmax(n_off))
+    if n_off[best] < min_points:
+        return none
+    sel = off[best]
+    _, mask = cv2.estimateAffinePartial2D(src[sel].astype(np.float32), dst[sel].astype(np.float32),
+                                          method=cv2.RANSAC, ransacReprojThreshold=2.0)
+    support = int(mask.sum()) if mask is not None else 0
+    return best, float(n_off[best] / inside[best].sum()), support
+
+
+APPEARANCE_GRID = (16, 8)  # samples per box, along its width and height
+
+
+def appearance_image(gray: np.ndarray, scale: float = 0.5, sigma: float = 1.5) -> np.ndarray:
+    """The grey image shrunk by ``scale`` and blurred by ``sigma`` (pixels of the small image),
+    float32: what :func:`box_samples` reads (blur makes the comparison tolerant to zoom)."""
+    small = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    return cv2.GaussianBlur(small.astype(np.float32), (0, 0), sigma)
+
+
+def box_samples(image: np.ndarray, obbs: np.ndarray, scale: float = 0.5,
+                grid: tuple[int, int] = APPEARANCE_GRID) -> tuple[np.ndarray, np.ndarray]:
+    """Grey levels on a fixed grid of box-local points of each box.
+
+    The same local point of a box in two frames is the same point of the part (if it did not
+    move), so comparing the samples of ``obb0`` in frame 0 with those of the propagated boxes in
+    frame t tests whether the part is still where its label says.
+
+    :param image: an :func:`appearance_image` (continuous full-resolution coordinates are scaled
+        by ``scale``).
+    :param obbs: ``(N, 5)`` boxes, full-resolution pixels.
+    :returns: ``(values (N, S), valid (N, S) bool)`` with ``S = grid[0] * grid[1]``; samples
+        outside the image are invalid.
+    """
+    gu = (np.arange(grid[0]) + 0.5) / grid[0] - 0.5
+    gv = (np.arange(grid[1]) + 0.5) / grid[1] - 0.5
+    u, v = (a.ravel() for a in np.meshgrid(gu, gv))
+    c, sn = np.cos(obbs[:, 4:5]), np.sin(obbs[:, 4:5])
+    du, dv = u[None, :] * obbs[:, 2:3], v[None, :] * obbs[:, 3:4]
+    x = obbs[:, 0:1] + c * du - sn * dv
+    y = obbs[:, 1:2] + sn * du + c * dv
+    xs, ys = x * scale - 0.5, y * scale - 0.5          # continuous -> OpenCV pixel grid
+    h, w = image.shape[:2]
+    valid = (xs >= 0) & (xs <= w - 1) & (ys >= 0) & (ys <= h - 1)
+    vals = cv2.remap(image, xs.astype(np.float32), ys.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+    return vals.reshape(obbs.shape[0], -1), valid
+
+
+def appearance_change(ref: np.ndarray, ref_valid: np.ndarray, cur: np.ndarray,
+                      cur_valid: np.ndarray, min_valid: float = 0.5,
+                      noise: float = 4.0) -> np.ndarray:
+    """Per box, how unlike its frame-0 content the box's current content is: the median
+    absolute grey difference of the samples (after compensating a global exposure gain) over
+    the box's contrast (mean of the two samples' standard deviations, plus ``noise`` grey
+    levels). About 0.1-0.4 for a part that stayed put, near 1 or more for one that left its box.
+    ``(N,)``; ``nan`` where fewer than ``min_valid`` of the samples are in both images."""
+    ok = ref_valid & cur_valid
+    n = ref.shape[0]
+    out = np.full(n, np.nan)
+    if not ok.any():
+        return out
+    gain = np.median(cur[ok]) / max(float(np.median(ref[ok])), 1.0)
+    ref = gain * ref
+    diff = np.where(ok, np.abs(cur - ref), np.nan)
+    enough = ok.mean(axis=1) >= min_valid
+    if enough.any():
+        r, c = np.where(ok, ref, np.nan)[enough], np.where(ok, cur, np.nan)[enough]
+        contrast = 0.5 * (np.nanstd(r, axis=1) + np.nanstd(c, axis=1)) + noise
+        out[enough] = np.nanmedian(diff[enough], axis=1) / contrast
+    return out
+
+
+def odd_box(change: np.ndarray, min_boxes: int = 3) -> tuple[int, float, float]:
+    """The box whose appearance changed most, ``(index, change, change / median of the
+    others)``; ``(-1, nan, nan)`` with fewer than ``min_boxes`` comparable boxes."""
+    ok = np.isfinite(change)
+    if ok.sum() < min_boxes:
+        return -1, float("nan"), float("nan")
+    idx = int(np.nanargmax(change))
+    others = np.delete(change, idx)
+    ref = float(np.nanmedian(others[np.isfinite(others)]))
+    return idx, float(change[idx]), float(change[idx] / max(ref, 0.02))
 
 
 @dataclass
 class SummaryThresholds:
     """When :func:`summarize` warns.
 
-    :param tilt_gain: median homography gain above which the camera is taken as tilted.
-    :param tilt_rms: ... and median reprojection RMS (px) above which that matters.
-    :param part_ratio: a box whose matches are outliers this often (and ``part_excess`` more than
-        the frame's overall outlier ratio) ...
-    :param part_frames: ... in at least this fraction of accepted frames has moved.
+    :param tilt_gain: homography gain (``n_H / n_S``, see
+        :func:`loop_core.labeling.motion.homography_gain`) above which the camera is taken as
+        tilted, for the ``tilt_quantile`` quantile of the checked frames (a tilt may wander);
+        about 1.0 when the camera looks straight down.
+    :param look_change: a box whose content differs from frame 0's this much (see
+        :func:`appearance_change`; about 0.1-0.4 for a part that stayed put) ...
+    :param look_ratio: ... and this many times more than the median of the other boxes, in at
+        least ``look_frames`` checks (one every ``look_every`` frames), has moved.
+    :param part_ratio: a box whose matches are off the camera motion this often ...
+    :param part_support: ... with at least this many of them agreeing on a motion of their own
+        (see :func:`moved_part`) ...
+    :param part_frames: ... in at least this many accepted (or checked) frames has moved.
     :param min_accepted: fraction of accepted frames below which the run is flagged.
     """
 
-    tilt_gain: float = 2.0
-    tilt_rms: float = 0.8
-    part_ratio: float = 0.6
-    part_excess: float = 0.3
-    part_frames: float = 0.2
+    tilt_gain: float = 1.08
+    tilt_quantile: float = 0.75
+    part_ratio: float = 0.5
+    part_support: int = 8
+    part_frames: int = 5
+    look_change: float = 0.6
+    look_ratio: float = 2.5
+    look_frames: int = 3
     min_accepted: float = 0.95
-    extra: dict = field(default_factory=dict)
 
 
 def summarize(records: list[QualityRecord], thresholds: SummaryThresholds | None = None) -> dict:
@@ -195,33 +299,51 @@ def summarize(records: list[QualityRecord], thresholds: SummaryThresholds | None
         arr = np.asarray([v for v in values if np.isfinite(v)], dtype=float)
         return float(np.median(arr)) if len(arr) else float("nan")
 
-    gain = med(r.homography_gain for r in acc)
+    gains = np.asarray([r.homography_gain for r in acc if np.isfinite(r.homography_gain)])
+    gain = float(np.quantile(gains, th.tilt_quantile)) if len(gains) else float("nan")
     rms = med(r.rms for r in acc)
-    if np.isfinite(gain) and gain > th.tilt_gain and rms > th.tilt_rms:
+    tilted = bool(np.isfinite(gain) and gain > th.tilt_gain)
+    if tilted:
         warnings.append(
-            f"camera tilted? a homography fits {gain:.1f}x better than a similarity (median "
-            f"reprojection RMS {rms:.2f} px): the similarity hypothesis is broken; keep the image "
-            "plane parallel to the table")
+            f"camera tilted? a homography explains {100 * (gain - 1):.0f}% more matches than a "
+            f"similarity ({100 * th.tilt_quantile:.0f}th percentile of the checked frames): the "
+            "image plane is not parallel to the table, so the labels drift in perspective; film "
+            "straight down")
+    also = " (or the camera tilt)" if tilted else ""
     moved: dict[int, list[int]] = {}
+    looks: dict[int, list[int]] = {}
     for r in acc:
-        if r.part_index >= 0 and np.isfinite(r.part_outlier_ratio):
-            overall = 1.0 - r.inlier_ratio
-            if (r.part_outlier_ratio >= th.part_ratio
-                    and r.part_outlier_ratio - overall >= th.part_excess):
-                moved.setdefault(r.part_index, []).append(r.index)
+        if (r.part_index >= 0 and r.part_outlier_ratio >= th.part_ratio
+                and r.part_support >= th.part_support):
+            moved.setdefault(r.part_index, []).append(r.index)
+        if (r.look_part >= 0 and r.look_change >= th.look_change
+                and r.look_ratio >= th.look_ratio):
+            looks.setdefault(r.look_part, []).append(r.index)
     for part, idx in sorted(moved.items()):
-        if acc and len(idx) >= th.part_frames * len(acc):
+        if len(idx) >= th.part_frames:
             warnings.append(
-                f"part {part} moved? the motion's outliers gather inside its box in {len(idx)} "
-                f"frames (first at frame {idx[0]}): its labels are not trustworthy after that")
+                f"part {part} moved{also}? in {len(idx)} frames (first at frame {idx[0]}) its "
+                "matches follow a motion of their own, not the camera's: its labels are not "
+                "trustworthy from there on")
+    for part, idx in sorted(looks.items()):
+        if len(idx) >= th.look_frames:
+            warnings.append(
+                f"part {part} moved{also}? in {len(idx)} checked frames (first at frame "
+                f"{idx[0]}) its box no longer looks like in frame 0: its labels are not "
+                "trustworthy from there on")
     ratio = (len(acc) + (n - len(acc) - len(rej))) / n if n else 0.0
     if n and ratio < th.min_accepted:
         warnings.append(f"only {100 * ratio:.1f}% of frames accepted "
                         f"({len(rej)} rejected); see the reasons in the quality CSV")
     reasons: dict[str, int] = {}
     for r in rej:
-        key = r.reason.split(" (")[0] if r.reason else "unknown"
+        key = reason_key(r.reason)
         reasons[key] = reasons.get(key, 0) + 1
+    jumps = sum(v for k, v in reasons.items() if k.endswith("jump"))
+    if rej and jumps >= 0.5 * len(rej) and jumps >= 0.05 * n:
+        warnings.append(f"{jumps} frames rejected as implausible jumps: if the camera really "
+                        "moves that fast, raise max_rotation_deg / max_scale_step / "
+                        "max_translation (per-frame limits)")
     return {
         "frames": n,
         "accepted": len(acc),
@@ -232,12 +354,19 @@ def summarize(records: list[QualityRecord], thresholds: SummaryThresholds | None
         "median_inliers": med(r.inliers for r in acc),
         "median_inlier_ratio": med(r.inlier_ratio for r in acc),
         "median_rms": rms,
-        "median_homography_gain": gain,
+        "homography_gain": gain,
         "final_scale": acc[-1].scale if acc else float("nan"),
         "final_rotation_deg": acc[-1].rotation_deg if acc else float("nan"),
         "seconds": float(sum(r.seconds for r in records)),
         "warnings": warnings,
     }
+
+
+def reason_key(reason: str) -> str:
+    """The kind of a rejection reason, without its numbers: ``"rotation jump -17.8 deg > 10"``
+    -> ``"rotation jump"``."""
+    m = re.match(r"[A-Za-z][A-Za-z ]*", reason or "")
+    return m.group().strip() if m else "unknown"
 
 
 def records_to_csv(records: list[QualityRecord]) -> str:

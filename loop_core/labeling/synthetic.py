@@ -2,8 +2,8 @@
 scikit-image, or a flat colour) carrying a few coloured rectangular parts, filmed by a camera
 that rotates about its axis and lifts, i.e. each frame is the table warped by a known similarity.
 
-Used by the labelling tests and as a fallback benchmark input; ``loop_core.synth`` is the full
-tabletop generator. Nothing is downloaded: the photographs ship with scikit-image.
+Used by the labelling tests; ``loop_core.synth`` is the full tabletop generator. Coordinates are
+continuous pixels (the top-left pixel's centre is (0.5, 0.5)), as everywhere in the labeller. Nothing is downloaded: the photographs ship with scikit-image.
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ def draw_parts(table: np.ndarray, obbs: np.ndarray, seed: int = 0) -> np.ndarray
     corners = obb_to_corners(obbs)
     for i, quad in enumerate(corners):
         colour = tuple(int(c) for c in rng.integers(30, 230, 3))
-        pts = np.round(quad * 16).astype(np.int32)
+        pts = np.round((quad - 0.5) * 16).astype(np.int32)  # continuous -> OpenCV pixel grid
         cv2.fillPoly(out, [pts], colour, lineType=cv2.LINE_AA, shift=4)
         c, w, h, th = obbs[i, :2], obbs[i, 2], obbs[i, 3], obbs[i, 4]
         u = np.array([np.cos(th), np.sin(th)])
@@ -62,7 +62,7 @@ def draw_parts(table: np.ndarray, obbs: np.ndarray, seed: int = 0) -> np.ndarray
             r = max(2.0, 0.08 * min(w, h))
             p = c + a * u + b * v
             mark = tuple(int(x) for x in rng.integers(0, 256, 3))
-            cv2.circle(out, tuple(int(x) for x in np.round(p * 16)), int(r * 16), mark, -1,
+            cv2.circle(out, tuple(int(x) for x in np.round((p - 0.5) * 16)), int(r * 16), mark, -1,
                        lineType=cv2.LINE_AA, shift=4)
     return out
 
@@ -79,14 +79,14 @@ class CameraPath:
     wobble: float = 20.0         # pixels of translation drift
 
     def matrix(self, t: int, table_size: int, frame_size: tuple[int, int]) -> np.ndarray:
-        """``(3, 3)`` table pixels -> frame pixels at frame ``t``."""
+        """``(3, 3)`` table pixels -> frame pixels at frame ``t`` (continuous coordinates)."""
         u = t / max(self.frames - 1, 1)
         ang = self.turn * u
         s = self.scale_start + (self.scale_end - self.scale_start) * u
         w, h = frame_size
-        centre = np.array([(w - 1) / 2 + self.wobble * np.sin(2 * np.pi * u),
-                           (h - 1) / 2 + self.wobble * np.sin(3 * np.pi * u)])
-        c_tab = np.array([(table_size - 1) / 2] * 2)
+        centre = np.array([w / 2 + self.wobble * np.sin(2 * np.pi * u),
+                           h / 2 + self.wobble * np.sin(3 * np.pi * u)])
+        c_tab = np.array([table_size / 2] * 2)
         rot = s * np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
         m = np.eye(3)
         m[:2, :2] = rot
@@ -97,7 +97,7 @@ class CameraPath:
 def default_parts(table_size: int = 1600, count: int = 5, seed: int = 0) -> np.ndarray:
     """``(count, 5)`` part boxes near the table centre (table pixels)."""
     rng = np.random.default_rng(seed)
-    c = (table_size - 1) / 2
+    c = table_size / 2
     ang = np.linspace(0, 2 * np.pi, count, endpoint=False) + rng.uniform(0, 1)
     rad = rng.uniform(60, 160, count)
     return np.column_stack([c + rad * np.cos(ang), c + rad * np.sin(ang),
@@ -121,6 +121,9 @@ def warped_video(path: CameraPath | None = None, frame_size: tuple[int, int] = (
     scene = draw_parts(table, parts, seed=seed)
     for t in range(path.frames):
         m = path.matrix(t, size, frame_size)
-        frame = cv2.warpAffine(scene, m[:2], frame_size, flags=cv2.INTER_LINEAR,
+        # OpenCV samples on pixel centres at integers: conjugate by the half-pixel shift
+        m_cv = m.copy()
+        m_cv[:2, 2] += m[:2, :2].sum(axis=1) * 0.5 - 0.5
+        frame = cv2.warpAffine(scene, m_cv[:2], frame_size, flags=cv2.INTER_LINEAR,
                                borderMode=cv2.BORDER_REFLECT)
         yield frame, transform_obbs(parts, m[:2])

@@ -1,0 +1,53 @@
+"""``loop label``: label every frame of a video (or of each video in a folder) from the hand-made
+labels of its frame 0; writes a native dataset plus quality reports (see docs/labeling.md)."""
+
+from __future__ import annotations
+
+HELP = "label whole videos from one hand-labelled frame each (ORB motion, quality reports, resumable)"
+
+
+def _num(value, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def main(cfg) -> int:
+    import json
+
+    from omegaconf import OmegaConf
+
+    from loop_core.data.errors import FormatError
+    from loop_core.labeling.runner import label_all
+    from loop_core.labeling.video_io import VideoError
+
+    options = OmegaConf.to_container(cfg.propagate, resolve=True) if cfg.get("propagate") else {}
+    classes = cfg.get("classes")
+    if classes is not None and not isinstance(classes, str):
+        classes = OmegaConf.to_container(classes, resolve=True)
+    try:
+        result = label_all(cfg.video, cfg.first, cfg.out, first_format=cfg.get("first_format"),
+                           classes=classes, workers=cfg.get("workers"), options=options,
+                           preview_every=int(cfg.preview_every),
+                           jpeg_quality=int(cfg.jpeg_quality), progress=bool(cfg.progress),
+                           force=bool(cfg.force), name=cfg.get("name"))
+    except (VideoError, FormatError, FileNotFoundError, ValueError, TypeError) as exc:
+        print(f"loop label: {exc}")
+        return 2
+    rows = [("video", "frames", "accepted", "rejected", "refreshes", "median inliers",
+             "median rms px", "seconds")]
+    for s in result["videos"]:
+        rows.append((s["name"], str(s["frames"]), f"{100 * s['accepted_fraction']:.1f}%",
+                     str(s["rejected"]), str(s["keyframe_refreshes"]),
+                     _num(s["median_inliers"], ".0f"), _num(s["median_rms"], ".2f"),
+                     _num(s["wall_seconds"], ".1f")))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for r in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths)))
+    if result["skipped"]:
+        print(f"skipped (already finished; force=true redoes them): {', '.join(result['skipped'])}")
+    for w in result["warnings"]:
+        print(f"WARNING {w}")
+    print(f"dataset: {result['out']}  (summary: {result['out']}/labeling/summary.json)")
+    if result["failed"]:
+        print(json.dumps([{k: f[k] for k in ("name", "error")} for f in result["failed"]], indent=2))
+        return 1
+    return 0

@@ -1,0 +1,183 @@
+"""`loop label` end to end: video file / image folder / folder of videos in, native dataset,
+quality CSV, plot, previews and summary out; clear errors; a killed run resumes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+cv2 = pytest.importorskip("cv2")
+
+from loop_core.data.formats import native  # noqa: E402
+from loop_core.data.model import ClassInfo, Dataset, Frame, Scene  # noqa: E402
+from loop_core.geometry import iou_pairs  # noqa: E402
+from loop_core.labeling import runner  # noqa: E402
+from loop_core.labeling.synthetic import CameraPath, photo_table, warped_video  # noqa: E402
+from loop_core.labeling.video_io import VideoError, VideoSource, find_videos  # noqa: E402
+
+CLASSES = [ClassInfo("glue", 2.0), ClassInfo("clip", 1.5, symmetry=2)]
+
+
+@pytest.fixture(scope="module")
+def clip():
+    """24 frames at 640x480 with exact ground truth."""
+    return list(warped_video(CameraPath(frames=24, turn=0.6, scale_end=0.85), table=photo_table()))
+
+
+def _first_labels(root: Path, scenes: dict[str, tuple[np.ndarray, np.ndarray]]) -> Path:
+    """A native dataset holding frame 0 (image and labels) of each named video."""
+    root.mkdir(parents=True, exist_ok=True)
+    sc = []
+    for name, (image, obb) in scenes.items():
+        cv2.imwrite(str(root / f"{name}_000.jpg"), image)
+        h, w = image.shape[:2]
+        sc.append(Scene(name, [Frame(f"{name}_000.jpg", w, h, obb, np.arange(len(obb)) % 2)]))
+    native.write_dataset(Dataset(CLASSES, sc, root))
+    return root
+
+
+def _write_video(path: Path, frames) -> Path:
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25, (640, 480))
+    assert vw.isOpened()
+    for f in frames:
+        vw.write(f)
+    vw.release()
+    return path
+
+
+def _write_folder(path: Path, frames) -> Path:
+    path.mkdir(parents=True)
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(path / f"frame_{i}.png"), f)
+    return path
+
+
+def test_label_a_video_file(tmp_path, clip):
+    frames = [f for f, _ in clip]
+    frames[8] = np.zeros_like(frames[8])
+    video = _write_video(tmp_path / "scene_a.avi", frames)
+    first = _first_labels(tmp_path / "first", {"scene_a": clip[0]})
+    out = tmp_path / "out"
+    res = runner.label_all(video, first, out, preview_every=10, progress=False)
+    assert [v["name"] for v in res["videos"]] == ["scene_a"] and not res["failed"]
+    ds = native.read_dataset(out)
+    assert ds.class_names == ["glue", "clip"]
+    scene = ds.scene("scene_a")
+    idx = [int(Path(f.image).stem) for f in scene.frames]
+    assert idx == [i for i in range(24) if i != 8]           # the black frame left out
+    for f, i in zip(scene.frames, idx):
+        assert iou_pairs(f.obb, clip[i][1]).min() > 0.85     # MJPG-compressed frames
+        assert list(f.cls) == [0, 1, 0, 1, 0]
+    rep = out / "labeling" / "scene_a"
+    csv_lines = (rep / "quality.csv").read_text().strip().splitlines()
+    assert len(csv_lines) == 25 and "rejected,black" in csv_lines[9]
+    assert (rep / "quality.png").read_bytes()[:4] == b"\x89PNG"
+    previews = sorted(p.name for p in (rep / "previews").iterdir())
+    assert previews == ["000000.jpg", "000008.jpg", "000010.jpg", "000020.jpg"]
+    summary = json.loads((rep / "summary.json").read_text())
+    assert summary["complete"] and summary["rejected"] == 1
+    assert summary["rejection_reasons"] == {"black": 1}
+
+
+def test_image_folder_with_a_corrupt_file(tmp_path, clip):
+    folder = _write_folder(tmp_path / "scene_b", [f for f, _ in clip[:10]])
+    (folder / "frame_5.png").write_bytes(b"not a png")
+    first = _first_labels(tmp_path / "first", {"scene_b": clip[0]})
+    res = runner.label_all(folder, first, tmp_path / "out", progress=False, preview_every=0)
+    s = res["videos"][0]
+    assert s["frames"] == 10 and s["rejected"] == 1
+    rows = (tmp_path / "out/labeling/scene_b/quality.csv").read_text().splitlines()
+    assert "frame 5" in rows[6] and "frame_5.png" in rows[6]
+
+
+def test_unreadable_video_is_a_clear_error(tmp_path, clip):
+    bad = tmp_path / "broken.mp4"
+    bad.write_bytes(b"\x00garbage" * 100)
+    with pytest.raises(VideoError, match="broken.mp4"):
+        next(VideoSource.of(bad).frames())
+    with pytest.raises(VideoError, match="no such file"):
+        find_videos(tmp_path / "missing")
+    first = _first_labels(tmp_path / "first", {"broken": clip[0]})
+    res = runner.label_all(bad, first, tmp_path / "out", progress=False)
+    assert res["failed"] and "broken.mp4" in res["failed"][0]["error"]
+
+
+def test_first_labels_must_match_the_video(tmp_path, clip):
+    folder = _write_folder(tmp_path / "scene_c", [f for f, _ in clip[:3]])
+    first = _first_labels(tmp_path / "first", {"other": clip[0], "more": clip[0]})
+    with pytest.raises(ValueError, match="no first-frame labels for video"):
+        runner.label_all(folder, first, tmp_path / "out", progress=False)
+    small = _write_folder(tmp_path / "tiny", [cv2.resize(f, (320, 240)) for f, _ in clip[:3]])
+    first = _first_labels(tmp_path / "first2", {"tiny": clip[0]})
+    res = runner.label_all(small, first, tmp_path / "out2", progress=False)
+    assert "320x240" in res["failed"][0]["error"]
+
+
+def test_folder_of_videos_resumes_without_redoing_finished_ones(tmp_path, clip):
+    root = tmp_path / "videos"
+    root.mkdir()
+    frames = [f for f, _ in clip[:4]]
+    names = ["v1", "v2", "v3"]
+    for n in names:
+        _write_folder(root / n, frames)
+    first = _first_labels(tmp_path / "first", {n: clip[0] for n in names})
+    out = tmp_path / "out"
+    res = runner.label_all(root, first, out, workers=2, progress=False, preview_every=0)
+    assert sorted(v["name"] for v in res["videos"]) == names
+    assert [s.name for s in native.read_dataset(out).scenes] == names
+    # simulate a kill while v2 was being written: labels there, no completion mark, a stray
+    # image of the killed run
+    (out / "labeling/v2/summary.json").unlink()
+    (out / "scenes/v2/images/000099.jpg").write_bytes(b"partial")
+    stamp = (out / "labeling/v1/summary.json").stat().st_mtime_ns
+    res = runner.label_all(root, first, out, workers=1, progress=False, preview_every=0)
+    assert res["skipped"] == ["v1", "v3"]
+    assert [v["name"] for v in res["videos"]] == ["v2"]
+    assert (out / "labeling/v1/summary.json").stat().st_mtime_ns == stamp
+    assert not (out / "scenes/v2/images/000099.jpg").exists()
+    assert len(list((out / "scenes/v2/images").iterdir())) == 4
+    assert [s.name for s in native.read_dataset(out).scenes] == names
+    res = runner.label_all(root, first, out, workers=1, progress=False, force=True,
+                           preview_every=0)
+    assert len(res["videos"]) == 3 and res["skipped"] == []
+
+
+@pytest.mark.slow
+def test_loop_label_console_script(tmp_path, clip):
+    folder = _write_folder(tmp_path / "scene_d", [f for f, _ in clip[:6]])
+    first = _first_labels(tmp_path / "first", {"scene_d": clip[0]})
+    loop = Path(sys.executable).with_name("loop")
+    env = dict(os.environ, MPLBACKEND="Agg")
+    cmd = [str(loop), "label", f"video={folder}", f"first={first}", f"out={tmp_path / 'out'}",
+           "progress=false", "propagate.nfeatures=800", f"runs_dir={tmp_path / 'runs'}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "scene_d" in proc.stdout and "100.0%" in proc.stdout
+    assert (tmp_path / "out" / "dataset.yaml").is_file()
+
+
+def test_loop_label_command(tmp_path, clip, compose, capsys):
+    from loop_core.commands import label
+
+    first = _first_labels(tmp_path / "first", {"scene_e": clip[0]})
+    folder = _write_folder(tmp_path / "scene_e", [f for f, _ in clip[:3]])
+    cfg = compose("label", [f"video={folder}", f"first={first}", f"out={tmp_path / 'ok'}",
+                            "progress=false", "propagate.nfeatures=500"])
+    assert label.main(cfg) == 0
+    printed = capsys.readouterr().out
+    assert "scene_e" in printed and "100.0%" in printed
+    assert native.read_dataset(tmp_path / "ok").scene("scene_e").frames
+    cfg = compose("label", [f"video={tmp_path / 'nothing'}", f"first={first}",
+                            f"out={tmp_path / 'out'}", "progress=false"])
+    assert label.main(cfg) == 2
+    assert "no such file" in capsys.readouterr().out
+    cfg = compose("label", [f"video={folder}", f"first={tmp_path / 'nolabels'}",
+                            f"out={tmp_path / 'out'}", "progress=false"])
+    assert label.main(cfg) == 2
+    assert "nolabels" in capsys.readouterr().out
