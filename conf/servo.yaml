@@ -1,0 +1,58 @@
+# `loop servo method=oracle scenes=20 out=runs/servo`: the paper's visual-servo pick-and-place
+# (section 4.E), simulated. `loop servo checkpoint=runs/demo/methods/loop_10/best.ckpt` drives it
+# with a trained LOOP model instead, `loop servo method=sift` with a baseline plugin. See
+# docs/servo.md. (The key is `method`, as in `loop eval`: `detector=` is the plugin group.)
+defaults:
+  - config
+  - _self_
+
+method: oracle            # oracle (noisy ground truth, see `oracle` below), or a baseline plugin name
+                          # (`loop plugins`, fitted on the dataset's training scenes); ignored when
+                          # checkpoint is set
+checkpoint: null          # a checkpoint written by `loop train`: drive the cell with that LOOP model
+score_threshold: 0.3      # detections below this score are ignored (checkpoint / baseline)
+scenes: 20                # scenes; every target part is servoed once per scene, with every law
+laws: [plain, symmetric]  # plain: the paper's first law for all parts; symmetric: e_theta_sym for
+                          # servo.symmetric_parts, the plain law for the others
+out: runs/servo           # servo.json, servo.md, errors_<part>.png, strip.png
+plot_parts: [box_brown, glue]   # one errors-over-steps plot per part (all its runs, both laws)
+strip: {scene: 0, part: box_brown}   # the run (with the last law) drawn as an image strip
+
+oracle:                   # the noisy oracle (method=oracle)
+  position_px: 1.0        # Gaussian noise on the centre, pixels per axis
+  angle_deg: 1.0          # Gaussian noise on the heading, degrees
+  flip_prob: 0.4          # probability of a half-turn flip per view, for flip_parts only
+  flip_parts: [artifact_orange, box_brown]   # the symmetric-looking parts
+  miss_prob: 0.05         # probability that a part is not detected in a view
+  min_visibility: 0.5     # parts less visible than this are never detected
+  score_low: 0.6          # score = visibility * U(score_low, 1)
+
+servo:
+  k_t: 0.7                # translational gain: v = k_t * e_t (pixels -> mm with the known height)
+  k_theta: 1.0            # rotational gain: omega = k_theta * e_theta (rad per step)
+  tol_px: 4.0             # aligned when |e_t| <= tol_px ...
+  tol_deg: 5.0            # ... and the heading within tol_deg of the law's goal (0; 0 or 180 sym)
+  settle: 2               # consecutive aligned views before the grasp
+  max_steps: 60           # step budget (camera moves, misses included)
+  gate_mm: 40.0           # the tracker's gate (nearest detection in table coordinates)
+  symmetric_parts: [artifact_orange, box_brown]   # parts that get e_theta_sym under law=symmetric
+
+gripper:
+  jaw_tol_mm: 8.0         # the true centre must be this close to the gripper centre
+  heading_tol_deg: 10.0   # heading error modulo pi (the gripper's period) for a grasp
+  max_opening_mm: 80.0    # the part's short side must fit
+
+cell:                     # the eye-in-hand camera (the demo data's camera by default) and the scenes
+  width: 640
+  height: 480
+  focal_per_width: 0.9375 # focal length in pixels / image width
+  height_mm: 480.0        # camera height above the table (known to the controller)
+  parts: null             # parts laid on the table (null: all 12)
+  targets: null           # parts servoed in each scene (null: every laid part)
+  region_mm: [480.0, 360.0]
+  min_gap_mm: 8.0
+  backgrounds: [homogeneous, wood, black, clutter]
+  background_seed: 7919   # offset of the background seeds: backgrounds unseen in training
+  shadow: 0.3
+  noise_sigma: 2.0        # sensor noise, grey levels
+  start_offset: 0.5       # start: target centre up to this fraction of the image half-size off-centre

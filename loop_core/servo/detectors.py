@@ -1,0 +1,75 @@
+"""Detectors the servo loop can drive: a trained LOOP model, a baseline plugin, or the oracle.
+
+Every detector is a callable ``detector(image_bgr, truth) -> {"obb" (M,5), "cls" (M,),
+"score" (M,)}`` whose classes are indices into :data:`loop_core.synth.parts.PARTS` (the
+simulator's class table). Real detectors ignore ``truth``; the oracle reads only it.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import numpy as np
+
+from loop_core.synth.parts import PART_NAMES
+
+
+class PredictorDetector:
+    """Adapts a LOOP predictor (``list of BGR images -> list of {"obb","cls","score"}``, see
+    :mod:`loop_core.methods`) whose class ``i`` is called ``class_names[i]``.
+
+    Predicted classes whose name is not a simulator part are dropped; predictions below
+    ``score_threshold`` too.
+    """
+
+    needs_truth = False
+
+    def __init__(self, predictor: Callable, class_names: Sequence[str],
+                 score_threshold: float = 0.3):
+        self.predictor = predictor
+        self.names = list(class_names)
+        self.to_part = np.array([PART_NAMES.index(n) if n in PART_NAMES else -1
+                                 for n in self.names], dtype=np.int64)
+        if len(self.to_part) == 0 or (self.to_part < 0).all():
+            raise ValueError(f"the detector's classes {self.names} share no name with the "
+                             f"simulator's parts ({', '.join(PART_NAMES)})")
+        self.score_threshold = float(score_threshold)
+
+    def __call__(self, image, truth=None) -> dict:
+        p = self.predictor([image])[0]
+        cls = np.asarray(p["cls"], dtype=np.int64).reshape(-1)
+        score = np.asarray(p["score"], dtype=np.float64).reshape(-1)
+        obb = np.asarray(p["obb"], dtype=np.float64).reshape(-1, 5)
+        part = self.to_part[cls] if len(cls) else cls
+        keep = (part >= 0) & (score >= self.score_threshold)
+        return {"obb": obb[keep], "cls": part[keep], "score": score[keep]}
+
+
+def checkpoint_detector(checkpoint, score_threshold: float = 0.3) -> PredictorDetector:
+    """A trained LOOP model (``loop train``'s checkpoint), classes mapped by name."""
+    from pathlib import Path
+
+    from loop_core.methods import loop_predictor
+    from loop_core.model_io import classes_of
+
+    if not Path(checkpoint).is_file():
+        raise SystemExit(f"checkpoint={checkpoint}: no such file (train one with `loop train`, "
+                         f"e.g. `make demo` writes runs/demo/methods/loop_10/best.ckpt)")
+    predictor, meta = loop_predictor(checkpoint, batch_size=1)
+    return PredictorDetector(predictor, [c.name for c in classes_of(meta)], score_threshold)
+
+
+def baseline_detector(method: str, dataset_root, visibility: float = 0.5,
+                      score_threshold: float = 0.3) -> PredictorDetector:
+    """A baseline plugin (e.g. ``sift``) fitted, as ``loop eval`` does, on the first frame of each
+    training scene of the dataset at ``dataset_root``."""
+    from loop_core.data.formats.native import read_dataset
+    from loop_core.methods import baseline_predictor, first_frames
+
+    dataset = read_dataset(dataset_root)
+    fit = first_frames(dataset, dataset.split().get("train", []), visibility)
+    predictor = baseline_predictor(method, None, fit)
+    return PredictorDetector(predictor, dataset.class_names, score_threshold)
+
+
+__all__ = ["PredictorDetector", "checkpoint_detector", "baseline_detector"]

@@ -1,0 +1,209 @@
+"""One servo run: render, detect, pick and track the target, apply the law, stop, grasp.
+
+Each control step renders the eye-in-hand view, runs the detector and picks the target:
+
+* the first time, the most confident detection of ``target_class`` (the user's choice) or, with
+  no class given, the most confident detection of any class (whose class then becomes the
+  target's);
+* afterwards, the detection of the target's class whose centre, in table coordinates, is nearest
+  to the target's last known table position, if within ``gate_mm`` (the camera moves, so image
+  positions are not comparable across steps; table positions are). A step without such a
+  detection is a *miss*: the camera holds still and the step counts against the budget.
+
+Then, once the target has been aligned (:func:`loop_core.servo.control.is_aligned`) in ``settle``
+consecutive views, the run stops and the last detection gives the grasp pose; otherwise the law's
+``(v, omega)`` moves the camera. After ``max_steps`` steps without that the run fails (no grasp is
+attempted).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from loop_core.servo.control import LAWS, heading_misalignment, is_aligned, velocity_command
+from loop_core.servo.grasp import Gripper, GraspResult, judge_grasp
+from loop_core.servo.oracle import DEFAULT_SYMMETRIC
+from loop_core.servo.sim import EyeInHand, image_to_table, obb_to_table
+from loop_core.synth.parts import PART_NAMES
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """The control loop's settings.
+
+    :param law: ``plain`` (the paper's first law for every part) or ``symmetric`` (the symmetric
+        law for the parts in ``symmetric_parts``, the plain law for the others).
+    :param k_t: translational gain (1/step): ``v = k_t * e_t`` converted to mm.
+    :param k_theta: rotational gain (rad/step per unit of error).
+    :param tol_px, tol_deg: alignment tolerances on ``|e_t|`` and on the heading (modulo the law's
+        goal: 2*pi plain, pi symmetric).
+    :param max_steps: the step budget (camera moves).
+    :param gate_mm: the tracker's gate.
+    :param settle: consecutive aligned views needed to stop (1: stop on the first aligned view;
+        2, the default, also asks the next view to agree, as a cell would before it commits to a
+        grasp; the camera keeps following the law meanwhile).
+    """
+
+    law: str = "plain"
+    k_t: float = 0.7
+    k_theta: float = 1.0
+    tol_px: float = 4.0
+    tol_deg: float = 5.0
+    max_steps: int = 60
+    gate_mm: float = 40.0
+    settle: int = 2
+    symmetric_parts: tuple[str, ...] = DEFAULT_SYMMETRIC
+
+    def __post_init__(self):
+        if self.law not in LAWS:
+            raise ValueError(f"servo law={self.law!r}; choose one of {', '.join(LAWS)}")
+        unknown = [n for n in self.symmetric_parts if n not in PART_NAMES]
+        if unknown:
+            raise ValueError(f"symmetric_parts: unknown parts {unknown}; parts are: "
+                             f"{', '.join(PART_NAMES)}")
+        if self.max_steps < 0 or self.k_t <= 0 or self.k_theta <= 0 or self.settle < 1:
+            raise ValueError(f"servo: max_steps must be >= 0, the gains > 0 and settle >= 1, "
+                             f"got {self}")
+
+
+@dataclass
+class Episode:
+    """What one run did. Trace arrays have one entry per view (``steps + 1`` at most); ``nan``
+    where the target was missed.
+
+    ``trace`` keys: ``e_t_px`` (observed ``|e_t|``), ``theta_obs`` (observed heading),
+    ``e_theta`` (the law's error), ``true_e_t_px`` and ``true_heading_deg`` (the true target's
+    offset from the image centre and its heading misalignment modulo the law's goal, degrees),
+    ``true_theta`` (its true image heading), ``pose`` ``(T, 3)``.
+    """
+
+    part: int | None
+    law: str
+    symmetric: bool
+    converged: bool
+    steps: int
+    misses: int
+    trace: dict
+    estimate: np.ndarray | None = None
+    grasp: GraspResult | None = None
+    frames: list = field(default_factory=list)
+
+    @property
+    def success(self) -> bool:
+        return bool(self.converged and self.grasp is not None and self.grasp.grasped)
+
+    @property
+    def right_heading(self) -> bool:
+        return bool(self.success and self.grasp.right_heading)
+
+    def summary(self) -> dict:
+        return {"part": None if self.part is None else PART_NAMES[self.part], "law": self.law,
+                "symmetric_law_used": self.symmetric, "converged": self.converged,
+                "steps": self.steps, "misses": self.misses, "success": self.success,
+                "right_heading": self.right_heading,
+                "estimate": None if self.estimate is None else [float(v) for v in self.estimate],
+                "grasp": None if self.grasp is None else self.grasp.as_dict()}
+
+
+def select_target(det: dict, camera, target_class: int | None, track_xy, gate_mm: float
+                  ) -> int | None:
+    """Index of the target among ``det``'s detections, or ``None`` (see the module docstring).
+
+    :param track_xy: the target's last table position ``(2,)`` mm, or ``None`` before the first
+        pick (then the most confident detection of ``target_class``, or of any class, wins).
+    """
+    cls = np.asarray(det["cls"]).reshape(-1)
+    cand = np.arange(len(cls)) if target_class is None else np.nonzero(cls == target_class)[0]
+    if len(cand) == 0:
+        return None
+    if track_xy is None:
+        return int(cand[np.argmax(np.asarray(det["score"])[cand])])
+    xy = image_to_table(camera, np.asarray(det["obb"])[cand, :2])
+    d = np.linalg.norm(xy - np.asarray(track_xy), axis=1)
+    j = int(np.argmin(d))
+    return int(cand[j]) if d[j] <= gate_mm else None
+
+
+def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | None = None,
+                true_index: int | None = None, gripper: Gripper = Gripper(),
+                keep_frames: bool = False) -> Episode:
+    """Servo ``sim``'s camera onto one target with ``detector`` (see the module docstring).
+
+    :param target_class: index into ``PARTS`` of the part to pick, or ``None`` for the most
+        confident detection.
+    :param true_index: the target's index in ``sim.layout`` (for the true-error trace and the
+        grasp check); ``None``: the part nearest to the first pick.
+    :param keep_frames: keep every view with its target OBB (for the image strip).
+    """
+    layout = sim.layout
+    track_xy, symmetric = None, False
+    misses = steps = settled = 0
+    converged, estimate = False, None
+    rows = {k: [] for k in ("e_t_px", "theta_obs", "e_theta", "true_e_t_px", "true_heading_deg",
+                            "true_theta", "pose")}
+    frames = []
+    while True:
+        camera = sim.camera
+        image, gt, vis = sim.view()
+        det = detector(image, (gt, layout.parts, vis))
+        i = select_target(det, camera, target_class, track_xy, cfg.gate_mm)
+        if i is not None and track_xy is None:
+            target_class = int(det["cls"][i])
+            symmetric = cfg.law == "symmetric" and PART_NAMES[target_class] in cfg.symmetric_parts
+            if true_index is None:
+                pick = image_to_table(camera, det["obb"][i, :2])
+                same = np.nonzero(layout.parts == target_class)[0]
+                pool = same if len(same) else np.arange(len(layout))
+                dist = np.linalg.norm(layout.poses[pool, :2] - pick, axis=1)
+                true_index = int(pool[np.argmin(dist)])
+        if true_index is not None:
+            t = gt[true_index]
+            rows["true_e_t_px"].append(float(np.hypot(*(t[:2] - sim.centre))))
+            miss_deg = np.degrees(heading_misalignment(t[4], symmetric))
+            rows["true_heading_deg"].append(float(miss_deg))
+            rows["true_theta"].append(float(t[4]))
+        else:
+            for k in ("true_e_t_px", "true_heading_deg", "true_theta"):
+                rows[k].append(np.nan)
+        rows["pose"].append(sim.pose.as_array())
+        obs = None if i is None else np.asarray(det["obb"][i], dtype=np.float64)
+        if keep_frames:
+            frames.append((image, obs))
+        if obs is None:
+            misses += 1
+            settled = 0
+            for k in ("e_t_px", "theta_obs", "e_theta"):
+                rows[k].append(np.nan)
+            if steps >= cfg.max_steps:
+                break
+            steps += 1  # a miss costs a step: the camera waits for the next view
+            continue
+        track_xy = image_to_table(camera, obs[:2])
+        e_t = obs[:2] - sim.centre
+        v, omega = velocity_command(obs[:2], obs[4], sim.centre, sim.px_per_mm, cfg.k_t,
+                                    cfg.k_theta, symmetric)
+        rows["e_t_px"].append(float(np.hypot(*e_t)))
+        rows["theta_obs"].append(float(obs[4]))
+        rows["e_theta"].append(float(omega) / cfg.k_theta)
+        settled = settled + 1 if is_aligned(e_t, obs[4], cfg.tol_px, np.radians(cfg.tol_deg),
+                                            symmetric) else 0
+        if settled >= cfg.settle:
+            converged = True
+            estimate = obb_to_table(camera, obs[None])[0]
+            break
+        if steps >= cfg.max_steps:
+            break
+        sim.move(v, float(omega))
+        steps += 1
+    result = None
+    if converged and true_index is not None:
+        result = judge_grasp(estimate, layout.poses[true_index], int(layout.parts[true_index]),
+                             gripper)
+    trace = {k: np.asarray(v, dtype=np.float64) for k, v in rows.items()}
+    return Episode(target_class, cfg.law, symmetric, converged, steps, misses, trace, estimate,
+                   result, frames)
+
+
+__all__ = ["ServoConfig", "Episode", "select_target", "run_episode"]

@@ -1,0 +1,97 @@
+"""`loop servo` end to end: the oracle through the console script, a checkpoint in process."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+LOOP = Path(sys.executable).parent / "loop"
+SMALL = ["scenes=1", "cell.width=320", "cell.height=240", "cell.parts=[glue,box_brown]",
+         "cell.region_mm=[260,200]", "cell.backgrounds=[black]", "servo.max_steps=20",
+         "plot_parts=[box_brown]", "strip.part=box_brown"]
+
+
+def test_loop_servo_oracle_writes_table_plot_and_strip(tmp_path):
+    out = subprocess.run([str(LOOP), "servo", "method=oracle", f"out={tmp_path}", *SMALL],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "| box_brown |" in out.stdout and "**overall**" in out.stdout
+    data = json.loads((tmp_path / "servo.json").read_text())
+    assert data["config"]["detector"]["kind"] == "oracle"
+    assert data["config"]["detector"]["flip_prob"] == 0.4
+    assert set(data["summary"]) == {"plain", "symmetric"}
+    assert len(data["runs"]["symmetric"]) == 2
+    for name in ("servo.md", "errors_box_brown.png", "strip.png"):
+        assert (tmp_path / name).is_file()
+
+
+def test_bad_settings_are_errors_that_name_the_file(tmp_path, compose):
+    from loop_core.commands import servo as command
+
+    for override, word in (("+servo.law_gain=1", "law_gain"), ("laws=[sym]", "laws"),
+                           ("cell.backgrounds=[marble]", "backgrounds"),
+                           ("servo.symmetric_parts=[marble]", "symmetric_parts")):
+        cfg = compose("servo", [f"out={tmp_path}", *SMALL, override])
+        with pytest.raises(SystemExit, match=f"conf/servo.yaml.*{word}"):
+            command.main(cfg)
+    cfg = compose("servo", [f"out={tmp_path}", "oracle.flip_prob=2", *SMALL])
+    with pytest.raises(SystemExit, match="conf/servo.yaml.*flip_prob"):
+        command.main(cfg)
+
+
+@pytest.fixture
+def tiny_checkpoint(tmp_path):
+    """An untrained tiny detector saved as `loop train` would, for three classes (one of which
+    is not a simulator part)."""
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
+    from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny
+
+    from loop_core.codec import AngleCodec
+    from loop_core.data.model import ClassInfo
+    from loop_core.io import atomic_save_torch
+    from loop_core.model_io import make_meta
+    from loop_core.plugins import default_registry
+    from loop_core.wrapper import LoopWrapper
+
+    name = "fcos_tiny_servo"
+    registry = default_registry()
+    if name not in registry:
+        registry.add(name, build_fcos_tiny, CONFIG)
+    torch.manual_seed(0)
+    torch.set_num_threads(2)
+    classes = [ClassInfo("box_brown", 92 / 64, 1, True), ClassInfo("gizmo", 2.0, 1, False),
+               ClassInfo("glue", 96 / 30, 1, True)]
+    codec = AngleCodec(len(classes), step_deg=30.0)
+    wrapper = LoopWrapper(codec, [c.ratio for c in classes], {"score_threshold": 0.0})
+    meta = make_meta({**CONFIG, "name": name, "kind": "detector"}, codec, classes, wrapper)
+    model = build_fcos_tiny(codec.num_expanded, CONFIG)
+    path = tmp_path / "tiny.ckpt"
+    atomic_save_torch({"meta": meta, "model": model.state_dict()}, path)
+    return path
+
+
+def test_checkpoint_detector_and_command_in_process(tiny_checkpoint, tmp_path, compose):
+    from loop_core.commands import servo as command
+    from loop_core.servo.detectors import checkpoint_detector
+    from loop_core.synth.parts import part_index
+
+    det = checkpoint_detector(tiny_checkpoint, score_threshold=0.0)
+    out = det(np.full((240, 320, 3), 128, np.uint8))
+    assert out["obb"].shape[1] == 5 and len(out["obb"]) == len(out["cls"]) == len(out["score"])
+    assert set(out["cls"].tolist()) <= {part_index("box_brown"), part_index("glue")}
+    cfg = compose("servo", [f"checkpoint={tiny_checkpoint}", f"out={tmp_path / 'o'}",
+                            "score_threshold=0.0", *SMALL[:-2], "servo.max_steps=2",
+                            "plot_parts=[]", "strip=null"])
+    assert command.main(cfg) == 0
+    data = json.loads((tmp_path / "o" / "servo.json").read_text())
+    assert data["config"]["detector"]["kind"] == "checkpoint"
+    assert all(r["steps"] <= 2 for r in data["runs"]["plain"])
+    with pytest.raises(SystemExit, match="no such file"):
+        checkpoint_detector(tmp_path / "missing.ckpt")

@@ -1,0 +1,153 @@
+"""Servo runs with the noisy oracle (loop_core.servo.episode/run/report/detectors)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from loop_core.servo.detectors import PredictorDetector
+from loop_core.servo.episode import ServoConfig, run_episode, select_target
+from loop_core.servo.oracle import OracleDetector, OracleNoise
+from loop_core.servo.report import image_strip, markdown_table, write_outputs
+from loop_core.servo.run import CellConfig, run_cell, start_pose, summarize
+from loop_core.servo.sim import EyeInHand, Pose, image_to_table
+from loop_core.synth.camera import Camera
+from loop_core.synth.parts import part_index
+from loop_core.synth.render import Layout
+
+CAM = Camera.nominal(320, 240)
+GLUE, BOX, CLIP = part_index("glue"), part_index("box_brown"), part_index("clip")
+NOISE = OracleNoise(position_px=1.0, angle_deg=1.0, miss_prob=0.05)
+FLIPPY = OracleNoise(position_px=1.0, angle_deg=1.0, flip_prob=0.4)
+HEADINGS = np.arange(8) * np.pi / 4 + 0.1  # 8 start headings (0.1 off the grid: not exactly 180)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    layout = Layout([GLUE, BOX, CLIP], [[-60.0, -30.0, 0.7], [70.0, 40.0, 2.2], [80.0, -70.0, 4.0]])
+    return EyeInHand(layout, CAM, background="black", shadow=0.0)
+
+
+def _start(sim, k, heading, offset=(25.0, -15.0)):
+    """A camera pose that sees part ``k`` at image heading ``heading``, off-centre by ``offset``
+    mm in table axes."""
+    x, y, psi = sim.layout.poses[k]
+    return Pose(x + offset[0], y + offset[1], float(np.mod(psi - heading, 2 * np.pi)))
+
+
+def _run(sim, k, heading, law, noise, seed):
+    sim.reset(_start(sim, k, heading))
+    det = OracleDetector(noise, np.random.default_rng(seed))
+    return run_episode(sim, det, ServoConfig(law=law), int(sim.layout.parts[k]), k)
+
+
+@pytest.mark.parametrize("heading", HEADINGS, ids=[f"{np.degrees(h):.0f}deg" for h in HEADINGS])
+def test_plain_law_converges_from_any_start_heading(sim, heading):
+    ep = _run(sim, 0, heading, "plain", NOISE, seed=int(10 * heading))
+    assert ep.converged and ep.success and ep.right_heading, ep.summary()
+    assert ep.steps <= ServoConfig().max_steps
+    assert ep.trace["true_heading_deg"][-1] < 6.0 and ep.trace["true_e_t_px"][-1] < 6.0
+    assert ep.grasp.centre_error_mm < 4.0
+
+
+def test_plain_law_fails_on_a_flipping_symmetric_part_where_the_symmetric_law_succeeds(sim):
+    plain = [_run(sim, 1, h, "plain", FLIPPY, seed=i) for i, h in enumerate(HEADINGS)]
+    sym = [_run(sim, 1, h, "symmetric", FLIPPY, seed=i) for i, h in enumerate(HEADINGS)]
+    assert all(e.success for e in sym)
+    assert all(e.symmetric for e in sym) and not any(e.symmetric for e in plain)
+    assert np.mean([e.success for e in plain]) <= 0.25
+    # it oscillates: the true heading error keeps swinging by large amounts until the budget ends
+    failed = [e for e in plain if not e.converged]
+    assert failed and all(e.steps == ServoConfig().max_steps for e in failed)
+    swings = np.abs(np.diff(failed[0].trace["true_heading_deg"]))
+    assert np.sum(swings > 60) >= 5
+    # without flips the plain law does fine on the same part: the flips are the cause
+    assert all(_run(sim, 1, h, "plain", NOISE, seed=i).success for i, h in enumerate(HEADINGS[:4]))
+
+
+def test_symmetric_law_leaves_other_parts_on_the_plain_law(sim):
+    a = _run(sim, 0, 2.0, "plain", NOISE, seed=3)
+    b = _run(sim, 0, 2.0, "symmetric", NOISE, seed=3)
+    assert not b.symmetric and a.steps == b.steps
+    np.testing.assert_array_equal(a.trace["pose"], b.trace["pose"])
+
+
+def test_most_confident_target_and_tracking_gate():
+    cam = CAM.with_pose(x_mm=0.0, y_mm=0.0, yaw=0.0)
+    det = {"obb": np.array([[100.0, 100, 40, 20, 0], [200.0, 120, 40, 20, 0], [160.0, 60, 40, 20, 0]]),
+           "cls": np.array([GLUE, BOX, GLUE]), "score": np.array([0.5, 0.9, 0.7])}
+    assert select_target(det, cam, None, None, 40.0) == 1
+    assert select_target(det, cam, GLUE, None, 40.0) == 2
+    near0 = image_to_table(cam, [102.0, 98.0])
+    assert select_target(det, cam, GLUE, near0, 40.0) == 0
+    assert select_target(det, cam, GLUE, near0 + 100.0, 40.0) is None
+    assert select_target(det, cam, CLIP, None, 40.0) is None
+
+
+def test_unknown_target_picks_the_most_confident_part_and_grasps_it(sim):
+    sim.reset(_start(sim, 2, 0.5, offset=(0.0, 0.0)))
+    det = OracleDetector(OracleNoise(position_px=0.5, angle_deg=0.5), np.random.default_rng(0))
+    ep = run_episode(sim, det, ServoConfig(), target_class=None)
+    assert ep.part is not None and ep.success
+
+
+def test_step_budget_and_bad_config(sim):
+    sim.reset(_start(sim, 0, 2.5))
+    ep = run_episode(sim, OracleDetector(NOISE), ServoConfig(max_steps=3), GLUE, 0)
+    assert not ep.converged and not ep.success and ep.steps == 3 and ep.grasp is None
+    with pytest.raises(ValueError, match="law"):
+        ServoConfig(law="nope")
+    with pytest.raises(ValueError, match="unknown parts"):
+        ServoConfig(symmetric_parts=("nope",))
+
+
+def test_start_pose_sees_the_target_near_the_centre():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        pose = start_pose(rng, (30.0, -40.0), CAM, 0.5)
+        cam = CAM.with_pose(x_mm=pose.x_mm, y_mm=pose.y_mm, yaw=pose.yaw)
+        from loop_core.servo.sim import table_to_image
+
+        u = table_to_image(cam, [30.0, -40.0]) - [160.0, 120.0]
+        assert abs(u[0]) <= 80.0 + 1e-9 and abs(u[1]) <= 60.0 + 1e-9
+
+
+def test_run_cell_summary_and_outputs(tmp_path):
+    cell = CellConfig(width=320, height=240, parts=("glue", "box_brown", "clip"),
+                      targets=("glue", "box_brown"), region_mm=(300.0, 220.0),
+                      backgrounds=("black",), noise_sigma=1.0)
+    result = run_cell(lambda rng: OracleDetector(FLIPPY, rng), cell,
+                      ServoConfig(max_steps=25), scenes=2, seed=1, strip=(0, "box_brown"),
+                      progress=False)
+    assert [len(v) for v in result.episodes.values()] == [4, 4]
+    summary = summarize(result, ServoConfig().symmetric_parts)
+    assert set(summary) == {"plain", "symmetric"}
+    assert summary["symmetric"]["parts"]["box_brown"]["symmetric_law"]
+    assert summary["symmetric"]["parts"]["box_brown"]["success"] == 1.0
+    assert summary["plain"]["parts"]["glue"] == {**summary["symmetric"]["parts"]["glue"]}
+    over = summary["plain"]["overall"]
+    assert over["success"] == pytest.approx(np.mean([p["success"] for p in summary["plain"]["parts"].values()]))
+    table = markdown_table(summary)
+    assert "| box_brown |" in table and "(sym)" in table and "**overall**" in table
+    write_outputs(tmp_path, result, summary, {"scenes": 2}, ["box_brown"])
+    data = json.loads((tmp_path / "servo.json").read_text())
+    assert len(data["runs"]["plain"]) == 4 and data["runs"]["plain"][3]["scene"] == 1
+    for name in ("servo.md", "errors_box_brown.png", "strip.png"):
+        assert (tmp_path / name).stat().st_size > 100
+    strip = image_strip(result.strip, tmp_path / "s.png", count=3, height=90)
+    assert strip.shape[0] == 90 and strip.shape[1] > 3 * 100
+
+
+def test_predictor_detector_maps_classes_by_name():
+    def predictor(images):
+        return [{"obb": np.array([[10.0, 10, 5, 3, 0], [20.0, 20, 5, 3, 0], [30.0, 30, 5, 3, 0]]),
+                 "cls": np.array([0, 1, 2]), "score": np.array([0.9, 0.8, 0.1])} for _ in images]
+
+    det = PredictorDetector(predictor, ["box_brown", "not_a_part", "glue"], score_threshold=0.3)
+    out = det(np.zeros((4, 4, 3), np.uint8))
+    np.testing.assert_array_equal(out["cls"], [BOX])
+    np.testing.assert_allclose(out["obb"][0, :2], [10.0, 10.0])
+    with pytest.raises(ValueError, match="share no name"):
+        PredictorDetector(predictor, ["a", "b"])
