@@ -11,7 +11,8 @@ scheme, with any local feature that carries a position, an orientation and optio
    (several views of one class do not cancel each other).
 3. **Generalized Hough voting** (:func:`match_poses`, :func:`hough_clusters`): each match predicts
    the object's centre, rotation and scale; votes go to the two nearest bins in each of
-   (template, x, y, angle, log-scale); bins with enough votes are the candidate clusters.
+   (template, x, y, angle, log-scale); features without a scale (segments) vote at every scale
+   of the lift range; bins with enough votes are the candidate clusters.
 4. **Pose** (:func:`ransac_rigid`, :func:`fit_rigid`): RANSAC restricted to a rigid transform
    (rotation + translation; the scale optionally free but clamped to the lift range) from a
    2-point solver, keypoint orientations checked too, then a least-squares refit on all matches
@@ -32,14 +33,16 @@ from __future__ import annotations
 
 import io as _io
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Protocol
 
 import cv2
 import numpy as np
 
-from loop_core.geometry import TWO_PI, as_obbs, normalize_angle, obb_to_corners, transform_obbs
+from loop_core.geometry import (TWO_PI, as_obbs, iou_matrix, normalize_angle, obb_to_corners,
+                                transform_obbs)
 from loop_core.io import atomic_write_bytes
 
 # --------------------------------------------------------------------------------------------
@@ -70,7 +73,9 @@ class Features:
         n = len(self.points)
         self.angles = np.asarray(self.angles, np.float64).reshape(n)
         self.scales = np.asarray(self.scales, np.float64).reshape(n)
-        self.descriptors = np.asarray(self.descriptors, np.float32).reshape(n, -1)
+        desc = np.asarray(self.descriptors, np.float32)
+        dim = desc.shape[-1] if desc.ndim == 2 else (desc.size // n if n else 0)
+        self.descriptors = desc.reshape(n, dim)
         if self.segments is not None:
             self.segments = np.asarray(self.segments, np.float64).reshape(n, 2, 2)
 
@@ -100,7 +105,9 @@ class Extractor(Protocol):
     """What a baseline plugs into the pipeline: ``extractor(image_bgr, mask) -> Features``.
 
     ``has_scale`` says whether ``Features.scales`` is meaningful (votes then use a scale bin);
-    ``descriptor_size`` is D.
+    ``descriptor_size`` is D. An extractor may also define ``template_variants(features) ->
+    list[Features]``: extra templates made from one view (e.g. BOLD's contrast-reversed twin),
+    each kept as a template of its own with the same class and box.
     """
 
     has_scale: bool
@@ -215,35 +222,54 @@ def template_from_image(image: np.ndarray, obb, extractor: Extractor, margin: fl
     :return: ``(features in crop pixels, box (5,) in crop pixels)``.
     """
     crop, box, mask = canonical_crop(image, obb, margin)
+    # Features on the outline itself (corners, edges on the box border) belong to the part.
+    mask = cv2.dilate(mask, np.ones((5, 5), np.uint8))
     return extractor(crop, mask), box
+
+
+def template_views(features: Features, extractor: Extractor) -> list[Features]:
+    """The view itself plus the extractor's ``template_variants`` of it, if it defines any."""
+    variants = getattr(extractor, "template_variants", None)
+    return [features] + (list(variants(features)) if variants is not None else [])
 
 
 def _overlaps(obb: np.ndarray, others: np.ndarray) -> bool:
     """Whether the OBB ``(5,)`` intersects any of ``others`` ``(K, 5)`` (convex polygons)."""
     if len(others) == 0:
         return False
-    return bool((obb_iou(obb[None], others) > 0).any())
+    return bool((iou_matrix(obb[None], others) > 0).any())
 
 
 def select_views(dataset, views_per_class: int, splits, min_visibility: float,
                  frames_per_scene: int = 1) -> list[tuple[int, object, int]]:
     """Choose the labelled instances that become templates.
 
-    For each class, instances are taken round-robin over the scenes of ``splits`` (so several
-    views come from different scenes), from the first ``frames_per_scene`` frames of each scene
+    For each class, instances are taken round-robin over the scenes of ``splits``, the scenes
+    ordered so that background families alternate (so several views come from different
+    tables), from the first ``frames_per_scene`` frames of each scene
     spread evenly over the scene, keeping instances with ``visibility >= min_visibility`` whose
-    box overlaps no other box of the frame.
+    box overlaps no other box of the frame. A class with no such instance falls back, with a
+    warning, to its most visible unoccluded instance (at least half visible).
 
     :return: a list of ``(class, frame, instance index)``.
     :raises ValueError: no scene of ``splits``, or a class without any usable instance.
     """
     groups = dataset.split()
     names = [n for s in splits for n in groups.get(s, [])]
+    # Interleave background families (homogeneous, wood, black, ...) so that a few views
+    # already come from different tables.
+    fams: dict[str, list[str]] = {}
+    for n in names:
+        fams.setdefault(str(dataset.scene(n).meta.get("background", "")), []).append(n)
+    names = [n for rnd in range(max((len(v) for v in fams.values()), default=0))
+             for v in fams.values() if rnd < len(v) for n in [v[rnd]]]
     if not names:
         raise ValueError(
             f"dataset {dataset.name!r} has no scene with split in {list(splits)} (its splits: "
             f"{sorted(groups)}); set the baseline's `fit_splits` to the scenes to build from")
     per_class: list[list[list[tuple[object, int]]]] = [[] for _ in range(dataset.num_classes)]
+    # Second choice, per class: the most visible unoccluded instance anywhere (visibility, item).
+    fallback: list[tuple[float, object, int] | None] = [None] * dataset.num_classes
     for name in names:
         scene = dataset.scene(name)
         if not scene.frames:
@@ -254,23 +280,33 @@ def select_views(dataset, views_per_class: int, splits, min_visibility: float,
         for fi in idx:
             frame = scene.frames[fi]
             for i in range(len(frame)):
-                if frame.visibility[i] < min_visibility:
-                    continue
                 others = np.delete(frame.obb, i, axis=0)
                 if _overlaps(frame.obb[i], others):
                     continue
-                found[int(frame.cls[i])].append((frame, i))
+                c, vis = int(frame.cls[i]), float(frame.visibility[i])
+                if vis >= min_visibility:
+                    found[c].append((frame, i))
+                elif vis >= 0.5 and (fallback[c] is None or vis > fallback[c][0]):
+                    fallback[c] = (vis, frame, i)
         for c in range(dataset.num_classes):
             if found[c]:
                 per_class[c].append(found[c])
+    for c in range(dataset.num_classes):
+        if not per_class[c] and fallback[c] is not None:
+            vis, frame, i = fallback[c]
+            warnings.warn(f"class {dataset.classes[c].name!r}: no instance with visibility >= "
+                          f"{min_visibility} in the template frames; using one {vis:.0%} visible "
+                          f"({frame.image}); its template lacks the part's hidden side",
+                          stacklevel=2)
+            per_class[c].append([(frame, i)])
     chosen = []
     for c in range(dataset.num_classes):
         pools = per_class[c]
         if not pools:
             raise ValueError(
-                f"class {dataset.classes[c].name!r} has no fully visible, unoccluded instance in "
-                f"the first frames of scenes {names}; lower `min_visibility` or raise "
-                f"`frames_per_scene`")
+                f"class {dataset.classes[c].name!r} has no unoccluded instance at least half "
+                f"visible in the first frames of scenes {names}; label it in one of them or "
+                f"raise `frames_per_scene`")
         taken, rnd = 0, 0
         while taken < views_per_class and any(rnd < len(p) for p in pools):
             for p in pools:
@@ -298,13 +334,13 @@ def build_templates(dataset, extractor: Extractor, views_per_class: int = 1,
             if img is None:
                 raise FileNotFoundError(f"{path}: cannot read the image of frame {frame.image}")
             cache = {str(path): img}
-        f, box = template_from_image(cache[str(path)], frame.obb[i], extractor, margin)
-        t = len(classes)
-        feats.append(f)
-        owners.append(np.full(len(f), t, np.int64))
-        classes.append(c)
-        boxes.append(box)
-        sources.append(f"{frame.image}#{i}")
+        view, box = template_from_image(cache[str(path)], frame.obb[i], extractor, margin)
+        for v, f in enumerate(template_views(view, extractor)):
+            owners.append(np.full(len(f), len(classes), np.int64))
+            feats.append(f)
+            classes.append(c)
+            boxes.append(box)
+            sources.append(f"{frame.image}#{i}" + (f"/variant{v}" if v else ""))
     return Templates(Features.concatenate(feats, extractor.descriptor_size),
                      np.concatenate(owners) if owners else np.zeros(0, np.int64),
                      np.asarray(classes, np.int64), np.asarray(boxes, np.float64).reshape(-1, 5),
@@ -314,6 +350,25 @@ def build_templates(dataset, extractor: Extractor, views_per_class: int = 1,
 # --------------------------------------------------------------------------------------------
 # Matching
 # --------------------------------------------------------------------------------------------
+
+
+def knn_l2(query: np.ndarray, model: np.ndarray, k: int, chunk: int = 2048
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ``k`` nearest neighbours in L2: ``(Q, D), (M, D) -> (index (Q, k), dist (Q, k))``,
+    nearest first (squared distances by one matrix product per chunk of queries)."""
+    m2 = np.einsum("ij,ij->i", model, model)
+    idx = np.empty((len(query), k), np.int64)
+    dist = np.empty((len(query), k))
+    for start in range(0, len(query), chunk):
+        q = query[start:start + chunk]
+        d2 = np.einsum("ij,ij->i", q, q)[:, None] + m2[None, :] - 2.0 * (q @ model.T)
+        part = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < len(model) else \
+            np.broadcast_to(np.arange(len(model)), (len(q), len(model)))
+        pd = np.take_along_axis(d2, part, 1)
+        order = np.argsort(pd, axis=1, kind="stable")
+        idx[start:start + chunk] = np.take_along_axis(part, order, 1)
+        dist[start:start + chunk] = np.sqrt(np.maximum(np.take_along_axis(pd, order, 1), 0.0))
+    return idx, dist
 
 
 def ratio_match(query: np.ndarray, model: np.ndarray, model_group: np.ndarray,
@@ -336,14 +391,7 @@ def ratio_match(query: np.ndarray, model: np.ndarray, model_group: np.ndarray,
     if len(query) == 0 or len(model) == 0:
         return empty
     k = int(min(max(knn, 2), len(model)))
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    knn_matches = matcher.knnMatch(query, model, k=k)
-    idx = np.full((len(query), k), -1, np.int64)
-    dist = np.full((len(query), k), np.inf)
-    for q, row in enumerate(knn_matches):
-        for j, m in enumerate(row):
-            idx[q, j] = m.trainIdx
-            dist[q, j] = m.distance
+    idx, dist = knn_l2(query, model, k)
     valid = idx >= 0
     group = np.where(valid, np.asarray(model_group)[np.clip(idx, 0, None)], -1)
     same = (group == group[:, :1]) & valid
@@ -421,15 +469,23 @@ def hough_clusters(template: np.ndarray, centre: np.ndarray, rotation: np.ndarra
     offsets = np.array(np.meshgrid(*[[0, 1]] * nd, indexing="ij")).reshape(nd, -1).T  # (2^d, d)
     cells = base[:, None, :] + offsets[None]  # (K, 2^d, d)
     cells[..., 2] = np.mod(cells[..., 2], n_ang)
-    keys = np.concatenate([np.broadcast_to(template[:, None, None], (k, len(offsets), 1)),
-                           cells], axis=2).reshape(-1, nd + 1)
+    # One int64 key per cell: template, then the bins (x, y clipped to +-2^14, angle, scale).
+    key = np.broadcast_to(np.asarray(template, np.int64)[:, None], (k, len(offsets))).copy()
+    spans = [1 << 15, 1 << 15, n_ang, 1 << 10]
+    for d in range(nd):
+        v = cells[..., d]
+        if d < 2:
+            v = np.clip(v, -(1 << 14), (1 << 14) - 1) + (1 << 14)
+        elif d == 3:
+            v = np.clip(v, -(1 << 9), (1 << 9) - 1) + (1 << 9)
+        key = key * spans[d] + v
+    key = key.reshape(-1)
     vote = np.repeat(np.arange(k), len(offsets))
-    uniq, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
+    uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
     good = np.nonzero(counts >= min_votes)[0]
     if len(good) == 0:
         return []
-    order = np.argsort(inverse, kind="stable")
+    order = np.argsort(inverse.reshape(-1), kind="stable")
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     good = good[np.argsort(-counts[good], kind="stable")]
     return [vote[order[starts[g]:starts[g] + counts[g]]] for g in good]
@@ -612,25 +668,12 @@ def refine_point_to_line(pose: np.ndarray, model_segments: np.ndarray,
 # --------------------------------------------------------------------------------------------
 
 
-def obb_iou(a, b) -> np.ndarray:
-    """Exact IoU of OBBs ``(N, 5)`` x ``(M, 5)`` -> ``(N, M)`` (convex polygon clipping)."""
-    from shapely import area, intersection, polygons
-
-    a, b = as_obbs(a), as_obbs(b)
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
-    pa, pb = polygons(obb_to_corners(a)), polygons(obb_to_corners(b))
-    inter = area(intersection(pa[:, None], pb[None, :]))
-    union = area(pa)[:, None] + area(pb)[None, :] - inter
-    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
-
-
 def nms_obb(obb: np.ndarray, score: np.ndarray, iou_threshold: float) -> np.ndarray:
-    """Greedy NMS over OBBs of any class: indices kept, by descending score."""
+    """Greedy NMS over OBBs of any class: indices kept, by descending score (exact IoU)."""
     order = np.argsort(-np.asarray(score), kind="stable")
     if len(order) == 0:
         return order
-    iou = obb_iou(obb[order], obb[order])
+    iou = iou_matrix(obb[order], obb[order])
     keep = []
     suppressed = np.zeros(len(order), bool)
     for r in range(len(order)):
@@ -651,12 +694,13 @@ DEFAULTS = {
     "max_matches_per_feature": 2,
     "hough_xy_frac": 0.25,      # x/y bin = this fraction of the template's longer side
     "hough_angle_deg": 30.0,    # angle bin width
-    "hough_log2_scale": 1.0,    # log2-scale bin width (features with a scale only)
+    "hough_log2_scale": 1.0,    # log2-scale bin width
     "min_votes": 3,             # votes in a Hough bin to try a pose
-    "max_clusters": 60,         # Hough bins tried per image
+    "max_clusters": 12,         # Hough bins tried per template and image
     "estimate_scale": True,     # scale free (within [scale_min, scale_max]) or fixed to 1
-    "scale_min": 0.8,
-    "scale_max": 1.25,
+    "scale_min": 0.6,           # template-to-frame scale range: the lift range 0.8..1.25 of
+                                # the camera path, both ways (0.8 / 1.25 = 0.64, 1.25 / 0.8 = 1.56)
+    "scale_max": 1.6,
     "ransac_px": 4.0,           # inlier distance
     "ransac_angle_deg": 20.0,   # inlier orientation agreement
     "ransac_iters": 200,
@@ -718,34 +762,53 @@ def detect(scene: Features, templates: Templates, cfg: dict, image_shape: tuple[
     tpl = templates.owner[mi]
     boxes = templates.template_box[tpl]
     use_scale = templates.has_scale
-    centre, rot, scale = match_poses(scene.points[qi], scene.angles[qi], scene.scales[qi],
-                                     model.points[mi], model.angles[mi], model.scales[mi],
-                                     boxes[:, :2], use_scale)
     smin, smax = float(cfg["scale_min"]), float(cfg["scale_max"])
-    if use_scale:  # votes far outside the lift range cannot be the part
-        keep = (scale > smin / 1.5) & (scale < smax * 1.5)
-        qi, mi, tpl, boxes, centre, rot, scale = (a[keep] for a in
-                                                  (qi, mi, tpl, boxes, centre, rot, scale))
-    if len(qi) == 0:
+    log2_bin = float(cfg["hough_log2_scale"])
+    if use_scale:
+        centre, rot, scale = match_poses(scene.points[qi], scene.angles[qi], scene.scales[qi],
+                                         model.points[mi], model.angles[mi], model.scales[mi],
+                                         boxes[:, :2], True)
+        vote = np.arange(len(qi))
+        keep = (scale > smin / 1.5) & (scale < smax * 1.5)  # far outside the lift range
+    else:
+        # Features without a scale vote at every candidate scale of the lift range.
+        n_s = int(np.ceil(np.log2(smax / smin) / log2_bin)) + 1 if smax > smin else 1
+        cand = np.exp(np.linspace(np.log(smin), np.log(smax), n_s))
+        centre1, rot1, _ = match_poses(scene.points[qi], scene.angles[qi], scene.scales[qi],
+                                       model.points[mi], model.angles[mi], model.scales[mi],
+                                       boxes[:, :2], False)
+        off = centre1 - scene.points[qi]
+        centre = (scene.points[qi][None] + cand[:, None, None] * off[None]).reshape(-1, 2)
+        rot = np.tile(rot1, n_s)
+        scale = np.repeat(cand, len(qi))
+        vote = np.tile(np.arange(len(qi)), n_s)
+        keep = np.ones(len(vote), bool)
+    vote, centre, rot, scale = vote[keep], centre[keep], rot[keep], scale[keep]
+    if len(vote) == 0:
         return _empty_prediction()
-    xy_bin = float(cfg["hough_xy_frac"]) * boxes[:, 2:4].max(1)
-    clusters = hough_clusters(tpl, centre, rot, scale, xy_bin,
+    xy_bin = float(cfg["hough_xy_frac"]) * boxes[vote, 2:4].max(1)
+    clusters = hough_clusters(tpl[vote], centre, rot, scale, xy_bin,
                               np.deg2rad(float(cfg["hough_angle_deg"])),
-                              float(cfg["hough_log2_scale"]) if use_scale else None,
-                              int(cfg["min_votes"]))[: int(cfg["max_clusters"])]
+                              log2_bin if (use_scale or smax > smin) else None,
+                              int(cfg["min_votes"]))
     rng = np.random.default_rng(int(cfg["seed"]))
     angle_tol = np.deg2rad(float(cfg["ransac_angle_deg"]))
     thr = float(cfg["ransac_px"])
     estimate_scale = bool(cfg["estimate_scale"])
     counts = templates.template_counts
     hyps = []  # (n_inliers, score, template, pose, scene feature set)
-    seen = set()
-    for members in clusters:
+    tried = np.zeros(templates.num_templates, np.int64)
+    explained = np.zeros(len(qi), bool)  # matches already inliers of a hypothesis
+    for cell in clusters:
+        members = vote[cell]  # the matches behind this bin (one vote per match and scale)
         t = int(tpl[members[0]])
-        key = (t, tuple(np.sort(members)))
-        if key in seen:
+        # Neighbouring bins of one object share their votes: skip a bin mostly explained.
+        if tried[t] >= int(cfg["max_clusters"]) or explained[members].mean() > 0.5:
             continue
-        seen.add(key)
+        tried[t] += 1
+        members = np.unique(members)
+        if len(members) < int(cfg["min_votes"]):
+            continue
         src, dst = model.points[mi[members]], scene.points[qi[members]]
         pose, mask = ransac_rigid(src, dst, model.angles[mi[members]], scene.angles[qi[members]],
                                   thr, angle_tol, int(cfg["ransac_iters"]), estimate_scale,
@@ -763,6 +826,8 @@ def detect(scene: Features, templates: Templates, cfg: dict, image_shape: tuple[
                 pose = refine_point_to_line(pose, model.segments[mi[of_t][inl]],
                                             scene.segments[qi[of_t][inl]], huber=thr / 2)
             inl = _inliers(pose, src_t, dst_t, *args)
+        explained[of_t[inl]] = True
+        explained[members] = True
         n_model = len(np.unique(mi[of_t][inl]))
         if n_model < int(cfg["min_inliers"]):
             continue
@@ -821,7 +886,12 @@ class FeatureDetector:
         """Build the templates from ``dataset``'s labelled frames (``cfg`` overrides keys)."""
         if cfg is not None:
             merged = dict(self.cfg)
-            merged.update({k: _cfg_get(cfg, k) for k in DEFAULTS})
+            for k in DEFAULTS:
+                try:
+                    merged[k] = cfg[k]
+                except (KeyError, TypeError):
+                    if hasattr(cfg, k):
+                        merged[k] = getattr(cfg, k)
             self.cfg = resolve_config(merged)
         if dataset.num_classes != self.num_classes:
             raise ValueError(f"dataset {dataset.name!r} has {dataset.num_classes} classes but the "
@@ -839,11 +909,13 @@ class FeatureDetector:
         for k, (img, ob, cl) in enumerate(zip(images, obbs, classes)):
             img = _check_image(img, k)
             for o, c in zip(as_obbs(ob), np.asarray(cl).reshape(-1)):
-                f, box = template_from_image(img, o, self.extractor, float(self.cfg["margin_px"]))
-                owners.append(np.full(len(f), len(tcls), np.int64))
-                feats.append(f)
-                tcls.append(int(c))
-                boxes.append(box)
+                view, box = template_from_image(img, o, self.extractor,
+                                                float(self.cfg["margin_px"]))
+                for f in template_views(view, self.extractor):
+                    owners.append(np.full(len(f), len(tcls), np.int64))
+                    feats.append(f)
+                    tcls.append(int(c))
+                    boxes.append(box)
         self.templates = Templates(Features.concatenate(feats, self.extractor.descriptor_size),
                                    np.concatenate(owners), np.asarray(tcls, np.int64),
                                    np.asarray(boxes).reshape(-1, 5), self.num_classes,
@@ -884,5 +956,3 @@ class FeatureDetector:
         self.templates = t
         return self
 
-
-FactoryFn = Callable[[int, object], FeatureDetector]

@@ -5,4 +5,7 @@ from loop_core.hookspecs import hookimpl
 
 @hookimpl
 def loop_register_plugins(registry):
-    """Registers nothing yet: the baseline arrives with its issue."""
+    """Register ``bold`` (kind ``baseline``): ``detector=bold``."""
+    from loop_bold.baseline import CONFIG, build_bold
+
+    registry.add("bold", build_bold, CONFIG, kind="baseline")

@@ -5,4 +5,7 @@ from loop_core.hookspecs import hookimpl
 
 @hookimpl
 def loop_register_plugins(registry):
-    """Registers nothing yet: the baseline arrives with its issue."""
+    """Register ``sift`` (kind ``baseline``): ``detector=sift``."""
+    from loop_sift.baseline import CONFIG, build_sift
+
+    registry.add("sift", build_sift, CONFIG, kind="baseline")
