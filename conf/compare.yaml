@@ -21,7 +21,7 @@ train_on: auto_labels           # auto_labels: labels propagated from each scene
 only: null                      # run only these cells/methods, e.g. [loop_10, sift]
 rerun: null                     # redo these cells, e.g. [loop_10]
 iou_threshold: 0.5
-visibility_threshold: 0.5       # ground truth less visible than this is not counted
+visibility_threshold: ${oc.select:dataset.visibility_threshold,0.5}       # ground truth less visible than this is not counted
 every: 1                        # evaluate every n-th frame of the held-out scenes
 qualitative: 2                  # side-by-side images per held-out scene
 progress: true

@@ -6,7 +6,7 @@ defaults:
   - codec: default       # conf/codec/*.yaml: angle step, symmetry handling, u2o method
   - _self_
 
-seed: 0                  # one seed for numpy, torch and the generator
+seed: 0                  # seed of numpy and torch in training and evaluation (the generator has its own: dataset.synth.seed)
 runs_dir: runs           # Hydra writes each run's resolved config and log below this folder
 
 hydra:

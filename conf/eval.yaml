@@ -11,5 +11,5 @@ scenes: null              # scene names (default: the held-out ones, split simpl
 out: null                 # folder for results.json, tables and PR figures (default: print only)
 iou_threshold: 0.5
 score_threshold: 0.0
-visibility_threshold: 0.5 # ground truth less visible than this is not counted
+visibility_threshold: ${oc.select:dataset.visibility_threshold,0.5} # ground truth less visible than this is not counted
 every: 1                  # evaluate every n-th frame

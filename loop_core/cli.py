@@ -67,7 +67,14 @@ def run_hydra(name: str, args: list[str]) -> int:
     status = {"code": 0}
 
     def task(cfg):
-        code = module.main(cfg)
+        try:
+            code = module.main(cfg)
+        except SystemExit as exc:  # a command's own "stop with this message"
+            if isinstance(exc.code, str):
+                print(f"loop {name}: {exc.code}", file=sys.stderr)
+                status["code"] = 2
+                return None
+            raise
         status["code"] = int(code or 0)
         return code
 
@@ -76,8 +83,8 @@ def run_hydra(name: str, args: list[str]) -> int:
     sys.argv = [f"loop {name}", f"hydra.job.name={name}", *args]
     try:
         hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name=name)(task)()
-    except SystemExit as exc:  # Hydra exits on composition errors
-        return int(exc.code or 0)
+    except SystemExit as exc:  # Hydra exits on composition errors (after printing them)
+        return exc.code if isinstance(exc.code, int) else 1
     finally:
         sys.argv = saved
     return status["code"]

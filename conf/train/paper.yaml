@@ -12,7 +12,7 @@ val_fraction: 0.2         # the paper's 80/20 split of the training scenes' fram
 val_max_frames: 200
 num_workers: 0
 grad_clip: 10.0
-visibility_threshold: 0.5 # instances less visible than this are not targets
+visibility_threshold: ${oc.select:dataset.visibility_threshold,0.5}  # less visible instances are not targets
 augment:
   rotate: true            # random turn in [0, 360): every angle bin gets examples
   rotate_prob: 1.0
