@@ -39,7 +39,7 @@ def load_dataset(path: str | Path, format: str | None = None, classes=None) -> D
     except ImportError:
         load_labels = None
     if load_labels is not None:
-        return load_labels(str(path), format=format, classes=classes)
+        return load_labels(str(path), format=format, classes=classes, check_images=False)
     if format not in (None, "native"):
         raise ValueError(f"format {format!r} is not readable in this build; only 'native' is "
                          "(fix: convert the labels, or omit first_format)")
