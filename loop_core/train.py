@@ -300,7 +300,7 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}" + (" (backbone frozen)" if frozen else ""),
                    disable=not progress or rank != 0, leave=False, dynamic_ncols=True)
         started = time.perf_counter()
-        out_of_time = False
+        out_of_time, seen = False, 0
         for images, targets in bar:
             factor = _lr_factor(cfg, state, total_steps)
             for group in optimizer.param_groups:
@@ -318,16 +318,20 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimizer.step()
             state.step += 1
+            seen += len(images)
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach())
             bar.set_postfix(loss=f"{float(loss.detach()):.3f}", lr=f"{cfg.lr * factor:.1e}")
             if state.elapsed_s + time.perf_counter() - started > budget_s:
                 out_of_time = True
                 break
-        state.elapsed_s += time.perf_counter() - started
+        epoch_s = time.perf_counter() - started
+        state.elapsed_s += epoch_s
         state.epoch = epoch + 1
+        batches = max(1, -(-seen // cfg.batch_size))
         record = {"epoch": state.epoch, "steps": state.step, "elapsed_s": round(state.elapsed_s, 1),
-                  "losses": {k: v / max(1, len(loader)) for k, v in sums.items()}}
+                  "images_per_s": round(seen / max(epoch_s, 1e-9), 2),
+                  "losses": {k: v / batches for k, v in sums.items()}}
         if rank == 0:
             if val_items:
                 result = validate(model, wrapper, dataset, val_items, cfg.visibility_threshold)
@@ -338,7 +342,7 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
             log(f"epoch {state.epoch}/{cfg.epochs}: "
                 + ", ".join(f"{k} {v:.3f}" for k, v in record["losses"].items())
                 + (f", val mAP {record['val_mAP']:.3f}" if "val_mAP" in record else "")
-                + f" ({state.elapsed_s / 60:.1f} min)")
+                + f" ({record['images_per_s']:.1f} img/s, {state.elapsed_s / 60:.1f} min)")
         if out_of_time:
             if rank == 0:
                 log(f"time budget of {cfg.time_budget_min} min reached after epoch {state.epoch}")

@@ -7,3 +7,4 @@ epochs: 30
 lr_schedule: cosine
 warmup_steps: 50
 time_budget_min: 12
+val_max_frames: 100
