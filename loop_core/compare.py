@@ -118,7 +118,6 @@ def ensure_data(cfg, log) -> Dataset:
 
 def label_training_scenes(dataset: Dataset, out: Path, cfg, log) -> dict:
     """``loop label`` on each training scene from its first frame; quality against ground truth."""
-    from loop_core.geometry import iou_pairs, obb_to_corners
     from loop_core.labeling.runner import label_all
     from loop_core.methods import first_frames
 
@@ -137,30 +136,52 @@ def label_training_scenes(dataset: Dataset, out: Path, cfg, log) -> dict:
                         options=to_plain(cfg.label.propagate), progress=bool(cfg.progress),
                         name="labels")
     labelled = native.read_dataset(label_dir)
-    quality = {}
-    for scene in labelled.scenes:
-        truth = {Path(f.image).name: f for f in dataset.scene(scene.name).frames}
-        ious, corner_err = [], []
-        for frame in scene.frames:
-            gt = truth[Path(frame.image).name]
-            if len(gt) != len(frame):
-                continue
-            ious.append(iou_pairs(frame.obb, gt.obb))
-            corner_err.append(np.linalg.norm(obb_to_corners(frame.obb) - obb_to_corners(gt.obb),
-                                             axis=2).mean(axis=1))
-        ious = np.concatenate(ious) if ious else np.zeros(0)
-        quality[scene.name] = {
-            "background": dataset.scene(scene.name).meta.get("background"),
-            "frames": len(dataset.scene(scene.name)), "accepted": len(scene),
-            "accepted_fraction": len(scene) / max(1, len(dataset.scene(scene.name))),
-            "mean_iou": float(ious.mean()) if len(ious) else None,
-            "under_0.8": float((ious < 0.8).mean()) if len(ious) else None,
-            "last_frame_corner_error_px": float(corner_err[-1].mean()) if corner_err else None,
-        }
+    quality = {name: label_quality(dataset.scene(name), labelled.scene(name))
+               for name in train if name in {s.name for s in labelled.scenes}}
     log("[compare] label quality: " + ", ".join(
         f"{k} {v['mean_iou']:.3f} ({v['accepted']}/{v['frames']})" for k, v in quality.items()
         if v["mean_iou"] is not None))
     return {"dataset": str(label_dir), "quality": quality, "warnings": summary.get("warnings", [])}
+
+
+def match_labels(labels, truth) -> tuple[np.ndarray, np.ndarray]:
+    """Pair propagated boxes with ground truth: each label takes the ground-truth box of its class
+    with the highest IoU (labels and ground truth need not list the same parts in the same order).
+
+    :return: ``(label_index, truth_index)`` of the pairs with a positive IoU.
+    """
+    from loop_core.geometry import iou_matrix
+
+    iou = iou_matrix(labels.obb, truth.obb)
+    iou[labels.cls[:, None] != truth.cls[None, :]] = 0.0
+    if iou.size == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    best = iou.argmax(axis=1)
+    keep = iou[np.arange(len(best)), best] > 0
+    return np.flatnonzero(keep), best[keep]
+
+
+def label_quality(truth_scene, label_scene) -> dict:
+    """Accuracy of the labels propagated over one scene, against the generator's ground truth."""
+    from loop_core.geometry import iou_pairs, obb_to_corners
+
+    truth = {Path(f.image).name: f for f in truth_scene.frames}
+    ious, corner_err = [], []
+    for frame in label_scene.frames:
+        gt = truth[Path(frame.image).name]
+        li, gi = match_labels(frame, gt)
+        ious.append(iou_pairs(frame.obb[li], gt.obb[gi]))
+        corner_err.append(np.linalg.norm(obb_to_corners(frame.obb[li]) - obb_to_corners(gt.obb[gi]),
+                                         axis=2).mean(axis=1))
+    ious = np.concatenate(ious) if ious else np.zeros(0)
+    return {
+        "background": truth_scene.meta.get("background"),
+        "frames": len(truth_scene), "accepted": len(label_scene),
+        "accepted_fraction": len(label_scene) / max(1, len(truth_scene)),
+        "mean_iou": float(ious.mean()) if len(ious) else None,
+        "under_0.8": float((ious < 0.8).mean()) if len(ious) else None,
+        "last_frame_corner_error_px": float(corner_err[-1].mean()) if corner_err and len(corner_err[-1]) else None,
+    }
 
 
 def stitched_variant(dataset: Dataset, out: Path, cfg, log) -> dict:
