@@ -1,8 +1,40 @@
-"""Entry point of the `fasterrcnn` detector plugin (group `loop.plugins`)."""
+"""Entry point of the `fasterrcnn` detector plugin (group `loop.plugins`): config and factory."""
+
+from __future__ import annotations
 
 from loop_core.hookspecs import hookimpl
+
+#: Every option of ``detector=fasterrcnn`` with its default (Hydra's ConfigStore node).
+CONFIG = {
+    # fasterrcnn_resnet50_fpn | fasterrcnn_mobilenet_v3_large_fpn | fasterrcnn_mobilenet_v3_large_320_fpn
+    "variant": "fasterrcnn_resnet50_fpn",
+    "min_size": 480,               # short side after torchvision's resize (its default is 800)
+    "max_size": 640,               # long side cap
+    "pretrained": False,           # torchvision's ImageNet backbone weights (downloads)
+    "trainable_backbone_layers": None,  # with pretrained: stages that train (torchvision's)
+    "backbone_weights": None,      # PATH: local state dict of torchvision's resnet50 / mobilenet_v3_large
+    "box_batch_size_per_image": 512,  # RoIs sampled per image for the box head's loss
+    "score_threshold": 0.01,
+    "nms_iou": 0.5,
+    "max_detections": 100,
+}
+
+
+def build_fasterrcnn(num_classes: int, cfg=None):
+    """``factory(num_classes, cfg) -> FasterRCNNDetector`` (see ``loop_fasterrcnn.detector``)."""
+    from loop_fasterrcnn.detector import FasterRCNNDetector
+    from loop_fasterrcnn.options import options
+    from loop_fasterrcnn.weights import load_backbone_weights_in_order
+
+    opts = options(cfg, CONFIG, "fasterrcnn")
+    path = opts.pop("backbone_weights")
+    model = FasterRCNNDetector(num_classes, **opts)
+    model.backbone_is_pretrained = bool(opts["pretrained"] or path)
+    if path:
+        load_backbone_weights_in_order(model.feature_extractor, path, model.variant)
+    return model
 
 
 @hookimpl
 def loop_register_plugins(registry):
-    """Registers nothing yet: the detector arrives with its issue."""
+    registry.add("fasterrcnn", build_fasterrcnn, CONFIG, kind="detector")

@@ -1,0 +1,175 @@
+"""The ssd plugin through the registry: both torchvision models, training, contract, weights."""
+
+import numpy as np
+import pytest
+import torch
+
+from loop_core.plugins import build_registry, make_plugin_manager
+from loop_ssd.plugin import CONFIG
+from loop_ssd.weights import BackboneWeightsError
+
+LITE = "ssdlite320_mobilenet_v3_large"
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # two OpenMP threads on a loaded 2-core machine spin-wait
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def entry():
+    """The registry entry, through the hook, without importing the other installed plugins."""
+    import loop_ssd.plugin
+
+    pm = make_plugin_manager(load_entry_points=False)
+    pm.register(loop_ssd.plugin)
+    return build_registry(pm, store_configs=False).get("ssd")
+
+
+def test_the_entry_point_registers_it():
+    entry = build_registry(make_plugin_manager(), store_configs=False).get("ssd")
+    assert entry.module == "loop_ssd.plugin" and entry.distribution == "loop-ssd"
+
+
+def rectangles(n, h=96, w=128, num_classes=3, seed=0):
+    """``n`` grey images with 1-2 coloured rectangles; the colour is the class."""
+    rng = np.random.default_rng(seed)
+    colours = np.random.default_rng(99).uniform(0, 1, (num_classes, 3))
+    images, targets = [], []
+    for _ in range(n):
+        img = np.full((3, h, w), 0.4)
+        boxes, labels = [], []
+        for _ in range(rng.integers(1, 3)):
+            c = int(rng.integers(num_classes))
+            bw, bh = rng.integers(20, 48, 2)
+            x, y = rng.integers(0, w - bw), rng.integers(0, h - bh)
+            img[:, y:y + bh, x:x + bw] = colours[c][:, None, None]
+            boxes.append([x, y, x + bw, y + bh])
+            labels.append(c)
+        images.append(torch.tensor(img, dtype=torch.float32))
+        targets.append({"boxes": torch.tensor(boxes, dtype=torch.float32),
+                        "labels": torch.tensor(labels, dtype=torch.int64)})
+    return images, targets
+
+
+def lite(entry, num_classes=3, **over):
+    return entry.factory(num_classes, {**entry.config, "variant": LITE, "input_size": 128, **over})
+
+
+def test_registered_with_every_option(entry):
+    assert entry.kind == "detector" and set(CONFIG) <= set(entry.config)
+    assert entry.config["pretrained"] is False and entry.config["backbone_weights"] is None
+    with pytest.raises(ValueError, match="unknown detector option"):
+        entry.factory(3, {**entry.config, "size": 3})
+    with pytest.raises(ValueError, match="choose one of"):
+        entry.factory(3, {**entry.config, "variant": "ssd512"})
+
+
+def test_ssd300_vgg16_builds_and_predicts(entry):
+    model = entry.factory(4, entry.config).eval()
+    assert model.model.transform.fixed_size == (300, 300)
+    assert model.model.head.classification_head.module_list[0].out_channels % 5 == 0  # 4 + bg
+    with torch.no_grad():
+        out = model([torch.rand(3, 60, 80)])
+    assert out[0]["boxes"].shape[1] == 4
+    with pytest.raises(ValueError, match="300 px"):
+        entry.factory(4, {**entry.config, "input_size": 320})
+
+
+def test_ssdlite_training_steps_lower_the_loss(entry):
+    torch.manual_seed(0)
+    model = lite(entry).train()
+    images, targets = rectangles(2)
+    opt = torch.optim.SGD(model.parameters(), lr=0.02, momentum=0.9)
+    totals = []
+    for _ in range(12):
+        losses = model(images, targets)
+        assert set(losses) == {"bbox_regression", "classification"}
+        total = sum(losses.values())
+        assert torch.isfinite(total)
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        totals.append(total.item())
+    assert np.mean(totals[-3:]) < 0.7 * np.mean(totals[:3])
+
+
+def test_ssdlite_refuses_batch_of_one(entry):
+    images, targets = rectangles(1)
+    with pytest.raises(ValueError, match="batch_size >= 2"):
+        lite(entry).train()(images, targets)
+
+
+def test_eval_output_follows_the_contract(entry):
+    torch.manual_seed(0)
+    model = lite(entry, num_classes=4, score_threshold=0.0, max_detections=9).eval()
+    images = [torch.rand(3, 96, 128), torch.rand(3, 150, 70)]
+    with torch.no_grad():
+        out = model(images)
+    for det, img in zip(out, images):
+        n = len(det["boxes"])
+        assert 0 < n <= 9
+        assert det["boxes"].shape == (n, 4) and det["boxes"].dtype == torch.float32
+        assert det["labels"].dtype == torch.int64 and det["scores"].shape == (n,)
+        assert det["labels"].min() >= 0 and det["labels"].max() < 4  # background shifted away
+        h, w = img.shape[-2:]
+        assert det["boxes"][:, 2].max() <= w and det["boxes"][:, 3].max() <= h
+        assert det["boxes"].min() >= 0
+
+
+def test_labels_are_shifted_past_the_background(entry):
+    model = lite(entry, num_classes=2).train()
+    seen = {}
+    inner = model.model.forward
+
+    def spy(images, targets=None):
+        seen["labels"] = [t["labels"].tolist() for t in targets]
+        return inner(images, targets)
+
+    model.model.forward = spy
+    images, targets = rectangles(2, num_classes=2, seed=4)
+    model(images, targets)
+    assert seen["labels"] == [[v + 1 for v in t["labels"].tolist()] for t in targets]
+    with pytest.raises(ValueError, match="0..1"):
+        model(images, [{"boxes": t["boxes"], "labels": t["labels"] + 2} for t in targets])
+
+
+def test_frozen_backbone_does_not_move(entry):
+    torch.manual_seed(0)
+    model = lite(entry).train()
+    backbone = list(model.backbone_parameters())
+    ids = {id(p) for p in backbone}
+    assert ids < {id(p) for p in model.parameters()}
+    for p in backbone:
+        p.requires_grad_(False)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    opt = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=0.1)
+    sum(model(*rectangles(2)).values()).backward()
+    opt.step()
+    named = dict(model.named_parameters())
+    assert all(torch.equal(before[n], p) for n, p in named.items() if id(p) in ids)
+    assert any(not torch.equal(before[n], p) for n, p in named.items() if id(p) not in ids)
+
+
+def test_vgg16_backbone_weights_load_in_order(entry, tmp_path):
+    from torchvision.models import vgg16
+
+    features = vgg16(weights=None).features
+    path = tmp_path / "vgg16.pth"
+    torch.save({f"features.{k}": v for k, v in features.state_dict().items()}, path)
+    model = entry.factory(3, {**entry.config, "backbone_weights": str(path)})
+    assert torch.equal(model.model.backbone.features[0].weight, features[0].weight)
+    assert torch.equal(model.model.backbone.extra[0][1].weight, features[24].weight)  # conv5_1
+    assert model.backbone_is_pretrained
+
+
+def test_ssdlite_backbone_weights_mismatch_is_explained(entry, tmp_path):
+    from torchvision.models import mobilenet_v3_large
+
+    path = tmp_path / "mnv3.pth"
+    torch.save(mobilenet_v3_large(weights=None).state_dict(), path)
+    with pytest.raises(BackboneWeightsError, match="reduced tail"):
+        lite(entry, backbone_weights=str(path))

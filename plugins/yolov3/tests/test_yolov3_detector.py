@@ -1,0 +1,255 @@
+"""The yolov3 plugin through the registry: build, train a few steps, predict, freeze, load weights."""
+
+import numpy as np
+import pytest
+import torch
+
+from loop_core.plugins import build_registry, make_plugin_manager
+from loop_yolov3.plugin import CONFIG
+from loop_yolov3.weights import BackboneWeightsError
+
+TINY = {"variant": "tiny", "width_multiple": 0.25, "strides": [8, 16], "input_size": 64,
+        "class_head": "shared"}
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    # one thread: on a loaded 2-core machine two OpenMP threads spin-wait and run ~30x slower
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def entry():
+    """The registry entry, through the hook, without importing the other installed plugins."""
+    import loop_yolov3.plugin
+
+    pm = make_plugin_manager(load_entry_points=False)
+    pm.register(loop_yolov3.plugin)
+    return build_registry(pm, store_configs=False).get("yolov3")
+
+
+def test_the_entry_point_registers_it():
+    entry = build_registry(make_plugin_manager(), store_configs=False).get("yolov3")
+    assert entry.module == "loop_yolov3.plugin" and entry.distribution == "loop-yolov3"
+
+
+def rectangles(n, h=48, w=64, num_classes=3, seed=0):
+    """``n`` grey images with 1-2 coloured rectangles; the colour is the class."""
+    rng = np.random.default_rng(seed)
+    colours = np.random.default_rng(99).uniform(0, 1, (num_classes, 3))
+    images, targets = [], []
+    for _ in range(n):
+        img = np.full((3, h, w), 0.4)
+        boxes, labels = [], []
+        for _ in range(rng.integers(1, 3)):
+            c = int(rng.integers(num_classes))
+            bw, bh = rng.integers(10, 24, 2)
+            x, y = rng.integers(0, w - bw), rng.integers(0, h - bh)
+            img[:, y:y + bh, x:x + bw] = colours[c][:, None, None]
+            boxes.append([x, y, x + bw, y + bh])
+            labels.append(c)
+        images.append(torch.tensor(img, dtype=torch.float32))
+        targets.append({"boxes": torch.tensor(boxes, dtype=torch.float32),
+                        "labels": torch.tensor(labels, dtype=torch.int64)})
+    return images, targets
+
+
+def prepared(entry, num_classes=3, **over):
+    model = entry.factory(num_classes, {**entry.config, **TINY, **over})
+    _, targets = rectangles(8, num_classes=num_classes, seed=1)
+    boxes = torch.cat([t["boxes"] for t in targets]).numpy()
+    model.prepare(boxes[:, 2:] - boxes[:, :2], (48, 64))
+    return model
+
+
+def test_registered_with_every_option(entry):
+    assert entry.kind == "detector"
+    assert set(CONFIG) <= set(entry.config)
+    assert entry.config["pretrained"] is False and entry.config["backbone_weights"] is None
+    assert entry.config["anchors"] is None
+
+
+def test_unknown_option_is_an_error(entry):
+    with pytest.raises(ValueError, match="unknown detector option.*'widht'"):
+        entry.factory(3, {**entry.config, "widht": 2})
+
+
+def test_full_darknet53_builds_with_its_three_scales(entry):
+    model = entry.factory(4, {**entry.config, "input_size": 64})
+    n_units = sum(1 for m in model.backbone.modules() if type(m).__name__ == "Residual")
+    assert n_units == 1 + 2 + 8 + 8 + 4
+    assert model.strides == (8, 16, 32) and model.anchors.shape == (9, 2)
+    with pytest.raises(RuntimeError, match="prepare"):
+        model.eval()([torch.rand(3, 64, 64)])
+
+
+def test_training_steps_lower_the_loss(entry):
+    torch.manual_seed(0)
+    model = prepared(entry)
+    images, targets = rectangles(4)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    model.train()
+    totals = []
+    for _ in range(20):
+        losses = model(images, targets)
+        assert set(losses) == {"loss_box", "loss_obj", "loss_cls"}
+        total = sum(losses.values())
+        assert torch.isfinite(total)
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        totals.append(total.item())
+    assert np.mean(totals[-3:]) < 0.5 * np.mean(totals[:3])
+
+
+def test_eval_output_follows_the_contract(entry):
+    torch.manual_seed(0)
+    model = prepared(entry, num_classes=5, score_threshold=0.0, max_detections=7).eval()
+    images = [torch.rand(3, 48, 64), torch.rand(3, 100, 40)]  # different sizes, one batch
+    with torch.no_grad():
+        out = model(images)
+    assert len(out) == 2
+    for det, img in zip(out, images):
+        n = len(det["boxes"])
+        assert 0 < n <= 7
+        assert det["boxes"].shape == (n, 4) and det["boxes"].dtype == torch.float32
+        assert det["labels"].shape == (n,) and det["labels"].dtype == torch.int64
+        assert det["scores"].shape == (n,)
+        assert det["labels"].min() >= 0 and det["labels"].max() < 5
+        h, w = img.shape[-2:]
+        b = det["boxes"]
+        assert b[:, 0].min() >= 0 and b[:, 2].max() <= w and b[:, 1].min() >= 0
+        assert b[:, 3].max() <= h and torch.all(b[:, 2:] >= b[:, :2])
+
+
+def test_boxes_come_back_in_input_pixels(entry):
+    """A prediction placed by hand at network pixels maps back through the letterbox scale."""
+    model = prepared(entry, score_threshold=0.5).eval()
+    image = torch.rand(3, 96, 128)  # scale 64 / 128 = 0.5 into the network
+    preds, scales = model.raw([image])
+    assert scales.tolist() == [0.5]
+    from loop_yolov3.loss import decode_boxes
+
+    p8, c8 = preds[8]
+    with torch.no_grad():
+        p8.zero_()
+        p8[..., 4] = -20.0
+        p8[0, 0, 2, 3, 4] = 20.0  # one confident box: cell (gy=2, gx=3) of stride 8
+        c8[0, 0, 2, 3, 1] = 20.0
+        for p, c in (preds[16],):
+            p[..., 4] = -20.0
+    expected = decode_boxes(p8, 8, model.anchors[:3])[0, 0, 2, 3] / 0.5
+    from loop_yolov3.postprocess import flatten_predictions, select_detections
+
+    boxes, obj, cls = flatten_predictions(preds, model.anchors)
+    det = select_detections(boxes[0], obj[0], cls[0], 0.5, 0.45, 10)
+    assert det["labels"].tolist() == [1]
+    torch.testing.assert_close(det["boxes"][0] / 0.5, expected)
+
+
+def test_prepare_scales_boxes_like_the_letterbox(entry):
+    model = entry.factory(3, {**entry.config, **TINY, "input_size": 320})
+    wh = np.repeat([[64.0, 32.0], [128.0, 128.0]], 10, axis=0)
+    anchors = model.prepare(wh, (480, 640))  # 640 -> 320: half size
+    assert anchors.shape == (6, 2)
+    assert {tuple(a) for a in np.round(anchors)} == {(32.0, 16.0), (64.0, 64.0)}
+    state = model.state_dict()
+    fresh = entry.factory(3, {**entry.config, **TINY, "input_size": 320})
+    fresh.load_state_dict(state)  # anchors travel with the checkpoint
+    assert bool(fresh.anchors_ready) and torch.equal(fresh.anchors, model.anchors)
+
+
+def test_prepare_without_image_size_fits_at_the_first_batch(entry):
+    cfg = {**entry.config, **TINY}
+    wh = np.random.default_rng(0).uniform(8, 40, (50, 2))
+    exact = entry.factory(3, cfg)
+    expected = exact.prepare(wh, (48, 64))
+    waiting = entry.factory(3, cfg)
+    assert waiting.prepare(wh) is None and not bool(waiting.anchors_ready)
+    images, targets = rectangles(2)  # 48 x 64 frames
+    waiting.train()(images, targets)
+    np.testing.assert_allclose(waiting.anchors.numpy(), expected, rtol=1e-6)
+
+
+def test_frozen_backbone_does_not_move(entry):
+    torch.manual_seed(0)
+    model = prepared(entry).train()
+    ids = {id(p) for p in model.backbone_parameters()}
+    assert ids and ids < {id(p) for p in model.parameters()}
+    for p in model.backbone_parameters():
+        p.requires_grad_(False)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    opt = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=0.1)
+    images, targets = rectangles(4)
+    sum(model(images, targets).values()).backward()
+    opt.step()
+    assert all(torch.equal(before[n], p) for n, p in model.named_parameters() if id(p) in ids)
+    assert any(not torch.equal(before[n], p) for n, p in model.named_parameters() if id(p) not in ids)
+
+
+def test_backbone_weights_load_and_mismatch(entry, tmp_path):
+    donor = entry.factory(3, {**entry.config, **TINY})
+    path = tmp_path / "tiny.pth"
+    torch.save({f"module.{k}": v for k, v in donor.backbone.state_dict().items()}, path)
+    model = entry.factory(3, {**entry.config, **TINY, "backbone_weights": str(path)})
+    for k, v in donor.backbone.state_dict().items():
+        assert torch.equal(model.backbone.state_dict()[k], v), k
+    assert model.backbone_is_pretrained and not donor.backbone_is_pretrained
+    with pytest.raises(BackboneWeightsError, match="mis-shaped"):
+        entry.factory(3, {**entry.config, **TINY, "width_multiple": 0.5,
+                          "backbone_weights": str(path)})
+    with pytest.raises(BackboneWeightsError, match="no such file"):
+        entry.factory(3, {**entry.config, **TINY, "backbone_weights": str(tmp_path / "nope.pth")})
+
+
+def test_mobilenet_v2_backbone_loads_torchvision_state_dict(entry, tmp_path):
+    from torchvision.models import mobilenet_v2
+
+    reference = mobilenet_v2(weights=None)
+    torch.nn.init.normal_(reference.features[0][0].weight)
+    path = tmp_path / "mobilenet_v2.pth"
+    torch.save(reference.state_dict(), path)  # keys 'features.*' and 'classifier.*'
+    cfg = {**entry.config, **TINY, "backbone": "mobilenet_v2", "backbone_weights": str(path)}
+    model = entry.factory(3, cfg)
+    assert torch.equal(model.backbone.features[0][0].weight, reference.features[0][0].weight)
+    feats = model.backbone(torch.rand(1, 3, 64, 64))
+    assert {s: f.shape[1] for s, f in feats.items()} == {8: 32, 16: 96, 32: 320}
+    bad = {k: v for k, v in reference.state_dict().items() if not k.startswith("features.18")}
+    torch.save(bad, path)
+    with pytest.raises(BackboneWeightsError, match="missing.*18"):
+        entry.factory(3, cfg)
+
+
+def test_darknet_has_no_pretrained_weights(entry):
+    with pytest.raises(ValueError, match="mobilenet_v2"):
+        entry.factory(3, {**entry.config, **TINY, "pretrained": True})
+
+
+def test_overfits_a_few_images_and_finds_the_rectangles(entry):
+    """Train on 4 images until the detector recovers their boxes and classes (IoU > 0.5)."""
+    from torchvision.ops import box_iou
+
+    torch.manual_seed(0)
+    model = prepared(entry, score_threshold=0.3)
+    images, targets = rectangles(4, seed=3)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    model.train()
+    for _ in range(100):
+        opt.zero_grad()
+        sum(model(images, targets).values()).backward()
+        opt.step()
+    model.eval()
+    with torch.no_grad():
+        out = model(images)
+    found = total = 0
+    for det, t in zip(out, targets):
+        total += len(t["labels"])
+        if len(det["boxes"]):
+            iou = box_iou(t["boxes"], det["boxes"])
+            for j, lab in enumerate(t["labels"]):
+                k = iou[j].argmax()
+                found += int(iou[j, k] > 0.5 and det["labels"][k] == lab)
+    assert found >= total - 1, (found, total)
