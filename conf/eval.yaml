@@ -13,3 +13,4 @@ iou_threshold: 0.5
 score_threshold: 0.0
 visibility_threshold: ${oc.select:dataset.visibility_threshold,0.5} # ground truth less visible than this is not counted
 every: 1                  # evaluate every n-th frame
+wrapper: {}               # override the checkpoint's wrapper options, e.g. +wrapper.nms=per_expanded_class

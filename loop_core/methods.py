@@ -19,14 +19,15 @@ from loop_core.evaluation import evaluate
 Predictor = Callable[[Sequence[np.ndarray]], list]
 
 
-def loop_predictor(checkpoint: str | Path, batch_size: int = 8, u2o: str | None = None):
-    """``(predictor, meta)`` of a checkpoint written by ``loop train``."""
+def loop_predictor(checkpoint: str | Path, batch_size: int = 8, wrapper_overrides=None):
+    """``(predictor, meta)`` of a checkpoint written by ``loop train`` (wrapper options may be
+    overridden, e.g. ``{"nms": "per_expanded_class"}``)."""
     import torch
 
     from loop_core.model_io import load_model
     from loop_core.train import predict_oriented
 
-    model, wrapper, meta = load_model(checkpoint, u2o=u2o)
+    model, wrapper, meta = load_model(checkpoint, wrapper_overrides)
 
     def predict(images):
         with torch.inference_mode():

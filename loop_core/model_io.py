@@ -37,10 +37,9 @@ def make_codec(classes: list[ClassInfo], codec_cfg) -> AngleCodec:
 
 
 def make_wrapper(classes: list[ClassInfo], codec: AngleCodec, wrapper_cfg=None,
-                 u2o: str | None = None) -> LoopWrapper:
-    config = to_plain(wrapper_cfg)
-    if u2o is not None:
-        config["u2o"] = u2o
+                 overrides=None) -> LoopWrapper:
+    """The wrapper of ``wrapper_cfg`` (``conf/wrapper/*.yaml``), with ``overrides`` on top."""
+    config = {**to_plain(wrapper_cfg), **to_plain(overrides)}
     return LoopWrapper(codec, [c.ratio for c in classes], WrapperConfig(**config))
 
 
@@ -65,8 +64,12 @@ def make_meta(detector_cfg, codec: AngleCodec, classes: list[ClassInfo], wrapper
     }
 
 
-def load_model(checkpoint: str | Path, u2o: str | None = None):
-    """``(model in eval mode, wrapper, meta)`` from a checkpoint written by ``loop train``."""
+def load_model(checkpoint: str | Path, wrapper_overrides=None):
+    """``(model in eval mode, wrapper, meta)`` from a checkpoint written by ``loop train``.
+
+    :param wrapper_overrides: wrapper options to change at inference (e.g. ``{"nms":
+        "per_expanded_class"}`` for the ablation); the rest come from the checkpoint.
+    """
     path = Path(checkpoint)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}; train one with `loop train out=...`")
@@ -75,7 +78,7 @@ def load_model(checkpoint: str | Path, u2o: str | None = None):
     classes = [ClassInfo(**c) for c in meta["classes"]]
     codec = AngleCodec(len(classes), step_deg=meta["codec"]["step_deg"],
                        symmetry=meta["codec"]["symmetry"])
-    wrapper = make_wrapper(classes, codec, meta["wrapper"], u2o=u2o)
+    wrapper = make_wrapper(classes, codec, meta["wrapper"], wrapper_overrides)
     model = build_detector(meta["detector"], codec.num_expanded)
     model.load_state_dict(ckpt["model"])
     model.eval()

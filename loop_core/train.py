@@ -37,7 +37,8 @@ class TrainConfig:
     """The schedule (``conf/train/*.yaml``); defaults are the paper's (section 4.B).
 
     :param epochs: epochs in all (the paper: 2 frozen + 50).
-    :param freeze_backbone_epochs: epochs that train only the detection layers.
+    :param freeze_backbone_epochs: epochs that train only the detection layers (for a model whose
+        ``backbone_is_pretrained`` is False, i.e. built from random weights, nothing is frozen).
     :param lr: learning rate (Adam). :param weight_decay: L2 weight decay.
     :param lr_schedule: ``constant`` or ``cosine`` (decays to ``lr * min_lr_factor``; with a
         time budget, the decay follows the elapsed fraction of the budget).
@@ -286,8 +287,14 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
     total_steps = cfg.epochs * len(loader)
     budget_s = 60.0 * cfg.time_budget_min if cfg.time_budget_min else math.inf
 
+    # The paper freezes an ImageNet backbone while the new head settles; a backbone that starts
+    # from random weights has nothing to protect, so it trains from the first step.
+    freeze = cfg.freeze_backbone_epochs if getattr(model, "backbone_is_pretrained", True) else 0
+    if freeze < cfg.freeze_backbone_epochs and rank == 0:
+        log("backbone starts from random weights: not frozen (freeze_backbone_epochs applies to "
+            "pretrained backbones)")
     for epoch in range(state.epoch, cfg.epochs):
-        frozen = epoch < cfg.freeze_backbone_epochs
+        frozen = epoch < freeze
         if world == 1:  # DDP needs a fixed set of trainable parameters: it drops their grads instead
             _set_backbone_trainable(model, not frozen)
         samples.set_epoch(epoch)

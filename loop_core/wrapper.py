@@ -20,6 +20,7 @@ import numpy as np
 from loop_core.codec import AngleCodec, fit_obbs, o2u
 
 NMS_MODES = ("per_base_class", "per_expanded_class")
+SCORE_MODES = ("max", "noisy_or")
 
 
 @dataclass
@@ -33,6 +34,9 @@ class WrapperConfig:
     :param score_threshold: detections below this score are dropped before NMS.
     :param max_detections: at most this many oriented predictions per image.
     :param u2o: ``lsq`` or ``paper`` (see ``loop_core.codec.u2o``).
+    :param score: ``max``: a kept detection keeps its own score; ``noisy_or``: it takes
+        ``1 - prod(1 - s_i)`` over itself and the suppressed neighbours within ``refine_bins``
+        (one part seen in several neighbouring bins is surer than any of its bins says).
     """
 
     nms: str = "per_base_class"
@@ -42,10 +46,13 @@ class WrapperConfig:
     score_threshold: float = 0.01
     max_detections: int = 100
     u2o: str = "lsq"
+    score: str = "max"
 
     def __post_init__(self):
         if self.nms not in NMS_MODES:
             raise ValueError(f"wrapper.nms must be one of {NMS_MODES}, got {self.nms!r}")
+        if self.score not in SCORE_MODES:
+            raise ValueError(f"wrapper.score must be one of {SCORE_MODES}, got {self.score!r}")
 
 
 def aabb_iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -141,7 +148,8 @@ class LoopWrapper:
         keep, owner = greedy_nms(boxes, scores, groups, cfg.nms_iou)
         keep = keep[: cfg.max_detections]
         refined = thetas[keep].copy()
-        if cfg.nms == "per_base_class" and cfg.refine:
+        kept_scores = scores[keep].copy()
+        if cfg.nms == "per_base_class" and (cfg.refine or cfg.score == "noisy_or"):
             k_per_class = self.codec.bins_per_class
             periods = self.codec.period(base)
             for j, i in enumerate(keep):
@@ -152,11 +160,14 @@ class LoopWrapper:
                 dbin = np.abs(bins[members] - bins[i])
                 dbin = np.minimum(dbin, k - dbin)
                 members = members[dbin <= cfg.refine_bins]
-                if len(members) > 1:
+                if len(members) > 1 and cfg.refine:
                     refined[j] = circular_mean(thetas[members], scores[members], periods[i])
+                if cfg.score == "noisy_or":
+                    kept_scores[j] = 1.0 - np.prod(1.0 - np.clip(scores[members], 0.0, 1.0))
         obb = fit_obbs(boxes[keep], refined, self.ratios[base[keep]], method=cfg.u2o)
-        return {"obb": obb, "cls": base[keep], "score": scores[keep], "aabb": boxes[keep],
-                "expanded": labels[keep]}
+        order = np.argsort(-kept_scores, kind="stable")
+        return {"obb": obb[order], "cls": base[keep][order], "score": kept_scores[order],
+                "aabb": boxes[keep][order], "expanded": labels[keep][order]}
 
 
 def _empty_prediction() -> dict:

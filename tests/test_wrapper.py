@@ -104,3 +104,20 @@ def test_circular_mean_weights():
 def test_bad_nms_mode_is_an_error():
     with pytest.raises(ValueError, match="wrapper.nms must be one of"):
         WrapperConfig(nms="soft")
+
+
+def test_noisy_or_score_combines_neighbouring_bins():
+    codec = AngleCodec(2, step_deg=10.0)
+    w = LoopWrapper(codec, [2.0, 1.0], WrapperConfig(score="noisy_or", score_threshold=0.0))
+    boxes, labels, scores = detections_of(w, [100, 100, 60, 30, 40 * DEG], 0, (0, 1, 18),
+                                          (0.5, 0.5, 0.4))
+    out = w.decode(boxes, labels, scores)
+    # bins 4 and 5 combine (1 - 0.5 * 0.5); the half-turned bin 22 is too far to count
+    assert len(out["obb"]) == 1 and out["score"][0] == pytest.approx(0.75)
+    plain = make().decode(boxes, labels, scores)
+    assert plain["score"][0] == pytest.approx(0.5)
+
+
+def test_bad_score_mode_is_an_error():
+    with pytest.raises(ValueError, match="wrapper.score must be one of"):
+        WrapperConfig(score="sum")

@@ -10,5 +10,5 @@ steps: [10]
 synthetic: false
 out: runs/demo
 train:
-  time_budget_min: 9
+  time_budget_min: 10
 every: 2

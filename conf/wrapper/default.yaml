@@ -6,3 +6,4 @@ refine_bins: 2           # ... within +-2 bins of the kept detection
 score_threshold: 0.01    # detections below this are dropped before NMS
 max_detections: 100
 u2o: ${codec.u2o}        # lsq (both AABB extents) or paper (leftmost vertex)
+score: max               # max: the kept detection's score; noisy_or: 1 - prod(1 - s) over it and its neighbours

@@ -22,7 +22,7 @@ def main(cfg) -> int:
     if not scenes:
         raise SystemExit(f"no held-out scenes in {cfg.dataset.root}: pass scenes=[...]")
     if cfg.checkpoint is not None:
-        predictor, _ = loop_predictor(cfg.checkpoint)
+        predictor, _ = loop_predictor(cfg.checkpoint, wrapper_overrides=cfg.wrapper)
         name = Path(cfg.checkpoint).parent.name
     else:
         fit = first_frames(dataset, split.get("train", []), cfg.visibility_threshold)
