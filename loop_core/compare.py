@@ -219,7 +219,8 @@ def eval_cell(predictor, dataset: Dataset, out: Path, name: str, cfg) -> dict:
             continue
         frames = scene_frames(dataset, names, cfg.visibility_threshold, int(cfg.every))
         start = time.perf_counter()
-        preds = predict_frames(predictor, dataset, frames, progress=f"{name} on {label}")
+        preds = predict_frames(predictor, dataset, frames,
+                               progress=f"{name} on {label}" if cfg.progress else None)
         timing.append((time.perf_counter() - start) / max(1, len(frames)))
         results[label] = score(dataset, frames, preds, iou_threshold=cfg.iou_threshold)
         atomic_write_json(out / f"predictions_{label}.json", predictions_to_json(frames, preds))

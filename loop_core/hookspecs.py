@@ -66,6 +66,8 @@ def loop_dataset_formats() -> dict | None:
     """Contribute readers/writers of dataset formats, e.g. a labelling tool's export.
 
     :return: a mapping ``{format_name: format_object}``; each object has ``name``,
-        ``read(path) -> loop_core.data.Dataset`` and ``write(dataset, path) -> None``
-        (see ``loop_core.data.formats``). Return ``None`` to contribute nothing.
+        ``read(path, classes=None) -> loop_core.data.Dataset`` (``classes``: a class table to
+        read against, see ``loop_core.data.formats``) and ``write(dataset, path) -> None``.
+        Return ``None`` to contribute nothing. Bad input should raise
+        ``loop_core.data.FormatError`` (file, line, problem, fix).
     """

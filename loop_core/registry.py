@@ -48,7 +48,7 @@ def _distribution_of(module: str) -> tuple[str, str]:
         return name, "-"
 
 
-def _config_dict(config: Any) -> dict:
+def _config_dict(config: Any, resolve: bool = False) -> dict:
     if config is None:
         return {}
     if dataclasses.is_dataclass(config) and not isinstance(config, type):
@@ -58,7 +58,7 @@ def _config_dict(config: Any) -> dict:
     try:  # an OmegaConf node
         from omegaconf import OmegaConf
 
-        return OmegaConf.to_container(config, resolve=False)
+        return OmegaConf.to_container(config, resolve=resolve)
     except Exception as exc:  # pragma: no cover - defensive
         raise TypeError(f"plugin config must be a dict or dataclass, got {type(config)}") from exc
 
@@ -119,3 +119,18 @@ class Registry:
 
     def __len__(self) -> int:
         return len(self._entries)
+
+
+def plugin_options(cfg, defaults: dict, plugin: str) -> dict:
+    """A plugin's options: ``{**defaults, **cfg}`` as a plain dict.
+
+    ``cfg`` is what the factory receives (a dict or an OmegaConf node, with the registry's
+    ``name``/``kind`` keys, which are dropped); a key that ``defaults`` does not know is an error
+    listing the valid ones, so a misspelt override never passes silently.
+    """
+    opts = {k: v for k, v in _config_dict(cfg, resolve=True).items() if k not in ("name", "kind")}
+    unknown = sorted(set(opts) - set(defaults))
+    if unknown:
+        raise ValueError(f"unknown detector option(s) {unknown} for {plugin}; valid: "
+                         f"{', '.join(defaults)}")
+    return {**defaults, **opts}

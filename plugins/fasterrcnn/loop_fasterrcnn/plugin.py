@@ -23,10 +23,10 @@ CONFIG = {
 def build_fasterrcnn(num_classes: int, cfg=None):
     """``factory(num_classes, cfg) -> FasterRCNNDetector`` (see ``loop_fasterrcnn.detector``)."""
     from loop_fasterrcnn.detector import FasterRCNNDetector
-    from loop_fasterrcnn.options import options
-    from loop_fasterrcnn.weights import load_backbone_weights_in_order
+    from loop_core.registry import plugin_options
+    from loop_core.backbone_weights import load_backbone_weights_in_order
 
-    opts = options(cfg, CONFIG, "fasterrcnn")
+    opts = plugin_options(cfg, CONFIG, "fasterrcnn")
     path = opts.pop("backbone_weights")
     model = FasterRCNNDetector(num_classes, **opts)
     model.backbone_is_pretrained = bool(opts["pretrained"] or path)

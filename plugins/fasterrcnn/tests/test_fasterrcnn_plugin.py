@@ -6,7 +6,7 @@ import torch
 
 from loop_core.plugins import build_registry, make_plugin_manager
 from loop_fasterrcnn.plugin import CONFIG
-from loop_fasterrcnn.weights import BackboneWeightsError
+from loop_core.backbone_weights import BackboneWeightsError
 
 MOBILE = "fasterrcnn_mobilenet_v3_large_320_fpn"
 

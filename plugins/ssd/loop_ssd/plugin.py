@@ -20,10 +20,10 @@ CONFIG = {
 def build_ssd(num_classes: int, cfg=None):
     """``factory(num_classes, cfg) -> SSDDetector`` (see ``loop_ssd.detector``)."""
     from loop_ssd.detector import SSDDetector
-    from loop_ssd.options import options
-    from loop_ssd.weights import BackboneWeightsError, load_backbone_weights_in_order
+    from loop_core.registry import plugin_options
+    from loop_core.backbone_weights import BackboneWeightsError, load_backbone_weights_in_order
 
-    opts = options(cfg, CONFIG, "ssd")
+    opts = plugin_options(cfg, CONFIG, "ssd")
     path = opts.pop("backbone_weights")
     model = SSDDetector(num_classes, **opts)
     model.backbone_is_pretrained = bool(opts["pretrained"] or path)

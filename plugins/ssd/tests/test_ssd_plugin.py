@@ -6,7 +6,7 @@ import torch
 
 from loop_core.plugins import build_registry, make_plugin_manager
 from loop_ssd.plugin import CONFIG
-from loop_ssd.weights import BackboneWeightsError
+from loop_core.backbone_weights import BackboneWeightsError
 
 LITE = "ssdlite320_mobilenet_v3_large"
 

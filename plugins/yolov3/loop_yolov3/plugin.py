@@ -28,31 +28,13 @@ CONFIG = {
 }
 
 
-def _options(cfg) -> dict:
-    """``cfg`` (dict or OmegaConf node) as a plain dict; unknown keys are an error."""
-    if cfg is None:
-        cfg = {}
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(cfg, DictConfig):
-            cfg = OmegaConf.to_container(cfg, resolve=True)
-    except ImportError:  # pragma: no cover - hydra is a core dependency
-        pass
-    opts = {k: v for k, v in dict(cfg).items() if k not in ("name", "kind")}
-    unknown = sorted(set(opts) - set(CONFIG))
-    if unknown:
-        raise ValueError(f"unknown detector option(s) {unknown} for yolov3; valid: "
-                         f"{', '.join(CONFIG)}")
-    return {**CONFIG, **opts}
-
-
 def build_yolov3(num_classes: int, cfg=None):
     """``factory(num_classes, cfg) -> YOLOv3Detector`` (see ``loop_yolov3.detector``)."""
     from loop_yolov3.detector import YOLOv3Detector
-    from loop_yolov3.weights import load_backbone_weights
+    from loop_core.backbone_weights import load_backbone_weights
+    from loop_core.registry import plugin_options
 
-    opts = _options(cfg)
+    opts = plugin_options(cfg, CONFIG, "yolov3")
     path = opts.pop("backbone_weights")
     model = YOLOv3Detector(num_classes, **opts)
     model.backbone_is_pretrained = bool(opts["pretrained"] or path)

@@ -6,7 +6,7 @@ import torch
 
 from loop_core.plugins import build_registry, make_plugin_manager
 from loop_yolov3.plugin import CONFIG
-from loop_yolov3.weights import BackboneWeightsError
+from loop_core.backbone_weights import BackboneWeightsError
 
 TINY = {"variant": "tiny", "width_multiple": 0.25, "strides": [8, 16], "input_size": 64,
         "class_head": "shared"}

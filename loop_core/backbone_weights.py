@@ -1,10 +1,18 @@
 """Load a local ImageNet state dict into a detector's backbone (``backbone_weights=PATH``).
 
-The file is a torchvision-style state dict of the classification network (for example
-``mobilenet_v2-b0353104.pth``). Keys may carry a ``module.`` prefix (saved from DataParallel) and a
-``features.`` prefix (the torchvision classifier's name of its feature extractor); the
-classifier head (``classifier.*``, ``fc.*``) is ignored. Every other tensor must land in the
-backbone with the same name and shape, else :class:`BackboneWeightsError` says what differs.
+Shared by every detector plugin (and offered to third-party ones). The file is a
+torchvision-style state dict of the *classification* network whose feature extractor the
+detector uses (e.g. ``mobilenet_v2-b0353104.pth``); the classifier head (``classifier.*``,
+``fc.*``) is ignored and a ``module.`` prefix (DataParallel) dropped.
+
+* :func:`load_backbone_weights` matches tensors **by name** (a ``features.`` prefix stripped):
+  for backbones that keep torchvision's layer names (YOLOv3's MobileNetV2 option).
+* :func:`load_backbone_weights_in_order` matches tensors **in order**, checking kind and shape of
+  each pair: torchvision's detection builders re-arrange the classifier's layers (SSDlite splits a
+  block in two, SSD300 moves VGG's conv5 into its first extra block), so names do not survive
+  but the order does.
+
+Any mismatch is a :class:`BackboneWeightsError` that says where and how to fix it.
 """
 
 from __future__ import annotations
@@ -75,3 +83,35 @@ def load_backbone_weights(module: nn.Module, path: str | Path, what: str = "back
             f"Give the state dict of the matching torchvision classifier (keys may be prefixed "
             f"'features.' or 'module.'), or set backbone_weights=null.")
     module.load_state_dict(state, strict=True)
+
+
+def load_backbone_weights_in_order(backbone: nn.Module, path: str | Path, what: str,
+                                   skip: tuple[str, ...] = ()) -> int:
+    """Copy the tensors of ``path`` in order onto ``backbone``'s state (names in ``skip`` left out).
+
+    :return: the number of tensors copied (all of the file's, after the head is dropped).
+    :raises BackboneWeightsError: more tensors in the file than in the backbone, or a pair that
+        differs in kind or shape (the message names both keys and the fix).
+    """
+    src = [(k.removeprefix("module."), v) for k, v in read_state_dict(path).items()]
+    src = [(k, v) for k, v in src if not k.startswith(HEAD_PREFIXES)]
+    own = backbone.state_dict()
+    dst = [k for k in own if k not in skip]
+    fix = (f"Give the state dict of the torchvision classifier that {what} is built from, or set "
+           f"backbone_weights=null.")
+    if not src:
+        raise BackboneWeightsError(f"backbone_weights={str(path)!r} holds no backbone tensors. {fix}")
+    if len(src) > len(dst):
+        raise BackboneWeightsError(f"backbone_weights={str(path)!r} has {len(src)} tensors but the "
+                                   f"{what} backbone has only {len(dst)}. {fix}")
+    for (k_src, v), k_dst in zip(src, dst):
+        kind_src, kind_dst = k_src.rsplit(".", 1)[-1], k_dst.rsplit(".", 1)[-1]
+        if kind_src != kind_dst or v.shape != own[k_dst].shape:
+            raise BackboneWeightsError(
+                f"backbone_weights={str(path)!r} does not fit the {what} backbone: file tensor "
+                f"{k_src} {tuple(v.shape)} falls on {k_dst} {tuple(own[k_dst].shape)}. {fix}")
+    new = dict(own)
+    for (_, v), k_dst in zip(src, dst):
+        new[k_dst] = v.to(own[k_dst].dtype)
+    backbone.load_state_dict(new, strict=True)
+    return len(src)
