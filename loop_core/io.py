@@ -51,7 +51,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int = 2) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=indent, default=_json_default) + "\n")
+    atomic_write_text(path, json.dumps(obj, indent=indent, default=json_default) + "\n")
 
 
 def atomic_save_torch(obj: Any, path: str | os.PathLike) -> None:
@@ -62,7 +62,8 @@ def atomic_save_torch(obj: Any, path: str | os.PathLike) -> None:
         torch.save(obj, fh)
 
 
-def _json_default(obj: Any) -> Any:
+def json_default(obj: Any) -> Any:
+    """``json.dumps(default=...)`` for NumPy arrays and scalars and paths."""
     import numpy as np
 
     if isinstance(obj, np.ndarray):

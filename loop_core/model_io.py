@@ -14,19 +14,13 @@ import torch
 
 from loop_core.codec import AngleCodec
 from loop_core.data.model import ClassInfo, Dataset
+from loop_core.registry import config_dict
 from loop_core.wrapper import LoopWrapper, WrapperConfig
 
 
 def to_plain(cfg) -> dict:
-    """An OmegaConf node (or mapping) as a plain, resolved dict."""
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(cfg, DictConfig):
-            return OmegaConf.to_container(cfg, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
-    return dict(cfg or {})
+    """An OmegaConf node (or mapping, dataclass, ``None``) as a plain, resolved dict."""
+    return config_dict(cfg, resolve=True)
 
 
 def make_codec(classes: list[ClassInfo], codec_cfg) -> AngleCodec:

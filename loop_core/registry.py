@@ -48,7 +48,8 @@ def _distribution_of(module: str) -> tuple[str, str]:
         return name, "-"
 
 
-def _config_dict(config: Any, resolve: bool = False) -> dict:
+def config_dict(config: Any, resolve: bool = False) -> dict:
+    """A config (dict, dataclass instance, OmegaConf node or ``None``) as a plain dict."""
     if config is None:
         return {}
     if dataclasses.is_dataclass(config) and not isinstance(config, type):
@@ -58,7 +59,7 @@ def _config_dict(config: Any, resolve: bool = False) -> dict:
     try:  # an OmegaConf node
         from omegaconf import OmegaConf
 
-        return OmegaConf.to_container(config, resolve=resolve)
+        return OmegaConf.to_container(config, resolve=resolve)  # type: ignore[return-value]
     except Exception as exc:  # pragma: no cover - defensive
         raise TypeError(f"plugin config must be a dict or dataclass, got {type(config)}") from exc
 
@@ -88,7 +89,7 @@ class Registry:
                 f"({old.module}) and again by {dist} ({module}). Uninstall one of the two "
                 f"distributions, or rename one of the plugins."
             )
-        node = {**_config_dict(config), "name": name, "kind": kind}
+        node = {**config_dict(config), "name": name, "kind": kind}
         entry = PluginEntry(name, kind, factory, node, module, dist, version)
         self._entries[name] = entry
         if self._store_configs:
@@ -128,7 +129,7 @@ def plugin_options(cfg, defaults: dict, plugin: str) -> dict:
     ``name``/``kind`` keys, which are dropped); a key that ``defaults`` does not know is an error
     listing the valid ones, so a misspelt override never passes silently.
     """
-    opts = {k: v for k, v in _config_dict(cfg, resolve=True).items() if k not in ("name", "kind")}
+    opts = {k: v for k, v in config_dict(cfg, resolve=True).items() if k not in ("name", "kind")}
     unknown = sorted(set(opts) - set(defaults))
     if unknown:
         raise ValueError(f"unknown detector option(s) {unknown} for {plugin}; valid: "

@@ -36,7 +36,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from loop_core.io import atomic_write_bytes, atomic_write_text
+from loop_core.io import atomic_write_bytes, atomic_write_text, json_default
 
 DEFAULT_METRICS = ("precision", "recall", "fscore", "iou", "oiou")
 METRIC_LABELS = {"precision": "Precision", "recall": "Recall", "fscore": "FScore", "iou": "IOU",
@@ -447,20 +447,10 @@ def figure_png(fig, dpi: int = 150) -> bytes:
 # --------------------------------------------------------------------------- writers
 
 
-def _plain(obj):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
-
-
 def to_json(results) -> str:
     """Strict JSON text of results (numpy values converted; NaN/inf refused)."""
     try:
-        return json.dumps(results, indent=2, allow_nan=False, default=_plain) + "\n"
+        return json.dumps(results, indent=2, allow_nan=False, default=json_default) + "\n"
     except ValueError as err:
         raise ValueError(f"results hold NaN or inf, which JSON cannot carry: {err}; "
                          "use None for undefined values") from None

@@ -7,6 +7,7 @@ import torch
 from loop_core.plugins import build_registry, make_plugin_manager
 from loop_ssd.plugin import CONFIG
 from loop_core.backbone_weights import BackboneWeightsError
+from loop_core.testing import rectangles as _rectangles
 
 LITE = "ssdlite320_mobilenet_v3_large"
 
@@ -36,23 +37,7 @@ def test_the_entry_point_registers_it():
 
 def rectangles(n, h=96, w=128, num_classes=3, seed=0):
     """``n`` grey images with 1-2 coloured rectangles; the colour is the class."""
-    rng = np.random.default_rng(seed)
-    colours = np.random.default_rng(99).uniform(0, 1, (num_classes, 3))
-    images, targets = [], []
-    for _ in range(n):
-        img = np.full((3, h, w), 0.4)
-        boxes, labels = [], []
-        for _ in range(rng.integers(1, 3)):
-            c = int(rng.integers(num_classes))
-            bw, bh = rng.integers(20, 48, 2)
-            x, y = rng.integers(0, w - bw), rng.integers(0, h - bh)
-            img[:, y:y + bh, x:x + bw] = colours[c][:, None, None]
-            boxes.append([x, y, x + bw, y + bh])
-            labels.append(c)
-        images.append(torch.tensor(img, dtype=torch.float32))
-        targets.append({"boxes": torch.tensor(boxes, dtype=torch.float32),
-                        "labels": torch.tensor(labels, dtype=torch.int64)})
-    return images, targets
+    return _rectangles(n, h, w, num_classes, seed, size=(20, 48))
 
 
 def lite(entry, num_classes=3, **over):
