@@ -240,8 +240,9 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
     from loop_core.methods import baseline_predictor, first_frames, loop_predictor
 
     out = Path(cfg.out)
+    outputs = {"labels": [out / "labels", out / "first_frames"], "stitched": [out / "stitched"]}
     for name in cfg.rerun or []:
-        for stale in (out / "methods" / name, out / "cells" / f"{name}.json",
+        for stale in (*outputs.get(name, [out / "methods" / name]), out / "cells" / f"{name}.json",
                       out / "cells" / f"eval_{name}.json"):
             if stale.is_dir():
                 shutil.rmtree(stale)
