@@ -10,7 +10,9 @@ method: oracle            # oracle (noisy ground truth, see `oracle` below), or 
                           # (`loop plugins`, fitted on the dataset's training scenes); ignored when
                           # checkpoint is set
 checkpoint: null          # a checkpoint written by `loop train`: drive the cell with that LOOP model
-score_threshold: 0.3      # detections below this score are ignored (checkpoint / baseline)
+score_threshold: 0.1      # detections below this score are ignored (checkpoint / baseline); a LOOP model
+                          # spreads a part's score over neighbouring bins and baselines score by inlier
+                          # fraction, so true detections often score 0.1-0.3 (0.3 lost most targets)
 scenes: 20                # scenes; every target part is servoed once per scene, with every law
 laws: [plain, symmetric]  # plain: the paper's first law for all parts; symmetric: e_theta_sym for
                           # servo.symmetric_parts, the plain law for the others
