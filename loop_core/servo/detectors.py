@@ -25,7 +25,7 @@ class PredictorDetector:
     needs_truth = False
 
     def __init__(self, predictor: Callable, class_names: Sequence[str],
-                 score_threshold: float = 0.3):
+                 score_threshold: float = 0.1):
         self.predictor = predictor
         self.names = list(class_names)
         self.to_part = np.array([PART_NAMES.index(n) if n in PART_NAMES else -1
@@ -45,7 +45,7 @@ class PredictorDetector:
         return {"obb": obb[keep], "cls": part[keep], "score": score[keep]}
 
 
-def checkpoint_detector(checkpoint, score_threshold: float = 0.3) -> PredictorDetector:
+def checkpoint_detector(checkpoint, score_threshold: float = 0.1) -> PredictorDetector:
     """A trained LOOP model (``loop train``'s checkpoint), classes mapped by name."""
     from pathlib import Path
 
@@ -60,7 +60,7 @@ def checkpoint_detector(checkpoint, score_threshold: float = 0.3) -> PredictorDe
 
 
 def baseline_detector(method: str, dataset_root, visibility: float = 0.5,
-                      score_threshold: float = 0.3) -> PredictorDetector:
+                      score_threshold: float = 0.1) -> PredictorDetector:
     """A baseline plugin (e.g. ``sift``) fitted, as ``loop eval`` does, on the first frame of each
     training scene of the dataset at ``dataset_root``."""
     from loop_core.data.formats.native import read_dataset
