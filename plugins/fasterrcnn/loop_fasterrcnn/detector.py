@@ -12,6 +12,8 @@ from __future__ import annotations
 from typing import Iterator
 
 import torch
+
+from loop_core.torchvision_support import from_torchvision_outputs, to_torchvision_targets
 from torch import nn
 
 VARIANTS = ("fasterrcnn_resnet50_fpn", "fasterrcnn_mobilenet_v3_large_fpn",
@@ -75,14 +77,5 @@ class FasterRCNNDetector(nn.Module):
         if self.training:
             if targets is None:
                 raise ValueError("in training mode the model needs targets")
-            shifted = []
-            for t in targets:
-                labels = t["labels"].to(torch.int64)
-                if len(labels) and (labels.min() < 0 or labels.max() >= self.num_classes):
-                    raise ValueError(f"target labels must be in 0..{self.num_classes - 1}")
-                shifted.append({"boxes": t["boxes"].to(torch.float32).reshape(-1, 4),
-                                "labels": labels + 1})
-            return self.model(list(images), shifted)
-        out = self.model(list(images))
-        return [{"boxes": o["boxes"], "labels": o["labels"] - 1, "scores": o["scores"]}
-                for o in out]
+            return self.model(list(images), to_torchvision_targets(targets, self.num_classes))
+        return from_torchvision_outputs(self.model(list(images)))

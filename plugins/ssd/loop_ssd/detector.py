@@ -11,6 +11,8 @@ from __future__ import annotations
 from typing import Iterator
 
 import torch
+
+from loop_core.torchvision_support import from_torchvision_outputs, to_torchvision_targets
 from torch import nn
 
 VARIANTS = ("ssd300_vgg16", "ssdlite320_mobilenet_v3_large")
@@ -80,14 +82,5 @@ class SSDDetector(nn.Module):
             if len(images) < 2 and self.variant.startswith("ssdlite"):
                 raise ValueError("SSDlite cannot train on a batch of one image (BatchNorm in its "
                                  "extra layers): use train.batch_size >= 2")
-            shifted = []
-            for t in targets:
-                labels = t["labels"].to(torch.int64)
-                if len(labels) and (labels.min() < 0 or labels.max() >= self.num_classes):
-                    raise ValueError(f"target labels must be in 0..{self.num_classes - 1}")
-                shifted.append({"boxes": t["boxes"].to(torch.float32).reshape(-1, 4),
-                                "labels": labels + 1})
-            return self.model(list(images), shifted)
-        out = self.model(list(images))
-        return [{"boxes": o["boxes"], "labels": o["labels"] - 1, "scores": o["scores"]}
-                for o in out]
+            return self.model(list(images), to_torchvision_targets(targets, self.num_classes))
+        return from_torchvision_outputs(self.model(list(images)))
