@@ -12,9 +12,9 @@ from __future__ import annotations
 from typing import Iterator
 
 import torch
+from torch import nn
 
 from loop_core.torchvision_support import from_torchvision_outputs, to_torchvision_targets
-from torch import nn
 
 VARIANTS = ("fasterrcnn_resnet50_fpn", "fasterrcnn_mobilenet_v3_large_fpn",
             "fasterrcnn_mobilenet_v3_large_320_fpn")
