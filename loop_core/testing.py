@@ -35,3 +35,48 @@ def rectangles(n: int, h: int = 96, w: int = 128, num_classes: int = 3, seed: in
         targets.append({"boxes": torch.tensor(boxes, dtype=torch.float32),
                         "labels": torch.tensor(labels, dtype=torch.int64)})
     return images, targets
+
+
+def check_detections(outputs, images, num_classes: int, max_detections: int,
+                     require_detections: bool = True) -> None:
+    """Assert that eval-mode outputs follow LOOP's detection contract (``loop_core.hookspecs``).
+
+    Per image: ``boxes (n,4)`` float32 xyxy inside the input image (``x2 >= x1``, ``y2 >= y1``),
+    ``labels (n,)`` int64 in ``0..num_classes-1``, ``scores (n,)``, and ``n <= max_detections``
+    (``n > 0`` too when ``require_detections``).
+    """
+    import torch
+
+    assert len(outputs) == len(images), f"{len(outputs)} outputs for {len(images)} images"
+    for det, img in zip(outputs, images):
+        n = len(det["boxes"])
+        assert n <= max_detections, f"{n} detections, more than {max_detections}"
+        assert n > 0 or not require_detections, "no detection"
+        assert det["boxes"].shape == (n, 4) and det["boxes"].dtype == torch.float32
+        assert det["labels"].shape == (n,) and det["labels"].dtype == torch.int64
+        assert det["scores"].shape == (n,)
+        if n:
+            assert det["labels"].min() >= 0 and det["labels"].max() < num_classes
+            h, w = img.shape[-2:]
+            b = det["boxes"]
+            assert b[:, 0].min() >= 0 and b[:, 1].min() >= 0
+            assert b[:, 2].max() <= w and b[:, 3].max() <= h
+            assert torch.all(b[:, 2:] >= b[:, :2])
+
+
+def check_backbone_freezes(model, images, targets) -> None:
+    """Assert that ``model.backbone_parameters()`` is a proper subset of the parameters and that
+    one SGD step with those frozen moves the rest but not them (the paper's frozen epochs)."""
+    import torch
+
+    ids = {id(p) for p in model.backbone_parameters()}
+    assert ids and ids < {id(p) for p in model.parameters()}
+    for p in model.backbone_parameters():
+        p.requires_grad_(False)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    opt = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=0.1)
+    sum(model(images, targets).values()).backward()
+    opt.step()
+    named = dict(model.named_parameters())
+    assert all(torch.equal(before[n], p) for n, p in named.items() if id(p) in ids)
+    assert any(not torch.equal(before[n], p) for n, p in named.items() if id(p) not in ids)

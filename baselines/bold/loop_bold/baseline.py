@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from loop_bold.extractor import BoldExtractor
 from loop_core.feature_pipeline import DEFAULTS, FeatureDetector
+from loop_core.registry import plugin_options
 
 #: The ``detector=bold`` config (the pipeline's keys, then BOLD's own). Tuned on the demo
 #: data's *training* scenes only (docs/baselines.md).
@@ -29,18 +30,9 @@ CONFIG = {
 }
 
 
-def _get(cfg, key):
-    if cfg is None:
-        return CONFIG[key]
-    try:
-        return cfg[key]
-    except (KeyError, TypeError):
-        return getattr(cfg, key, CONFIG[key])
-
-
 def build_bold(num_classes: int, cfg=None) -> FeatureDetector:
     """``factory(num_classes, cfg)`` of the ``bold`` baseline (see ``loop_core.hookspecs``)."""
-    cfg = {k: _get(cfg, k) for k in CONFIG}
+    cfg = plugin_options(cfg, CONFIG, "bold")
     extractor = BoldExtractor(list(cfg["bold_k"]), cfg["bold_bins"], cfg["bold_min_length"],
                               cfg["lsd_scale"], cfg["bold_blur"],
                               cfg["bold_both_polarities"], cfg["bold_upscale"],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from loop_core.feature_pipeline import DEFAULTS, FeatureDetector
+from loop_core.registry import plugin_options
 from loop_sift.extractor import SiftExtractor
 
 #: The ``detector=sift`` config (the pipeline's keys, then SIFT's own). Tuned on the demo
@@ -23,18 +24,9 @@ CONFIG = {
 }
 
 
-def _get(cfg, key):
-    if cfg is None:
-        return CONFIG[key]
-    try:
-        return cfg[key]
-    except (KeyError, TypeError):
-        return getattr(cfg, key, CONFIG[key])
-
-
 def build_sift(num_classes: int, cfg=None) -> FeatureDetector:
     """``factory(num_classes, cfg)`` of the ``sift`` baseline (see ``loop_core.hookspecs``)."""
-    cfg = {k: _get(cfg, k) for k in CONFIG}
+    cfg = plugin_options(cfg, CONFIG, "sift")
     extractor = SiftExtractor(cfg["sift_nfeatures"], cfg["sift_contrast_threshold"],
                               cfg["sift_edge_threshold"], cfg["sift_sigma"], cfg["rootsift"])
     return FeatureDetector(num_classes, cfg, extractor)

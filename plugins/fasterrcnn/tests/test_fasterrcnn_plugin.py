@@ -7,6 +7,7 @@ import torch
 from loop_core.plugins import build_registry, make_plugin_manager
 from loop_fasterrcnn.plugin import CONFIG
 from loop_core.backbone_weights import BackboneWeightsError
+from loop_core.testing import check_backbone_freezes, check_detections
 from loop_core.testing import rectangles as _rectangles
 
 MOBILE = "fasterrcnn_mobilenet_v3_large_320_fpn"
@@ -88,16 +89,7 @@ def test_eval_output_follows_the_contract(entry):
     images = [torch.rand(3, 96, 128), torch.rand(3, 150, 70)]
     with torch.no_grad():
         out = model(images)
-    for det, img in zip(out, images):
-        n = len(det["boxes"])
-        assert n <= 9
-        assert det["boxes"].shape == (n, 4) and det["boxes"].dtype == torch.float32
-        assert det["labels"].dtype == torch.int64 and det["scores"].shape == (n,)
-        if n:
-            assert det["labels"].min() >= 0 and det["labels"].max() < 4
-            h, w = img.shape[-2:]
-            assert det["boxes"][:, 2].max() <= w and det["boxes"][:, 3].max() <= h
-            assert det["boxes"].min() >= 0
+    check_detections(out, images, num_classes=4, max_detections=9, require_detections=False)
 
 
 def test_labels_are_shifted_past_the_background(entry):
@@ -119,19 +111,7 @@ def test_labels_are_shifted_past_the_background(entry):
 
 def test_frozen_backbone_does_not_move(entry):
     torch.manual_seed(0)
-    model = mobile(entry).train()
-    backbone = list(model.backbone_parameters())
-    ids = {id(p) for p in backbone}
-    assert ids < {id(p) for p in model.parameters()}
-    for p in backbone:
-        p.requires_grad_(False)
-    before = {n: p.detach().clone() for n, p in model.named_parameters()}
-    opt = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=0.1)
-    sum(model(*rectangles(2)).values()).backward()
-    opt.step()
-    named = dict(model.named_parameters())
-    assert all(torch.equal(before[n], p) for n, p in named.items() if id(p) in ids)
-    assert any(not torch.equal(before[n], p) for n, p in named.items() if id(p) not in ids)
+    check_backbone_freezes(mobile(entry).train(), *rectangles(2))
 
 
 def test_backbone_weights_load_and_mismatch(entry, tmp_path):

@@ -7,6 +7,7 @@ import torch
 from loop_core.plugins import build_registry, make_plugin_manager
 from loop_yolov3.plugin import CONFIG
 from loop_core.backbone_weights import BackboneWeightsError
+from loop_core.testing import check_backbone_freezes, check_detections
 from loop_core.testing import rectangles as _rectangles
 
 TINY = {"variant": "tiny", "width_multiple": 0.25, "strides": [8, 16], "input_size": 64,
@@ -96,18 +97,7 @@ def test_eval_output_follows_the_contract(entry):
     images = [torch.rand(3, 48, 64), torch.rand(3, 100, 40)]  # different sizes, one batch
     with torch.no_grad():
         out = model(images)
-    assert len(out) == 2
-    for det, img in zip(out, images):
-        n = len(det["boxes"])
-        assert 0 < n <= 7
-        assert det["boxes"].shape == (n, 4) and det["boxes"].dtype == torch.float32
-        assert det["labels"].shape == (n,) and det["labels"].dtype == torch.int64
-        assert det["scores"].shape == (n,)
-        assert det["labels"].min() >= 0 and det["labels"].max() < 5
-        h, w = img.shape[-2:]
-        b = det["boxes"]
-        assert b[:, 0].min() >= 0 and b[:, 2].max() <= w and b[:, 1].min() >= 0
-        assert b[:, 3].max() <= h and torch.all(b[:, 2:] >= b[:, :2])
+    check_detections(out, images, num_classes=5, max_detections=7, require_detections=True)
 
 
 def test_boxes_come_back_in_input_pixels(entry):
@@ -161,18 +151,7 @@ def test_prepare_without_image_size_fits_at_the_first_batch(entry):
 
 def test_frozen_backbone_does_not_move(entry):
     torch.manual_seed(0)
-    model = prepared(entry).train()
-    ids = {id(p) for p in model.backbone_parameters()}
-    assert ids and ids < {id(p) for p in model.parameters()}
-    for p in model.backbone_parameters():
-        p.requires_grad_(False)
-    before = {n: p.detach().clone() for n, p in model.named_parameters()}
-    opt = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=0.1)
-    images, targets = rectangles(4)
-    sum(model(images, targets).values()).backward()
-    opt.step()
-    assert all(torch.equal(before[n], p) for n, p in model.named_parameters() if id(p) in ids)
-    assert any(not torch.equal(before[n], p) for n, p in model.named_parameters() if id(p) not in ids)
+    check_backbone_freezes(prepared(entry).train(), *rectangles(4))
 
 
 def test_backbone_weights_load_and_mismatch(entry, tmp_path):
