@@ -151,3 +151,22 @@ def test_predictor_detector_maps_classes_by_name():
     np.testing.assert_allclose(out["obb"][0, :2], [10.0, 10.0])
     with pytest.raises(ValueError, match="share no name"):
         PredictorDetector(predictor, ["a", "b"])
+
+
+def test_run_cell_simulates_a_non_symmetric_part_once_for_both_laws():
+    cell = CellConfig(width=320, height=240, parts=("glue", "box_brown"), region_mm=(300.0, 220.0),
+                      backgrounds=("black",), noise_sigma=1.0)
+    calls = []
+
+    def make(rng):
+        calls.append(1)
+        return OracleDetector(NOISE, rng)
+
+    result = run_cell(make, cell, ServoConfig(max_steps=15), scenes=1, seed=2, progress=False)
+    assert len(calls) == 3  # glue once, box_brown (symmetric) once per law
+    plain, sym = (result.episodes[k] for k in ("plain", "symmetric"))
+    assert sym[0].law == "symmetric" and not sym[0].symmetric
+    assert sym[0].steps == plain[0].steps and sym[0].success == plain[0].success
+    assert sym[1].symmetric and not plain[1].symmetric
+    # that the symmetric law leaves glue's run unchanged is
+    # test_symmetric_law_leaves_other_parts_on_the_plain_law

@@ -139,11 +139,18 @@ def run_cell(make_detector: DetectorFactory, cell: CellConfig = CellConfig(),
             k = int(where[0])
             start = start_pose(np.random.default_rng([seed, s, cls, 0]), layout.poses[k, :2],
                                camera, cell.start_offset)
+            first: Episode | None = None
             for j, law in enumerate(laws):
+                keep = strip is not None and strip == (s, name) and j == len(laws) - 1
+                if first is not None and not keep and name not in servo.symmetric_parts:
+                    # Both laws are the plain law for this part, from the same start with the
+                    # same seeds: the run is the same, so it is not simulated twice.
+                    out.episodes[law].append(replace(first, law=law))
+                    continue
                 sim.reset(start, np.random.default_rng([seed, s, cls, 2]))
                 detector = make_detector(np.random.default_rng([seed, s, cls, 1]))
-                keep = strip is not None and strip == (s, name) and j == len(laws) - 1
                 ep = run_episode(sim, detector, replace(servo, law=law), cls, k, gripper, keep)
+                first = ep if first is None else first
                 out.episodes[law].append(ep)
                 if keep:
                     out.strip = ep
