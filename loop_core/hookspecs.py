@@ -58,6 +58,11 @@ def loop_register_plugins(registry: "Registry") -> None:
 
     ``config`` (a dict or dataclass instance) is stored in Hydra's ConfigStore as the option
     ``detector=<name>``; it is passed back to the factory as ``cfg`` (with any user overrides).
+    One key is special: a detector option ``class_groups`` whose value is ``"loop"`` reaches the
+    factory as LOOP's structure of the expanded classes, ``[base_class, bin]`` (two lists of
+    ``num_classes`` ints: the part and the angle bin of each label), for a detector that wants
+    to share what it learns across the bins of a part or the parts of a bin
+    (``loop_core.model_io.resolve_class_groups``; ``loop_yolov3`` uses it).
     """
 
 

@@ -37,11 +37,27 @@ def make_wrapper(classes: list[ClassInfo], codec: AngleCodec, wrapper_cfg=None,
     return LoopWrapper(codec, [c.ratio for c in classes], WrapperConfig(**config))
 
 
-def build_detector(detector_cfg, num_expanded: int) -> torch.nn.Module:
-    """The plugin's model for ``num_expanded`` classes (``detector_cfg.name`` picks the plugin)."""
+#: The value of a detector's ``class_groups`` option that the core fills in (hookspecs).
+LOOP_CLASS_GROUPS = "loop"
+
+
+def resolve_class_groups(detector_cfg: dict, codec: AngleCodec) -> dict:
+    """``detector_cfg`` with ``class_groups: loop`` replaced by LOOP's two groupings of the
+    expanded classes: ``[base class of each expanded id, bin of each expanded id]`` (lists of
+    ``codec.num_expanded`` ints). Other values, and configs without the key, are returned as they
+    are. A detector that shares logits within a group uses it (``loop_yolov3``)."""
+    if detector_cfg.get("class_groups") != LOOP_CLASS_GROUPS:
+        return detector_cfg
+    return {**detector_cfg, "class_groups": [codec.base_class.tolist(), codec.bin_index.tolist()]}
+
+
+def build_detector(detector_cfg, codec: AngleCodec) -> torch.nn.Module:
+    """The plugin's model for ``codec.num_expanded`` classes (``detector_cfg.name`` picks the
+    plugin; ``class_groups: loop`` is resolved with :func:`resolve_class_groups`)."""
     from loop_core.plugins import default_registry
 
-    detector_cfg = to_plain(detector_cfg)
+    detector_cfg = resolve_class_groups(to_plain(detector_cfg), codec)
+    num_expanded = codec.num_expanded
     entry = default_registry().get(detector_cfg["name"])
     if entry.kind != "detector":
         raise ValueError(f"{entry.name!r} is a {entry.kind}, not a detector: it cannot be trained "
@@ -73,7 +89,7 @@ def load_model(checkpoint: str | Path, wrapper_overrides=None):
     codec = AngleCodec(len(classes), step_deg=meta["codec"]["step_deg"],
                        symmetry=meta["codec"]["symmetry"])
     wrapper = make_wrapper(classes, codec, meta["wrapper"], wrapper_overrides)
-    model = build_detector(meta["detector"], codec.num_expanded)
+    model = build_detector(meta["detector"], codec)
     model.load_state_dict(ckpt["model"])
     model.eval()
     return model, wrapper, meta

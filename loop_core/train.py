@@ -382,7 +382,7 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     codec = make_codec(dataset.classes, codec_cfg)
     wrapper = make_wrapper(dataset.classes, codec, wrapper_cfg)
     cfg = TrainConfig.from_mapping(to_plain(train_cfg))
-    model = build_detector(detector_cfg, codec.num_expanded)
+    model = build_detector(detector_cfg, codec)
     if hasattr(model, "prepare"):  # e.g. YOLOv3's anchors from k-means on the training AABBs
         model.prepare(training_boxes_wh(dataset, wrapper, cfg.visibility_threshold))
     meta = make_meta(detector_cfg, codec, dataset.classes, wrapper)

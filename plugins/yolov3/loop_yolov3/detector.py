@@ -44,6 +44,9 @@ class YOLOv3Detector(nn.Module):
     :param score_threshold, nms_iou, max_detections, multi_label: post-processing (eval mode).
     :param ignore_iou, box_loss, loss_weights: the loss (see :func:`loop_yolov3.loss.yolo_loss`).
     :param class_head: ``per_anchor`` (YOLOv3) or ``shared`` (one class vector per cell).
+    :param class_groups: shared group logits added to the class logits (see
+        :class:`loop_yolov3.model.YoloHead`); the core fills in LOOP's (base class, bin)
+        groupings for the option value ``loop`` (``loop_core.model_io.resolve_class_groups``).
     """
 
     def __init__(self, num_classes: int, variant: str = "full", backbone: str = "darknet",
@@ -52,7 +55,7 @@ class YOLOv3Detector(nn.Module):
                  input_size: int = 416, pretrained: bool = False, score_threshold: float = 0.01,
                  nms_iou: float = 0.45, max_detections: int = 100, multi_label: bool = False,
                  ignore_iou: float = 0.5, box_loss: str = "giou", loss_weights=None,
-                 kmeans_seed: int = 0, class_head: str = "per_anchor"):
+                 kmeans_seed: int = 0, class_head: str = "per_anchor", class_groups=None):
         super().__init__()
         if num_classes < 1:
             raise ValueError(f"num_classes must be >= 1, got {num_classes}")
@@ -62,7 +65,7 @@ class YOLOv3Detector(nn.Module):
         self.backbone = build_backbone(backbone, variant, width_multiple, depth_multiple, pretrained)
         self.head = YoloHead(self.backbone.out_channels, strides, anchors_per_scale, num_classes,
                              width_multiple, convs=5 if variant == "full" else 1,
-                             class_head=class_head)
+                             class_head=class_head, class_groups=class_groups)
         self.strides = self.head.strides
         self.num_anchors = len(self.strides) * int(anchors_per_scale)
         self.score_threshold, self.nms_iou = float(score_threshold), float(nms_iou)

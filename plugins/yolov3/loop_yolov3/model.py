@@ -165,14 +165,24 @@ class YoloHead(nn.Module):
     :param width: channel multiplier of the neck (YOLOv3: 512, 256, 128 at strides 32, 16, 8).
     :param convs: convs per fusion block: 5 (YOLOv3's 1x1/3x3 set) or 1 (the tiny variant's 1x1).
     :param class_head: ``per_anchor`` (YOLOv3) or ``shared`` (class logits once per cell).
+    :param class_groups: ``None`` or a list of groupings, each a list of ``C`` non-negative ints
+        (the group of every class). Each grouping adds one logit per group, added to the logit of
+        every class of the group: ``logit[k] = own[k] + sum_f group_f[class_groups[f][k]]``.
+        With LOOP's (base class, bin) groupings a part's identity is learnt from all its bins and
+        a heading from all parts, instead of each of the 432 expanded classes from its own few
+        examples.
     """
 
     def __init__(self, in_channels: dict, strides, num_anchors: int, num_classes: int,
-                 width: float = 1.0, convs: int = 5, class_head: str = "per_anchor"):
+                 width: float = 1.0, convs: int = 5, class_head: str = "per_anchor",
+                 class_groups=None):
         super().__init__()
         if class_head not in ("per_anchor", "shared"):
             raise ValueError(f"detector.class_head={class_head!r}: choose per_anchor or shared")
         self.num_classes = num_classes
+        index = _group_index(class_groups, num_classes)
+        self.num_group_logits = int(index.max()) + 1 if index.numel() else 0
+        self.register_buffer("group_index", index, persistent=False)
         self.class_anchors = num_anchors if class_head == "per_anchor" else 1
         self.strides = tuple(sorted(int(s) for s in strides))
         bad = [s for s in self.strides if s not in STRIDES]
@@ -192,7 +202,8 @@ class YoloHead(nn.Module):
             if s in self.strides:
                 self.predict[str(s)] = nn.Sequential(
                     ConvBNAct(c, 2 * c, 3),
-                    nn.Conv2d(2 * c, num_anchors * 5 + self.class_anchors * num_classes, 1))
+                    nn.Conv2d(2 * c, num_anchors * 5 + self.class_anchors
+                              * (num_classes + self.num_group_logits), 1))
             if s != self.levels[-1]:
                 lateral_c = c // 2
                 self.lateral[str(s)] = ConvBNAct(c, lateral_c, 1)
@@ -207,6 +218,9 @@ class YoloHead(nn.Module):
             nn.init.normal_(conv.weight, std=0.01)
             bias.fill_(b0)  # objectness and classes
             bias[:self.num_anchors * 5].view(self.num_anchors, 5)[:, :4] = 0.0  # box offsets
+            if self.num_group_logits:  # group logits start at 0: the class prior is unchanged
+                bias.view(-1)[self.num_anchors * 5:].view(
+                    self.class_anchors, -1)[:, self.num_classes:] = 0.0
 
     def forward(self, feats: dict[int, torch.Tensor]) -> dict[int, tuple]:
         out, x = {}, None
@@ -219,8 +233,27 @@ class YoloHead(nn.Module):
                 b, _, h, w = p.shape
                 na, nc = self.num_anchors, self.class_anchors
                 box_obj = p[:, :na * 5].reshape(b, na, 5, h, w).permute(0, 1, 3, 4, 2)
-                cls = p[:, na * 5:].reshape(b, nc, self.num_classes, h, w).permute(0, 1, 3, 4, 2)
+                cls = p[:, na * 5:].reshape(b, nc, -1, h, w).permute(0, 1, 3, 4, 2)
+                if self.num_group_logits:
+                    own, groups = cls[..., :self.num_classes], cls[..., self.num_classes:]
+                    cls = own + sum(groups.index_select(-1, g) for g in self.group_index)
                 out[s] = (box_obj, cls)
             if str(s) in self.lateral:
                 x = self.lateral[str(s)](f)
         return out
+
+
+def _group_index(class_groups, num_classes: int) -> torch.Tensor:
+    """``(F, C)`` int64: grouping ``f``'s column of each class in the group logits (the groupings'
+    group ids offset so that they follow each other); ``(0, C)`` without groupings."""
+    if class_groups is None or len(class_groups) == 0:
+        return torch.zeros(0, num_classes, dtype=torch.long)
+    rows, offset = [], 0
+    for f, groups in enumerate(class_groups):
+        g = torch.as_tensor(list(groups), dtype=torch.long)
+        if g.ndim != 1 or len(g) != num_classes or (g < 0).any():
+            raise ValueError(f"detector.class_groups[{f}] must list {num_classes} non-negative "
+                             f"group ids (one per class), got {len(g)} entries")
+        rows.append(g + offset)
+        offset += int(g.max()) + 1
+    return torch.stack(rows)

@@ -20,6 +20,7 @@ CONFIG = {
     "nms_iou": 0.45,
     "max_detections": 100,
     "class_head": "per_anchor",   # per_anchor (YOLOv3) | shared (class logits once per cell)
+    "class_groups": None,         # null | loop (logits shared by a base class's bins and by a bin's classes)
     "multi_label": False,         # eval: one box per class above threshold, not only the best
     "ignore_iou": 0.5,            # loss: unassigned predictions above this IoU are not negatives
     "box_loss": "giou",           # giou | mse (YOLOv3's original)

@@ -217,3 +217,40 @@ def test_overfits_a_few_images_and_finds_the_rectangles(entry):
                 k = iou[j].argmax()
                 found += int(iou[j, k] > 0.5 and det["labels"][k] == lab)
     assert found >= total - 1, (found, total)
+
+
+def test_class_groups_add_shared_logits(entry):
+    # 6 classes = 2 parts x 3 bins; the group logits are added to every member's logit
+    groups = [[0, 0, 0, 1, 1, 1], [0, 1, 2, 0, 1, 2]]
+    torch.manual_seed(0)
+    model = prepared(entry, num_classes=6, class_groups=groups)
+    head = model.head
+    assert head.num_group_logits == 5 and head.group_index.tolist() == [[0, 0, 0, 1, 1, 1],
+                                                                        [2, 3, 4, 2, 3, 4]]
+    conv = head.predict["8"][-1]
+    with torch.no_grad():  # own logits 0, part logits 10/20, bin logits 1/2/3
+        conv.bias.zero_()
+        conv.weight.zero_()
+        conv.bias[-11:] = torch.tensor([0, 0, 0, 0, 0, 0, 10, 20, 1, 2, 3], dtype=torch.float32)
+    preds, _ = model.raw([torch.rand(3, 48, 64)])
+    cls = preds[8][1]
+    assert cls.shape[-1] == 6
+    torch.testing.assert_close(cls[0, 0, 0, 0], torch.tensor([11., 12., 13., 21., 22., 23.]))
+    images, targets = rectangles(4, num_classes=6)
+    losses = model.train()(images, [{**t, "labels": t["labels"]} for t in targets])
+    sum(losses.values()).backward()
+    assert conv.weight.grad[-5:].abs().sum() > 0  # the group logits learn
+    with pytest.raises(ValueError, match="class_groups\\[1\\] must list 6"):
+        entry.factory(6, {**entry.config, **TINY, "class_groups": [groups[0], [0, 1]]})
+
+
+def test_the_core_fills_in_loop_class_groups(entry):
+    from loop_core.codec import AngleCodec
+    from loop_core.model_io import resolve_class_groups
+
+    codec = AngleCodec(2, step_deg=90, symmetry=[1, 2])  # 4 + 2 expanded classes
+    cfg = resolve_class_groups({**entry.config, **TINY, "class_groups": "loop"}, codec)
+    assert cfg["class_groups"] == [[0, 0, 0, 0, 1, 1], [0, 1, 2, 3, 0, 1]]
+    model = entry.factory(codec.num_expanded, cfg)
+    assert model.head.num_group_logits == 2 + 4
+    assert resolve_class_groups({"class_groups": None}, codec) == {"class_groups": None}
