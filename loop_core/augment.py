@@ -29,6 +29,10 @@ class AugmentConfig:
     :param saturation: maximal relative saturation change.
     :param hue: maximal hue shift in OpenCV hue units (0..180).
     :param min_visibility: instances less visible than this after the warp are dropped.
+    :param paste_prob: probability that a sample gets parts pasted from another training frame
+        (copy-paste: each pasted part is cut along its OBB, turned by a random angle and put at a
+        random free place; more part/background/neighbour combinations from the same frames).
+    :param paste_max: at most this many parts pasted into one sample.
     """
 
     rotate: bool = True
@@ -40,6 +44,8 @@ class AugmentConfig:
     saturation: float = 0.3
     hue: float = 4.0
     min_visibility: float = 0.6
+    paste_prob: float = 0.0
+    paste_max: int = 4
 
 
 def random_similarity(rng: np.random.Generator, width: int, height: int,
@@ -89,9 +95,78 @@ def photometric(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig)
     return out
 
 
+def paste_instances(image: np.ndarray, obb: np.ndarray, cls: np.ndarray,
+                    donor_image: np.ndarray, donor_obb: np.ndarray, donor_cls: np.ndarray,
+                    rng: np.random.Generator, max_count: int, tries: int = 10
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Copy up to ``max_count`` of the donor's instances into ``image`` (copy-paste).
+
+    Each pasted instance is the donor's pixels inside its OBB (edges feathered over ~1 px),
+    turned by a uniform random angle about its centre and moved to a uniform random place where
+    its OBB lies inside the image and overlaps no instance already there (``tries`` draws, else
+    it is skipped). Its label is the moved OBB (the bin follows from the new heading).
+
+    :param image: ``(H, W, 3)`` uint8, with ``obb`` ``(N, 5)`` px and ``cls`` ``(N,)``.
+    :param donor_image, donor_obb, donor_cls: the frame the instances come from (any size).
+    :returns: ``(image, obb (N + k, 5), cls (N + k,))``, the input arrays not modified.
+    """
+    from loop_core.geometry import iou_matrix, obb_to_aabb, obb_to_corners
+
+    h, w = image.shape[:2]
+    out = image.copy()
+    obb, cls = as_obbs(obb), np.asarray(cls, dtype=np.int64).reshape(-1)
+    donor_obb = as_obbs(donor_obb)
+    added_obb, added_cls = [], []
+    for j in rng.permutation(len(donor_obb))[:max(0, int(max_count))]:
+        src = donor_obb[j]
+        for _ in range(tries):
+            angle = rng.uniform(0.0, 360.0)
+            matrix = cv2.getRotationMatrix2D((float(src[0]), float(src[1])), angle, 1.0)
+            turned = transform_obbs(src[None], matrix)[0]
+            x0, y0, x1, y1 = obb_to_aabb(turned[None])[0]
+            half_w, half_h = (x1 - x0) / 2.0, (y1 - y0) / 2.0
+            if 2 * half_w >= w - 2 or 2 * half_h >= h - 2:
+                break  # the part cannot fit at this turn; try the next instance
+            cx = rng.uniform(half_w + 1, w - half_w - 1)
+            cy = rng.uniform(half_h + 1, h - half_h - 1)
+            matrix[:, 2] += (cx - turned[0], cy - turned[1])
+            placed = transform_obbs(src[None], matrix)[0]
+            others = np.concatenate([obb, np.asarray(added_obb).reshape(-1, 5)])
+            if len(others) and iou_matrix(placed[None], others).max() > 0:
+                continue
+            mask = np.zeros(donor_image.shape[:2], np.uint8)
+            cv2.fillPoly(mask, [np.round(obb_to_corners(src[None])[0] * 4).astype(np.int32)],
+                         255, lineType=cv2.LINE_AA, shift=2)
+            # warp only the placed part's box (ROI), not the whole frame
+            bx0, by0, bx1, by1 = obb_to_aabb(placed[None])[0]
+            rx0, ry0 = max(int(np.floor(bx0)) - 1, 0), max(int(np.floor(by0)) - 1, 0)
+            rx1, ry1 = min(int(np.ceil(bx1)) + 2, w), min(int(np.ceil(by1)) + 2, h)
+            local = matrix.copy()
+            local[:, 2] -= (rx0, ry0)
+            size = (rx1 - rx0, ry1 - ry0)
+            patch = cv2.warpAffine(donor_image, local, size, flags=cv2.INTER_LINEAR)
+            alpha = cv2.warpAffine(mask, local, size, flags=cv2.INTER_LINEAR)
+            alpha = (alpha.astype(np.float32) / 255.0)[..., None]
+            roi = out[ry0:ry1, rx0:rx1]
+            out[ry0:ry1, rx0:rx1] = (patch * alpha + roi * (1.0 - alpha) + 0.5).astype(np.uint8)
+            added_obb.append(placed)
+            added_cls.append(int(donor_cls[j]))
+            break
+    if not added_obb:
+        return out, obb, cls
+    return (out, np.concatenate([obb, np.asarray(added_obb)]),
+            np.concatenate([cls, np.asarray(added_cls, dtype=np.int64)]))
+
+
 def augment(image: np.ndarray, obb: np.ndarray, cls: np.ndarray, rng: np.random.Generator,
-            cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One augmented sample: ``(HxWx3 uint8, (N,5), (N,))`` -> the same, instances filtered."""
+            cfg: AugmentConfig, donor=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One augmented sample: ``(HxWx3 uint8, (N,5), (N,))`` -> the same, instances filtered.
+
+    :param donor: ``None`` or ``(image, obb, cls)`` of another frame whose parts are pasted first
+        (:func:`paste_instances`, when ``rng`` draws under ``cfg.paste_prob``).
+    """
+    if donor is not None and cfg.paste_prob > 0 and rng.random() < cfg.paste_prob:
+        image, obb, cls = paste_instances(image, obb, cls, *donor, rng, cfg.paste_max)
     h, w = image.shape[:2]
     matrix = random_similarity(rng, w, h, cfg)
     image, obb = warp_sample(image, obb, matrix)

@@ -112,6 +112,10 @@ def split_frames(dataset: Dataset, val_fraction: float, val_max_frames: int):
     return train, val
 
 
+#: instances of a copy-paste donor frame must be at least this visible (whole parts)
+DONOR_VISIBILITY = 0.95
+
+
 class DetectionSamples(torch.utils.data.Dataset):
     """Frames of a LOOP dataset as detector samples: ``(image tensor, {"boxes", "labels"})``.
 
@@ -141,7 +145,13 @@ class DetectionSamples(torch.utils.data.Dataset):
         obb, cls = frame.obb, frame.cls
         if self.augment_cfg is not None:
             rng = np.random.default_rng([self.seed, self.epoch, index])
-            image, obb, cls = augment(image, obb, cls, rng, self.augment_cfg)
+            donor = None
+            if self.augment_cfg.paste_prob > 0 and len(self) > 1:
+                other = self.frame(int(rng.integers(len(self))))
+                # only whole parts are cut out: an occluded one would carry its occluder along
+                other = other.visible(max(self.visibility_threshold, DONOR_VISIBILITY))
+                donor = (read_image(self.dataset.image_path(other)), other.obb, other.cls)
+            image, obb, cls = augment(image, obb, cls, rng, self.augment_cfg, donor)
         boxes, labels = self.wrapper.encode_targets(obb, cls)
         h, w = image.shape[:2]
         boxes = np.clip(boxes, 0, [w, h, w, h]) if len(boxes) else boxes.reshape(0, 4)

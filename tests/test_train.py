@@ -131,3 +131,19 @@ def test_export_onnx_matches_pytorch(toy, tmp_path):
 def test_dataset_round_trip_of_toy(toy):
     again = read_dataset(toy.root)
     assert [s.name for s in again.scenes] == ["toy_00", "toy_01"]
+
+
+def test_samples_with_copy_paste_gain_labelled_parts(toy):
+    from loop_core.augment import AugmentConfig
+    from loop_core.train import DetectionSamples
+
+    _, wrapper, _ = _setup(toy)
+    items = [(0, i) for i in range(4)]
+    still = dict(rotate=False, scale=(1, 1), translate=0.0)
+    plain = DetectionSamples(toy, items, wrapper, AugmentConfig(**still), 0, 0.5)
+    pasted = DetectionSamples(toy, items, wrapper, AugmentConfig(paste_prob=1.0, **still), 0, 0.5)
+    n_plain = sum(len(plain[i][1]["labels"]) for i in range(4))
+    n_pasted = sum(len(pasted[i][1]["labels"]) for i in range(4))
+    assert n_pasted > n_plain
+    image, target = pasted[0]
+    assert image.shape[0] == 3 and target["boxes"].shape == (len(target["labels"]), 4)

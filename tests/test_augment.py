@@ -1,0 +1,111 @@
+"""Training augmentation (loop_core.augment): the labels follow the pixels."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from loop_core.augment import (AugmentConfig, augment, paste_instances, photometric,
+                               random_similarity, visible_fraction, warp_sample)
+from loop_core.geometry import angle_difference, iou_matrix, obb_to_corners
+
+H, W = 120, 160
+
+
+def painted(obbs, colours, size=(H, W), background=0):
+    """A grey image with each OBB filled with its colour."""
+    image = np.full((*size, 3), background, np.uint8)
+    for o, c in zip(obbs, colours):
+        cv2.fillPoly(image, [np.round(obb_to_corners(np.asarray(o)[None])[0]).astype(np.int32)],
+                     tuple(int(v) for v in c))
+    return image
+
+
+def mean_inside(image, obb, shrink=0.7):
+    """Mean colour inside the central part of ``obb``."""
+    o = np.array(obb, dtype=np.float64)
+    o[2:4] *= shrink
+    mask = np.zeros(image.shape[:2], np.uint8)
+    cv2.fillPoly(mask, [np.round(obb_to_corners(o[None])[0]).astype(np.int32)], 1)
+    return image[mask.astype(bool)].mean(0)
+
+
+def test_warp_turns_the_obb_with_the_pixels():
+    obb = np.array([[60.0, 50.0, 40.0, 16.0, 0.3]])
+    image = painted(obb, [(0, 0, 255)])
+    matrix = cv2.getRotationMatrix2D((W / 2, H / 2), 35.0, 1.0)
+    warped, moved = warp_sample(image, obb, matrix)
+    assert mean_inside(warped, moved[0])[2] > 240
+    # cv2's positive angle turns the picture counter-clockwise on screen: the heading follows
+    turned = abs(angle_difference(moved[0, 4], obb[0, 4]))
+    assert turned == pytest.approx(np.radians(35.0), abs=1e-6)
+
+
+def test_visible_fraction_and_augment_drop_parts_that_leave_the_image():
+    obb = np.array([[80.0, 60.0, 20.0, 10.0, 0.0], [160.0, 60.0, 20.0, 10.0, 0.0]])
+    np.testing.assert_allclose(visible_fraction(obb, W, H), [1.0, 0.5])
+    image = painted(obb, [(255, 0, 0), (0, 255, 0)])
+    cfg = AugmentConfig(rotate=False, scale=(1, 1), translate=0.0, brightness=0, contrast=0,
+                        saturation=0, hue=0)
+    out, kept, cls = augment(image, obb, np.array([3, 4]), np.random.default_rng(0), cfg)
+    assert cls.tolist() == [3] and np.allclose(kept, obb[:1]) and np.array_equal(out, image)
+
+
+def test_random_rotation_covers_every_angle():
+    cfg = AugmentConfig(scale=(1, 1), translate=0.0)
+    rng = np.random.default_rng(1)
+    angles = [np.degrees(np.arctan2(-m[0, 1], m[0, 0])) % 360
+              for m in (random_similarity(rng, W, H, cfg) for _ in range(400))]
+    assert np.histogram(angles, bins=12, range=(0, 360))[0].min() > 15
+
+
+def test_photometric_keeps_the_shape_and_changes_the_values():
+    image = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
+    out = photometric(image, np.random.default_rng(2), AugmentConfig())
+    assert out.shape == image.shape and out.dtype == np.uint8 and not np.array_equal(out, image)
+
+
+def test_paste_copies_the_part_turned_to_a_free_place_with_its_label():
+    target_obb = np.array([[40.0, 40.0, 30.0, 14.0, 0.0]])
+    target = painted(target_obb, [(0, 255, 0)], background=60)
+    donor_obb = np.array([[50.0, 50.0, 36.0, 12.0, 1.0]])
+    donor = painted(donor_obb, [(0, 0, 250)], size=(100, 100), background=200)
+    out, obb, cls = paste_instances(target, target_obb, np.array([1]), donor, donor_obb,
+                                    np.array([7]), np.random.default_rng(5), max_count=3)
+    assert cls.tolist() == [1, 7] and len(obb) == 2
+    np.testing.assert_allclose(obb[1, 2:4], donor_obb[0, 2:4])
+    assert iou_matrix(obb[1:], target_obb).max() == 0.0
+    assert mean_inside(out, obb[1]) == pytest.approx([0, 0, 250], abs=3)  # the part, not its
+    assert mean_inside(out, obb[0]) == pytest.approx([0, 255, 0], abs=1)  # ... background
+    assert (out == 200).all(-1).sum() < 10  # none of the donor's background came along
+    assert (target == painted(target_obb, [(0, 255, 0)], background=60)).all()  # input intact
+    again = paste_instances(target, target_obb, np.array([1]), donor, donor_obb, np.array([7]),
+                            np.random.default_rng(5), max_count=3)
+    assert np.array_equal(again[0], out) and np.allclose(again[1], obb)
+
+
+def test_paste_skips_what_does_not_fit_and_respects_max_count():
+    target = np.zeros((H, W, 3), np.uint8)
+    big = np.array([[50.0, 50.0, 400.0, 20.0, 0.0]])
+    out, obb, cls = paste_instances(target, np.zeros((0, 5)), np.zeros(0, np.int64),
+                                    np.zeros((100, 500, 3), np.uint8), big, np.array([2]),
+                                    np.random.default_rng(0), max_count=2)
+    assert len(obb) == 0 and len(cls) == 0
+    many = np.array([[20.0 + 25 * i, 20.0, 12.0, 8.0, 0.0] for i in range(5)])
+    _, obb, cls = paste_instances(target, np.zeros((0, 5)), np.zeros(0, np.int64),
+                                  painted(many, [(255, 255, 255)] * 5, size=(60, 160)), many,
+                                  np.arange(5), np.random.default_rng(0), max_count=2)
+    assert len(obb) == 2 and iou_matrix(obb[:1], obb[1:]).max() == 0.0
+
+
+def test_augment_pastes_only_when_drawn():
+    obb = np.array([[80.0, 60.0, 20.0, 10.0, 0.0]])
+    image = painted(obb, [(255, 0, 0)])
+    donor = (painted(obb, [(0, 0, 255)]), obb, np.array([5]))
+    still = dict(rotate=False, scale=(1, 1), translate=0.0)
+    off = augment(image, obb, np.array([0]), np.random.default_rng(0), AugmentConfig(**still),
+                  donor)
+    on = augment(image, obb, np.array([0]), np.random.default_rng(0),
+                 AugmentConfig(paste_prob=1.0, **still), donor)
+    assert len(off[2]) == 1 and sorted(on[2].tolist()) == [0, 5]
