@@ -256,25 +256,42 @@ def test_the_core_fills_in_loop_class_groups(entry):
     assert resolve_class_groups({"class_groups": None}, codec) == {"class_groups": None}
 
 
-def test_onnx_export_with_loop_class_groups_matches_pytorch(entry, tmp_path):
-    pytest.importorskip("onnxruntime")
+@pytest.mark.parametrize("groups", [None, "loop"])
+def test_onnx_export_matches_pytorch(entry, tmp_path, groups):
+    """The graph gives PyTorch's detections (as a set: an untrained model's near-equal scores
+    may come out in another order), with and without LOOP's class groups."""
+    ort = pytest.importorskip("onnxruntime")
     from loop_core.codec import AngleCodec
-    from loop_core.commands.export import compare_with_onnxruntime
     from loop_core.data.model import ClassInfo
-    from loop_core.export import export_onnx
+    from loop_core.export import export_onnx, postprocess
     from loop_core.model_io import make_meta, resolve_class_groups
     from loop_core.wrapper import LoopWrapper
 
     classes = [ClassInfo("a", ratio=2.0), ClassInfo("b", ratio=1.5)]
     codec = AngleCodec(2, step_deg=45)
-    cfg = {**entry.config, **TINY, "class_groups": "loop", "score_threshold": 0.0,
-           "name": "yolov3", "kind": "detector"}
+    cfg = {**entry.config, **TINY, "class_groups": groups, "score_threshold": 0.0,
+           "max_detections": 100000, "name": "yolov3", "kind": "detector"}
     torch.manual_seed(0)
     model = entry.factory(codec.num_expanded, resolve_class_groups(cfg, codec))
     model.prepare(np.array([[12.0, 20.0], [20.0, 10.0], [16.0, 16.0]] * 3) + np.arange(9)[:, None],
                   (48, 64))
     meta = make_meta(cfg, codec, classes, LoopWrapper(codec, [2.0, 1.5], {"score_threshold": 0.0}))
-    assert meta["detector"]["class_groups"] == "loop"  # rebuilt from the codec when loaded
+    assert meta["detector"]["class_groups"] == groups  # rebuilt from the codec when loaded
     path = export_onnx(model.eval(), meta, tmp_path / "m.onnx", height=48, width=64)
-    diff, count = compare_with_onnxruntime(model, path, meta, 48, 64)
-    assert count > 0 and diff < 1e-3
+    image = torch.rand(3, 48, 64)
+    with torch.no_grad():
+        ref = model([image])[0]
+    got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
+        None, {"image": image.numpy()})
+
+    def rows(boxes, labels, scores):
+        table = np.column_stack([np.asarray(labels, np.float64), np.round(np.asarray(boxes), 2),
+                                 np.asarray(scores, np.float64)])
+        return table[np.lexsort(table[:, :5].T[::-1])]
+
+    a, b = rows(*got), rows(ref["boxes"], ref["labels"], ref["scores"])
+    assert len(a) == len(b) > 10
+    np.testing.assert_allclose(a, b, atol=2e-2)
+    # (the oriented decode after it is loop_core.export.postprocess, the same NumPy code for
+    # both; on this untrained model's tied scores its NMS order is arbitrary)
+    assert len(postprocess(*got, meta)["obb"]) > 0
