@@ -108,7 +108,8 @@ if CHECKPOINT.is_file():
     def bench_servo_loop10(quick: bool) -> dict:
         from loop_core.servo.detectors import checkpoint_detector
 
-        det = checkpoint_detector(CHECKPOINT, score_threshold=0.1)
+        threshold = 0.1  # loop servo's default (docs/servo.md)
+        det = checkpoint_detector(CHECKPOINT, score_threshold=threshold)
         shown = CHECKPOINT.relative_to(ROOT) if CHECKPOINT.is_relative_to(ROOT) else CHECKPOINT
-        return _run(lambda rng: det, quick, {"checkpoint": str(shown), "score_threshold": 0.3},
-                    "servo_loop10")
+        return _run(lambda rng: det, quick, {"checkpoint": str(shown),
+                                             "score_threshold": threshold}, "servo_loop10")

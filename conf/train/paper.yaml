@@ -23,3 +23,5 @@ augment:
   saturation: 0.3
   hue: 4.0
   min_visibility: 0.6
+  paste_prob: 0.0         # copy-paste: parts of another training frame pasted at free places
+  paste_max: 4
