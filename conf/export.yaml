@@ -9,4 +9,5 @@ out: ???                  # the .onnx file to write
 height: 480               # example input size for tracing (H and W stay dynamic in the graph)
 width: 640
 opset: 17
-check: true               # run onnxruntime on a random image and compare with PyTorch
+check: true               # run onnxruntime on an image and compare with PyTorch
+check_image: null         # the image of that check (a frame with parts); null: a random image

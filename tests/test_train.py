@@ -126,6 +126,10 @@ def test_export_onnx_matches_pytorch(toy, tmp_path):
     assert load_sidecar(path)["codec"] == meta["codec"]
     diff, count = compare_with_onnxruntime(model, path, meta, 96, 128)
     assert count > 0 and diff < 1e-3
+    frame = toy.scenes[0].frames[0]
+    diff, count = compare_with_onnxruntime(model, path, meta, 96, 128,
+                                           image_path=toy.image_path(frame))
+    assert count > 0 and diff < 1e-3
 
 
 def test_dataset_round_trip_of_toy(toy):

@@ -6,16 +6,25 @@ HELP = "export a trained LOOP model to ONNX (decode + bin-aware NMS in loop_core
 
 
 def compare_with_onnxruntime(model, onnx_path, meta, height: int, width: int,
-                             seed: int = 0) -> tuple[float, int]:
+                             seed: int = 0, image_path=None) -> tuple[float, int]:
     """``(max |obb difference|, number of oriented predictions)``, PyTorch vs onnxruntime, on one
-    random image (infinite difference when the two disagree on the number of detections)."""
+    image: ``image_path`` (resized to ``width x height``) or a random one (infinite difference
+    when the two disagree on the number of detections)."""
     import numpy as np
     import onnxruntime as ort
     import torch
 
     from loop_core.export import postprocess
 
-    image = torch.from_numpy(np.random.default_rng(seed).random((3, height, width), dtype=np.float32))
+    if image_path is not None:
+        import cv2
+
+        from loop_core.train import bgr_to_tensor, read_image
+
+        image = bgr_to_tensor(cv2.resize(read_image(image_path), (width, height)))
+    else:
+        image = torch.from_numpy(np.random.default_rng(seed).random((3, height, width),
+                                                                    dtype=np.float32))
     with torch.no_grad():
         ref = model([image])[0]
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
@@ -37,9 +46,14 @@ def main(cfg) -> int:
     path = export_onnx(model, meta, cfg.out, int(cfg.height), int(cfg.width), int(cfg.opset))
     print(f"wrote {path} and {sidecar_path(path)}")
     if cfg.check:
-        diff, n = compare_with_onnxruntime(model, path, meta, int(cfg.height), int(cfg.width))
-        print(f"onnxruntime vs PyTorch on a random image: {n} oriented predictions, "
-              f"max |obb difference| = {diff:.2e}")
+        image = cfg.get("check_image")
+        diff, n = compare_with_onnxruntime(model, path, meta, int(cfg.height), int(cfg.width),
+                                           image_path=image)
+        print(f"onnxruntime vs PyTorch on {image or 'a random image'}: {n} oriented "
+              f"predictions, max |obb difference| = {diff:.2e}")
+        if n == 0:
+            print("  (nothing was detected, so nothing was compared: give check_image=<a frame "
+                  "with parts> for a check that means something)")
         if not diff < 1e-2:
             print("the exported graph does not reproduce the PyTorch model", flush=True)
             return 1
