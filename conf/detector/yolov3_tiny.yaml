@@ -14,3 +14,4 @@ width_multiple: 0.5
 strides: [8, 16]
 input_size: 416
 class_head: shared
+class_groups: loop   # logits shared by a part's bins and by a bin's parts: faster early epochs
