@@ -85,7 +85,12 @@ def measure(name: str, quick: bool = False) -> dict:
     torch.set_num_threads(1 if quick else THREADS)
     torch.manual_seed(0)
     plugin, preset = MODELS[name]
-    model = plugin_entry(plugin).factory(NUM_CLASSES, detector_config(plugin, preset))
+    from loop_core.codec import AngleCodec
+    from loop_core.model_io import resolve_class_groups
+
+    codec = AngleCodec(NUM_CLASSES // 36, step_deg=10.0)  # LOOP_10's 36 bins per part
+    config = resolve_class_groups(dict(detector_config(plugin, preset)), codec)  # as the core does
+    model = plugin_entry(plugin).factory(NUM_CLASSES, config)
     sizes = {"320x240": (240, 320)} if quick else {"320x240": (240, 320), "640x480": (480, 640)}
     images, targets = synthetic_batch(8, 480, 640)
     if hasattr(model, "prepare"):

@@ -248,6 +248,11 @@ def _group_index(class_groups, num_classes: int) -> torch.Tensor:
     group ids offset so that they follow each other); ``(0, C)`` without groupings."""
     if class_groups is None or len(class_groups) == 0:
         return torch.zeros(0, num_classes, dtype=torch.long)
+    if isinstance(class_groups, str):
+        raise ValueError(f"detector.class_groups={class_groups!r} reached the model unresolved: "
+                         "the core replaces 'loop' by LOOP's groupings when it builds the detector "
+                         "(loop_core.model_io.build_detector); calling the factory yourself, pass "
+                         "loop_core.model_io.resolve_class_groups(cfg, codec)")
     rows, offset = [], 0
     for f, groups in enumerate(class_groups):
         g = torch.as_tensor(list(groups), dtype=torch.long)

@@ -254,6 +254,8 @@ def test_the_core_fills_in_loop_class_groups(entry):
     model = entry.factory(codec.num_expanded, cfg)
     assert model.head.num_group_logits == 2 + 4
     assert resolve_class_groups({"class_groups": None}, codec) == {"class_groups": None}
+    with pytest.raises(ValueError, match="unresolved.*resolve_class_groups"):
+        entry.factory(codec.num_expanded, {**entry.config, **TINY, "class_groups": "loop"})
 
 
 @pytest.mark.parametrize("groups", [None, "loop"])
