@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from loop_core.geometry import as_obbs, iou_pairs, transform_obbs
+from loop_core.geometry import (as_obbs, iou_matrix, iou_pairs, obb_to_aabb, obb_to_corners,
+                               transform_obbs)
 
 
 @dataclass
@@ -110,8 +111,6 @@ def paste_instances(image: np.ndarray, obb: np.ndarray, cls: np.ndarray,
     :param donor_image, donor_obb, donor_cls: the frame the instances come from (any size).
     :returns: ``(image, obb (N + k, 5), cls (N + k,))``, the input arrays not modified.
     """
-    from loop_core.geometry import iou_matrix, obb_to_aabb, obb_to_corners
-
     h, w = image.shape[:2]
     out = image.copy()
     obb, cls = as_obbs(obb), np.asarray(cls, dtype=np.int64).reshape(-1)
