@@ -5,7 +5,41 @@ Importing this module has no side effects; it needs torch (a detector plugin's o
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+from typing import Iterator
+
 import numpy as np
+
+
+def registry_entry(plugin_module, name: str):
+    """The registry entry ``name`` as ``plugin_module`` registers it through the
+    ``loop_register_plugins`` hook, without loading the other installed plugins' entry points."""
+    from loop_core.plugins import build_registry, make_plugin_manager
+
+    pm = make_plugin_manager(load_entry_points=False)
+    pm.register(plugin_module)
+    return build_registry(pm, store_configs=False).get(name)
+
+
+def installed_entry(name: str):
+    """The registry entry ``name`` as the installed entry points provide it (``loop plugins``)."""
+    from loop_core.plugins import build_registry, make_plugin_manager
+
+    return build_registry(make_plugin_manager(), store_configs=False).get(name)
+
+
+@contextmanager
+def torch_threads(count: int = 1) -> Iterator[None]:
+    """Run the block with ``count`` torch threads (one by default: on a loaded 2-core machine two
+    OpenMP threads spin-wait and run many times slower), then restore the previous count."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def rectangles(n: int, h: int = 96, w: int = 128, num_classes: int = 3, seed: int = 0,

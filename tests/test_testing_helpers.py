@@ -45,3 +45,26 @@ def test_check_backbone_freezes():
     check_backbone_freezes(_Toy(shared_backbone=False), images, targets)
     with pytest.raises(AssertionError):  # the backbone is everything: nothing else can move
         check_backbone_freezes(_Toy(shared_backbone=True), images, targets)
+
+
+def test_torch_threads_restores_the_count_even_after_an_error():
+    from loop_core.testing import torch_threads
+
+    before = torch.get_num_threads()
+    with pytest.raises(RuntimeError):
+        with torch_threads(1):
+            assert torch.get_num_threads() == 1
+            raise RuntimeError("inside")
+    assert torch.get_num_threads() == before
+
+
+def test_registry_entry_registers_only_the_given_plugin_module():
+    import loop_yolov3.plugin
+
+    from loop_core.testing import installed_entry, registry_entry
+
+    entry = registry_entry(loop_yolov3.plugin, "yolov3")
+    assert entry.kind == "detector" and entry.module == "loop_yolov3.plugin"
+    with pytest.raises(Exception, match="ssd"):
+        registry_entry(loop_yolov3.plugin, "ssd")  # the other plugins were not loaded
+    assert installed_entry("ssd").distribution == "loop-ssd"

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from loop_core.plugins import build_registry, make_plugin_manager
 from loop_fasterrcnn.plugin import CONFIG
 from loop_core.backbone_weights import BackboneWeightsError
-from loop_core.testing import check_backbone_freezes, check_detections
+from loop_core.testing import (check_backbone_freezes, check_detections, installed_entry,
+                               registry_entry, torch_threads)
 from loop_core.testing import rectangles as _rectangles
 
 MOBILE = "fasterrcnn_mobilenet_v3_large_320_fpn"
@@ -15,10 +15,8 @@ MOBILE = "fasterrcnn_mobilenet_v3_large_320_fpn"
 
 @pytest.fixture(autouse=True)
 def _threads():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)  # two OpenMP threads on a loaded 2-core machine spin-wait
-    yield
-    torch.set_num_threads(before)
+    with torch_threads(1):
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -26,13 +24,11 @@ def entry():
     """The registry entry, through the hook, without importing the other installed plugins."""
     import loop_fasterrcnn.plugin
 
-    pm = make_plugin_manager(load_entry_points=False)
-    pm.register(loop_fasterrcnn.plugin)
-    return build_registry(pm, store_configs=False).get("fasterrcnn")
+    return registry_entry(loop_fasterrcnn.plugin, "fasterrcnn")
 
 
 def test_the_entry_point_registers_it():
-    entry = build_registry(make_plugin_manager(), store_configs=False).get("fasterrcnn")
+    entry = installed_entry("fasterrcnn")
     assert entry.module == "loop_fasterrcnn.plugin" and entry.distribution == "loop-fasterrcnn"
 
 

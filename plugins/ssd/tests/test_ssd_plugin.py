@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from loop_core.plugins import build_registry, make_plugin_manager
 from loop_ssd.plugin import CONFIG
 from loop_core.backbone_weights import BackboneWeightsError
-from loop_core.testing import check_backbone_freezes, check_detections
+from loop_core.testing import (check_backbone_freezes, check_detections, installed_entry,
+                               registry_entry, torch_threads)
 from loop_core.testing import rectangles as _rectangles
 
 LITE = "ssdlite320_mobilenet_v3_large"
@@ -15,10 +15,8 @@ LITE = "ssdlite320_mobilenet_v3_large"
 
 @pytest.fixture(autouse=True)
 def _threads():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)  # two OpenMP threads on a loaded 2-core machine spin-wait
-    yield
-    torch.set_num_threads(before)
+    with torch_threads(1):
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -26,13 +24,11 @@ def entry():
     """The registry entry, through the hook, without importing the other installed plugins."""
     import loop_ssd.plugin
 
-    pm = make_plugin_manager(load_entry_points=False)
-    pm.register(loop_ssd.plugin)
-    return build_registry(pm, store_configs=False).get("ssd")
+    return registry_entry(loop_ssd.plugin, "ssd")
 
 
 def test_the_entry_point_registers_it():
-    entry = build_registry(make_plugin_manager(), store_configs=False).get("ssd")
+    entry = installed_entry("ssd")
     assert entry.module == "loop_ssd.plugin" and entry.distribution == "loop-ssd"
 
 

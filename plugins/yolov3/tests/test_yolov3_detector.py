@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from loop_core.plugins import build_registry, make_plugin_manager
 from loop_yolov3.plugin import CONFIG
 from loop_core.backbone_weights import BackboneWeightsError
-from loop_core.testing import check_backbone_freezes, check_detections
+from loop_core.testing import (check_backbone_freezes, check_detections, installed_entry,
+                               registry_entry, torch_threads)
 from loop_core.testing import rectangles as _rectangles
 
 TINY = {"variant": "tiny", "width_multiple": 0.25, "strides": [8, 16], "input_size": 64,
@@ -16,11 +16,8 @@ TINY = {"variant": "tiny", "width_multiple": 0.25, "strides": [8, 16], "input_si
 
 @pytest.fixture(autouse=True)
 def _threads():
-    # one thread: on a loaded 2-core machine two OpenMP threads spin-wait and run ~30x slower
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+    with torch_threads(1):
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -28,13 +25,11 @@ def entry():
     """The registry entry, through the hook, without importing the other installed plugins."""
     import loop_yolov3.plugin
 
-    pm = make_plugin_manager(load_entry_points=False)
-    pm.register(loop_yolov3.plugin)
-    return build_registry(pm, store_configs=False).get("yolov3")
+    return registry_entry(loop_yolov3.plugin, "yolov3")
 
 
 def test_the_entry_point_registers_it():
-    entry = build_registry(make_plugin_manager(), store_configs=False).get("yolov3")
+    entry = installed_entry("yolov3")
     assert entry.module == "loop_yolov3.plugin" and entry.distribution == "loop-yolov3"
 
 
