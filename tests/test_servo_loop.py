@@ -136,6 +136,10 @@ def test_run_cell_summary_and_outputs(tmp_path):
     assert len(data["runs"]["plain"]) == 4 and data["runs"]["plain"][3]["scene"] == 1
     for name in ("servo.md", "errors_box_brown.png", "strip.png"):
         assert (tmp_path / name).stat().st_size > 100
+    fails = data["failures"]["symmetric"]
+    assert sum(fails["overall"].values()) == 4
+    assert fails["box_brown"]["grasped"] == 2  # the flipping oracle grasps it with the sym law
+    assert "| symmetric | 4 |" in (tmp_path / "servo.md").read_text()
     strip = image_strip(result.strip, tmp_path / "s.png", count=3, height=90)
     assert strip.shape[0] == 90 and strip.shape[1] > 3 * 100
 

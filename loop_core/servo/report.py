@@ -123,10 +123,13 @@ def episode_record(ep: Episode, scene: int) -> dict:
 
 
 def write_outputs(out, result, summary: dict, config: dict, plot_parts: Sequence[str] = ()) -> str:
-    """Write ``servo.json`` (config, summary, every run), ``servo.md`` (the table),
-    ``errors_<part>.png`` per plotted part and ``strip.png`` (if a run was kept) under ``out``;
-    return the Markdown table."""
+    """Write ``servo.json`` (config, summary, failure modes, every run), ``servo.md`` (the success
+    table and the failure modes, :mod:`loop_core.servo.failures`), ``errors_<part>.png`` per
+    plotted part and ``strip.png`` (if a run was kept) under ``out``; return the Markdown of both
+    tables."""
     from loop_core.io import atomic_write_json, atomic_write_text
+    from loop_core.servo.episode import ServoConfig
+    from loop_core.servo.failures import failure_table, markdown_failures
 
     out = Path(out)
     n_targets = {law: len(eps) for law, eps in result.episodes.items()}
@@ -134,9 +137,15 @@ def write_outputs(out, result, summary: dict, config: dict, plot_parts: Sequence
     for law, eps in result.episodes.items():
         per_scene = n_targets[law] // max(len(result.scenes), 1)
         runs[law] = [episode_record(ep, i // max(per_scene, 1)) for i, ep in enumerate(eps)]
-    table = markdown_table(summary)
+    tol = {**{"tol_px": ServoConfig.tol_px, "tol_deg": ServoConfig.tol_deg},
+           **{k: v for k, v in (config.get("servo") or {}).items() if k in ("tol_px", "tol_deg")}}
+    failures = {law: failure_table(records, float(tol["tol_px"]), float(tol["tol_deg"]))
+                for law, records in runs.items()}
+    table = (markdown_table(summary) + "\nWhy runs fail (share of the runs, "
+             "`loop_core.servo.failures`):\n\n" + markdown_failures(failures))
     atomic_write_json(out / "servo.json", {"config": config, "summary": summary,
-                                           "scenes": result.scenes, "runs": runs})
+                                           "failures": failures, "scenes": result.scenes,
+                                           "runs": runs})
     head = (f"# loop servo: grasp success ({config.get('scenes')} scenes per part)\n\n"
             f"detector: `{config.get('detector')}`\n\n")
     atomic_write_text(out / "servo.md", head + table)

@@ -11,6 +11,14 @@ matches its size (IoU of the two boxes centred together), in the grid cell holdi
 anchor learns objectness 1, the box and the class; predictions that overlap a ground truth by more
 than ``ignore_iou`` without being assigned are left out of the objectness loss; every other
 prediction learns objectness 0.
+
+Centre term (``weights["xy"] > 0``): the GIoU of a large box hardly changes when its centre moves
+by a fraction of a cell (a 100 px box, 8 px cell: at most 0.08), so a short training leaves the
+offsets near the cell centre and every centre snaps to it (up to half a cell off: 6 image px for
+the default detector, more than the servo's 4 px alignment test). ``loss_xy`` adds, per positive,
+the Bernoulli KL divergence between the wanted offset in the cell ``frac`` in ``[0, 1)`` and
+``sigmoid(tx)`` (and the same in y): zero for the right centre, gradient ``sigmoid(tx) - frac``
+in logit space whatever the box size.
 """
 
 from __future__ import annotations
@@ -20,7 +28,7 @@ from torch.nn import functional as F
 from torchvision.ops import box_iou, generalized_box_iou_loss
 
 MAX_EXP = 8.0  # clamp of tw, th before exp (a box at most e^8 times its anchor)
-DEFAULT_WEIGHTS = {"box": 2.0, "obj": 1.0, "cls": 1.0}
+DEFAULT_WEIGHTS = {"box": 2.0, "obj": 1.0, "cls": 1.0, "xy": 0.0}
 
 
 def grid_xy(h: int, w: int, device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -102,11 +110,25 @@ def assign_targets(targets: list[dict], anchors: torch.Tensor, strides, shapes) 
     return out
 
 
+def centre_offsets(boxes: torch.Tensor, index: torch.Tensor, stride: int) -> torch.Tensor:
+    """Where the centres of ``boxes`` (P, 4) xyxy network px lie in their cells ``index`` (P, 4)
+    ``(b, a, gy, gx)``: (P, 2) ``(fx, fy)`` in ``[0, 1]``."""
+    centre = (boxes[:, :2] + boxes[:, 2:]) / 2 / stride
+    return (centre - torch.stack([index[:, 3], index[:, 2]], 1).float()).clamp(0.0, 1.0)
+
+
+def offset_kl(logits: torch.Tensor, frac: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """Bernoulli KL divergence ``KL(frac || sigmoid(logits))`` (elementwise, same shape): BCE with
+    logits minus the entropy of ``frac``, so 0 exactly when ``sigmoid(logits) == frac``."""
+    f = frac.clamp(eps, 1.0 - eps)
+    entropy = -(f * torch.log(f) + (1.0 - f) * torch.log1p(-f))
+    return F.binary_cross_entropy_with_logits(logits, frac, reduction="none") - entropy
+
+
 def _mse_box_loss(p, boxes, stride, anchors_pos, index, image_area):
     """YOLOv3's original box loss: squared error on (sigmoid(tx), sigmoid(ty), tw, th), weighted by
     ``2 - w * h / image_area`` so small boxes count more."""
-    centre = (boxes[:, :2] + boxes[:, 2:]) / 2 / stride
-    frac = centre - torch.stack([index[:, 3], index[:, 2]], 1).float()
+    frac = centre_offsets(boxes, index, stride)
     wh = (boxes[:, 2:] - boxes[:, :2]).clamp(min=1e-3)
     twh = torch.log(wh / anchors_pos)
     weight = 2.0 - wh.prod(1) / image_area
@@ -123,10 +145,11 @@ def yolo_loss(preds: dict[int, tuple], targets: list[dict], anchors: torch.Tenso
     :param targets: per image ``boxes`` (N, 4) xyxy network pixels and ``labels`` (N,) in 0..C-1.
     :param anchors: ``(L * A, 2)`` anchors, finest stride first.
     :param box_loss: ``giou`` (1 - generalised IoU of the decoded box) or ``mse`` (YOLOv3's).
-    :param weights: multipliers ``{"box", "obj", "cls"}`` of the three terms (missing keys take
-        :data:`DEFAULT_WEIGHTS`).
-    :return: ``{"loss_box", "loss_obj", "loss_cls"}``, scalars, each a sum over predictions
-        divided by the number of positives (at least 1), so independent of the batch size.
+    :param weights: multipliers ``{"box", "obj", "cls", "xy"}`` of the terms (missing keys take
+        :data:`DEFAULT_WEIGHTS`; ``xy`` is the centre term of the module docstring).
+    :return: ``{"loss_box", "loss_obj", "loss_cls"}`` (and ``"loss_xy"`` when its weight is > 0),
+        scalars, each a sum over predictions divided by the number of positives (at least 1), so
+        independent of the batch size.
     """
     if box_loss not in ("giou", "mse"):
         raise ValueError(f"detector.box_loss={box_loss!r}: choose one of giou, mse")
@@ -137,7 +160,7 @@ def yolo_loss(preds: dict[int, tuple], targets: list[dict], anchors: torch.Tenso
     assigned = assign_targets(targets, anchors, strides, shapes)
     num_pos = max(1, sum(len(a["labels"]) for a in assigned))
     zero = sum(p.sum() + pc.sum() for p, pc in preds.values()) * 0.0
-    l_box, l_obj, l_cls = zero, zero, zero
+    l_box, l_obj, l_cls, l_xy = zero, zero, zero, zero
     for level, s in enumerate(strides):
         (p, pc), asg = preds[s], assigned[level]
         anc = anchors[level * num_a:(level + 1) * num_a]
@@ -161,11 +184,17 @@ def yolo_loss(preds: dict[int, tuple], targets: list[dict], anchors: torch.Tenso
                 image_area = float(p.shape[2] * p.shape[3] * s * s)
                 l_box = l_box + _mse_box_loss(pos, asg["boxes"], s, anc[a], asg["index"],
                                               image_area)
+            if w["xy"] > 0:
+                frac = centre_offsets(asg["boxes"], asg["index"], s)
+                l_xy = l_xy + offset_kl(pos[:, :2], frac).sum()
             onehot = F.one_hot(asg["labels"], num_classes).to(pos.dtype)
             pos_cls = pc[b, a if pc.shape[1] > 1 else torch.zeros_like(a), gy, gx]
             l_cls = l_cls + F.binary_cross_entropy_with_logits(pos_cls, onehot, reduction="sum")
         l_obj = l_obj + F.binary_cross_entropy_with_logits(
             p[..., 4], obj_target, weight=obj_weight, reduction="sum")
-    return {"loss_box": w["box"] * l_box / num_pos, "loss_obj": w["obj"] * l_obj / num_pos,
-            "loss_cls": w["cls"] * l_cls / num_pos}
+    out = {"loss_box": w["box"] * l_box / num_pos, "loss_obj": w["obj"] * l_obj / num_pos,
+           "loss_cls": w["cls"] * l_cls / num_pos}
+    if w["xy"] > 0:
+        out["loss_xy"] = w["xy"] * l_xy / num_pos
+    return out
 

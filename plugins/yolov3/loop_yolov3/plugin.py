@@ -24,7 +24,7 @@ CONFIG = {
     "multi_label": False,         # eval: one box per class above threshold, not only the best
     "ignore_iou": 0.5,            # loss: unassigned predictions above this IoU are not negatives
     "box_loss": "giou",           # giou | mse (YOLOv3's original)
-    "loss_weights": {"box": 2.0, "obj": 1.0, "cls": 1.0},
+    "loss_weights": {"box": 2.0, "obj": 1.0, "cls": 1.0, "xy": 0.0},  # xy: centre term (loss.py)
     "kmeans_seed": 0,
 }
 

@@ -1,5 +1,6 @@
 """Decoding, target assignment and post-processing of the YOLOv3 head (pure tensor functions)."""
 
+import pytest
 import torch
 
 from loop_yolov3.loss import assign_targets, decode_boxes, yolo_loss
@@ -61,3 +62,33 @@ def test_select_detections_threshold_per_class_nms_and_cap():
     multi = select_detections(boxes[:1], obj[:1], torch.tensor([[5.0, 4.0]]), 0.1, 0.5, 10,
                               multi_label=True)
     assert sorted(multi["labels"].tolist()) == [0, 1]
+
+
+def test_centre_term_zero_at_the_right_offset_and_pulls_towards_it():
+    from loop_yolov3.loss import offset_kl
+
+    frac = torch.tensor([0.04, 0.5, 0.9])
+    exact = torch.log(frac / (1 - frac))
+    assert torch.allclose(offset_kl(exact, frac), torch.zeros(3), atol=1e-5)
+    logits = torch.zeros(3, requires_grad=True)  # every offset at the cell centre
+    kl = offset_kl(logits, frac)
+    assert kl[0] > 0 and kl[2] > 0 and kl[1].abs() < 1e-6
+    kl.sum().backward()
+    # the gradient in logit space is sigmoid(t) - frac, however large the box
+    torch.testing.assert_close(logits.grad, 0.5 - frac)
+
+
+def test_centre_term_only_with_its_weight_and_it_sees_a_centre_off_the_cell_centre():
+    p8, p16 = torch.zeros(1, 2, 4, 4, 5), torch.zeros(1, 2, 2, 2, 5)
+    c8, c16 = torch.zeros(1, 1, 4, 4, 3), torch.zeros(1, 1, 2, 2, 3)
+    preds = {8: (p8, c8), 16: (p16, c16)}
+    centred = [{"boxes": torch.tensor([[7.0, 7.0, 17.0, 17.0]]), "labels": torch.tensor([2])}]
+    # the same box 3 px to the left: centre (9, 12), 1/8 into cell gx=1 in x, the middle in y
+    shifted = [{"boxes": torch.tensor([[4.0, 7.0, 14.0, 17.0]]), "labels": torch.tensor([2])}]
+    assert "loss_xy" not in yolo_loss(preds, centred, ANCHORS, 3)
+    on = {"xy": 1.0}
+    assert yolo_loss(preds, centred, ANCHORS, 3, weights=on)["loss_xy"].item() < 1e-5
+    off = yolo_loss(preds, shifted, ANCHORS, 3, weights=on)["loss_xy"].item()
+    assert off > 0.1
+    assert yolo_loss(preds, shifted, ANCHORS, 3, weights={"xy": 2.0})["loss_xy"].item() == \
+        pytest.approx(2 * off)
