@@ -77,17 +77,34 @@ def _run(make_detector, quick: bool, detector_figures: dict, table_name: str) ->
     result = run_cell(make_detector, cell, servo, raw["laws"], scenes, seed=0, gripper=gripper,
                       progress=not quick)
     summary = summarize(result, servo.symmetric_parts)
+    failures = _failures(result, servo)
     figures = {"scenes": scenes, "runs_per_law": len(next(iter(result.episodes.values()))),
                "camera": f"{cell.width}x{cell.height}, {cell.height_mm:g} mm, "
                          f"{cell.camera().scale():.3g} px/mm",
                "servo": f"k_t {servo.k_t}, k_theta {servo.k_theta}, tol {servo.tol_px} px / "
                         f"{servo.tol_deg} deg, settle {servo.settle}, budget {servo.max_steps}",
                **detector_figures, **_figures(summary)}
+    for law, table in failures.items():
+        runs = max(1, sum(table["overall"].values()))
+        figures.update({f"{law}.failures.{mode}": round(n / runs, 4)
+                        for mode, n in table["overall"].items()})
     if not quick:
+        from loop_core.servo.failures import markdown_failures
+
         atomic_write_text(RESULTS_DIR / f"{table_name}.md",
                           f"# {table_name}\n\n{scenes} scenes per part, "
-                          f"{figures['camera']}; {figures['servo']}\n\n" + markdown_table(summary))
+                          f"{figures['camera']}; {figures['servo']}\n\n" + markdown_table(summary)
+                          + "\nWhy runs fail (`loop_core.servo.failures`):\n\n"
+                          + markdown_failures(failures))
     return figures
+
+
+def _failures(result, servo) -> dict:
+    from loop_core.servo.failures import failure_table
+    from loop_core.servo.report import episode_record
+
+    return {law: failure_table([episode_record(ep, 0) for ep in eps], servo.tol_px,
+                               servo.tol_deg) for law, eps in result.episodes.items()}
 
 
 @benchmark("servo_oracle", "simulated visual-servo pick-and-place, noisy oracle detector: grasp "
@@ -113,3 +130,94 @@ if CHECKPOINT.is_file():
         shown = CHECKPOINT.relative_to(ROOT) if CHECKPOINT.is_relative_to(ROOT) else CHECKPOINT
         return _run(lambda rng: det, quick, {"checkpoint": str(shown),
                                              "score_threshold": threshold}, "servo_loop10")
+
+
+def centre_sweep(detector, cell, scenes: int, offsets_px, parts=None, seed: int = 0) -> list[dict]:
+    """The detected centre of each part seen by a camera aligned on it (image heading 0) and then
+    shifted by each of ``offsets_px`` along the image x axis and along the y axis, in ``scenes``
+    servo scenes (``detector`` as in :mod:`loop_core.servo.detectors`): one record
+    ``{"part", "axis", "offset", "true", "obs"}`` per view (``true`` and
+    ``obs``: the true and detected centre minus the image centre, px; ``obs`` is ``None`` when
+    the part was not detected within 30 px)."""
+    import numpy as np
+
+    from loop_core.servo.run import make_scene
+    from loop_core.servo.sim import EyeInHand, Pose, camera_to_table_velocity
+    from loop_core.synth.parts import PART_NAMES
+
+    records = []
+    for s in range(scenes):
+        layout, family, bseed = make_scene(seed, s, cell)
+        sim = EyeInHand(layout, cell.camera(), background=family, background_seed=bseed,
+                        shadow=cell.shadow, noise_sigma=cell.noise_sigma,
+                        rng=np.random.default_rng([seed, s, 7]))
+        for k, cls in enumerate(layout.parts):
+            name = PART_NAMES[int(cls)]
+            if parts is not None and name not in parts:
+                continue
+            x, y, psi = layout.poses[k]
+            for axis in (0, 1):
+                for off in offsets_px:
+                    shift = np.zeros(2)
+                    shift[axis] = off
+                    d = camera_to_table_velocity(shift / sim.px_per_mm, psi)
+                    sim.reset(Pose(float(x - d[0]), float(y - d[1]), float(psi)))
+                    image, gt, vis = sim.view()
+                    det = detector(image, (gt, layout.parts, vis))
+                    true = gt[k, :2] - sim.centre
+                    obs = None
+                    sel = np.flatnonzero(det["cls"] == cls)
+                    if len(sel):
+                        dist = np.linalg.norm(det["obb"][sel, :2] - gt[k, :2], axis=1)
+                        if dist.min() <= 30.0:
+                            obs = det["obb"][sel[np.argmin(dist)], :2] - sim.centre
+                    records.append({"part": name, "axis": "xy"[axis], "offset": float(off),
+                                    "true": true.tolist(),
+                                    "obs": None if obs is None else obs.tolist()})
+    return records
+
+
+def centre_figures(records: list[dict], tol_px: float) -> dict:
+    """Centre error statistics of :func:`centre_sweep`'s records: detected share, ``|obs - true|``
+    mean / median / 90th percentile (px, overall and per shift axis), and ``pass_rate``: of the
+    detected views whose true centre is within ``tol_px / 2`` of the image centre, the share
+    whose observed centre passes the servo's ``|e_t| <= tol_px`` test."""
+    import numpy as np
+
+    found = [r for r in records if r["obs"] is not None]
+    fig = {"views": len(records), "detected": round(len(found) / max(1, len(records)), 4)}
+    if not found:
+        return fig
+    err = np.array([np.hypot(*np.subtract(r["obs"], r["true"])) for r in found])
+    fig.update({"centre_err_px.mean": round(float(err.mean()), 2),
+                "centre_err_px.median": round(float(np.median(err)), 2),
+                "centre_err_px.p90": round(float(np.percentile(err, 90)), 2)})
+    for axis in "xy":
+        e = [abs(r["obs"][i] - r["true"][i]) for r in found if r["axis"] == axis
+             for i in [0 if axis == "x" else 1]]
+        if e:
+            fig[f"shift_{axis}.axis_err_px.mean"] = round(float(np.mean(e)), 2)
+    near = [r for r in found if np.hypot(*r["true"]) <= tol_px / 2]
+    if near:
+        fig["pass_rate"] = round(float(np.mean([np.hypot(*r["obs"]) <= tol_px for r in near])), 4)
+    return fig
+
+
+if CHECKPOINT.is_file():
+    @benchmark("servo_centre", "centre precision of the trained demo LOOP_10 model in servo views: "
+                               "detected centre vs true, camera aligned on each part and shifted "
+                               "-6..6 px along x and y, 2 scenes")
+    def bench_servo_centre(quick: bool) -> dict:
+        import numpy as np
+
+        from loop_core.servo.detectors import checkpoint_detector
+
+        servo, cell, _, _, _ = _settings()
+        det = checkpoint_detector(CHECKPOINT, score_threshold=0.1)
+        offsets = np.linspace(-6.0, 6.0, 5 if quick else 9)
+        records = centre_sweep(det, cell, 1 if quick else 2, offsets,
+                               parts=("glue", "screwdriver") if quick else None)
+        shown = CHECKPOINT.relative_to(ROOT) if CHECKPOINT.is_relative_to(ROOT) else CHECKPOINT
+        return {"checkpoint": str(shown), "offsets_px": f"{offsets[0]:g}..{offsets[-1]:g} "
+                f"({len(offsets)} per axis)", "tol_px": servo.tol_px,
+                **centre_figures(records, servo.tol_px)}

@@ -43,3 +43,32 @@ def test_unknown_benchmark_is_an_error():
 
     with pytest.raises(SystemExit, match="unknown benchmark"):
         harness.run(["no_such_bench"], quick=True)
+
+
+def test_centre_sweep_sees_a_grid_snapping_detector():
+    import numpy as np
+
+    from bench.bench_servo import centre_figures, centre_sweep
+    from loop_core.servo.oracle import OracleDetector, OracleNoise
+    from loop_core.servo.run import CellConfig
+
+    cell = CellConfig(width=320, height=240, parts=("glue", "box_brown"), region_mm=(260.0, 200.0),
+                      backgrounds=("black",))
+    exact = OracleDetector(OracleNoise(position_px=0.0, angle_deg=0.0),
+                           np.random.default_rng(0))
+    centre = np.array([cell.width / 2, cell.height / 2])
+
+    def snapping(image, truth):  # centres on a 12 px grid whose lines cross the image centre
+        det = exact(image, truth)
+        det["obb"] = det["obb"].copy()
+        cell_xy = np.floor((det["obb"][:, :2] - centre) / 12.0)
+        det["obb"][:, :2] = centre + 12.0 * (cell_xy + 0.5)
+        return det
+
+    offsets = [-3.0, -1.0, 1.0, 3.0]
+    good = centre_figures(centre_sweep(exact, cell, 1, offsets), tol_px=4.0)
+    bad = centre_figures(centre_sweep(snapping, cell, 1, offsets), tol_px=4.0)
+    assert good["views"] == 2 * 2 * len(offsets) and good["detected"] == 1.0
+    assert good["centre_err_px.p90"] < 0.01 and good["pass_rate"] == 1.0
+    # every snapped centre is at least 6 px (half a cell) from the image centre in x and y
+    assert bad["pass_rate"] == 0.0 and bad["centre_err_px.mean"] > 3.0
