@@ -125,11 +125,12 @@ if CHECKPOINT.is_file():
     def bench_servo_loop10(quick: bool) -> dict:
         from loop_core.servo.detectors import checkpoint_detector
 
-        threshold = 0.1  # loop servo's default (docs/servo.md)
-        det = checkpoint_detector(CHECKPOINT, score_threshold=threshold)
+        servo = _settings()[0]  # conf/servo.yaml: acquire 0.1, track 0.03
+        det = checkpoint_detector(CHECKPOINT, score_threshold=servo.score_floor)
         shown = CHECKPOINT.relative_to(ROOT) if CHECKPOINT.is_relative_to(ROOT) else CHECKPOINT
         return _run(lambda rng: det, quick, {"checkpoint": str(shown),
-                                             "score_threshold": threshold}, "servo_loop10")
+                                             "acquire_score": servo.acquire_score,
+                                             "track_score": servo.track_score}, "servo_loop10")
 
 
 def centre_sweep(detector, cell, scenes: int, offsets_px, parts=None, seed: int = 0) -> list[dict]:
@@ -213,7 +214,7 @@ if CHECKPOINT.is_file():
         from loop_core.servo.detectors import checkpoint_detector
 
         servo, cell, _, _, _ = _settings()
-        det = checkpoint_detector(CHECKPOINT, score_threshold=0.1)
+        det = checkpoint_detector(CHECKPOINT, score_threshold=servo.acquire_score)
         offsets = np.linspace(-6.0, 6.0, 5 if quick else 9)
         records = centre_sweep(det, cell, 1 if quick else 2, offsets,
                                parts=("glue", "screwdriver") if quick else None)

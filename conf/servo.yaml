@@ -10,9 +10,6 @@ method: oracle            # oracle (noisy ground truth, see `oracle` below), or 
                           # (`loop plugins`, fitted on the dataset's training scenes); ignored when
                           # checkpoint is set
 checkpoint: null          # a checkpoint written by `loop train`: drive the cell with that LOOP model
-score_threshold: 0.1      # detections below this score are ignored (checkpoint / baseline); a LOOP model
-                          # spreads a part's score over neighbouring bins and baselines score by inlier
-                          # fraction, so true detections often score 0.1-0.3 (0.3 lost most targets)
 scenes: 20                # scenes; every target part is servoed once per scene, with every law
 laws: [plain, symmetric]  # plain: the paper's first law for all parts; symmetric: e_theta_sym for
                           # servo.symmetric_parts, the plain law for the others
@@ -38,6 +35,11 @@ servo:
   max_steps: 60           # step budget (camera moves, misses included)
   gate_mm: 40.0           # the tracker's gate (nearest detection in table coordinates)
   symmetric_parts: [artifact_orange, box_brown]   # parts that get e_theta_sym under law=symmetric
+  acquire_score: 0.1      # least score of the first pick of the target; a LOOP model spreads a part's
+                          # score over neighbouring bins and baselines score by inlier fraction, so
+                          # true detections often score 0.1-0.3 (0.3 lost most targets)
+  track_score: 0.03       # least score of a detection that continues the track (near its last place,
+                          # same class): views of a tracked part that score 0.04-0.09 are not misses
 
 gripper:
   jaw_tol_mm: 8.0         # the true centre must be this close to the gripper centre

@@ -87,7 +87,7 @@ def test_checkpoint_detector_and_command_in_process(tiny_checkpoint, tmp_path, c
     assert out["obb"].shape[1] == 5 and len(out["obb"]) == len(out["cls"]) == len(out["score"])
     assert set(out["cls"].tolist()) <= {part_index("box_brown"), part_index("glue")}
     cfg = compose("servo", [f"checkpoint={tiny_checkpoint}", f"out={tmp_path / 'o'}",
-                            "score_threshold=0.0", *SMALL[:-2], "servo.max_steps=2",
+                            "servo.acquire_score=0.0", *SMALL[:-2], "servo.max_steps=2",
                             "plot_parts=[]", "strip=null"])
     assert command.main(cfg) == 0
     data = json.loads((tmp_path / "o" / "servo.json").read_text())

@@ -86,6 +86,42 @@ def test_most_confident_target_and_tracking_gate():
     assert select_target(det, cam, CLIP, None, 40.0) is None
 
 
+def test_a_new_target_needs_acquire_score_a_tracked_one_track_score():
+    cam = CAM.with_pose(x_mm=0.0, y_mm=0.0, yaw=0.0)
+    det = {"obb": np.array([[100.0, 100, 40, 20, 0], [160.0, 60, 40, 20, 0]]),
+           "cls": np.array([GLUE, GLUE]), "score": np.array([0.05, 0.08])}
+    assert select_target(det, cam, GLUE, None, 40.0, acquire_score=0.1) is None
+    assert select_target(det, cam, GLUE, None, 40.0, acquire_score=0.07) == 1
+    near0 = image_to_table(cam, [102.0, 98.0])
+    assert select_target(det, cam, GLUE, near0, 40.0, acquire_score=0.1, track_score=0.03) == 0
+    assert select_target(det, cam, GLUE, near0, 40.0, acquire_score=0.1, track_score=0.06) is None
+    assert ServoConfig(acquire_score=0.1, track_score=0.03).score_floor == 0.03
+    with pytest.raises(ValueError, match="track_score"):
+        ServoConfig(track_score=1.5)
+
+
+def test_weak_views_of_a_tracked_target_are_not_misses(sim):
+    """A detector whose score drops under the acquire threshold once the camera is close (as a
+    LOOP model's does in some views): with one threshold the run is lost, with a lower track
+    threshold it converges."""
+    oracle = OracleDetector(OracleNoise(position_px=0.5, angle_deg=0.5), np.random.default_rng(0))
+
+    def fading(image, truth):
+        det = oracle(image, truth)
+        h, w = image.shape[:2]
+        off = np.hypot(det["obb"][:, 0] - w / 2, det["obb"][:, 1] - h / 2)
+        det["score"] = np.where(off < 10.0, 0.05, det["score"])  # the start is 18 px off
+        return det
+
+    eps = {}
+    for track in (0.1, 0.03):
+        sim.reset(_start(sim, 0, 0.3))
+        cfg = ServoConfig(acquire_score=0.1, track_score=track, max_steps=30)
+        eps[track] = run_episode(sim, fading, cfg, GLUE, 0)
+    assert not eps[0.1].converged and eps[0.1].misses > 10
+    assert eps[0.03].success and eps[0.03].misses == 0
+
+
 def test_unknown_target_picks_the_most_confident_part_and_grasps_it(sim):
     sim.reset(_start(sim, 2, 0.5, offset=(0.0, 0.0)))
     det = OracleDetector(OracleNoise(position_px=0.5, angle_deg=0.5), np.random.default_rng(0))

@@ -5,16 +5,17 @@ from __future__ import annotations
 HELP = "simulate the paper's visual-servo pick-and-place (both laws) and report grasp success"
 
 
-def make_detector_factory(cfg):
-    """``(rng -> detector, description dict)`` from the config (oracle, checkpoint or baseline)."""
+def make_detector_factory(cfg, score_floor: float):
+    """``(rng -> detector, description dict)`` from the config (oracle, checkpoint or baseline);
+    real detectors return their detections down to ``score_floor`` (``ServoConfig.score_floor``)."""
     from loop_core.model_io import to_plain
     from loop_core.servo.detectors import baseline_detector, checkpoint_detector
     from loop_core.servo.oracle import OracleDetector, OracleNoise
 
     if cfg.checkpoint:
-        det = checkpoint_detector(cfg.checkpoint, float(cfg.score_threshold))
+        det = checkpoint_detector(cfg.checkpoint, score_floor)
         return (lambda rng: det), {"kind": "checkpoint", "checkpoint": str(cfg.checkpoint),
-                                   "score_threshold": float(cfg.score_threshold)}
+                                   "score_floor": score_floor}
     if cfg.method == "oracle":
         o = to_plain(cfg.oracle)
         try:
@@ -24,7 +25,7 @@ def make_detector_factory(cfg):
         return (lambda rng: OracleDetector(noise, rng)), {"kind": "oracle", **noise.as_dict()}
     det = baseline_detector(str(cfg.method), cfg.dataset.root,
                             float(cfg.dataset.get("visibility_threshold", 0.5)),
-                            float(cfg.score_threshold))
+                            score_floor)
     return (lambda rng: det), {"kind": "baseline", "method": str(cfg.method),
                                "dataset": str(cfg.dataset.root)}
 
@@ -51,7 +52,7 @@ def main(cfg) -> int:
     laws = [str(law) for law in cfg.laws]
     if not laws or any(law not in LAWS for law in laws):
         raise SystemExit(f"conf/servo.yaml: laws={laws}; choose among {', '.join(LAWS)}")
-    factory, detector_info = make_detector_factory(cfg)
+    factory, detector_info = make_detector_factory(cfg, servo.score_floor)
     strip = (int(cfg.strip.scene), str(cfg.strip.part)) if cfg.get("strip") else None
     result = run_cell(factory, cell, servo, laws, int(cfg.scenes), int(cfg.seed), gripper, strip)
     summary = summarize(result, servo.symmetric_parts)

@@ -4,11 +4,19 @@ Each control step renders the eye-in-hand view, runs the detector and picks the 
 
 * the first time, the most confident detection of ``target_class`` (the user's choice) or, with
   no class given, the most confident detection of any class (whose class then becomes the
-  target's);
+  target's), among those scoring at least ``acquire_score``;
 * afterwards, the detection of the target's class whose centre, in table coordinates, is nearest
   to the target's last known table position, if within ``gate_mm`` (the camera moves, so image
-  positions are not comparable across steps; table positions are). A step without such a
-  detection is a *miss*: the camera holds still and the step counts against the budget.
+  positions are not comparable across steps; table positions are), among those scoring at least
+  ``track_score``. A step without such a detection is a *miss*: the camera holds still and the
+  step counts against the budget.
+
+Two thresholds, as ByteTrack associates its low-score detections with existing tracks: a part
+already tracked is known to be there, so a weak detection of its class at the place it was is
+evidence enough, while a new target needs a confident one. A LOOP model spreads a part's score
+over neighbouring angle bins and some views of a part score 0.04-0.09; with one threshold of 0.1
+those views were misses, and as the camera waits on a miss the target stayed lost (12% of the
+runs of the 20-minute model; see docs/servo.md).
 
 Then, once the target has been aligned (:func:`loop_core.servo.control.is_aligned`) in ``settle``
 consecutive views, the run stops and the last detection gives the grasp pose; otherwise the law's
@@ -44,6 +52,9 @@ class ServoConfig:
     :param settle: consecutive aligned views needed to stop (1: stop on the first aligned view;
         2, the default, also asks the next view to agree, as a cell would before it commits to a
         grasp; the camera keeps following the law meanwhile).
+    :param acquire_score: the least score of the first pick of the target.
+    :param track_score: the least score of a detection that continues the track (see the module
+        docstring); detectors must return detections down to ``min(acquire_score, track_score)``.
     """
 
     law: str = "plain"
@@ -55,6 +66,8 @@ class ServoConfig:
     gate_mm: float = 40.0
     settle: int = 2
     symmetric_parts: tuple[str, ...] = DEFAULT_SYMMETRIC
+    acquire_score: float = 0.0
+    track_score: float = 0.0
 
     def __post_init__(self):
         if self.law not in LAWS:
@@ -66,6 +79,14 @@ class ServoConfig:
         if self.max_steps < 0 or self.k_t <= 0 or self.k_theta <= 0 or self.settle < 1:
             raise ValueError(f"servo: max_steps must be >= 0, the gains > 0 and settle >= 1, "
                              f"got {self}")
+        if not (0 <= self.acquire_score <= 1 and 0 <= self.track_score <= 1):
+            raise ValueError(f"servo: acquire_score and track_score must be in [0, 1], got "
+                             f"{self.acquire_score} and {self.track_score}")
+
+    @property
+    def score_floor(self) -> float:
+        """The least score a detector must return for this loop."""
+        return min(self.acquire_score, self.track_score)
 
 
 @dataclass
@@ -107,15 +128,20 @@ class Episode:
                 "grasp": None if self.grasp is None else self.grasp.as_dict()}
 
 
-def select_target(det: dict, camera, target_class: int | None, track_xy, gate_mm: float
-                  ) -> int | None:
+def select_target(det: dict, camera, target_class: int | None, track_xy, gate_mm: float,
+                  acquire_score: float = 0.0, track_score: float = 0.0) -> int | None:
     """Index of the target among ``det``'s detections, or ``None`` (see the module docstring).
 
     :param track_xy: the target's last table position ``(2,)`` mm, or ``None`` before the first
-        pick (then the most confident detection of ``target_class``, or of any class, wins).
+        pick (then the most confident detection of ``target_class``, or of any class, scoring
+        at least ``acquire_score`` wins; afterwards detections need ``track_score``).
     """
     cls = np.asarray(det["cls"]).reshape(-1)
-    cand = np.arange(len(cls)) if target_class is None else np.nonzero(cls == target_class)[0]
+    score = np.asarray(det["score"], dtype=np.float64).reshape(-1)
+    ok = score >= (acquire_score if track_xy is None else track_score)
+    if target_class is not None:
+        ok &= cls == target_class
+    cand = np.flatnonzero(ok)
     if len(cand) == 0:
         return None
     if track_xy is None:
@@ -148,7 +174,8 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
         camera = sim.camera
         image, gt, vis = sim.view()
         det = detector(image, (gt, layout.parts, vis))
-        i = select_target(det, camera, target_class, track_xy, cfg.gate_mm)
+        i = select_target(det, camera, target_class, track_xy, cfg.gate_mm, cfg.acquire_score,
+                          cfg.track_score)
         if i is not None and track_xy is None:
             target_class = int(det["cls"][i])
             symmetric = cfg.law == "symmetric" and PART_NAMES[target_class] in cfg.symmetric_parts
