@@ -39,7 +39,7 @@ servo:
                           # score over neighbouring bins and baselines score by inlier fraction, so
                           # true detections often score 0.1-0.3 (0.3 lost most targets)
   track_score: 0.03       # least score of a detection that continues the track (near its last place,
-                          # same class): views of a tracked part that score 0.04-0.09 are not misses
+                          # same class): views of a tracked part that score 0.03-0.09 are not misses
 
 gripper:
   jaw_tol_mm: 8.0         # the true centre must be this close to the gripper centre

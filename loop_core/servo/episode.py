@@ -14,7 +14,7 @@ Each control step renders the eye-in-hand view, runs the detector and picks the 
 Two thresholds, as ByteTrack associates its low-score detections with existing tracks: a part
 already tracked is known to be there, so a weak detection of its class at the place it was is
 evidence enough, while a new target needs a confident one. A LOOP model spreads a part's score
-over neighbouring angle bins and some views of a part score 0.04-0.09; with one threshold of 0.1
+over neighbouring angle bins and some views of a part score 0.02-0.09; with one threshold of 0.1
 those views were misses, and as the camera waits on a miss the target stayed lost (12% of the
 runs of the 20-minute model; see docs/servo.md).
 
