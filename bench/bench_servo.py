@@ -46,6 +46,11 @@ def _settings():
             Gripper(**raw["gripper"]), OracleNoise(**tuples(raw["oracle"])), raw)
 
 
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository when it is inside it (as the figures record it)."""
+    return str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path)
+
+
 def _figures(summary: dict) -> dict:
     fig = {}
     for law, table in summary.items():
@@ -64,6 +69,7 @@ def _run(make_detector, quick: bool, detector_figures: dict, table_name: str) ->
     from dataclasses import replace
 
     from loop_core.io import atomic_write_text
+    from loop_core.servo.failures import failure_tables, markdown_failures
     from loop_core.servo.report import markdown_table
     from loop_core.servo.run import run_cell, summarize
 
@@ -77,7 +83,7 @@ def _run(make_detector, quick: bool, detector_figures: dict, table_name: str) ->
     result = run_cell(make_detector, cell, servo, raw["laws"], scenes, seed=0, gripper=gripper,
                       progress=not quick)
     summary = summarize(result, servo.symmetric_parts)
-    failures = _failures(result, servo)
+    failures = failure_tables(result.episodes, servo.tol_px, servo.tol_deg)
     figures = {"scenes": scenes, "runs_per_law": len(next(iter(result.episodes.values()))),
                "camera": f"{cell.width}x{cell.height}, {cell.height_mm:g} mm, "
                          f"{cell.camera().scale():.3g} px/mm",
@@ -89,22 +95,12 @@ def _run(make_detector, quick: bool, detector_figures: dict, table_name: str) ->
         figures.update({f"{law}.failures.{mode}": round(n / runs, 4)
                         for mode, n in table["overall"].items()})
     if not quick:
-        from loop_core.servo.failures import markdown_failures
-
         atomic_write_text(RESULTS_DIR / f"{table_name}.md",
                           f"# {table_name}\n\n{scenes} scenes per part, "
                           f"{figures['camera']}; {figures['servo']}\n\n" + markdown_table(summary)
                           + "\nWhy runs fail (`loop_core.servo.failures`):\n\n"
                           + markdown_failures(failures))
     return figures
-
-
-def _failures(result, servo) -> dict:
-    from loop_core.servo.failures import failure_table
-    from loop_core.servo.report import episode_record
-
-    return {law: failure_table([episode_record(ep, 0) for ep in eps], servo.tol_px,
-                               servo.tol_deg) for law, eps in result.episodes.items()}
 
 
 @benchmark("servo_oracle", "simulated visual-servo pick-and-place, noisy oracle detector: grasp "
@@ -127,8 +123,7 @@ if CHECKPOINT.is_file():
 
         servo = _settings()[0]  # conf/servo.yaml: acquire 0.1, track 0.03
         det = checkpoint_detector(CHECKPOINT, score_threshold=servo.score_floor)
-        shown = CHECKPOINT.relative_to(ROOT) if CHECKPOINT.is_relative_to(ROOT) else CHECKPOINT
-        return _run(lambda rng: det, quick, {"checkpoint": str(shown),
+        return _run(lambda rng: det, quick, {"checkpoint": _shown(CHECKPOINT),
                                              "acquire_score": servo.acquire_score,
                                              "track_score": servo.track_score}, "servo_loop10")
 
@@ -193,9 +188,8 @@ def centre_figures(records: list[dict], tol_px: float) -> dict:
     fig.update({"centre_err_px.mean": round(float(err.mean()), 2),
                 "centre_err_px.median": round(float(np.median(err)), 2),
                 "centre_err_px.p90": round(float(np.percentile(err, 90)), 2)})
-    for axis in "xy":
-        e = [abs(r["obs"][i] - r["true"][i]) for r in found if r["axis"] == axis
-             for i in [0 if axis == "x" else 1]]
+    for i, axis in enumerate("xy"):
+        e = [abs(r["obs"][i] - r["true"][i]) for r in found if r["axis"] == axis]
         if e:
             fig[f"shift_{axis}.axis_err_px.mean"] = round(float(np.mean(e)), 2)
     near = [r for r in found if np.hypot(*r["true"]) <= tol_px / 2]
@@ -218,7 +212,7 @@ if CHECKPOINT.is_file():
         offsets = np.linspace(-6.0, 6.0, 5 if quick else 9)
         records = centre_sweep(det, cell, 1 if quick else 2, offsets,
                                parts=("glue", "screwdriver") if quick else None)
-        shown = CHECKPOINT.relative_to(ROOT) if CHECKPOINT.is_relative_to(ROOT) else CHECKPOINT
-        return {"checkpoint": str(shown), "offsets_px": f"{offsets[0]:g}..{offsets[-1]:g} "
-                f"({len(offsets)} per axis)", "tol_px": servo.tol_px,
+        return {"checkpoint": _shown(CHECKPOINT),
+                "offsets_px": f"{offsets[0]:g}..{offsets[-1]:g} ({len(offsets)} per axis)",
+                "tol_px": servo.tol_px,
                 **centre_figures(records, servo.tol_px)}

@@ -33,8 +33,8 @@ MODES = ("grasped", "grasp_missed", "never_detected", "lost", "off_centre", "hea
 
 def _array(values) -> np.ndarray:
     """A trace (list with ``None`` for misses, or an array with ``nan``) as float64 with nan."""
-    return np.array([np.nan if v is None else v for v in np.ravel(np.asarray(values, dtype=object))],
-                    dtype=np.float64)
+    flat = np.ravel(np.asarray(values, dtype=object))
+    return np.array([np.nan if v is None else v for v in flat], dtype=np.float64)
 
 
 def failure_mode(run: Mapping, tol_px: float, tol_deg: float, lost_views: int = 5,
@@ -83,6 +83,14 @@ def failure_table(runs: Iterable[Mapping], tol_px: float, tol_deg: float, **kwar
     return table
 
 
+def failure_tables(episodes: Mapping[str, Iterable], tol_px: float, tol_deg: float
+                   ) -> dict[str, dict[str, dict[str, int]]]:
+    """:func:`failure_table` per law of ``episodes`` (``{law: [Episode, ...]}``, as
+    ``CellResult.episodes``)."""
+    return {law: failure_table([{**ep.summary(), "trace": ep.trace} for ep in eps], tol_px, tol_deg)
+            for law, eps in episodes.items()}
+
+
 def markdown_failures(tables: Mapping[str, Mapping[str, Mapping[str, int]]]) -> str:
     """One row per law (its ``overall`` counts, as % of its runs), one column per mode."""
     head = ["law", "runs"] + list(MODES)
@@ -95,4 +103,4 @@ def markdown_failures(tables: Mapping[str, Mapping[str, Mapping[str, int]]]) -> 
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["MODES", "failure_mode", "failure_table", "markdown_failures"]
+__all__ = ["MODES", "failure_mode", "failure_table", "failure_tables", "markdown_failures"]

@@ -129,7 +129,7 @@ def write_outputs(out, result, summary: dict, config: dict, plot_parts: Sequence
     tables."""
     from loop_core.io import atomic_write_json, atomic_write_text
     from loop_core.servo.episode import ServoConfig
-    from loop_core.servo.failures import failure_table, markdown_failures
+    from loop_core.servo.failures import failure_tables, markdown_failures
 
     out = Path(out)
     n_targets = {law: len(eps) for law, eps in result.episodes.items()}
@@ -137,10 +137,9 @@ def write_outputs(out, result, summary: dict, config: dict, plot_parts: Sequence
     for law, eps in result.episodes.items():
         per_scene = n_targets[law] // max(len(result.scenes), 1)
         runs[law] = [episode_record(ep, i // max(per_scene, 1)) for i, ep in enumerate(eps)]
-    tol = {**{"tol_px": ServoConfig.tol_px, "tol_deg": ServoConfig.tol_deg},
-           **{k: v for k, v in (config.get("servo") or {}).items() if k in ("tol_px", "tol_deg")}}
-    failures = {law: failure_table(records, float(tol["tol_px"]), float(tol["tol_deg"]))
-                for law, records in runs.items()}
+    servo = config.get("servo") or {}
+    failures = failure_tables(result.episodes, float(servo.get("tol_px", ServoConfig.tol_px)),
+                              float(servo.get("tol_deg", ServoConfig.tol_deg)))
     table = (markdown_table(summary) + "\nWhy runs fail (share of the runs, "
              "`loop_core.servo.failures`):\n\n" + markdown_failures(failures))
     atomic_write_json(out / "servo.json", {"config": config, "summary": summary,
