@@ -51,6 +51,10 @@ Aggregates:
   ``"global"`` (always): for each metric, the mean of their classes' values, skipping ``None``
   (macro average, as in the paper's tables); counts are summed.
 * ``micro``: the pooled counts of every class and the P/R/F/IoU/OIoU computed from them.
+* ``pose``: ``global`` (pooled) and ``per_class`` pose errors of the true positives at or above
+  the score threshold: ``flip_rate`` (heading > 90 degrees off modulo the class period),
+  ``median_heading_deg``, ``p90_heading_deg``, ``median_centre_px``, ``p90_centre_px``,
+  ``mean_iou``, ``tp`` (see ``_pose_row``).
 * ``pr_curve``: ``thresholds`` (0.00, 0.05, ..., 1.00, the paper's precision/recall figure);
   ``per_class[c]`` with ``precision``, ``recall``, ``tp``, ``num_pred`` (one entry per threshold:
   the metrics over the predictions with ``score >= t``, same rules as above) and ``num_gt``;
@@ -282,10 +286,21 @@ class OBBEvaluator:
 
         best_gt, best_iou, oiou, oiou_raw = self._best_matches(g_obb, g_cls, g_img, p_obb, p_cls,
                                                                p_img, len(gts))
+        matched = best_gt >= 0
+        dcentre = np.zeros(len(p_cls))
+        dtheta = np.zeros(len(p_cls))
+        dtheta_raw = np.zeros(len(p_cls))
+        if matched.any():
+            gm = g_obb[best_gt[matched]]
+            dcentre[matched] = np.hypot(*(p_obb[matched, :2] - gm[:, :2]).T)
+            dtheta[matched] = geometry.angle_difference(p_obb[matched, 4], gm[:, 4],
+                                                        self.periods[p_cls[matched]])
+            dtheta_raw[matched] = geometry.angle_difference(p_obb[matched, 4], gm[:, 4])
         self._pred.append({
             "cls": p_cls, "score": p_score,
             "gt": np.where(best_gt >= 0, best_gt + self._num_gts, -1),
             "iou": best_iou, "oiou": oiou, "oiou_raw": oiou_raw,
+            "dcentre": dcentre, "dtheta": dtheta, "dtheta_raw": dtheta_raw,
         })
         self._gt_cls.append(g_cls)
         self._num_gts += len(g_cls)
@@ -337,7 +352,8 @@ class OBBEvaluator:
         gt_cls = np.concatenate(self._gt_cls) if self._gt_cls else np.zeros(0, np.int64)
         cat = {k: (np.concatenate([b[k] for b in self._pred]) if self._pred else
                    np.zeros(0, np.int64 if k in ("cls", "gt") else np.float64))
-               for k in ("cls", "score", "gt", "iou", "oiou", "oiou_raw")}
+               for k in ("cls", "score", "gt", "iou", "oiou", "oiou_raw", "dcentre", "dtheta",
+                         "dtheta_raw")}
         num_gt = np.bincount(gt_cls, minlength=C)
 
         # rank: by class, then descending score, then input order (lexsort is stable)
@@ -366,6 +382,13 @@ class OBBEvaluator:
         micro = _metric_row(int(tp[keep].sum()), int(keep.sum()), int(num_gt.sum()),
                             iou[keep & tp], oi[keep & tp], oi_raw[keep & tp])
         micro.pop("ap")
+        sel = keep & tp
+        dc, dt = cat["dcentre"][order][sel], cat["dtheta"][order][sel]
+        dt_raw, tp_cls = cat["dtheta_raw"][order][sel], cls[sel]
+        pose = {"global": _pose_row(dc, dt, dt_raw, iou[sel], tp_cls, self.periods),
+                "per_class": [_pose_row(dc[tp_cls == c], dt[tp_cls == c], dt_raw[tp_cls == c],
+                                        iou[sel][tp_cls == c], tp_cls[tp_cls == c], self.periods)
+                              for c in range(C)]}
         return {
             "num_classes": C,
             "num_images": self._num_images,
@@ -379,6 +402,7 @@ class OBBEvaluator:
             "per_class": per_class,
             "groups": result_groups,
             "micro": micro,
+            "pose": pose,
             "pr_curve": {
                 "thresholds": list(PR_THRESHOLDS),
                 "per_class": curves,
@@ -434,6 +458,32 @@ def _metric_row(tp, num_pred, num_gt, tp_iou, tp_oiou, tp_oiou_raw) -> dict:
             "iou": means[0], "oiou": means[1], "oiou_raw": means[2],
             "ap": 0.0 if num_gt > 0 else None,
             "tp": tp, "fp": num_pred - tp, "num_gt": num_gt, "num_pred": num_pred}
+
+
+def _pose_row(dcentre, dtheta, dtheta_raw, iou, cls, periods) -> dict:
+    """Pose errors of true positives (those at or above the score threshold): how far the
+    predicted pose is from its ground truth, where a robot needs it exact.
+
+    ``flip_rate``: the fraction whose heading is more than 90 degrees off modulo the class period
+    (only a part of symmetry order 1 can flip: its period is a full turn); ``flip_rate_raw``: the
+    same on the full turn; ``median_heading_deg`` (modulo the period; round parts left out),
+    ``p90_heading_deg``, ``median_centre_px``, ``p90_centre_px``, ``mean_iou``; ``tp``: how many.
+    """
+    n = int(len(dcentre))
+    if n == 0:
+        return {"tp": 0, "flip_rate": None, "flip_rate_raw": None, "median_heading_deg": None,
+                "p90_heading_deg": None, "median_centre_px": None, "p90_centre_px": None,
+                "mean_iou": None}
+    angled = periods[cls] > 0
+    heading = np.degrees(dtheta[angled])
+    return {"tp": n,
+            "flip_rate": float(np.mean(dtheta > np.pi / 2)),
+            "flip_rate_raw": float(np.mean(dtheta_raw > np.pi / 2)),
+            "median_heading_deg": float(np.median(heading)) if len(heading) else None,
+            "p90_heading_deg": float(np.percentile(heading, 90)) if len(heading) else None,
+            "median_centre_px": float(np.median(dcentre)),
+            "p90_centre_px": float(np.percentile(dcentre, 90)),
+            "mean_iou": float(np.mean(iou))}
 
 
 def _mean_defined(values) -> float | None:

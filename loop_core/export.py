@@ -12,7 +12,11 @@ so any runtime runs the graph). ``<model>.loop.json`` beside the ``.onnx`` file 
     session = ort.InferenceSession("model.onnx")
     meta = load_sidecar("model.onnx")
     boxes, labels, scores = session.run(None, {"image": image_chw_float32})
-    pred = postprocess(boxes, labels, scores, meta)   # {"obb": (K,5), "cls": (K,), "score": (K,)}
+    pred = postprocess(boxes, labels, scores, meta, image=image_bgr)  # {"obb": (K,5), "cls", "score"}
+
+With ``image=`` (the BGR uint8 frame the graph saw) the pose stage runs too, from the templates in
+``<model>.pose.npz`` beside the sidecar (written when the model has a pose stage); without it,
+the poses are the detector's coarse ones.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from loop_core.io import atomic_open, atomic_write_json
 from loop_core.model_io import make_wrapper
 
 SIDECAR_SUFFIX = ".loop.json"
+POSE_SUFFIX = ".pose.npz"
 
 
 def sidecar_path(onnx_path: str | Path) -> Path:
@@ -68,17 +73,64 @@ def export_onnx(model: torch.nn.Module, meta: dict, path: str | Path, height: in
     return path
 
 
+def pose_path(onnx_path: str | Path) -> Path:
+    onnx_path = Path(onnx_path)
+    return onnx_path.with_name(onnx_path.stem + POSE_SUFFIX)
+
+
+def write_pose_templates(onnx_path: str | Path, state: dict) -> Path:
+    """The pose stage's templates beside the ONNX model, as a plain ``.npz`` (no pickle)."""
+    arrays = {"version": np.asarray(state["version"])}
+    for c, part in enumerate(state["templates"]):
+        if part is None:
+            continue
+        for key in ("intensity", "edges", "w_intensity", "w_edges"):
+            arrays[f"{c}/{key}"] = np.asarray(part[key], dtype=np.float32)
+        arrays[f"{c}/top"] = np.asarray([part["top_w"], part["top_h"]], dtype=np.float64)
+    path = pose_path(onnx_path)
+    with atomic_open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+    return path
+
+
+def read_pose_templates(onnx_path: str | Path, num_classes: int) -> dict | None:
+    """The inverse of :func:`write_pose_templates` (``None`` when the model has none)."""
+    path = pose_path(onnx_path)
+    if not path.is_file():
+        return None
+    with np.load(path, allow_pickle=False) as data:
+        parts = []
+        for c in range(num_classes):
+            if f"{c}/top" not in data:
+                parts.append(None)
+                continue
+            top = data[f"{c}/top"]
+            parts.append({**{k: data[f"{c}/{k}"] for k in ("intensity", "edges", "w_intensity",
+                                                          "w_edges")},
+                          "top_w": float(top[0]), "top_h": float(top[1])})
+        return {"version": int(data["version"]), "templates": parts}
+
+
 def load_sidecar(onnx_path: str | Path) -> dict:
+    """The sidecar of an exported model (with its pose templates, when it has them, under
+    ``"pose"``)."""
     path = sidecar_path(onnx_path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: it is written by `loop export` beside the model")
-    return json.loads(path.read_text())
+    meta = json.loads(path.read_text())
+    pose = read_pose_templates(onnx_path, len(meta["classes"]))
+    if pose is not None:
+        meta["pose"] = pose
+    return meta
 
 
-def postprocess(boxes, labels, scores, meta: dict) -> dict:
-    """Raw ONNX outputs of one image -> oriented predictions (the LOOP wrapper's decode)."""
+def postprocess(boxes, labels, scores, meta: dict, image: np.ndarray | None = None) -> dict:
+    """Raw ONNX outputs of one image -> oriented predictions (the LOOP wrapper's decode, and
+    the pose stage when ``image`` is given and ``meta`` carries templates)."""
     classes = [ClassInfo(**c) for c in meta["classes"]]
     codec = AngleCodec(len(classes), step_deg=meta["codec"]["step_deg"],
                        symmetry=meta["codec"]["symmetry"])
     wrapper = make_wrapper(classes, codec, meta["wrapper"])
-    return wrapper.decode(np.asarray(boxes), np.asarray(labels), np.asarray(scores))
+    if image is not None and meta.get("pose") is not None:
+        wrapper.attach_pose(meta["pose"])
+    return wrapper.decode(np.asarray(boxes), np.asarray(labels), np.asarray(scores), image=image)

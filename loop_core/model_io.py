@@ -33,7 +33,10 @@ def make_codec(classes: list[ClassInfo], codec_cfg) -> AngleCodec:
 def make_wrapper(classes: list[ClassInfo], codec: AngleCodec, wrapper_cfg=None,
                  overrides=None) -> LoopWrapper:
     """The wrapper of ``wrapper_cfg`` (``conf/wrapper/*.yaml``), with ``overrides`` on top."""
-    config = {**to_plain(wrapper_cfg), **to_plain(overrides)}
+    base, over = to_plain(wrapper_cfg), to_plain(overrides)
+    config = {**base, **over}
+    if isinstance(base.get("pose"), dict) and isinstance(over.get("pose"), dict):
+        config["pose"] = {**base["pose"], **over["pose"]}  # `wrapper.pose.enabled=false` keeps the rest
     return LoopWrapper(codec, [c.ratio for c in classes], WrapperConfig(**config))
 
 
@@ -75,7 +78,8 @@ def make_meta(detector_cfg, codec: AngleCodec, classes: list[ClassInfo], wrapper
 
 
 def load_model(checkpoint: str | Path, wrapper_overrides=None):
-    """``(model in eval mode, wrapper, meta)`` from a checkpoint written by ``loop train``.
+    """``(model in eval mode, wrapper, meta)`` from a checkpoint written by ``loop train``
+    (the wrapper carries the checkpoint's pose stage when it has one).
 
     :param wrapper_overrides: wrapper options to change at inference (e.g. ``{"nms":
         "per_expanded_class"}`` for the ablation); the rest come from the checkpoint.
@@ -89,6 +93,7 @@ def load_model(checkpoint: str | Path, wrapper_overrides=None):
     codec = AngleCodec(len(classes), step_deg=meta["codec"]["step_deg"],
                        symmetry=meta["codec"]["symmetry"])
     wrapper = make_wrapper(classes, codec, meta["wrapper"], wrapper_overrides)
+    wrapper.attach_pose(ckpt.get("pose"))
     model = build_detector(meta["detector"], codec)
     model.load_state_dict(ckpt["model"])
     model.eval()

@@ -30,6 +30,7 @@ from loop_core.wrapper import LoopWrapper
 
 CHECKPOINT_LAST = "last.ckpt"
 CHECKPOINT_BEST = "best.ckpt"
+SCHEDULE_ON = ("time", "steps")
 
 
 @dataclass
@@ -45,6 +46,10 @@ class TrainConfig:
     :param warmup_steps: linear warm-up steps at the start.
     :param batch_size: images per step (per process when distributed).
     :param time_budget_min: stop after this many minutes of training (None: no limit).
+    :param schedule_on: what the cosine decay follows: ``time`` (the elapsed fraction of
+        ``time_budget_min`` when it is set, else the steps) or ``steps`` (the step fraction of
+        ``epochs`` only). With ``steps`` a run does a fixed amount of work whatever the machine's
+        load, and ``time_budget_min`` is only a safety cap (the demo's setting: reproducible).
     :param val_fraction: every ``round(1/val_fraction)``-th frame of the training scenes is held
         out for validation (the paper's 80/20 split); 0 disables validation.
     :param val_max_frames: at most this many validation frames (evenly spaced).
@@ -63,6 +68,7 @@ class TrainConfig:
     warmup_steps: int = 0
     batch_size: int = 8
     time_budget_min: float | None = None
+    schedule_on: str = "time"
     val_fraction: float = 0.2
     val_max_frames: int = 200
     num_workers: int = 0
@@ -79,6 +85,9 @@ class TrainConfig:
             raise ValueError(f"unknown train option(s) {unknown}; valid: {sorted(known)}")
         if data.get("augment") is not None:
             data["augment"] = dict(data["augment"])
+        if data.get("schedule_on", "time") not in SCHEDULE_ON:
+            raise ValueError(f"train.schedule_on must be one of {SCHEDULE_ON}, got "
+                             f"{data['schedule_on']!r}")
         return cls(**data)
 
 
@@ -210,7 +219,7 @@ def _lr_factor(cfg: TrainConfig, state: TrainState, total_steps: int) -> float:
     if cfg.lr_schedule == "constant":
         return warm
     progress = state.step / max(1, total_steps)
-    if cfg.time_budget_min:
+    if cfg.time_budget_min and cfg.schedule_on == "time":
         progress = max(progress, state.elapsed_s / (60.0 * cfg.time_budget_min))
     progress = min(1.0, progress)
     cosine = cfg.min_lr_factor + (1 - cfg.min_lr_factor) * 0.5 * (1 + math.cos(math.pi * progress))
@@ -219,15 +228,18 @@ def _lr_factor(cfg: TrainConfig, state: TrainState, total_steps: int) -> float:
 
 @torch.no_grad()
 def predict_oriented(model: torch.nn.Module, wrapper: LoopWrapper, images: Iterable[np.ndarray],
-                     batch_size: int = 8) -> list[dict]:
-    """Oriented predictions of a detector for BGR uint8 images (one dict per image)."""
+                     batch_size: int = 8, refine: bool = True) -> list[dict]:
+    """Oriented predictions of a detector for BGR uint8 images (one dict per image).
+
+    :param refine: run the wrapper's pose stage (when it has one) on each image.
+    """
     model.eval()
     out, batch = [], []
 
     def flush():
-        for raw in model([bgr_to_tensor(im) for im in batch]):
+        for im, raw in zip(batch, model([bgr_to_tensor(im) for im in batch])):
             out.append(wrapper.decode(raw["boxes"].cpu().numpy(), raw["labels"].cpu().numpy(),
-                                      raw["scores"].cpu().numpy()))
+                                      raw["scores"].cpu().numpy(), image=im if refine else None))
         batch.clear()
 
     for image in images:
@@ -246,7 +258,7 @@ def validate(model, wrapper: LoopWrapper, dataset: Dataset, items, visibility_th
 
     frames = [dataset.scenes[si].frames[fi].visible(visibility_threshold) for si, fi in items]
     preds = predict_oriented(model, wrapper, (read_image(dataset.image_path(f)) for f in frames),
-                             batch_size)
+                             batch_size, refine=False)
     gts = [{"obb": f.obb, "cls": f.cls} for f in frames]
     return evaluate(gts, preds, dataset.num_classes, symmetry=wrapper.codec.symmetry,
                     class_names=dataset.class_names, textured=dataset.textured)
@@ -254,12 +266,15 @@ def validate(model, wrapper: LoopWrapper, dataset: Dataset, items, visibility_th
 
 def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: TrainConfig,
         out_dir: str | Path, meta: dict, seed: int = 0, resume: bool = False,
-        progress: bool = True, log: Callable[[str], None] = print) -> TrainState:
+        progress: bool = True, log: Callable[[str], None] = print,
+        extras: dict | None = None) -> TrainState:
     """Train ``model`` on ``dataset`` (oriented labels), checkpointing to ``out_dir``.
 
     :param meta: what rebuilds the model from a checkpoint alone (detector name and config,
         codec, class table, wrapper config); stored in every checkpoint.
     :param resume: continue from ``out_dir/last.ckpt`` when it exists.
+    :param extras: more entries of every checkpoint (e.g. ``{"pose": templates}``), plain values
+        and tensors only.
     :return: the final :class:`TrainState` (history of losses and validation mAP per epoch).
     """
     from tqdm.auto import tqdm
@@ -299,6 +314,9 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
 
     # The paper freezes an ImageNet backbone while the new head settles; a backbone that starts
     # from random weights has nothing to protect, so it trains from the first step.
+    if rank == 0 and cfg.schedule_on == "steps":
+        cap = f"; the clock ({cfg.time_budget_min} min) is only a safety cap" if cfg.time_budget_min else ""
+        log(f"fixed amount of work: {cfg.epochs} epochs of {len(loader)} batches{cap}")
     freeze = cfg.freeze_backbone_epochs if getattr(model, "backbone_is_pretrained", True) else 0
     if freeze < cfg.freeze_backbone_epochs and rank == 0:
         log("backbone starts from random weights: not frozen (freeze_backbone_epochs applies to "
@@ -355,14 +373,20 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
                 if result["mAP"] is not None:  # None when no validation frame has a part
                     record["val_mAP"] = float(result["mAP"])
             state.history.append(record)
-            _save(out_dir, model, optimizer, state, meta, record.get("val_mAP"))
+            _save(out_dir, model, optimizer, state, meta, record.get("val_mAP"), extras)
             log(f"epoch {state.epoch}/{cfg.epochs}: "
                 + ", ".join(f"{k} {v:.3f}" for k, v in record["losses"].items())
                 + (f", val mAP {record['val_mAP']:.3f}" if "val_mAP" in record else "")
                 + f" ({record['images_per_s']:.1f} img/s, {state.elapsed_s / 60:.1f} min)")
         if out_of_time:
             if rank == 0:
-                log(f"time budget of {cfg.time_budget_min} min reached after epoch {state.epoch}")
+                if cfg.schedule_on == "steps":
+                    log(f"WARNING: the safety cap of {cfg.time_budget_min} min stopped training after "
+                        f"epoch {state.epoch} of {cfg.epochs}: this run did less work than its "
+                        f"schedule, so its figures are not the reproducible ones (raise "
+                        f"train.time_budget_min or free the machine)")
+                else:
+                    log(f"time budget of {cfg.time_budget_min} min reached after epoch {state.epoch}")
             break
     if world > 1:
         import torch.distributed as dist
@@ -399,11 +423,33 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     log(f"training {meta['detector']['name']} x LOOP_{codec.step_deg:g} ({codec.num_expanded} "
         f"expanded classes) on {len(dataset.scenes)} scenes, "
         f"{sum(len(s) for s in dataset.scenes)} frames -> {out_dir}")
+    extras = {}
+    pose = learn_pose_stage(dataset, wrapper, cfg, log)
+    if pose is not None:
+        extras["pose"] = pose
     state = fit(model, wrapper, dataset, cfg, out_dir, meta, seed=seed, resume=resume,
-                progress=progress, log=log)
+                progress=progress, log=log, extras=extras)
     if int(os.environ.get("RANK", "0")) == 0:
         atomic_write_json(done, asdict(state))
     return state
+
+
+def learn_pose_stage(dataset: Dataset, wrapper: LoopWrapper, cfg: TrainConfig,
+                     log: Callable[[str], None] = print) -> dict | None:
+    """The pose stage's templates (a checkpoint's ``pose`` entry) learnt from the training
+    frames' labels, or ``None`` when ``wrapper.pose.enabled`` is false."""
+    from loop_core.pose.stage import PoseConfig, learn_refiner
+
+    pose_cfg = PoseConfig.from_mapping(wrapper.config.pose)
+    if not pose_cfg.enabled:
+        return None
+    started = time.perf_counter()
+    train_items, _ = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
+    refiner = learn_refiner(dataset, train_items, pose_cfg, log=log)
+    made = sum(t is not None for t in refiner.templates)
+    log(f"pose stage: {made}/{len(refiner.templates)} part templates learnt from the training "
+        f"labels in {time.perf_counter() - started:.1f} s")
+    return refiner.state()
 
 
 def _drop_backbone_grads(model) -> None:
@@ -413,8 +459,9 @@ def _drop_backbone_grads(model) -> None:
             p.grad = None
 
 
-def _save(out_dir: Path, model, optimizer, state: TrainState, meta: dict, val_map) -> None:
-    ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+def _save(out_dir: Path, model, optimizer, state: TrainState, meta: dict, val_map,
+          extras: dict | None = None) -> None:
+    ckpt = {**(extras or {}), "model": model.state_dict(), "optimizer": optimizer.state_dict(),
             "state": asdict(state), "meta": meta, "torch_rng": torch.get_rng_state()}
     atomic_save_torch(ckpt, out_dir / CHECKPOINT_LAST)
     if val_map is not None and val_map > state.best_map:

@@ -6,6 +6,9 @@
   circular mean of the suppressed neighbours' angles within +-``refine_bins`` bins of the keeper,
   for sub-bin accuracy; then ``u2o`` rebuilds the OBB from the AABB, the angle and the class ratio.
 * ``nms="per_expanded_class"`` reproduces the paper's behaviour (no refinement), for comparison.
+* Pose stage (``pose``, when the model carries templates and :meth:`LoopWrapper.decode` gets the
+  image): every detection aligned to its part's template for a sub-pixel centre and a
+  sub-degree heading that cannot stay flipped (``loop_core.pose``).
 
 Only this module and ``loop_core.codec`` / ``loop_core.geometry`` touch angles; the detector
 itself sees AABBs and expanded labels only.
@@ -13,7 +16,7 @@ itself sees AABBs and expanded labels only.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -37,6 +40,7 @@ class WrapperConfig:
     :param score: ``max``: a kept detection keeps its own score; ``noisy_or``: it takes
         ``1 - prod(1 - s_i)`` over itself and the suppressed neighbours within ``refine_bins``
         (one part seen in several neighbouring bins is surer than any of its bins says).
+    :param pose: :class:`loop_core.pose.PoseConfig` fields (the pose stage).
     """
 
     nms: str = "per_base_class"
@@ -47,12 +51,17 @@ class WrapperConfig:
     max_detections: int = 100
     u2o: str = "lsq"
     score: str = "max"
+    pose: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if self.nms not in NMS_MODES:
             raise ValueError(f"wrapper.nms must be one of {NMS_MODES}, got {self.nms!r}")
         if self.score not in SCORE_MODES:
             raise ValueError(f"wrapper.score must be one of {SCORE_MODES}, got {self.score!r}")
+        from loop_core.pose.stage import PoseConfig
+
+        self.pose = dict(self.pose or {})
+        PoseConfig.from_mapping(self.pose)  # a wrong pose option is an error that names it
 
 
 def aabb_iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -117,6 +126,20 @@ class LoopWrapper:
             self.config = WrapperConfig(**dict(config or {}))
         if len(self.ratios) != codec.num_classes:
             raise ValueError(f"{len(self.ratios)} ratios for a codec of {codec.num_classes} classes")
+        self.pose = None
+
+    def attach_pose(self, state: dict | None) -> None:
+        """Give the wrapper the pose stage of a model (a checkpoint's ``pose`` entry, see
+        :func:`loop_core.pose.stage.templates_state`); ``None`` detaches it."""
+        from loop_core.pose.stage import PoseRefiner
+
+        self.pose = None if state is None else PoseRefiner.from_state(
+            state, self.codec.symmetry, self.config.pose)
+
+    @property
+    def refines_poses(self) -> bool:
+        """Whether :meth:`decode` with an image runs the pose stage."""
+        return self.pose is not None and self.pose.config.enabled
 
     @property
     def num_expanded(self) -> int:
@@ -126,14 +149,22 @@ class LoopWrapper:
         """Oriented labels -> detector targets: ``(N,5),(N,) -> aabbs (N,4), expanded (N,)``."""
         return o2u(obb, cls, self.codec)
 
-    def decode(self, boxes, labels, scores) -> dict:
+    def decode(self, boxes, labels, scores, image: np.ndarray | None = None) -> dict:
         """One image's detector output -> oriented predictions.
 
         :param boxes: ``(M, 4)`` xyxy pixels. :param labels: ``(M,)`` expanded classes.
         :param scores: ``(M,)``.
+        :param image: the ``(H, W, 3)`` uint8 BGR frame; with it (and a pose stage attached and
+            enabled) every detection is refined, see :mod:`loop_core.pose`.
         :return: ``{"obb": (K,5), "cls": (K,), "score": (K,), "aabb": (K,4), "expanded": (K,)}``
-            sorted by descending score.
+            sorted by descending score (plus ``pose_ncc``, ``pose_ok`` when refined).
         """
+        pred = self._decode(boxes, labels, scores)
+        if image is not None and self.refines_poses:
+            pred = self.pose.refine(image, pred)
+        return pred
+
+    def _decode(self, boxes, labels, scores) -> dict:
         cfg = self.config
         boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         labels = np.asarray(labels, dtype=np.int64).reshape(-1)

@@ -409,3 +409,29 @@ def test_bad_parameters():
         evaluate([], [], 2, symmetry=[1])
     with pytest.raises(ValueError, match="textured"):
         evaluate([], [], 2, textured=[True])
+
+
+def test_pose_errors_of_true_positives():
+    """Centre and heading errors of the true positives, flips counted modulo the period."""
+    import numpy as np
+
+    from loop_core.evaluation import evaluate
+
+    gt = np.array([[100.0, 100, 60, 20, 0.0], [300.0, 100, 60, 20, 1.0]])
+    pred = np.array([[101.0, 100, 60, 20, np.pi + 0.02],   # flipped, 1 px off
+                     [300.0, 102, 60, 20, 1.0 + 0.01],     # 2 px, 0.57 degree
+                     [500.0, 100, 60, 20, 0.0]])           # false positive: not counted
+    res = evaluate([{"obb": gt, "cls": np.array([0, 1])}],
+                   [{"obb": pred, "cls": np.array([0, 1, 1]), "score": np.array([0.9, 0.8, 0.7])}],
+                   num_classes=2, symmetry=[1, 1])
+    g = res["pose"]["global"]
+    assert g["tp"] == 2 and g["flip_rate"] == 0.5
+    assert np.isclose(g["median_centre_px"], 1.5)
+    # with order 2 the half turn is no flip and the heading error is 0.02 rad
+    res2 = evaluate([{"obb": gt, "cls": np.array([0, 1])}],
+                    [{"obb": pred, "cls": np.array([0, 1, 1]), "score": np.array([0.9, 0.8, 0.7])}],
+                    num_classes=2, symmetry=[2, 1])
+    p0 = res2["pose"]["per_class"][0]
+    assert p0["flip_rate"] == 0.0 and p0["flip_rate_raw"] == 1.0
+    assert np.isclose(p0["median_heading_deg"], np.degrees(0.02))
+    assert res2["pose"]["per_class"][1]["tp"] == 1

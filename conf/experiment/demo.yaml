@@ -10,5 +10,9 @@ steps: [10]
 synthetic: false
 out: runs/demo
 train:
-  time_budget_min: 10
+  # A fixed amount of work, so the demo's figures do not depend on how loaded the machine is:
+  # 10 epochs (about 9.5 min on an idle 2-core machine); the clock is only a safety cap.
+  epochs: 10
+  schedule_on: steps
+  time_budget_min: 20
 every: 2

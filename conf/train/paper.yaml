@@ -8,6 +8,7 @@ min_lr_factor: 0.05
 warmup_steps: 0
 batch_size: 8
 time_budget_min: null     # minutes; training stops (with a checkpoint) when it runs out
+schedule_on: time         # what the cosine decay follows: time (the budget's elapsed fraction) or steps (epochs; the budget is then only a cap)
 val_fraction: 0.2         # the paper's 80/20 split of the training scenes' frames
 val_max_frames: 200
 num_workers: 0

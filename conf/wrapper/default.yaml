@@ -7,3 +7,19 @@ score_threshold: 0.01    # detections below this are dropped before NMS
 max_detections: 100
 u2o: ${codec.u2o}        # lsq (both AABB extents) or paper (leftmost vertex)
 score: max               # max: the kept detection's score; noisy_or: 1 - prod(1 - s) over it and its neighbours
+pose:                    # the pose stage (loop_core/pose, docs/pose.md): each detection aligned to its part's template
+  enabled: true          # templates are learnt by `loop train` from the training labels and saved with the model
+  min_score: 0.02        # detections scoring less are passed through unrefined
+  flip: true             # order-1 parts: also try the opposite heading (no heading stays flipped)
+  min_ncc: 0.35          # a fit whose template correlation is lower has failed ...
+  max_shift: 0.6         # ... or whose centre moved more than this fraction of the part's width
+  max_scale: 1.35        # ... or whose size changed by more than this factor
+  on_fail: keep          # keep (the detector's pose), lower (score x fail_score) or drop
+  fail_score: 0.5
+  nms_iou: 0.5           # refined detections of one part overlapping more than this are merged
+  learn:                 # how templates are learnt (loop_core.pose.templates.TemplateConfig)
+    max_len: 64          # longest top-face side of a template, pixels
+    margin: 0.3          # margin around the top face (fraction of its width): the silhouette's edges
+    max_views: 48        # labelled views averaged per part
+    congeal: 2           # align-and-average rounds (sharpen, remove label jitter)
+    min_visibility: 0.95 # whole parts only

@@ -4,3 +4,5 @@ defaults:
   - _self_
 nms: per_expanded_class
 refine: false
+pose:
+  enabled: false         # the paper had no pose stage

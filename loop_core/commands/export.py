@@ -16,12 +16,14 @@ def compare_with_onnxruntime(model, onnx_path, meta, height: int, width: int,
 
     from loop_core.export import postprocess
 
+    bgr = None
     if image_path is not None:
         import cv2
 
         from loop_core.train import bgr_to_tensor, read_image
 
-        image = bgr_to_tensor(cv2.resize(read_image(image_path), (width, height)))
+        bgr = cv2.resize(read_image(image_path), (width, height))
+        image = bgr_to_tensor(bgr)
     else:
         image = torch.from_numpy(np.random.default_rng(seed).random((3, height, width),
                                                                     dtype=np.float32))
@@ -31,24 +33,31 @@ def compare_with_onnxruntime(model, onnx_path, meta, height: int, width: int,
     boxes, labels, scores = session.run(None, {"image": image.numpy()})
     if len(boxes) != len(ref["boxes"]):
         return float("inf"), len(ref["boxes"])
-    a = postprocess(boxes, labels, scores, meta)
-    b = postprocess(ref["boxes"].numpy(), ref["labels"].numpy(), ref["scores"].numpy(), meta)
+    # on a real frame the pose stage runs too (templates from the sidecar's .pose.npz)
+    a = postprocess(boxes, labels, scores, meta, image=bgr)
+    b = postprocess(ref["boxes"].numpy(), ref["labels"].numpy(), ref["scores"].numpy(), meta,
+                    image=bgr)
     if len(a["obb"]) != len(b["obb"]):
         return float("inf"), len(b["obb"])
     return (float(np.abs(a["obb"] - b["obb"]).max()) if len(a["obb"]) else 0.0), len(b["obb"])
 
 
 def main(cfg) -> int:
-    from loop_core.export import export_onnx, sidecar_path
+    from loop_core.export import export_onnx, sidecar_path, write_pose_templates
     from loop_core.model_io import load_model
 
-    model, _, meta = load_model(cfg.checkpoint)
+    model, wrapper, meta = load_model(cfg.checkpoint)
     path = export_onnx(model, meta, cfg.out, int(cfg.height), int(cfg.width), int(cfg.opset))
     print(f"wrote {path} and {sidecar_path(path)}")
+    if wrapper.pose is not None:
+        print(f"wrote {write_pose_templates(path, wrapper.pose.state())} (the pose stage's "
+              f"templates: pass image= to loop_core.export.postprocess)")
     if cfg.check:
+        from loop_core.export import load_sidecar
+
         image = cfg.get("check_image")
-        diff, n = compare_with_onnxruntime(model, path, meta, int(cfg.height), int(cfg.width),
-                                           image_path=image)
+        diff, n = compare_with_onnxruntime(model, path, load_sidecar(path), int(cfg.height),
+                                           int(cfg.width), image_path=image)
         print(f"onnxruntime vs PyTorch on {image or 'a random image'}: {n} oriented "
               f"predictions, max |obb difference| = {diff:.2e}")
         if n == 0:

@@ -1,0 +1,198 @@
+"""Sub-pixel, sub-degree alignment of a part's template to an image (Gauss-Newton, similarity).
+
+A template has two channels, both compared after a weighted zero-mean, unit-variance
+normalisation (so exposure, white balance and contrast changes do not matter):
+
+* ``intensity`` - the grey levels of the part's top face (print, texture, shading);
+* ``edges`` - the gradient magnitude over the top face and a margin around it, which carries
+  the silhouette whatever the polarity of the part against the background (an untextured part
+  has nothing else).
+
+:func:`align` maximises their correlation over the similarity ``p = (a, b, tx, ty)`` of
+``loop_core.pose.warp`` by Gauss-Newton with a forward-compositional update, coarse to fine over
+Gaussian blur levels, with Huber weights so that an occluder or a highlight does not drag the
+pose. Pure NumPy + OpenCV on ``(Ht, Wt)`` patches: the cost per detection does not depend on the
+image size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from loop_core.pose.warp import compose, sample
+
+#: Gaussian blur (template pixels) of the coarse-to-fine levels, coarse first.
+LEVELS = (3.0, 1.5, 0.0)
+#: Gauss-Newton iterations per level (at most: a level ends when its steps become negligible).
+ITERATIONS = (8, 6, 5)
+
+
+def blur(patch: np.ndarray, sigma: float) -> np.ndarray:
+    return cv2.GaussianBlur(patch, (0, 0), sigma) if sigma > 0 else patch
+
+
+def gradients(patch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(d/du, d/dv)`` of a ``(Ht, Wt)`` float32 patch, per template pixel (Sobel / 8)."""
+    gu = cv2.Sobel(patch, cv2.CV_32F, 1, 0, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
+    gv = cv2.Sobel(patch, cv2.CV_32F, 0, 1, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
+    return gu, gv
+
+
+def channels(patch: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """The two channels of a sampled patch at blur level ``sigma``: ``(intensity, edges)``."""
+    p = blur(patch, sigma)
+    gu, gv = gradients(p)
+    return p, cv2.magnitude(gu, gv)
+
+
+def normalise(x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(x - mean_w) / std_w`` and ``std_w`` (weighted by ``w``; std floored at 1e-6)."""
+    sw = float(w.sum())
+    mu = float((w * x).sum()) / sw
+    sd = float(np.sqrt(max((w * (x - mu) ** 2).sum() / sw, 1e-12)))
+    return (x - mu) / sd, sd
+
+
+@dataclass
+class Template:
+    """A part's template, prepared for :func:`align`.
+
+    :param intensity: per level, ``(Ht, Wt)`` float32, normalised under ``w_intensity``.
+    :param edges: per level, ``(Ht, Wt)`` float32, normalised under ``w_edges``.
+    :param w_intensity: ``(Ht, Wt)`` float32 weights of the intensity channel (0 off the top face).
+    :param w_edges: ``(Ht, Wt)`` float32 weights of the edge channel.
+    :param top_w: top-face length along the heading, template pixels.
+    :param top_h: top-face width, template pixels.
+    """
+
+    intensity: list
+    edges: list
+    w_intensity: np.ndarray
+    w_edges: np.ndarray
+    top_w: float
+    top_h: float
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(Wt, Ht)``, OpenCV's order."""
+        ht, wt = self.w_edges.shape
+        return wt, ht
+
+    def coordinates(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """``(X, Y, L)``: template coordinates relative to the centre, divided by ``L`` (half
+        the template's length), for a well-conditioned Jacobian."""
+        wt, ht = self.size
+        L = wt / 2.0
+        u = (np.arange(wt, dtype=np.float32) + 0.5 - wt / 2.0) / L
+        v = (np.arange(ht, dtype=np.float32) + 0.5 - ht / 2.0) / L
+        X, Y = np.meshgrid(u, v)
+        return X, Y, L
+
+
+@dataclass
+class AlignResult:
+    """:param params: ``(4,)`` final similarity. :param ncc: weighted correlation of the two
+    channels at the finest level, in ``[-1, 1]``. :param ncc_intensity: / :param ncc_edges: per
+    channel. :param iterations: Gauss-Newton steps taken."""
+
+    params: np.ndarray
+    ncc: float
+    ncc_intensity: float
+    ncc_edges: float
+    iterations: int
+
+
+def _huber(r: np.ndarray, c: float) -> np.ndarray:
+    a = np.abs(r)
+    return np.where(a <= c, 1.0, c / np.maximum(a, 1e-12)).astype(np.float32)
+
+
+def correlation(template: Template, patch: np.ndarray, level: int = -1) -> tuple[float, float, float]:
+    """``(ncc, ncc_intensity, ncc_edges)`` of a sampled patch against one level (the finest by
+    default)."""
+    i, e = channels(patch, LEVELS[level])
+    wi, we = template.w_intensity, template.w_edges
+    ni = _ncc(template.intensity[level], i, wi)
+    ne = _ncc(template.edges[level], e, we)
+    si, se = float(wi.sum()), float(we.sum())
+    return (si * ni + se * ne) / max(si + se, 1e-12), ni, ne
+
+
+def _ncc(t: np.ndarray, x: np.ndarray, w: np.ndarray) -> float:
+    if float(w.sum()) <= 0:
+        return 0.0
+    xn, sd = normalise(x, w)
+    if sd < 1e-5:
+        return 0.0
+    return float((w * t * xn).sum() / w.sum())
+
+
+def align(image: np.ndarray, template: Template, p0: np.ndarray, rotation: bool = True,
+          scale: bool = True, huber: float = 1.5, max_step_px: float = 2.0,
+          levels: slice = slice(None)) -> AlignResult:
+    """Align ``template`` to ``image`` starting from the similarity ``p0``.
+
+    :param image: ``(H, W)`` float32 grey image (already anti-aliased for the template's scale).
+    :param p0: ``(4,)`` initial similarity ``(a, b, tx, ty)``.
+    :param rotation: estimate the heading (False for round parts: only centre and scale move).
+    :param scale: estimate the scale.
+    :param huber: Huber threshold on normalised residuals (robust to occluders and highlights).
+    :param max_step_px: largest translation step per iteration, template pixels.
+    :param levels: which of :data:`LEVELS` to run (e.g. ``slice(0, 1)`` for the coarse level
+        alone, ``slice(1, None)`` to finish); the correlation returned is at the last one run.
+    """
+    X, Y, L = template.coordinates()
+    size = template.size
+    active = [0, 1, 2, 3]
+    if not rotation:
+        active.remove(1)
+    if not scale:
+        active.remove(0)
+    p = np.asarray(p0, dtype=np.float64).copy()
+    steps = 0
+    run = list(range(len(LEVELS)))[levels]
+    channels_of = ((template.intensity, template.w_intensity), (template.edges, template.w_edges))
+    for level in run:
+        sigma, iters = LEVELS[level], ITERATIONS[level]
+        for _ in range(iters):
+            patch = sample(image, p, size)
+            H = np.zeros((4, 4))
+            g = np.zeros(4)
+            used = False
+            for (tmpl, w), x in zip(channels_of, channels(patch, sigma)):
+                if float(w.sum()) <= 0:
+                    continue
+                xn, sd = normalise(x, w)
+                if sd < 1e-5:
+                    continue
+                gu, gv = gradients(x)
+                r = tmpl[level] - xn
+                wr = w * _huber(r, huber) / (sd * sd)
+                cols = np.stack([(gu * X + gv * Y).ravel(), (gv * X - gu * Y).ravel(),
+                                 gu.ravel(), gv.ravel()])
+                cw = cols * wr.ravel()
+                H += cw @ cols.T
+                g += cw @ (r.ravel() * sd)
+                used = True
+            if not used:
+                break
+            Ha = H[np.ix_(active, active)]
+            Ha[np.diag_indices_from(Ha)] *= 1.0 + 1e-3
+            try:
+                d = np.linalg.solve(Ha, g[active])
+            except np.linalg.LinAlgError:
+                break
+            delta = np.zeros(4)
+            delta[active] = d
+            # rotation/scale were solved in units of 1/L; translation in template pixels
+            delta[:2] = np.clip(delta[:2] / L, -0.15, 0.15)
+            delta[2:] = np.clip(delta[2:], -max_step_px * (1 + sigma), max_step_px * (1 + sigma))
+            p = compose(p, delta)
+            steps += 1
+            if np.all(np.abs(delta[2:]) < 0.01) and np.all(np.abs(delta[:2]) * L < 0.01):
+                break
+    ncc, ni, ne = correlation(template, sample(image, p, size), run[-1] if run else -1)
+    return AlignResult(p, ncc, ni, ne, steps)

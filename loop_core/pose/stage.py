@@ -1,0 +1,337 @@
+"""The pose stage: every oriented detection aligned to its part's learnt template.
+
+The detector finds a part and gives a coarse pose (its AABB, an angle bin, the class ratio);
+:class:`PoseRefiner` turns it into a precise one:
+
+1. the candidate headings are the detector's and, for a part whose heading is meaningful
+   (symmetry order 1), the opposite one, so a heading cannot stay flipped;
+2. from each candidate, :func:`loop_core.pose.align.align` fits centre, heading and scale to the
+   blurred template (the coarse level); the candidate that correlates best wins and is finished
+   at the fine levels (sub-pixel, sub-degree);
+3. the fit is accepted when its correlation
+   reaches ``min_ncc`` and it stayed near the detection (``max_shift``, ``max_scale``),
+   otherwise it failed and ``on_fail`` says what happens to the detection: ``keep`` its coarse
+   pose, ``lower`` its score (times ``fail_score``) or ``drop`` it;
+4. detections of one part that now coincide are merged (oriented NMS per part).
+
+Symmetric parts keep their class period (an order-2 part is not turned by a half turn, an
+order-4 part by a quarter turn); round parts (order 0) get centre and scale only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from loop_core.pose.align import Template, align
+from loop_core.pose.templates import TemplateConfig, antialias, gray, scale_bucket
+from loop_core.pose.warp import obb_from_params, params_from_obb, with_heading
+
+ON_FAIL = ("keep", "lower", "drop")
+STATE_VERSION = 1
+
+
+@dataclass
+class PoseConfig:
+    """Options of the pose stage (``conf/wrapper/default.yaml``, node ``pose``).
+
+    :param enabled: run the stage (when the model carries templates).
+    :param min_score: detections scoring less are passed through unrefined (cost control).
+    :param flip: also try the opposite heading for parts of symmetry order 1.
+    :param min_ncc: a fit whose correlation is lower has failed.
+    :param max_shift: a fit whose centre moved more than this fraction of the part's width has
+        failed.
+    :param max_scale: a fit whose size changed by more than this factor (either way) has failed.
+    :param on_fail: ``keep`` (the detector's pose), ``lower`` (score times ``fail_score``) or
+        ``drop`` the detection.
+    :param fail_score: score factor of a failed fit with ``on_fail: lower``.
+    :param nms_iou: after refinement, detections of one part overlapping more than this
+        (exact oriented IoU) are merged into the best-scoring one.
+    :param learn: :class:`loop_core.pose.templates.TemplateConfig` fields.
+    """
+
+    enabled: bool = True
+    min_score: float = 0.02
+    flip: bool = True
+    min_ncc: float = 0.35
+    max_shift: float = 0.6
+    max_scale: float = 1.35
+    on_fail: str = "keep"
+    fail_score: float = 0.5
+    nms_iou: float = 0.5
+    learn: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.on_fail not in ON_FAIL:
+            raise ValueError(f"wrapper.pose.on_fail must be one of {ON_FAIL}, got {self.on_fail!r}")
+        unknown = set(self.learn) - set(TemplateConfig.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown wrapper.pose.learn option(s) {sorted(unknown)}; valid: "
+                             f"{sorted(TemplateConfig.__dataclass_fields__)}")
+
+    @classmethod
+    def from_mapping(cls, mapping) -> "PoseConfig":
+        data = dict(mapping or {})
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown wrapper.pose option(s) {unknown}; valid: {sorted(known)}")
+        if data.get("learn") is not None:
+            data["learn"] = dict(data["learn"])
+        return cls(**data)
+
+
+@dataclass
+class Fit:
+    """One detection's refinement: ``obb`` (5,), ``ncc``, ``ok`` (accepted), ``flipped`` (the
+    opposite heading won)."""
+
+    obb: np.ndarray
+    ncc: float
+    ok: bool
+    flipped: bool
+
+
+class PoseRefiner:
+    """Refines oriented detections with per-part templates.
+
+    :param templates: one :class:`loop_core.pose.align.Template` (or ``None`` for a part without
+        whole labelled views) per class.
+    :param symmetry: symmetry order per class (1, 2, 4 or 0).
+    :param config: :class:`PoseConfig` or a mapping of its fields.
+    """
+
+    def __init__(self, templates: list, symmetry, config: PoseConfig | dict | None = None):
+        self.templates = list(templates)
+        self.symmetry = [int(s) for s in symmetry]
+        if len(self.symmetry) != len(self.templates):
+            raise ValueError(f"{len(self.templates)} templates for {len(self.symmetry)} classes")
+        self.config = config if isinstance(config, PoseConfig) else PoseConfig.from_mapping(config)
+
+    # -- one detection -------------------------------------------------------------------
+
+    def fit_one(self, images: "_ScaledImages", obb: np.ndarray, cls: int) -> Fit | None:
+        """Refine one detection; ``None`` when the part has no template."""
+        template = self.templates[cls]
+        if template is None:
+            return None
+        cfg = self.config
+        order = self.symmetry[cls]
+        p0 = params_from_obb(obb, template.top_w)
+        image = images.for_scale(float(np.hypot(p0[0], p0[1])))
+        candidates = [(p0, False)]
+        if cfg.flip and order == 1:
+            candidates.append((with_heading(p0, np.pi), True))
+        # every candidate at the coarse level, the best one finished at the fine levels
+        best = None
+        for p, flipped in candidates:
+            coarse = align(image, template, p, rotation=order != 0, levels=slice(0, 1))
+            if best is None or coarse.ncc > best[0].ncc:
+                best = (coarse, flipped)
+        coarse, flipped = best
+        result = align(image, template, coarse.params, rotation=order != 0, levels=slice(1, None))
+        refined = obb_from_params(result.params, template.top_w, template.top_h)
+        if order == 0:
+            refined[4] = obb[4]
+        shift = float(np.hypot(*(refined[:2] - obb[:2])))
+        ratio = float(refined[2] / max(obb[2], 1e-9))
+        ok = (result.ncc >= cfg.min_ncc and shift <= cfg.max_shift * max(obb[3], 1.0)
+              and 1.0 / cfg.max_scale <= ratio <= cfg.max_scale)
+        return Fit(refined, float(result.ncc), bool(ok), bool(flipped))
+
+    # -- one image ------------------------------------------------------------------------
+
+    def refine(self, image: np.ndarray, pred: dict) -> dict:
+        """One image's oriented predictions refined (a new dict, same keys plus ``pose_ncc``
+        ``(K,)`` and ``pose_ok`` ``(K,)`` bool; ``pose_ok`` is False where no fit ran or it
+        failed), sorted by descending score.
+
+        :param image: ``(H, W, 3)`` uint8 BGR (or ``(H, W)`` grey) frame the detections come from.
+        :param pred: ``{"obb": (K,5), "cls": (K,), "score": (K,), ...}`` as
+            :meth:`loop_core.wrapper.LoopWrapper.decode` returns it.
+        """
+        cfg = self.config
+        out = {k: np.array(v, copy=True) for k, v in pred.items()}
+        n = len(out["score"])
+        ncc = np.full(n, np.nan)
+        ok = np.zeros(n, dtype=bool)
+        if n == 0 or not cfg.enabled:
+            out["pose_ncc"], out["pose_ok"] = ncc, ok
+            return out
+        images = _ScaledImages(gray(image))
+        keep = np.ones(n, dtype=bool)
+        for i in range(n):
+            if out["score"][i] < cfg.min_score:
+                continue
+            fit = self.fit_one(images, out["obb"][i], int(out["cls"][i]))
+            if fit is None:
+                continue
+            ncc[i] = fit.ncc
+            if fit.ok:
+                out["obb"][i] = fit.obb
+                ok[i] = True
+            elif cfg.on_fail == "lower":
+                out["score"][i] *= cfg.fail_score
+            elif cfg.on_fail == "drop":
+                keep[i] = False
+        out["pose_ncc"], out["pose_ok"] = ncc, ok
+        out = {k: v[keep] for k, v in out.items()}
+        return _oriented_nms(out, cfg.nms_iou)
+
+    # -- persistence ----------------------------------------------------------------------
+
+    def state(self) -> dict:
+        """What a checkpoint stores: plain values and tensors only (``weights_only`` loads it)."""
+        return templates_state(self.templates)
+
+    @classmethod
+    def from_state(cls, state: dict, symmetry, config=None) -> "PoseRefiner":
+        return cls(templates_from_state(state), symmetry, config)
+
+
+class _ScaledImages:
+    """A grey frame and its anti-aliased copies, one per scale bucket, made on first use."""
+
+    def __init__(self, image: np.ndarray):
+        self.image = image
+        self.copies: dict[float, np.ndarray] = {}
+
+    def for_scale(self, scale: float) -> np.ndarray:
+        key = scale_bucket(scale)
+        if key not in self.copies:
+            self.copies[key] = antialias(self.image, key)
+        return self.copies[key]
+
+
+def _oriented_nms(pred: dict, iou_threshold: float) -> dict:
+    """Greedy NMS per part on the refined OBBs (two detections that converged onto one part
+    leave one), then sorted by descending score."""
+    from loop_core.geometry import iou_matrix
+
+    order = np.argsort(-pred["score"], kind="stable")
+    pred = {k: v[order] for k, v in pred.items()}
+    n = len(pred["score"])
+    if n < 2:
+        return pred
+    iou = iou_matrix(pred["obb"], pred["obb"])
+    same = pred["cls"][:, None] == pred["cls"][None, :]
+    alive = np.ones(n, dtype=bool)
+    for i in range(n):
+        if alive[i]:
+            alive[(np.arange(n) > i) & same[i] & (iou[i] > iou_threshold)] = False
+    return {k: v[alive] for k, v in pred.items()}
+
+
+def templates_state(templates: list) -> dict:
+    """Templates as plain values and tensors (a checkpoint's ``pose`` entry)."""
+    import torch
+
+    parts = []
+    for t in templates:
+        if t is None:
+            parts.append(None)
+            continue
+        parts.append({"intensity": torch.from_numpy(np.stack(t.intensity)),
+                      "edges": torch.from_numpy(np.stack(t.edges)),
+                      "w_intensity": torch.from_numpy(t.w_intensity),
+                      "w_edges": torch.from_numpy(t.w_edges),
+                      "top_w": float(t.top_w), "top_h": float(t.top_h)})
+    return {"version": STATE_VERSION, "templates": parts}
+
+
+def templates_from_state(state: dict) -> list:
+    """The inverse of :func:`templates_state` (tensors or arrays accepted)."""
+    if not isinstance(state, dict) or state.get("version") != STATE_VERSION:
+        raise ValueError(f"not a LOOP pose-template state of version {STATE_VERSION}")
+    out = []
+    for p in state["templates"]:
+        if p is None:
+            out.append(None)
+            continue
+        arr = {k: np.asarray(p[k], dtype=np.float32) for k in
+               ("intensity", "edges", "w_intensity", "w_edges")}
+        out.append(Template(list(arr["intensity"]), list(arr["edges"]), arr["w_intensity"],
+                            arr["w_edges"], float(p["top_w"]), float(p["top_h"])))
+    return out
+
+
+def learn_refiner(dataset, items, config=None, log=print) -> PoseRefiner:
+    """A :class:`PoseRefiner` learnt from frames ``items`` (``(scene_index, frame_index)``) of a
+    LOOP dataset: the detector's training frames, with their (propagated) labels."""
+    from loop_core.pose.templates import collect_views, learn_part_template
+    from loop_core.train import read_image
+
+    cfg = config if isinstance(config, PoseConfig) else PoseConfig.from_mapping(config)
+    tcfg = TemplateConfig(**cfg.learn)
+    symmetry = dataset.symmetry
+    order = _spread(items)
+
+    def samples():
+        for si, fi in order:
+            frame = dataset.scenes[si].frames[fi]
+            vis = frame.visibility if frame.visibility is not None else np.ones(len(frame.cls))
+            yield read_image(dataset.image_path(frame)), frame.obb, frame.cls, vis
+
+    views = collect_views(samples(), dataset.num_classes, tcfg)
+    templates = []
+    for c, part_views in enumerate(views):
+        if len(part_views) < 2:
+            templates.append(None)
+            log(f"pose stage: {dataset.class_names[c]} has {len(part_views)} whole labelled "
+                f"view(s): no template, its detections keep the detector's pose")
+            continue
+        template, _ = learn_part_template(part_views, tcfg, rotation=symmetry[c] != 0)
+        templates.append(template)
+    return PoseRefiner(templates, symmetry, cfg)
+
+
+def _spread(items, max_frames: int = 160) -> list:
+    """Frames interleaved across scenes (scene 0 frame 0, scene 1 frame 0, ...), every k-th
+    frame, at most ``max_frames``: the views of a part then cover scenes and headings."""
+    by_scene: dict[int, list] = {}
+    for si, fi in items:
+        by_scene.setdefault(si, []).append((si, fi))
+    total = sum(len(v) for v in by_scene.values())
+    step = max(1, -(-total // max_frames))
+    lists = [v[::step] for v in by_scene.values()]
+    out = []
+    for k in range(max((len(v) for v in lists), default=0)):
+        out += [v[k] for v in lists if k < len(v)]
+    return out
+
+
+__all__ = ["PoseConfig", "PoseRefiner", "Fit", "learn_refiner", "templates_state",
+           "templates_from_state"]
+
+
+def add_to_checkpoint(checkpoint, dataset, out=None, config=None, log=print):
+    """Learn the pose stage for a checkpoint trained without one (an older LOOP, or
+    ``wrapper.pose.enabled=false`` at training) from ``dataset`` (its training data: the
+    frames of its training split, as ``loop train`` uses them), and write the checkpoint with it
+    to ``out`` (default: in place, atomically). Returns the output path.
+
+    :param config: pose options over the checkpoint's own ``wrapper.pose``.
+    """
+    from pathlib import Path
+
+    import torch
+
+    from loop_core.io import atomic_save_torch
+    from loop_core.train import TrainConfig, split_frames
+
+    checkpoint = Path(checkpoint)
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    meta = ckpt["meta"]
+    names = [c["name"] for c in meta["classes"]]
+    if names != dataset.class_names:
+        raise ValueError(f"{checkpoint}: its class table {names} is not the dataset's "
+                         f"{dataset.class_names}")
+    cfg = {**dict(meta["wrapper"].get("pose") or {}), **dict(config or {}), "enabled": True}
+    train = TrainConfig()
+    items, _ = split_frames(dataset, train.val_fraction, train.val_max_frames)
+    ckpt["pose"] = learn_refiner(dataset, items, cfg, log=log).state()
+    meta["wrapper"]["pose"] = cfg
+    out = Path(out) if out is not None else checkpoint
+    atomic_save_torch(ckpt, out)
+    return out

@@ -1,0 +1,236 @@
+"""The pose stage on synthetic views with a known pose: flipped, offset, turned by a fraction
+of a bin, scaled, partly occluded, on clutter, under other lighting; and its contract (fits that
+fail are reported and handled as configured, state round trip, symmetric and round parts)."""
+
+import cv2
+import numpy as np
+import pytest
+
+from loop_core.geometry import angle_difference, iou_matrix
+from loop_core.pose.align import align
+from loop_core.pose.stage import PoseConfig, PoseRefiner, templates_from_state
+from loop_core.pose.templates import TemplateConfig, crop_around, gray, learn_part_template
+from loop_core.pose.warp import obb_from_params, params_from_obb, sample
+
+W, H = 320, 240
+
+
+def part_texture(kind: str, rng) -> np.ndarray:
+    """A 90x36 BGR part: ``print`` has an asymmetric printed pattern, ``plain`` is one colour
+    with a darker cap at one end (its only heading cue), ``round`` a disc's bounding square."""
+    if kind == "print":
+        tex = np.full((36, 90, 3), (40, 150, 220), np.uint8)
+        cv2.putText(tex, "LOOP7", (4, 27), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (20, 20, 20), 2)
+        cv2.circle(tex, (80, 10), 5, (200, 30, 30), -1)
+        return tex
+    if kind == "plain":
+        tex = np.full((36, 90, 3), (60, 60, 200), np.uint8)
+        tex[:, 72:] = (30, 30, 110)
+        return tex
+    raise ValueError(kind)
+
+
+def clutter(rng) -> np.ndarray:
+    """A busy background: random rectangles and lines, blurred a little."""
+    img = np.full((H, W, 3), 120, np.uint8)
+    for _ in range(60):
+        x, y = rng.integers(0, W), rng.integers(0, H)
+        c = tuple(int(v) for v in rng.integers(0, 255, 3))
+        if rng.random() < 0.5:
+            cv2.rectangle(img, (x, y), (x + int(rng.integers(5, 40)), y + int(rng.integers(5, 40))), c, -1)
+        else:
+            cv2.line(img, (x, y), (int(rng.integers(0, W)), int(rng.integers(0, H))), c, 2)
+    return cv2.GaussianBlur(img, (3, 3), 0)
+
+
+def render(tex, obb, rng, background=None, gain=1.0, occlude=0.0):
+    """``tex`` pasted at ``obb`` (the LOOP convention; texture x along the heading) on a
+    background, times ``gain``, with an optional occluding grey square over ``occlude`` of it."""
+    bg = clutter(rng) if background is None else background.copy()
+    cx, cy, w, h, th = obb
+    h0, w0 = tex.shape[:2]
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    A = R @ np.diag([w / w0, h / h0])
+    t = np.array([cx, cy]) - A @ np.array([w0 / 2.0, h0 / 2.0])
+    M = np.hstack([A, (A @ np.array([0.5, 0.5]) + t - 0.5)[:, None]])  # index -> index
+    warped = cv2.warpAffine(tex, M, (W, H), flags=cv2.INTER_LINEAR)
+    mask = cv2.warpAffine(np.ones((h0 * 4, w0 * 4), np.float32),
+                          np.hstack([A / 4, (A @ np.array([0.125, 0.125]) + t - 0.5)[:, None]]),
+                          (W, H), flags=cv2.INTER_LINEAR)[..., None]
+    img = bg * (1 - mask) + np.clip(warped.astype(np.float32) * gain, 0, 255) * mask
+    if occlude > 0:
+        side = int(np.sqrt(occlude * w * h))
+        x0, y0 = int(cx - side * 0.2), int(cy - side * 0.5)
+        img[max(0, y0):y0 + side, max(0, x0):x0 + side] = 90
+    noise = rng.normal(0, 2.0, img.shape)
+    return np.clip(img + noise, 0, 255).astype(np.uint8)
+
+
+def random_obb(rng, scale=1.0):
+    return np.array([rng.uniform(110, 210), rng.uniform(90, 150), 90.0 * scale, 36.0 * scale,
+                     rng.uniform(0, 2 * np.pi)])
+
+
+def learnt(kind: str, seed: int = 0, views: int = 16, gains=(0.8, 1.2)):
+    rng = np.random.default_rng(seed)
+    tex = part_texture(kind, rng)
+    data = []
+    for _ in range(views):
+        obb = random_obb(rng, rng.uniform(0.9, 1.1))
+        img = render(tex, obb, rng, gain=rng.uniform(*gains))
+        # the labels of a propagated video are not exact: jitter them by ~0.7 px and 0.5 degree
+        noisy = obb + np.r_[rng.normal(0, 0.7, 2), 0, 0, rng.normal(0, np.radians(0.5))]
+        data.append(crop_around(gray(img), noisy))
+    template, used = learn_part_template(data, TemplateConfig())
+    return tex, template, used
+
+
+@pytest.fixture(scope="module")
+def printed():
+    return learnt("print")
+
+
+@pytest.fixture(scope="module")
+def plain():
+    return learnt("plain", seed=1)
+
+
+def refine_once(tex, template, true_obb, detection, seed=5, symmetry=1, **render_kw):
+    rng = np.random.default_rng(seed)
+    img = render(tex, true_obb, rng, **render_kw)
+    refiner = PoseRefiner([template], [symmetry], PoseConfig(min_score=0.0))
+    pred = {"obb": detection[None].astype(float), "cls": np.array([0]), "score": np.array([0.9])}
+    return refiner.refine(img, pred)
+
+
+def errors(obb, true_obb, period=2 * np.pi):
+    centre = float(np.hypot(*(obb[:2] - true_obb[:2])))
+    heading = float(np.degrees(np.abs(angle_difference(obb[4], true_obb[4], period))))
+    return centre, heading, float(iou_matrix(obb[None], true_obb[None])[0, 0])
+
+
+TRUE = np.array([160.0, 120.0, 95.0, 38.0, np.radians(33.0)])
+CASES = {
+    "exact": np.zeros(5),
+    "offset": np.array([4.0, -3.0, 0, 0, 0]),
+    "sub-bin turn": np.array([0, 0, 0, 0, np.radians(4.5)]),
+    "flipped": np.array([1.5, 1.0, 0, 0, np.pi + np.radians(3.0)]),
+    "scaled": np.array([0, 0, 9.0, 3.6, 0]),
+    "all at once": np.array([3.0, 2.5, -8.0, -3.0, np.pi - np.radians(4.0)]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+@pytest.mark.parametrize("kind", ["print", "plain"])
+def test_refines_a_coarse_detection(case, kind, printed, plain):
+    tex, template, _ = printed if kind == "print" else plain
+    out = refine_once(tex, template, TRUE, TRUE + CASES[case])
+    assert out["pose_ok"][0], out["pose_ncc"]
+    centre, heading, iou = errors(out["obb"][0], TRUE)
+    assert centre < 0.6 and heading < 0.6 and iou > 0.95, (centre, heading, iou)
+
+
+def test_other_lighting_and_partial_occlusion(printed):
+    tex, template, _ = printed
+    out = refine_once(tex, template, TRUE, TRUE + CASES["all at once"], gain=0.6, occlude=0.25)
+    assert out["pose_ok"][0]
+    centre, heading, iou = errors(out["obb"][0], TRUE)
+    assert centre < 1.0 and heading < 1.0 and iou > 0.93, (centre, heading, iou)
+
+
+def test_nothing_there_fails_and_on_fail_is_honoured(printed):
+    """On a background with no part the fit fails: ``keep`` keeps the detector's pose,
+    ``lower`` lowers the score, ``drop`` drops the detection."""
+    tex, template, _ = printed
+    rng = np.random.default_rng(9)
+    img = clutter(rng)
+    pred = {"obb": TRUE[None].copy(), "cls": np.array([0]), "score": np.array([0.8])}
+    for mode, check in [("keep", lambda o: np.allclose(o["obb"][0], TRUE) and o["score"][0] == 0.8),
+                        ("lower", lambda o: np.isclose(o["score"][0], 0.4)),
+                        ("drop", lambda o: len(o["score"]) == 0)]:
+        out = PoseRefiner([template], [1], PoseConfig(min_score=0.0, on_fail=mode)).refine(img, pred)
+        if mode != "drop":
+            assert not out["pose_ok"][0] and out["pose_ncc"][0] < 0.35
+        assert check(out), (mode, out)
+
+
+def test_symmetric_part_keeps_its_period(plain):
+    """Symmetry order 2: no half turn is tried, and the heading stays within the period of
+    the detector's (the codec's convention)."""
+    tex, template, _ = plain
+    det = TRUE + CASES["sub-bin turn"]
+    out = refine_once(tex, template, TRUE, det, symmetry=2)
+    assert abs(angle_difference(out["obb"][0][4], det[4])) < np.radians(10)
+
+
+def test_round_part_moves_centre_only(printed):
+    """Symmetry order 0: the heading is the detector's (the codec's 0 for a round part), only
+    centre and scale are fitted."""
+    tex, template, _ = printed
+    det = TRUE + np.array([3.0, -2.0, 4.0, 1.6, 0.0])
+    out = refine_once(tex, template, TRUE, det, symmetry=0)
+    assert out["pose_ok"][0] and out["obb"][0][4] == det[4]
+    assert np.hypot(*(out["obb"][0][:2] - TRUE[:2])) < 0.6
+
+
+def test_duplicates_that_converge_are_merged(printed):
+    tex, template, _ = printed
+    rng = np.random.default_rng(5)
+    img = render(tex, TRUE, rng)
+    dets = np.stack([TRUE + CASES["offset"], TRUE + CASES["flipped"]])
+    pred = {"obb": dets, "cls": np.array([0, 0]), "score": np.array([0.9, 0.6])}
+    out = PoseRefiner([template], [1], PoseConfig(min_score=0.0)).refine(img, pred)
+    assert len(out["score"]) == 1 and out["score"][0] == 0.9
+
+
+def test_low_scores_are_passed_through(printed):
+    tex, template, _ = printed
+    rng = np.random.default_rng(5)
+    img = render(tex, TRUE, rng)
+    det = TRUE + CASES["offset"]
+    pred = {"obb": det[None], "cls": np.array([0]), "score": np.array([0.01])}
+    out = PoseRefiner([template], [1], PoseConfig(min_score=0.05)).refine(img, pred)
+    assert np.allclose(out["obb"][0], det) and np.isnan(out["pose_ncc"][0])
+
+
+def test_template_frame_is_the_labels_frame(printed):
+    """Congealing removes the labels' jitter but not their frame: aligning the template to a
+    clean view at the true pose stays at the true pose."""
+    tex, template, used = printed
+    assert used >= 12
+    rng = np.random.default_rng(3)
+    img = gray(render(tex, TRUE, rng))
+    fit = align(img, template, params_from_obb(TRUE, template.top_w))
+    centre, heading, iou = errors(obb_from_params(fit.params, template.top_w, template.top_h), TRUE)
+    assert centre < 0.3 and heading < 0.3 and iou > 0.97
+
+
+def test_state_round_trip_is_weights_only_loadable(printed, tmp_path):
+    import torch
+
+    _, template, _ = printed
+    refiner = PoseRefiner([template, None], [1, 2])
+    torch.save({"pose": refiner.state()}, tmp_path / "p.ckpt")
+    state = torch.load(tmp_path / "p.ckpt", weights_only=True)["pose"]
+    back = templates_from_state(state)
+    assert back[1] is None
+    assert np.array_equal(back[0].edges[-1], template.edges[-1])
+    assert back[0].top_w == template.top_w
+    with pytest.raises(ValueError, match="pose-template state"):
+        templates_from_state({"version": 99})
+
+
+def test_config_errors_name_the_option():
+    with pytest.raises(ValueError, match="on_fail"):
+        PoseConfig(on_fail="maybe")
+    with pytest.raises(ValueError, match="wrapper.pose option"):
+        PoseConfig.from_mapping({"nope": 1})
+    with pytest.raises(ValueError, match="learn option"):
+        PoseConfig.from_mapping({"learn": {"nope": 1}})
+
+
+def test_sampling_follows_the_pixel_convention():
+    """A template-sized sample of an image at the identity pose is the image itself."""
+    img = np.random.default_rng(0).random((20, 30)).astype(np.float32)
+    p = np.array([1.0, 0.0, 15.0, 10.0])
+    assert np.allclose(sample(img, p, (30, 20)), img, atol=1e-5)
