@@ -17,7 +17,7 @@ image size.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -28,6 +28,8 @@ from loop_core.pose.warp import compose, sample
 LEVELS = (3.0, 1.5, 0.0)
 #: Gauss-Newton iterations per level (at most: a level ends when its steps become negligible).
 ITERATIONS = (8, 6, 5)
+#: the level whose blur the exhaustive :func:`search` works at (at half resolution)
+SEARCH_LEVEL = 1
 
 
 def blur(patch: np.ndarray, sigma: float) -> np.ndarray:
@@ -74,6 +76,26 @@ class Template:
     w_edges: np.ndarray
     top_w: float
     top_h: float
+    _search: tuple | None = field(default=None, repr=False, compare=False)
+
+    def search_templates(self) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+        """``(edges, face intensity, face offset)`` at half resolution for :func:`search` (made
+        once): the edge channel over the whole template, the intensity over the top face's
+        inner rectangle, and that rectangle's ``(x, y)`` offset in the half-resolution template."""
+        if self._search is None:
+            wt, ht = self.size
+            half = (max(4, wt // 2), max(4, ht // 2))
+            edges = cv2.resize(self.edges[SEARCH_LEVEL], half, interpolation=cv2.INTER_AREA)
+            inten = cv2.resize(self.intensity[SEARCH_LEVEL], half, interpolation=cv2.INTER_AREA)
+            face = cv2.resize(self.w_intensity, half, interpolation=cv2.INTER_AREA) > 0.5
+            rows, cols = np.flatnonzero(face.any(axis=1)), np.flatnonzero(face.any(axis=0))
+            if len(rows) >= 3 and len(cols) >= 3:
+                y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+                face_t = np.ascontiguousarray(inten[y0:y1, x0:x1])
+            else:
+                face_t, x0, y0 = None, 0, 0
+            self._search = (np.ascontiguousarray(edges), face_t, (int(x0), int(y0)))
+        return self._search
 
     @property
     def size(self) -> tuple[int, int]:
@@ -196,3 +218,52 @@ def align(image: np.ndarray, template: Template, p0: np.ndarray, rotation: bool 
                 break
     ncc, ni, ne = correlation(template, sample(image, p, size), run[-1] if run else -1)
     return AlignResult(p, ncc, ni, ne, steps)
+
+
+@dataclass
+class SearchResult:
+    """:param params: ``(4,)`` the best similarity found. :param score: its correlation.
+    :param index: which of the candidate headings won."""
+
+    params: np.ndarray
+    score: float
+    index: int
+
+
+def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radius: float
+           ) -> SearchResult:
+    """Exhaustive search for a start that :func:`align` converges from: for each candidate
+    heading (radians added to ``p0``'s), every translation within ``radius`` template pixels,
+    by normalised cross-correlation at half resolution (``cv2.matchTemplate``) of the edge
+    channel over the whole template and of the intensity over the top face.
+
+    :param headings: heading offsets to try, e.g. ``[-0.17, 0, 0.17, pi - 0.17, pi, pi + 0.17]``.
+    :param radius: translation search radius, template pixels.
+    """
+    from loop_core.pose.warp import sample as sample_at, with_heading
+
+    edges_t, face_t, (fx, fy) = template.search_templates()
+    th, tw = edges_t.shape
+    r = max(1, int(round(radius / 2.0)))
+    size = (tw + 2 * r, th + 2 * r)
+    sigma = LEVELS[SEARCH_LEVEL] / 2.0
+    best = None
+    for k, delta in enumerate(headings):
+        p = with_heading(np.asarray(p0, dtype=np.float64), float(delta))
+        half = p.copy()
+        half[:2] *= 2.0  # two image pixels per search pixel along each template axis
+        patch = blur(sample_at(image, half, size), sigma)
+        gu, gv = gradients(patch)
+        score = cv2.matchTemplate(cv2.magnitude(gu, gv), edges_t, cv2.TM_CCOEFF_NORMED)
+        if face_t is not None:
+            fh, fw = face_t.shape
+            inner = cv2.matchTemplate(patch, face_t, cv2.TM_CCOEFF_NORMED)
+            score = 0.5 * (score + inner[fy:fy + score.shape[0], fx:fx + score.shape[1]])
+        _, value, _, (x, y) = cv2.minMaxLoc(score)
+        if best is None or value > best[0]:
+            best = (value, k, p, x - r, y - r)
+    value, k, p, dx, dy = best
+    a, b, tx, ty = p
+    # (dx, dy) search pixels = 2 template pixels each, along the template's axes
+    shift = 2.0 * np.array([[a, -b], [b, a]]) @ np.array([dx, dy], dtype=np.float64)
+    return SearchResult(np.array([a, b, tx + shift[0], ty + shift[1]]), float(value), k)

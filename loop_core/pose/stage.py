@@ -3,11 +3,12 @@
 The detector finds a part and gives a coarse pose (its AABB, an angle bin, the class ratio);
 :class:`PoseRefiner` turns it into a precise one:
 
-1. the candidate headings are the detector's and, for a part whose heading is meaningful
-   (symmetry order 1), the opposite one, so a heading cannot stay flipped;
-2. from each candidate, :func:`loop_core.pose.align.align` fits centre, heading and scale to the
-   blurred template (the coarse level); the candidate that correlates best wins and is finished
-   at the fine levels (sub-pixel, sub-degree);
+1. an exhaustive search (:func:`loop_core.pose.align.search`, normalised cross-correlation at
+   half resolution) over headings within ``search_deg`` of the detector's and, for a part whose
+   heading is meaningful (symmetry order 1), of the opposite one, so a heading cannot stay
+   flipped, and over translations within ``search_radius`` of its centre, picks a start;
+2. from it, :func:`loop_core.pose.align.align` fits centre, heading and scale to the template
+   (Gauss-Newton, sub-pixel, sub-degree);
 3. the fit is accepted when its correlation
    reaches ``min_ncc`` and it stayed near the detection (``max_shift``, ``max_scale``),
    otherwise it failed and ``on_fail`` says what happens to the detection: ``keep`` its coarse
@@ -24,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from loop_core.pose.align import Template, align
+from loop_core.pose.align import Template, align, search
 from loop_core.pose.templates import TemplateConfig, antialias, gray, scale_bucket
 from loop_core.pose.warp import obb_from_params, params_from_obb, with_heading
 
@@ -39,6 +40,9 @@ class PoseConfig:
     :param enabled: run the stage (when the model carries templates).
     :param min_score: detections scoring less are passed through unrefined (cost control).
     :param flip: also try the opposite heading for parts of symmetry order 1.
+    :param search_deg: heading offsets (degrees) around the detector's that the exhaustive search
+        tries (and around the opposite heading, with ``flip``).
+    :param search_radius: translation search radius, in part widths.
     :param min_ncc: a fit whose correlation is lower has failed.
     :param max_shift: a fit whose centre moved more than this fraction of the part's width has
         failed.
@@ -54,6 +58,8 @@ class PoseConfig:
     enabled: bool = True
     min_score: float = 0.02
     flip: bool = True
+    search_deg: tuple = (-20.0, -15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0, 20.0)
+    search_radius: float = 0.6
     min_ncc: float = 0.35
     max_shift: float = 0.6
     max_scale: float = 1.35
@@ -79,6 +85,8 @@ class PoseConfig:
             raise ValueError(f"unknown wrapper.pose option(s) {unknown}; valid: {sorted(known)}")
         if data.get("learn") is not None:
             data["learn"] = dict(data["learn"])
+        if data.get("search_deg") is not None:
+            data["search_deg"] = tuple(float(v) for v in data["search_deg"])
         return cls(**data)
 
 
@@ -120,17 +128,14 @@ class PoseRefiner:
         order = self.symmetry[cls]
         p0 = params_from_obb(obb, template.top_w)
         image = images.for_scale(float(np.hypot(p0[0], p0[1])))
-        candidates = [(p0, False)]
-        if cfg.flip and order == 1:
-            candidates.append((with_heading(p0, np.pi), True))
-        # every candidate at the coarse level, the best one finished at the fine levels
-        best = None
-        for p, flipped in candidates:
-            coarse = align(image, template, p, rotation=order != 0, levels=slice(0, 1))
-            if best is None or coarse.ncc > best[0].ncc:
-                best = (coarse, flipped)
-        coarse, flipped = best
-        result = align(image, template, coarse.params, rotation=order != 0, levels=slice(1, None))
+        # an exhaustive search over headings near the detector's (and the opposite ones) and
+        # translations near its centre, then Gauss-Newton from the best start
+        offsets = np.radians(np.asarray(cfg.search_deg, dtype=np.float64)) if order != 0 else np.zeros(1)
+        headings = list(offsets) + (list(offsets + np.pi) if cfg.flip and order == 1 else [])
+        radius = cfg.search_radius * template.top_h
+        found = search(image, template, p0, headings, radius)
+        flipped = found.index >= len(offsets)
+        result = align(image, template, found.params, rotation=order != 0, levels=slice(None))
         refined = obb_from_params(result.params, template.top_w, template.top_h)
         if order == 0:
             refined[4] = obb[4]
