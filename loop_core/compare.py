@@ -233,6 +233,29 @@ def eval_cell(predictor, dataset: Dataset, out: Path, name: str, cfg) -> dict:
             "mAP": {k: v["mAP"] for k, v in results.items()}}
 
 
+def _forget_other_data(out: Path, root: Path, log) -> None:
+    """Finished cells computed on another generated dataset (a new recipe or generator version,
+    see ``loop_core.synth.generate.dataset_fingerprint``) are stale: they are redone."""
+    from loop_core.synth.generate import dataset_fingerprint
+
+    mark = out / "cells" / "data.json"
+    now = dataset_fingerprint(root)
+    cells = [c for c in (out / "cells").glob("*.json") if c.name != mark.name]
+    if mark.is_file():
+        stale = json.loads(mark.read_text()).get("fingerprint") != now
+    else:  # results of an older LOOP that kept no mark: data written after them are new data
+        stamps = list((Path(root) / "scenes").glob("*/synth.json"))
+        stale = bool(cells and stamps) and max(p.stat().st_mtime for p in stamps) > min(
+            c.stat().st_mtime for c in cells)
+    if cells and stale:
+        log(f"[compare] {root} was generated again since these results (new recipe or generator "
+            f"version): every cell of {out} is redone")
+        for stale in (out / "cells", out / "labels", out / "first_frames", out / "stitched",
+                      out / "methods"):
+            shutil.rmtree(stale, ignore_errors=True)
+    atomic_write_json(mark, {"fingerprint": now, "root": str(root)})
+
+
 # -- the whole protocol ----------------------------------------------------------------------
 
 def run(cfg, log: Callable[[str], None] = print) -> dict:
@@ -252,6 +275,7 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
     plan = Plan(list(cfg.steps), bool(cfg.synthetic), float(cfg.synthetic_step),
                 list(cfg.baselines), list(cfg.only) if cfg.only else None)
     dataset = ensure_data(cfg, log)
+    _forget_other_data(out, dataset.root, log)
     labels = cells.run("labels", lambda: label_training_scenes(dataset, out, cfg, log))
     train_root = labels["dataset"] if cfg.train_on == "auto_labels" else str(dataset.root)
     evals = {}

@@ -36,3 +36,21 @@ synth:                       # the generator's recipe (loop_core.synth.presets.S
     uneven_heights_mm: 0.0   # part tops at heights in [0, this] mm: parallax (hypothesis 3)
     move_part: false         # one part slides to a new pose mid-video (scene not rigid)
     move_frames: 8
+  realism:                   # appearance that changes with the heading and the instance (docs/synth.md);
+                             # 0 turns an effect off; all at 0: the flat, template-like parts of before
+    lighting: 1.0            # a lamp fixed in the room: shading from each part's normal map and a soft
+                             # highlight that move with the part's heading relative to the lamp
+    light_azimuth_deg: 35.0  # where the lamp is, seen from the table centre (table frame, clockwise from x)
+    light_elevation_deg: 50.0    # its height above the horizon
+    light_distance_mm: 1200.0    # its distance from the table centre
+    specular: 1.0            # highlight strength, times each material's gloss
+    shininess: 40.0          # Blinn-Phong exponent: larger = smaller, sharper highlights
+    relief: 1.0              # part thickness, times each part's own (3-8 mm): raised top face (the label),
+                             # side faces visible away from the image centre, shadows cast away from the lamp
+    instance: 1.0            # per-instance variation: two instances of a part differ in ...
+    colour_jitter: 0.06      # ... colour (sd of a per-channel gain)
+    wear: 0.5                # ... wear (abraded patches, scratches; less gloss there)
+    print_offset: 0.015      # ... print registration: up to 1.5% of the part's length (max 0.02)
+    defocus: 6.0             # lens aperture diameter, mm (0: pinhole): blur grows away from the focal plane
+    focus_mm: null           # where the lens is focused (null: the nominal camera height_mm)
+    vignetting: 0.15         # image corners 15% darker (cos^4 law of the lens)

@@ -28,7 +28,9 @@ from loop_core.synth.presets import SceneSpec, SynthParams, plan_scenes
 STAMP = "synth.json"
 # Bump when the renderer changes what a recipe produces: scenes stamped by another version are
 # stale and get regenerated (the data are derived from recipe + generator, nothing is lost).
-GENERATOR_VERSION = 2
+# 3: the realism effects (``synth.realism``: lighting, relief, per-instance variation, defocus,
+# vignetting); the recipe gained the ``realism`` node, so its digest changed for every recipe.
+GENERATOR_VERSION = 3
 _COUNTER = None  # shared frame counter of the worker processes (set by the pool initializer)
 _SCENE_CACHE: dict = {}
 
@@ -48,11 +50,41 @@ def scene_status(root: Path, spec: SceneSpec, params: SynthParams) -> str:
         stamp = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return "missing"
-    same = stamp.get("digest") == params.digest() and stamp.get("scene") == spec.name \
-        and stamp.get("seed") == spec.seed
-    if not same:
+    if stamp.get("scene") != spec.name or stamp.get("seed") != spec.seed:
         return "different"
-    return "complete" if stamp.get("generator") == GENERATOR_VERSION else "stale"
+    if stamp.get("generator") == GENERATOR_VERSION:
+        return "complete" if stamp.get("digest") == params.digest() else "different"
+    # an older generator: its recipe had fewer keys (the digests cannot be compared); the same
+    # recipe means the same value for every key it had
+    return "stale" if _same_keys(stamp.get("params"), params.to_dict()) else "different"
+
+
+def _same_keys(old, new) -> bool:
+    """``old`` (a recipe written by an older generator) agrees with ``new`` on all its keys."""
+    if isinstance(old, dict):
+        return isinstance(new, dict) and all(k in new and _same_keys(v, new[k])
+                                             for k, v in old.items())
+    return old == new
+
+
+def dataset_fingerprint(root: str | Path) -> str | None:
+    """A digest of what generated the dataset under ``root`` (every scene's stamp: recipe digest,
+    seed, generator version), or ``None`` when it is not a generated dataset. Results derived
+    from a generated dataset (labels, models, evaluations) can keep it to notice new data."""
+    import hashlib
+
+    stamps = sorted((Path(root) / "scenes").glob(f"*/{STAMP}"))
+    if not stamps:
+        return None
+    h = hashlib.sha1()
+    for path in stamps:
+        try:
+            st = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        h.update(json.dumps([st.get("scene"), st.get("seed"), st.get("generator"),
+                             st.get("digest")]).encode())
+    return h.hexdigest()[:16]
 
 
 class _LocalCounter:
@@ -140,11 +172,12 @@ def generate(params: SynthParams, root: str | Path, name: str = "synth", *, over
     if different and not overwrite:
         raise FileExistsError(
             f"{root}: scenes {different} were generated with another recipe (seed or parameters); "
-            f"pass overwrite=true to regenerate them, or choose another out=PATH")
+            f"regenerate them with `loop synth dataset={name} out={root} overwrite=true`, or "
+            f"choose another out=PATH (dataset.root=PATH)")
     stale = [n for n, st in status.items() if st == "stale"]
-    if stale and progress:
-        print(f"loop synth: regenerating {stale}: made by an older version of the generator",
-              file=sys.stderr)
+    if stale:  # always said: the data change under whatever was derived from them
+        print(f"loop synth: regenerating {stale} in {root}: made by an older version of the "
+              f"generator (version {GENERATOR_VERSION} now)", file=sys.stderr)
     todo = [s for s in specs if overwrite or status[s.name] != "complete"]
     for s in todo:  # start clean: no stale frames from an older, longer scene
         shutil.rmtree(root / "scenes" / s.name, ignore_errors=True)

@@ -53,8 +53,15 @@ class Painter:
     ``alpha`` float32 ``(Hs, Ws)`` (0..1, anti-aliased).
     """
 
-    def __init__(self, w_mm: float, h_mm: float, px_per_mm: float, margin_mm: float = 1.5):
+    def __init__(self, w_mm: float, h_mm: float, px_per_mm: float, margin_mm: float = 1.5,
+                 print_offset_mm=(0.0, 0.0)):
         self.w, self.h, self.r = float(w_mm), float(h_mm), float(px_per_mm)
+        # print (photo patches and text) is laid on the moulded body with this offset (mm, part
+        # frame): an instance's print registration (loop_core.synth.realism); the silhouette and
+        # the painted (moulded) features do not move
+        self.print_offset = np.asarray(print_offset_mm, float).reshape(2)
+        self.albedo = None  # the colour before shade(): set by shade()
+        self.material: dict = {}
         self.ws = int(np.ceil((w_mm + 2 * margin_mm) * px_per_mm))
         self.hs = int(np.ceil((h_mm + 2 * margin_mm) * px_per_mm))
         self.half = np.array([self.ws / (2 * self.r), self.hs / (2 * self.r)])
@@ -112,6 +119,8 @@ class Painter:
     def patch(self, img_bgr: np.ndarray, x0: float, y0: float, x1: float, y1: float,
               opacity: float = 1.0) -> None:
         """Paste an image (resized) over the rectangle ``[x0, x1] x [y0, y1]`` mm."""
+        x0, x1 = x0 + self.print_offset[0], x1 + self.print_offset[0]
+        y0, y1 = y0 + self.print_offset[1], y1 + self.print_offset[1]
         ih, iw = img_bgr.shape[:2]
         sx, sy = (x1 - x0) * self.r / iw, (y1 - y0) * self.r / ih
         tx, ty = (x0 + self.half[0]) * self.r, (y0 + self.half[1]) * self.r
@@ -130,7 +139,7 @@ class Painter:
             tw = text_width(text, h_px)
             if tw > max_width_mm * self.r:
                 h_px *= max_width_mm * self.r / tw
-        org = (np.array([x_mm, y_mm]) + self.half) * self.r
+        org = (np.array([x_mm, y_mm]) + self.print_offset + self.half) * self.r
         img = np.clip(self.color, 0, 255).astype(np.uint8)
         draw_text(img, text, org, h_px, tuple(int(v) for v in bgr))
         changed = np.any(img != np.clip(self.color, 0, 255).astype(np.uint8), axis=2)
@@ -141,7 +150,14 @@ class Painter:
               specular: float = 0.0, spec_y: float = -0.2, grain: float = 0.0,
               rng: np.random.Generator | None = None) -> None:
         """Material shading: light from the top-left, darker bevelled rims, an optional specular
-        band along the heading at ``spec_y`` (fraction of h) and brushed grain along x."""
+        band along the heading at ``spec_y`` (fraction of h) and brushed grain along x.
+
+        The unshaded colour and these parameters are kept (``albedo``, ``material``, ``grain``):
+        ``loop_core.synth.realism`` replaces this part-frame shading by a lamp fixed in the world."""
+        self.albedo = self.color.copy()
+        self.material = {"gradient": gradient, "bevel_mm": bevel_mm, "bevel": bevel,
+                         "specular": specular, "grain": grain}
+        self.grain = None
         f = 1.0 - gradient * (self.x / self.w + self.y / self.h)
         if bevel > 0:
             d = cv2.distanceTransform((self._alpha > 127).astype(np.uint8), cv2.DIST_L2, 3)
@@ -154,6 +170,7 @@ class Painter:
             n = rng.standard_normal((self.hs, max(self.ws // 12, 2))).astype(np.float32)
             n = cv2.resize(n, (self.ws, self.hs), interpolation=cv2.INTER_LINEAR)
             f = f * (1.0 + grain * n)
+            self.grain = (1.0 + grain * n).astype(np.float32)
         self.color *= f[..., None].astype(np.float32)
 
     def sprite(self) -> "Sprite":
@@ -388,12 +405,19 @@ def part_index(name: str) -> int:
         raise KeyError(f"unknown part {name!r}; parts are: {', '.join(PART_NAMES)}") from None
 
 
+def draw_part(index: int, px_per_mm: float, print_offset_mm=(0.0, 0.0),
+              margin_mm: float = 1.5) -> Painter:
+    """The painter of part ``index`` after its design has drawn it (colour, alpha, and the
+    unshaded ``albedo`` and ``material`` the realism effects start from)."""
+    design = PARTS[index]
+    p = Painter(design.w_mm, design.h_mm, px_per_mm, margin_mm, print_offset_mm)
+    design.draw(p, np.random.default_rng(1000 + index))  # the class design is the same everywhere
+    return p
+
+
 @lru_cache(maxsize=64)
 def _sprite_cached(index: int, px_per_mm_key: int) -> Sprite:
-    design = PARTS[index]
-    p = Painter(design.w_mm, design.h_mm, px_per_mm_key / 1000.0)
-    design.draw(p, np.random.default_rng(1000 + index))  # a part looks the same in every scene
-    return p.sprite()
+    return draw_part(index, px_per_mm_key / 1000.0).sprite()
 
 
 def part_sprite(index: int, px_per_mm: float) -> Sprite:
@@ -409,4 +433,4 @@ def fill_ratio(index: int, px_per_mm: float = 8.0) -> float:
 
 
 __all__ = ["PARTS", "PART_NAMES", "CLASSES", "PartDesign", "Painter", "Sprite", "part_sprite",
-           "part_index", "fill_ratio", "rrect_points", "circle_points"]
+           "part_index", "fill_ratio", "draw_part", "rrect_points", "circle_points"]

@@ -20,6 +20,7 @@ from loop_core.synth.backgrounds import FAMILIES
 from loop_core.synth.camera import PathConfig
 from loop_core.synth.nuisance import NuisanceConfig
 from loop_core.synth.parts import PART_NAMES
+from loop_core.synth.realism import RealismConfig
 
 
 @dataclass(frozen=True)
@@ -61,13 +62,15 @@ class SynthParams:
     path: PathConfig = PathConfig()
     nuisance: NuisanceConfig = NuisanceConfig()
     breaks: BreakConfig = BreakConfig()
+    realism: RealismConfig = RealismConfig()  # all off here; on in the demo and paper presets
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "SynthParams":
         """Build from a plain dict (e.g. ``OmegaConf.to_container(cfg.dataset.synth)``); unknown
         keys are an error that lists the valid ones."""
         d = dict(d or {})
-        sub = {"path": PathConfig, "nuisance": NuisanceConfig, "breaks": BreakConfig}
+        sub = {"path": PathConfig, "nuisance": NuisanceConfig, "breaks": BreakConfig,
+               "realism": RealismConfig}
         kw = {}
         for name, value in d.items():
             if name not in {f.name for f in dataclasses.fields(cls)}:
@@ -107,6 +110,7 @@ class SynthParams:
                              f"{', '.join(PART_NAMES)}")
         if self.frames < 1 or self.width < 16 or self.height < 16:
             raise ValueError("synth: frames must be >= 1 and width, height >= 16 pixels")
+        self.realism.validate()
         lo, hi = self.path.lift
         if not 0 < lo <= hi:
             raise ValueError(f"synth.path.lift must be 0 < lo <= hi, got {self.path.lift}")

@@ -27,6 +27,8 @@ from loop_core.geometry import corners_to_obb, obb_to_corners
 from loop_core.synth.backgrounds import fit_image, make_background
 from loop_core.synth.camera import Camera, project
 from loop_core.synth.parts import PARTS, Sprite, part_sprite
+from loop_core.synth.realism import (RealismConfig, make_appearance, shadow_offset_mm,
+                                     specular_maps, thickness_mm, wall_shade)
 
 
 # -- layouts ---------------------------------------------------------------------------------
@@ -203,6 +205,51 @@ def composite_sprite(dst: np.ndarray, sprite: Sprite, m: np.ndarray, shadow: flo
     dst[y0:y1, x0:x1] = np.clip(roi, 0, 255) if dst.dtype == np.uint8 else roi
 
 
+def composite_shadow(dst: np.ndarray, alpha_u8: np.ndarray, m: np.ndarray, strength: float,
+                     offset_px, blur_px: float) -> None:
+    """Darken ``dst`` (float32 BGR, in place) under a blurred silhouette ``alpha_u8`` placed by
+    the map ``m`` (sprite px -> dst px) and moved by ``offset_px``."""
+    hs, ws = alpha_u8.shape[:2]
+    off = np.array([[1, 0, offset_px[0]], [0, 1, offset_px[1]], [0, 0, 1.0]])
+    corners = project(off @ m, np.array([[0, 0], [ws, 0], [ws, hs], [0, hs]], float))
+    pad = 2 + 3 * blur_px
+    H, W = dst.shape[:2]
+    x0, y0 = np.maximum(np.floor(corners.min(0) - pad).astype(int), 0)
+    x1, y1 = np.minimum(np.ceil(corners.max(0) + pad).astype(int), [W, H])
+    if x1 <= x0 or y1 <= y0:
+        return
+    shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]])
+    sa = warp(alpha_u8.astype(np.float32), shift @ off @ m, (int(x1 - x0), int(y1 - y0)))
+    if blur_px > 0:
+        sa = cv2.GaussianBlur(sa, (0, 0), blur_px)
+    dst[y0:y1, x0:x1] *= (1.0 - strength * sa / 255.0)[..., None]
+
+
+_TWICE = np.diag([2.0, 2.0, 1.0])  # half-resolution map px -> sprite px
+
+
+def add_highlight(dst: np.ndarray, spec: np.ndarray, m: np.ndarray) -> None:
+    """Add a half-resolution highlight map (uint8 grey levels, premultiplied) placed by ``m``
+    (sprite px -> dst px) to ``dst`` (uint8 BGR, in place, saturating)."""
+    hh, ww = spec.shape
+    mm = m @ _TWICE
+    corners = project(mm, np.array([[0, 0], [ww, 0], [ww, hh], [0, hh]], float))
+    H, W = dst.shape[:2]
+    x0, y0 = np.maximum(np.floor(corners.min(0) - 1).astype(int), 0)
+    x1, y1 = np.minimum(np.ceil(corners.max(0) + 1).astype(int), [W, H])
+    if x1 <= x0 or y1 <= y0:
+        return
+    shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]])
+    sw = warp(spec, shift @ mm, (int(x1 - x0), int(y1 - y0)))
+    dst[y0:y1, x0:x1] = cv2.add(dst[y0:y1, x0:x1], cv2.merge([sw, sw, sw]))
+
+
+def _margin_mm(cfg: RealismConfig) -> float:
+    """Sprite margin: the default 1.5 mm (the side faces are drawn from the silhouette's own
+    warp at the table, not from sprite pixels, so they need no room in the sprite)."""
+    return 1.5
+
+
 # -- the prepared table ---------------------------------------------------------------------
 
 @dataclass
@@ -231,7 +278,14 @@ class Table:
 
     def __init__(self, layout: Layout, background="homogeneous", px_per_mm: float = 1.6,
                  extent_mm=(-450.0, -350.0, 450.0, 350.0), dynamic=None,
-                 shadow: ShadowConfig | None = ShadowConfig(), background_seed: int = 0):
+                 shadow: ShadowConfig | None = ShadowConfig(), background_seed: int = 0,
+                 realism: RealismConfig | None = None, instance_seed: int = 0):
+        self.realism = realism if realism is not None and realism.active else None
+        rz = self.realism
+        self.relief = rz is not None and rz.relief > 0
+        if self.relief:  # every part is a slab: its top face (the labelled box) is that high
+            layout = Layout(layout.parts, layout.poses, layout.heights + np.array(
+                [thickness_mm(i, rz) for i in layout.parts]))
         self.layout = layout
         self.r = float(px_per_mm)
         self.extent = np.asarray(extent_mm, float)
@@ -247,19 +301,36 @@ class Table:
         self.shadow = shadow
         self.dynamic = (np.zeros(len(layout), bool) if dynamic is None
                         else np.asarray(dynamic, bool).reshape(-1).copy())
+        moving = self.dynamic.copy()  # parts that move on the table (their shadow moves too)
         self.dynamic |= layout.heights != 0
-        self.sprites = [part_sprite(i, self.r) for i in layout.parts]
+        self.apps = None
+        if rz is not None and (rz.lighting > 0 or rz.relief > 0 or rz.instance > 0):
+            self.apps = []
+            for k, i in enumerate(layout.parts):
+                rng = np.random.default_rng([int(instance_seed), 19, k]) if rz.instance > 0 else None
+                self.apps.append(make_appearance(int(i), self.r, float(layout.poses[k, 2]),
+                                                 layout.poses[k, :2], rz, rng, _margin_mm(rz)))
+            self.sprites = [a.sprite for a in self.apps]
+        else:
+            self.sprites = [part_sprite(i, self.r) for i in layout.parts]
+        self._baked_shadow = np.zeros(len(layout), bool)
         canvas = canvas.astype(np.float32)
         for k in range(len(layout)):
+            m = self.mm_to_canvas @ _pose_matrix(*layout.poses[k]) @ self.sprites[k].sprite_to_part()
             if not self.dynamic[k]:
-                m = self.mm_to_canvas @ _pose_matrix(*layout.poses[k]) @ self.sprites[k].sprite_to_part()
                 self._composite(canvas, k, m, self.r)
+            elif self.relief and not moving[k] and shadow is not None and shadow.strength > 0:
+                # a slab's contact shadow lies on the table, cast away from the lamp: baked
+                off = shadow_offset_mm(layout.poses[k, :2], self.apps[k].thickness, rz)
+                composite_shadow(canvas, self.apps[k].alpha_u8, m, shadow.strength,
+                                 off * self.r, (shadow.blur_mm + 0.1 * self.apps[k].thickness) * self.r)
+                self._baked_shadow[k] = True
         self.canvas = np.clip(canvas + 0.5, 0, 255).astype(np.uint8)
         self._samples = [s.samples_mm() for s in self.sprites]
 
     def _composite(self, dst, k, m, px_per_mm):
         sh = self.shadow
-        if sh is None or sh.strength <= 0:
+        if sh is None or sh.strength <= 0 or self._baked_shadow[k]:
             composite_sprite(dst, self.sprites[k], m)
         else:
             composite_sprite(dst, self.sprites[k], m, sh.strength,
@@ -286,12 +357,82 @@ class Table:
         h0 = camera.plane_to_image(0.0)
         img = warp(self.canvas, h0 @ self.canvas_to_mm, size, cv2.BORDER_REFLECT)
         dyn = np.nonzero(self.dynamic)[0]
+        spec = self._specular(camera, poses)
+        h0 = camera.plane_to_image(0.0)
         for k in dyn[np.argsort(lay.heights[dyn], kind="stable")]:  # taller parts drawn on top
             hk = camera.plane_to_image(lay.heights[k])
-            m = hk @ _pose_matrix(*poses[k]) @ self.sprites[k].sprite_to_part()
-            self._composite(img, k, m, camera.scale(lay.heights[k]))
+            pose = _pose_matrix(*poses[k])
+            m = hk @ pose @ self.sprites[k].sprite_to_part()
+            if self.relief:
+                self._composite_slab(img, k, m, h0 @ pose @ self.sprites[k].sprite_to_part(),
+                                     camera, poses[k], spec[k])
+            else:
+                self._composite(img, k, m, camera.scale(lay.heights[k]))
+                if spec[k] is not None:
+                    add_highlight(img, spec[k], m)
+        for k in np.nonzero(~self.dynamic)[0]:
+            if spec[k] is not None:
+                m = h0 @ _pose_matrix(*poses[k]) @ self.sprites[k].sprite_to_part()
+                add_highlight(img, spec[k], m)
         obb, vis = self.ground_truth(camera, poses)
         return img, obb, vis
+
+    def _specular(self, camera: Camera, poses: np.ndarray) -> list:
+        """Per part, its highlight map for this camera (``None`` without lighting)."""
+        if self.apps is None or self.realism.lighting <= 0:
+            return [None] * len(self.layout)
+        centres = np.column_stack([poses[:, :2], self.layout.heights])
+        cam = np.array([camera.x_mm, camera.y_mm, camera.height_mm])
+        return specular_maps(self.apps, centres, cam, self.realism)
+
+    def _composite_slab(self, dst, k, m_top, m_base, camera, pose, spec) -> None:
+        """A part with relief: its side faces (the silhouette at the table swept up to the top
+        face: the band that shows towards the image centre) in the wall colour, then its top
+        face, then its highlight; one ROI, uint8 warps of the small sprite only."""
+        app = self.apps[k]
+        hs, ws = app.alpha_u8.shape[:2]
+        box = np.array([[0, 0], [ws, 0], [ws, hs], [0, hs]], float)
+        c_top, c_base = project(m_top, box), project(m_base, box)
+        allc = np.concatenate([c_top, c_base])
+        H, W = dst.shape[:2]
+        x0, y0 = np.maximum(np.floor(allc.min(0) - 2).astype(int), 0)
+        x1, y1 = np.minimum(np.ceil(allc.max(0) + 2).astype(int), [W, H])
+        if x1 <= x0 or y1 <= y0:
+            return
+        shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]])
+        size = (int(x1 - x0), int(y1 - y0))
+        roi = dst[y0:y1, x0:x1]
+        d = c_top.mean(0) - c_base.mean(0)  # image px, base -> top (at the sprite centre)
+        mc = (to_cv(shift @ m_top))[:2]
+        a_top = cv2.warpAffine(app.alpha_u8, mc, size, flags=cv2.INTER_LINEAR)
+        top = cv2.warpAffine(app.premul_u8, mc, size, flags=cv2.INTER_LINEAR)
+        if np.hypot(*d) > 0.35:
+            # the side faces: the silhouette at the table swept along base -> top
+            base = warp(app.alpha_u8, shift @ m_base, size)
+            n = int(np.ceil(np.abs(d).max()))
+            kernel = np.zeros((2 * n + 1, 2 * n + 1), np.uint8)
+            # dilate: out(x) = max over kernel offsets o of in(x + o); offsets 0 .. -d sweep the
+            # base silhouette up to the top face
+            cv2.line(kernel, (n, n), (int(round(n - d[0])), int(round(n - d[1]))), 1, 1)
+            band = cv2.dilate(base, kernel, anchor=(n, n))
+            # the visible faces look towards the camera's nadir: lit by the lamp or not
+            towards = np.array([camera.x_mm, camera.y_mm]) - pose[:2]
+            wall = app.wall_bgr * wall_shade(np.array([*pose[:2], 0.5 * app.thickness]), towards,
+                                             self.realism)
+            # top over wall over table: roi (1 - max(band, a)) + wall band (1 - a) + top
+            inv = cv2.bitwise_not(cv2.max(band, a_top))
+            wall_a = cv2.multiply(band, cv2.bitwise_not(a_top), scale=1.0 / 255)
+            roi = cv2.multiply(roi, cv2.merge([inv, inv, inv]), scale=1.0 / 255)
+            roi = cv2.add(roi, cv2.multiply(cv2.merge([wall_a, wall_a, wall_a]),
+                                            (*wall.tolist(), 0.0), scale=1.0 / 255))
+        else:
+            inv = cv2.bitwise_not(a_top)
+            roi = cv2.multiply(roi, cv2.merge([inv, inv, inv]), scale=1.0 / 255)
+        roi = cv2.add(roi, top)
+        if spec is not None:
+            sw = warp(spec, shift @ m_top @ _TWICE, size)
+            roi = cv2.add(roi, cv2.merge([sw, sw, sw]))
+        dst[y0:y1, x0:x1] = roi
 
     def ground_truth(self, camera: Camera, poses: np.ndarray | None = None
                      ) -> tuple[np.ndarray, np.ndarray]:

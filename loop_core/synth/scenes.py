@@ -18,6 +18,7 @@ from loop_core.synth.nuisance import (add_noise, apply_gain, drift, encode_jpeg,
                                       noise_bank)
 from loop_core.synth.parts import part_index
 from loop_core.synth.presets import SceneSpec, SynthParams
+from loop_core.synth.realism import apply_vignetting, defocus, defocus_sigma_px, vignetting_map
 from loop_core.synth.render import Layout, ShadowConfig, Table, _overlaps, make_layout
 
 
@@ -43,6 +44,16 @@ class SceneVideo:
         self.pose_track = pose_track  # (n, N, 3) per-frame poses
         self.gains = gains  # (n, 3) BGR gains
         self.bank = bank
+        rz = params.realism
+        self.vignetting = vignetting_map(params.width, params.height, path.base.fx, rz.vignetting)
+
+    def lens(self, img: np.ndarray, t: int) -> np.ndarray:
+        """The lens's effects on a rendered frame: defocus at this camera height, vignetting."""
+        rz = self.params.realism
+        if rz.defocus > 0:
+            img = defocus(img, defocus_sigma_px(float(self.path.height_mm[t]), self.path.base.fx,
+                                                rz, self.path.base.height_mm))
+        return apply_vignetting(img, self.vignetting)
 
     def __len__(self) -> int:
         return len(self.path)
@@ -53,6 +64,7 @@ class SceneVideo:
         img, obb, vis = self.table.render(cam, self.pose_track[t])
         nz = self.params.nuisance
         rng = np.random.default_rng([self.spec.seed, t])
+        img = self.lens(img, t)
         if nuisances:
             img = apply_gain(img, self.gains[t])
             if nz.motion_blur > 0 and rng.random() < nz.motion_blur:
@@ -127,8 +139,10 @@ def build_scene(spec: SceneSpec, params: SynthParams) -> SceneVideo:
     r = float(np.ceil(r * 20) / 20)
     shadow = ShadowConfig(strength=p.shadow) if p.shadow > 0 else None
     table = Table(layout, spec.family, r, (*lo, *hi), dynamic=dynamic, shadow=shadow,
-                  background_seed=int(rng.integers(2 ** 31)))
+                  background_seed=int(rng.integers(2 ** 31)), realism=p.realism,
+                  instance_seed=spec.seed)
     nz = p.nuisance
     gains = drift(rng, p.frames, nz.exposure, 1) * drift(rng, p.frames, nz.white_balance, 3)
     bank = noise_bank(rng, (p.height, p.width), nz.noise_sigma)
-    return SceneVideo(spec, params, layout, path, table, track, gains, bank)
+    # table.layout: with relief, the parts' top faces are raised by their thickness
+    return SceneVideo(spec, params, table.layout, path, table, track, gains, bank)
