@@ -21,24 +21,43 @@ def _stage_times(video, n: int) -> dict:
         a = time.perf_counter()
         img, _, _ = video.table.render(video.path.camera(t), video.pose_track[t])
         b = time.perf_counter()
-        img = add_noise(apply_gain(img, video.gains[t]), video.bank, np.random.default_rng(t))
+        img = add_noise(apply_gain(video.lens(img, t), video.gains[t]), video.bank,
+                        np.random.default_rng(t))
         c = time.perf_counter()
         encode_jpeg(img, 90)
         d = time.perf_counter()
         t_render, t_nuis, t_jpeg = t_render + b - a, t_nuis + c - b, t_jpeg + d - c
-    return {"render_ms": 1e3 * t_render / n, "nuisances_ms": 1e3 * t_nuis / n,
+    return {"render_ms": 1e3 * t_render / n, "lens_and_nuisances_ms": 1e3 * t_nuis / n,
             "jpeg_ms": 1e3 * t_jpeg / n}
 
 
 @benchmark("synth_frames_per_s", "tabletop generator: frames written per second at 640x480 "
                                  "(the demo preset end to end, pool over scenes), and per stage")
 def synth_frames_per_s(quick: bool) -> dict:
-    from loop_core.synth import SynthParams, build_scene, generate, plan_scenes
+    return _frames_per_s(quick, realism=True)
+
+
+@benchmark("synth_frames_per_s_plain", "the same with every realism effect off (the renderer "
+                                       "before synth.realism), for the cost of the effects")
+def synth_frames_per_s_plain(quick: bool) -> dict:
+    return _frames_per_s(quick, realism=False)
+
+
+def _frames_per_s(quick: bool, realism: bool) -> dict:
+    import dataclasses
+
+    from loop_core.synth import build_scene, generate, plan_scenes
     from loop_core.synth.generate import render_chunk
+    from loop_core.synth.presets import preset_params
+    from loop_core.synth.realism import RealismConfig
 
     # the demo preset (conf/dataset/demo.yaml: 9 scenes x 110 frames at 640x480), whole
-    params = SynthParams() if not quick else SynthParams.from_dict(
-        {"frames": 10, "scenes": {"wood": 1}, "held_out": {"simple": None, "hard": None}})
+    params = preset_params("demo")
+    if not realism:
+        params = dataclasses.replace(params, realism=RealismConfig())
+    if quick:
+        params = dataclasses.replace(params, frames=10, scenes={"wood": 1},
+                                     held_out={"simple": None, "hard": None})
     frames = params.frames
     specs = plan_scenes(params)
     with tempfile.TemporaryDirectory() as tmp:

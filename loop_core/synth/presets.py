@@ -122,6 +122,27 @@ class SynthParams:
         return hashlib.sha1(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
 
+def preset_params(name: str = "demo", **realism) -> SynthParams:
+    """The recipe of the dataset preset ``conf/dataset/<name>.yaml`` (its ``defaults`` merged
+    first, as Hydra does), with ``realism`` keys overridden (benchmarks and tests)."""
+    from omegaconf import OmegaConf
+
+    from loop_core.paths import conf_dir
+
+    def node(preset: str):
+        cfg = OmegaConf.load(conf_dir() / "dataset" / f"{preset}.yaml")
+        base = OmegaConf.create()
+        for d in cfg.get("defaults", []) or []:
+            if isinstance(d, str) and d != "_self_":
+                base = OmegaConf.merge(base, node(d))
+        cfg = OmegaConf.merge(base, {k: v for k, v in cfg.items() if k != "defaults"})
+        return cfg
+
+    synth = OmegaConf.to_container(node(name).synth, resolve=True)
+    synth["realism"] = {**(synth.get("realism") or {}), **realism}
+    return SynthParams.from_dict(synth)
+
+
 @dataclass(frozen=True)
 class SceneSpec:
     """One scene to generate: ``name``, background ``family``, ``split`` (train/simple/hard),

@@ -142,11 +142,11 @@ class Appearance:
     spec_f: np.ndarray | None = None      # (9, M) float32: n and n * (x, y) per cell
     spec_g: np.ndarray | None = None      # (M,) float32 gloss * alpha * 255
     spec_shape: tuple = (0, 0)
-    premul_u8: np.ndarray | None = None   # (Hs, Ws, 3) premultiplied colour, uint8
     print_offset_mm: tuple = (0.0, 0.0)   # where this instance's print sits on its body
+    bgra_u8: np.ndarray | None = None     # (Hs, Ws, 4) premultiplied colour and alpha, uint8
 
     def __post_init__(self):
-        self.premul_u8 = np.clip(self.sprite.rgba[..., :3] + 0.5, 0, 255).astype(np.uint8)
+        self.bgra_u8 = np.clip(self.sprite.rgba + 0.5, 0, 255).astype(np.uint8)
 
 
 def _height_map(p, alpha: np.ndarray, rim_mm: float, albedo: np.ndarray) -> np.ndarray:

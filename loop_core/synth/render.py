@@ -404,24 +404,27 @@ class Table:
         roi = dst[y0:y1, x0:x1]
         d = c_top.mean(0) - c_base.mean(0)  # image px, base -> top (at the sprite centre)
         mc = (to_cv(shift @ m_top))[:2]
-        a_top = cv2.warpAffine(app.alpha_u8, mc, size, flags=cv2.INTER_LINEAR)
-        top = cv2.warpAffine(app.premul_u8, mc, size, flags=cv2.INTER_LINEAR)
+        w4 = cv2.warpAffine(app.bgra_u8, mc, size, flags=cv2.INTER_LINEAR)
+        a_top = cv2.extractChannel(w4, 3)
+        top = cv2.cvtColor(w4, cv2.COLOR_BGRA2BGR)
         if np.hypot(*d) > 0.35:
-            # the side faces: the silhouette at the table swept along base -> top
+            # the side faces: the silhouette at the table (its own warp: it is smaller than the
+            # top face by (Z - t) / Z, which hides the side faces turned away from the nadir)
+            # swept along base -> top
             base = warp(app.alpha_u8, shift @ m_base, size)
             n = int(np.ceil(np.abs(d).max()))
             kernel = np.zeros((2 * n + 1, 2 * n + 1), np.uint8)
             # dilate: out(x) = max over kernel offsets o of in(x + o); offsets 0 .. -d sweep the
-            # base silhouette up to the top face
+            # base up to the top face
             cv2.line(kernel, (n, n), (int(round(n - d[0])), int(round(n - d[1]))), 1, 1)
-            band = cv2.dilate(base, kernel, anchor=(n, n))
+            band = cv2.max(cv2.dilate(base, kernel, anchor=(n, n)), a_top)
             # the visible faces look towards the camera's nadir: lit by the lamp or not
             towards = np.array([camera.x_mm, camera.y_mm]) - pose[:2]
             wall = app.wall_bgr * wall_shade(np.array([*pose[:2], 0.5 * app.thickness]), towards,
                                              self.realism)
-            # top over wall over table: roi (1 - max(band, a)) + wall band (1 - a) + top
-            inv = cv2.bitwise_not(cv2.max(band, a_top))
-            wall_a = cv2.multiply(band, cv2.bitwise_not(a_top), scale=1.0 / 255)
+            # top over wall over table: roi (1 - band) + wall (band - a) + top  (band >= a)
+            inv = cv2.bitwise_not(band)
+            wall_a = cv2.subtract(band, a_top)
             roi = cv2.multiply(roi, cv2.merge([inv, inv, inv]), scale=1.0 / 255)
             roi = cv2.add(roi, cv2.multiply(cv2.merge([wall_a, wall_a, wall_a]),
                                             (*wall.tolist(), 0.0), scale=1.0 / 255))

@@ -1,0 +1,160 @@
+"""Which realism effect costs which method what (issue 19): the demo comparison per renderer.
+
+For each variant of the demo preset's ``synth.realism`` (every effect off, every effect on,
+each effect alone, and with ``LOOP_REALISM_ROWS=both`` every effect on but one) the demo data
+are generated into ``runs/realism_ablation/<variant>/data`` and ``loop compare experiment=demo``
+runs on them (``loop_core.compare.run``, the protocol of ``make demo``): the labels propagated
+over the training scenes from their first frames (mean IoU against the exact ground truth,
+frames accepted), then SIFT and BOLD fitted on the training scenes' first frames and scored on
+the held-out Simple and Hard scenes (every ``LOOP_REALISM_EVERY``-th frame, default 4; the
+demo uses 2). LOOP_10 (10 CPU minutes of training per variant) joins with ``LOOP_REALISM_LOOP=1``;
+it is off by default. Everything is resumable (compare's cells): a rerun only does what is
+missing, e.g. the LOOP rows after the baselines.
+
+    python -m bench realism_ablation
+    LOOP_REALISM_LOOP=1 LOOP_REALISM_EVERY=2 python -m bench realism_ablation
+
+The table is printed and written to ``bench/results/realism_ablation.md``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+from bench.harness import RESULTS_DIR, benchmark
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "runs" / "realism_ablation"
+EFFECTS = ("lighting", "relief", "instance", "defocus", "vignetting")
+
+
+def variants(rows: str = "alone") -> dict[str, dict]:
+    """``name -> realism overrides`` (strengths; other keys keep the demo preset's values)."""
+    from loop_core.synth.presets import preset_params
+
+    on = preset_params("demo").realism
+    strength = {e: getattr(on, e) for e in EFFECTS}
+    off = {e: 0.0 for e in EFFECTS}
+    out = {"off": off, "all": dict(strength)}
+    if rows in ("alone", "both"):
+        out.update({f"only_{e}": {**off, e: strength[e]} for e in EFFECTS})
+    if rows in ("minus", "both"):
+        out.update({f"all_but_{e}": {**strength, e: 0.0} for e in EFFECTS})
+    return out
+
+
+def compose(overrides: list[str]):
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    from loop_core.paths import conf_dir
+    from loop_core.plugins import default_registry
+
+    default_registry()
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        return hydra_compose(config_name="compare", overrides=overrides)
+
+
+def run_variant(name: str, realism: dict, every: int, loop: bool, quick: bool = False) -> dict:
+    from loop_core.compare import run
+
+    base = OUT / ("quick_" + name if quick else name)
+    only = ["sift", "bold"] + (["loop_10"] if loop else [])
+    over = ["experiment=demo", f"out={base / 'runs'}", f"dataset.root={base / 'data'}",
+            f"every={every}", f"only=[{','.join(only)}]", "progress=false", "qualitative=0"]
+    over += [f"dataset.synth.realism.{k}={v}" for k, v in realism.items()]
+    if quick:
+        over += ["dataset.synth.frames=8"]
+    cfg = compose(over)
+    start = time.perf_counter()
+    summary = run(cfg, log=lambda m: print(f"  [{name}] {m}", flush=True))
+    return {"summary": summary, "seconds": time.perf_counter() - start, "out": base}
+
+
+def _figures(name: str, res: dict) -> dict:
+    import json
+
+    runs = res["out"] / "runs"
+    cells = runs / "cells"
+    labels = json.loads((cells / "labels.json").read_text())
+    q = [v for v in labels["quality"].values() if v["mean_iou"] is not None]
+    w = [v["frames"] for v in q]
+    fig = {
+        "labels.mean_iou": round(sum(v["mean_iou"] * n for v, n in zip(q, w)) / max(sum(w), 1), 4),
+        "labels.mean_iou_worst_scene": round(min(v["mean_iou"] for v in q), 4),
+        "labels.accepted_pct": round(100 * sum(v["accepted"] for v in q)
+                                     / max(sum(v["frames"] for v in q), 1), 2),
+        "labels.under_0.8_pct": round(100 * sum(v["under_0.8"] * n for v, n in zip(q, w))
+                                      / max(sum(w), 1), 3),
+        "labels.warnings": len(labels.get("warnings", [])),
+    }
+    for method in ("sift", "bold", "loop_10"):
+        path = runs / "methods" / method / "results.json"
+        if not path.is_file():
+            continue
+        results = json.loads(path.read_text())
+        for scene in ("Simple", "Hard"):
+            if scene not in results:
+                continue
+            g = results[scene]["groups"]["global"]
+            fig[f"{method}.{scene}.F"] = round(float(g["fscore"]), 3)
+            fig[f"{method}.{scene}.mAP"] = round(float(results[scene]["mAP"]), 3)
+            fig[f"{method}.{scene}.OIoU"] = round(float(g["oiou"]), 3)
+    return {f"{name}.{k}": v for k, v in fig.items()}
+
+
+def _table(figs: dict, names: list[str]) -> str:
+    cols = [("labels mean IoU", "labels.mean_iou"), ("labels accepted %", "labels.accepted_pct"),
+            ("SIFT F S/H", ("sift.Simple.F", "sift.Hard.F")),
+            ("SIFT mAP S/H", ("sift.Simple.mAP", "sift.Hard.mAP")),
+            ("BOLD F S/H", ("bold.Simple.F", "bold.Hard.F")),
+            ("BOLD mAP S/H", ("bold.Simple.mAP", "bold.Hard.mAP")),
+            ("LOOP_10 mAP S/H", ("loop_10.Simple.mAP", "loop_10.Hard.mAP"))]
+
+    def cell(name, key):
+        if isinstance(key, tuple):
+            vals = [figs.get(f"{name}.{k}") for k in key]
+            return " / ".join("-" if v is None else f"{v:.3f}" for v in vals)
+        v = figs.get(f"{name}.{key}")
+        return "-" if v is None else (f"{v:.4f}" if "iou" in key else f"{v:.1f}")
+
+    lines = ["| renderer | " + " | ".join(c for c, _ in cols) + " |",
+             "| --- |" + " --- |" * len(cols)]
+    for n in names:
+        lines.append(f"| {n} | " + " | ".join(cell(n, k) for _, k in cols) + " |")
+    return "\n".join(lines)
+
+
+@benchmark("realism_ablation", "demo comparison per renderer: realism effects off, all on, each "
+                               "alone: label propagation, SIFT, BOLD (LOOP_10 with "
+                               "LOOP_REALISM_LOOP=1)")
+def realism_ablation(quick: bool) -> dict:
+    import cv2
+
+    cv2.setNumThreads(1)
+    rows = os.environ.get("LOOP_REALISM_ROWS", "alone")
+    every = int(os.environ.get("LOOP_REALISM_EVERY", "4"))
+    loop = os.environ.get("LOOP_REALISM_LOOP", "0") not in ("0", "", "false")
+    chosen = variants(rows)
+    if os.environ.get("LOOP_REALISM_ONLY"):
+        chosen = {k: v for k, v in chosen.items()
+                  if k in os.environ["LOOP_REALISM_ONLY"].split(",")}
+    if quick:
+        chosen = {k: chosen[k] for k in ("off", "all")}
+        every, loop = 6, False
+    figures: dict = {"every": every, "loop_10": loop, "rows": rows}
+    for name, realism in chosen.items():
+        res = run_variant(name, realism, every, loop, quick)
+        figures.update(_figures(name, res))
+        figures[f"{name}.seconds"] = round(res["seconds"], 1)
+        print(_table(figures, [name]).splitlines()[-1], flush=True)
+    table = _table(figures, list(chosen))
+    print(table)
+    if not quick:
+        from loop_core import report
+
+        report.write_text(RESULTS_DIR / "realism_ablation.md", table + "\n")
+    figures["load_avg_1min"] = round(os.getloadavg()[0], 2)
+    return figures
