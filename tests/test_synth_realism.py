@@ -45,13 +45,13 @@ def test_all_off_is_the_plain_renderer():
     table = _table(Layout([GLUE], [[0, 0, 0.3]]), lighting=0.0)
     assert table.realism is None and table.apps is None
     # the demo and paper presets switch every effect on
-    from omegaconf import OmegaConf
+    from loop_core.synth.presets import preset_params
 
-    for preset in ("demo",):
-        node = OmegaConf.to_container(OmegaConf.load(f"conf/dataset/{preset}.yaml"))["synth"]
-        p = SynthParams.from_dict(node)
+    for preset in ("demo", "paper"):
+        p = preset_params(preset)
         assert min(p.realism.lighting, p.realism.relief, p.realism.instance,
                    p.realism.defocus, p.realism.vignetting) > 0
+    assert preset_params("paper").frames == 477
 
 
 def test_bad_strengths_name_the_key():
