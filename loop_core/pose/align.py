@@ -231,7 +231,7 @@ class SearchResult:
 
 
 def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radius: float
-           ) -> SearchResult:
+           ) -> list[SearchResult]:
     """Exhaustive search for a start that :func:`align` converges from: for each candidate
     heading (radians added to ``p0``'s), every translation within ``radius`` template pixels,
     by normalised cross-correlation at half resolution (``cv2.matchTemplate``) of the edge
@@ -239,6 +239,7 @@ def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radi
 
     :param headings: heading offsets to try, e.g. ``[-0.17, 0, 0.17, pi - 0.17, pi, pi + 0.17]``.
     :param radius: translation search radius, template pixels.
+    :return: the best translation of each heading, in the order of ``headings``.
     """
     from loop_core.pose.warp import sample as sample_at, with_heading
 
@@ -247,7 +248,7 @@ def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radi
     r = max(1, int(round(radius / 2.0)))
     size = (tw + 2 * r, th + 2 * r)
     sigma = LEVELS[SEARCH_LEVEL] / 2.0
-    best = None
+    out = []
     for k, delta in enumerate(headings):
         p = with_heading(np.asarray(p0, dtype=np.float64), float(delta))
         half = p.copy()
@@ -256,14 +257,11 @@ def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radi
         gu, gv = gradients(patch)
         score = cv2.matchTemplate(cv2.magnitude(gu, gv), edges_t, cv2.TM_CCOEFF_NORMED)
         if face_t is not None:
-            fh, fw = face_t.shape
             inner = cv2.matchTemplate(patch, face_t, cv2.TM_CCOEFF_NORMED)
             score = 0.5 * (score + inner[fy:fy + score.shape[0], fx:fx + score.shape[1]])
         _, value, _, (x, y) = cv2.minMaxLoc(score)
-        if best is None or value > best[0]:
-            best = (value, k, p, x - r, y - r)
-    value, k, p, dx, dy = best
-    a, b, tx, ty = p
-    # (dx, dy) search pixels = 2 template pixels each, along the template's axes
-    shift = 2.0 * np.array([[a, -b], [b, a]]) @ np.array([dx, dy], dtype=np.float64)
-    return SearchResult(np.array([a, b, tx + shift[0], ty + shift[1]]), float(value), k)
+        a, b, tx, ty = p
+        # (x - r, y - r) search pixels = 2 template pixels each, along the template's axes
+        shift = 2.0 * np.array([[a, -b], [b, a]]) @ np.array([x - r, y - r], dtype=np.float64)
+        out.append(SearchResult(np.array([a, b, tx + shift[0], ty + shift[1]]), float(value), k))
+    return out

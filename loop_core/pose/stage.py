@@ -43,6 +43,10 @@ class PoseConfig:
     :param search_deg: heading offsets (degrees) around the detector's that the exhaustive search
         tries (and around the opposite heading, with ``flip``).
     :param search_radius: translation search radius, in part widths.
+    :param heading_prior: correlation that a start at the edge of ``search_deg`` gives up
+        against one at the detector's heading (quadratic in between).
+    :param end_margin: both ends are aligned unless the search scores one this much below the
+        other (the final choice between them is made at full resolution).
     :param min_ncc: a fit whose correlation is lower has failed.
     :param max_shift: a fit whose centre moved more than this fraction of the part's width has
         failed.
@@ -60,6 +64,8 @@ class PoseConfig:
     flip: bool = True
     search_deg: tuple = (-20.0, -15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0, 20.0)
     search_radius: float = 0.6
+    end_margin: float = 0.2
+    heading_prior: float = 0.1
     min_ncc: float = 0.35
     max_shift: float = 0.6
     max_scale: float = 1.35
@@ -129,13 +135,29 @@ class PoseRefiner:
         p0 = params_from_obb(obb, template.top_w)
         image = images.for_scale(float(np.hypot(p0[0], p0[1])))
         # an exhaustive search over headings near the detector's (and the opposite ones) and
-        # translations near its centre, then Gauss-Newton from the best start
+        # translations near its centre gives the best start at each end; Gauss-Newton from
+        # each end that the search could not rule out, and the best full-resolution fit wins
         offsets = np.radians(np.asarray(cfg.search_deg, dtype=np.float64)) if order != 0 else np.zeros(1)
-        headings = list(offsets) + (list(offsets + np.pi) if cfg.flip and order == 1 else [])
-        radius = cfg.search_radius * template.top_h
-        found = search(image, template, p0, headings, radius)
-        flipped = found.index >= len(offsets)
-        result = align(image, template, found.params, rotation=order != 0, levels=slice(None))
+        ends = [offsets] + ([offsets + np.pi] if cfg.flip and order == 1 else [])
+        found = search(image, template, p0, np.concatenate(ends), cfg.search_radius * template.top_h)
+        # a mild prior for the detector's own heading: an offset of the full search range costs
+        # `heading_prior` of correlation (a clutter edge that lines up far away loses to the part)
+        span = max(float(np.abs(offsets).max()), 1e-9)
+        prior = cfg.heading_prior * (np.abs(offsets) / span) ** 2
+        starts = []
+        for i in range(len(ends)):
+            block = found[i * len(offsets):(i + 1) * len(offsets)]
+            j = int(np.argmax([f.score - prior[k] for k, f in enumerate(block)]))
+            starts.append(block[j])
+        top = max(f.score for f in starts)
+        best = None
+        for end, start in enumerate(starts):
+            if start.score < top - cfg.end_margin:
+                continue
+            result = align(image, template, start.params, rotation=order != 0)
+            if best is None or result.ncc > best[0].ncc:
+                best = (result, end == 1)
+        result, flipped = best
         refined = obb_from_params(result.params, template.top_w, template.top_h)
         if order == 0:
             refined[4] = obb[4]
