@@ -32,13 +32,18 @@ VARIANTS = {
 POSE_FIGURES = ("flip_rate", "median_heading_deg", "median_centre_px", "mean_iou")
 
 
-def pose_table(result: dict) -> dict:
-    """The figures of one evaluation: pooled pose errors, global F, mAP."""
+def pose_table(result: dict, per_part: bool = False) -> dict:
+    """The figures of one evaluation: pooled pose errors, global F, mAP (and, with
+    ``per_part``, each part's flip rate among its true positives)."""
     pose = result["pose"]["global"]
     out = {k: (round(pose[k], 4) if pose[k] is not None else None) for k in POSE_FIGURES}
     out["fscore"] = round(result["groups"]["global"]["fscore"], 4)
     out["mAP"] = round(result["mAP"], 4)
     out["tp"] = pose["tp"]
+    if per_part:
+        for name, row in zip(result["class_names"], result["pose"]["per_class"]):
+            if row["tp"]:
+                out[f"flips.{name}"] = round(row["flip_rate"], 3)
     return out
 
 
@@ -84,7 +89,7 @@ if CHECKPOINT.is_file() and (DATASET / "dataset.yaml").is_file():
                 preds = predict_frames(predictor, dataset, fr)
                 seconds[name] += time.perf_counter() - start
                 detections += sum(int((p["score"] >= 0.02).sum()) for p in preds)
-                for k, v in pose_table(score(dataset, fr, preds)).items():
+                for k, v in pose_table(score(dataset, fr, preds), name in ("off", "keep")).items():
                     figures[f"{name}.{label}.{k}"] = v
             n_frames = sum(len(fr) for fr in frames.values())
             figures[f"{name}.ms_per_frame"] = round(1000 * seconds[name] / n_frames, 1)
