@@ -31,6 +31,7 @@ class TemplateConfig:
     :param max_views: at most this many views are averaged per part.
     :param congeal: rounds of align-and-average after the first mean.
     :param min_visibility: only instances at least this visible are used (whole parts).
+    :param edge_weight: weight of the edge channel against the intensity channel (per pixel).
     """
 
     max_len: int = 64
@@ -38,6 +39,7 @@ class TemplateConfig:
     max_views: int = 48
     congeal: int = 2
     min_visibility: float = 0.95
+    edge_weight: float = 1.0
 
 
 def gray(image: np.ndarray) -> np.ndarray:
@@ -84,7 +86,7 @@ def base_weights(top_w: float, top_h: float, size: tuple[int, int]) -> tuple[np.
 
 
 def _views_mean(views: list[np.ndarray], face: np.ndarray, whole: np.ndarray,
-                top_w: float, top_h: float) -> Template:
+                top_w: float, top_h: float, edge_weight: float = 1.0) -> Template:
     """The template of a stack of sampled views (each ``(Ht, Wt)`` float32)."""
     intensity, edges = [], []
     spread_i = spread_e = None
@@ -101,7 +103,7 @@ def _views_mean(views: list[np.ndarray], face: np.ndarray, whole: np.ndarray,
             spread_i, spread_e = ci.std(axis=0), ce.std(axis=0)
     # Consistency: a pixel whose views disagree (background, a moving highlight) counts less.
     w_i = face / (1.0 + spread_i ** 2)
-    w_e = whole / (1.0 + spread_e ** 2)
+    w_e = edge_weight * whole / (1.0 + spread_e ** 2)
     intensity = [normalise(t, w_i)[0].astype(np.float32) for t in intensity]
     edges = [normalise(t, w_e)[0].astype(np.float32) for t in edges]
     return Template(intensity, edges, w_i.astype(np.float32), w_e.astype(np.float32), top_w, top_h)
@@ -120,7 +122,7 @@ def learn_part_template(views: list[tuple[np.ndarray, np.ndarray]], cfg: Templat
     params = [params_from_obb(o, top_w) for o in obbs]
     ready = [antialias(img, float(np.hypot(p[0], p[1]))) for (img, _), p in zip(views, params)]
     sampled = [sample(img, p, size) for img, p in zip(ready, params)]
-    template = _views_mean(sampled, face, whole, top_w, top_h)
+    template = _views_mean(sampled, face, whole, top_w, top_h, cfg.edge_weight)
     used = len(sampled)
     for _ in range(cfg.congeal):
         fits = [align(img, template, p, rotation=rotation) for img, p in zip(ready, params)]
@@ -131,7 +133,7 @@ def learn_part_template(views: list[tuple[np.ndarray, np.ndarray]], cfg: Templat
         mean = corrections.mean(axis=0)
         moved = [_apply(params[i], corrections[k] - mean) for k, i in enumerate(good)]
         template = _views_mean([sample(ready[i], m, size) for i, m in zip(good, moved)],
-                               face, whole, top_w, top_h)
+                               face, whole, top_w, top_h, cfg.edge_weight)
         used = len(good)
     return template, used
 
