@@ -10,7 +10,8 @@ The detector finds a part and gives a coarse pose (its AABB, an angle bin, the c
 2. from it, :func:`loop_core.pose.align.align` fits centre, heading and scale to the template
    (Gauss-Newton, sub-pixel, sub-degree);
 3. the fit is accepted when its correlation
-   reaches ``min_ncc`` and it stayed near the detection (``max_shift``, ``max_scale``),
+   reaches ``min_ncc`` and beats the detector's own pose's, and it stayed near the detection
+   (``max_shift``, ``max_scale``),
    otherwise it failed and ``on_fail`` says what happens to the detection: ``keep`` its coarse
    pose, ``lower`` its score (times ``fail_score``) or ``drop`` it;
 4. detections of one part that now coincide are merged (oriented NMS per part).
@@ -25,9 +26,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from loop_core.pose.align import Template, align, search
+from loop_core.pose.align import Template, align, correlation, search
 from loop_core.pose.templates import TemplateConfig, antialias, gray, scale_bucket
-from loop_core.pose.warp import obb_from_params, params_from_obb, with_heading
+from loop_core.pose.warp import obb_from_params, params_from_obb, sample
 
 ON_FAIL = ("keep", "lower", "drop")
 STATE_VERSION = 1
@@ -163,7 +164,11 @@ class PoseRefiner:
             refined[4] = obb[4]
         shift = float(np.hypot(*(refined[:2] - obb[:2])))
         ratio = float(refined[2] / max(obb[2], 1e-9))
-        ok = (result.ncc >= cfg.min_ncc and shift <= cfg.max_shift * max(obb[3], 1.0)
+        # never worse than the detection by the template's own measure: the fit must correlate
+        # better than the detector's pose does
+        before = correlation(template, sample(image, p0, template.size))[0]
+        ok = (result.ncc >= cfg.min_ncc and result.ncc >= before
+              and shift <= cfg.max_shift * max(obb[3], 1.0)
               and 1.0 / cfg.max_scale <= ratio <= cfg.max_scale)
         return Fit(refined, float(result.ncc), bool(ok), bool(flipped))
 
