@@ -347,13 +347,13 @@ def add_to_checkpoint(checkpoint, dataset, out=None, config=None, log=print):
     """
     from pathlib import Path
 
-    import torch
-
     from loop_core.io import atomic_save_torch
     from loop_core.train import TrainConfig, split_frames
 
+    from loop_core.model_io import read_checkpoint
+
     checkpoint = Path(checkpoint)
-    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    ckpt = read_checkpoint(checkpoint)
     meta = ckpt["meta"]
     names = [c["name"] for c in meta["classes"]]
     if names != dataset.class_names:
