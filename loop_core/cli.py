@@ -67,6 +67,8 @@ def run_hydra(name: str, args: list[str]) -> int:
     status = {"code": 0}
 
     def task(cfg):
+        from loop_core.errors import UserError
+
         try:
             code = module.main(cfg)
         except SystemExit as exc:  # a command's own "stop with this message"
@@ -75,6 +77,10 @@ def run_hydra(name: str, args: list[str]) -> int:
                 status["code"] = 2
                 return None
             raise
+        except UserError as exc:  # a bad file, config or option: one line, no traceback
+            print(f"loop {name}: {exc}", file=sys.stderr)
+            status["code"] = 2
+            return None
         status["code"] = int(code or 0)
         return code
 

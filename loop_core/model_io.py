@@ -14,6 +14,7 @@ import torch
 
 from loop_core.codec import AngleCodec
 from loop_core.data.model import ClassInfo, Dataset
+from loop_core.errors import CheckpointError
 from loop_core.registry import config_dict
 from loop_core.wrapper import LoopWrapper, WrapperConfig
 
@@ -77,6 +78,39 @@ def make_meta(detector_cfg, codec: AngleCodec, classes: list[ClassInfo], wrapper
     }
 
 
+#: What :func:`read_checkpoint` expects, in its error messages.
+EXPECTED = "a LOOP checkpoint (.ckpt written by `loop train`: a dict with 'model' and 'meta')"
+
+
+def read_checkpoint(path: str | Path, keys=("model", "meta")) -> dict:
+    """The dict of a LOOP checkpoint, loaded without running any code.
+
+    ``torch.load(..., weights_only=True)`` unpickles only tensors and plain containers, so a
+    crafted pickle (``os.system`` in ``__reduce__``) is refused instead of run. Anything that is
+    not a LOOP checkpoint (no file, empty, garbage, another tool's pickle, a dict without
+    ``keys``) raises :class:`~loop_core.errors.CheckpointError` with one line naming the file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint (expected {EXPECTED}; train one with "
+                              "`loop train out=...`)")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{path}: empty file, not {EXPECTED}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # UnpicklingError, RuntimeError (not a zip), EOFError, ...
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if "weights_only" in str(exc) or "Unsupported global" in str(exc):
+            reason = "it holds Python objects that a checkpoint never holds (refused unloaded)"
+        raise CheckpointError(f"{path}: not {EXPECTED}: {reason[:200]}") from None
+    missing = [k for k in keys if not isinstance(ckpt, dict) or k not in ckpt]
+    if missing:
+        what = f"a {type(ckpt).__name__}" if not isinstance(ckpt, dict) else \
+            f"a dict without {missing}"
+        raise CheckpointError(f"{path}: not {EXPECTED}: it is {what}")
+    return ckpt
+
+
 def load_model(checkpoint: str | Path, wrapper_overrides=None):
     """``(model in eval mode, wrapper, meta)`` from a checkpoint written by ``loop train``
     (the wrapper carries the checkpoint's pose stage when it has one).
@@ -85,13 +119,16 @@ def load_model(checkpoint: str | Path, wrapper_overrides=None):
         "per_expanded_class"}`` for the ablation); the rest come from the checkpoint.
     """
     path = Path(checkpoint)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}; train one with `loop train out=...`")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt = read_checkpoint(path)
     meta = ckpt["meta"]
-    classes = [ClassInfo(**c) for c in meta["classes"]]
-    codec = AngleCodec(len(classes), step_deg=meta["codec"]["step_deg"],
-                       symmetry=meta["codec"]["symmetry"])
+    try:
+        classes = [ClassInfo(**c) for c in meta["classes"]]
+        codec = AngleCodec(len(classes), step_deg=meta["codec"]["step_deg"],
+                           symmetry=meta["codec"]["symmetry"])
+        meta["detector"]["name"], meta["wrapper"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: not {EXPECTED}: its 'meta' is incomplete or invalid "
+                              f"({type(exc).__name__}: {exc})") from None
     wrapper = make_wrapper(classes, codec, meta["wrapper"], wrapper_overrides)
     wrapper.attach_pose(ckpt.get("pose"))
     model = build_detector(meta["detector"], codec)
@@ -102,6 +139,17 @@ def load_model(checkpoint: str | Path, wrapper_overrides=None):
 
 def classes_of(meta: dict) -> list[ClassInfo]:
     return [ClassInfo(**c) for c in meta["classes"]]
+
+
+def check_class_table(meta: dict, dataset: Dataset, checkpoint: str | Path) -> None:
+    """Refuse to score a checkpoint on a dataset whose class table differs (names, in order):
+    predictions carry class *indices*, so another table would match classes by position."""
+    mine = [c["name"] for c in meta["classes"]]
+    if mine != dataset.class_names:
+        raise CheckpointError(
+            f"{checkpoint} was trained on classes {mine}, but {dataset.root} has classes "
+            f"{dataset.class_names}: their indices do not match (fix: evaluate on the dataset "
+            f"the model was trained for, or train one on this dataset)")
 
 
 def training_boxes_wh(dataset: Dataset, wrapper: LoopWrapper, threshold: float) -> "torch.Tensor":

@@ -25,7 +25,8 @@ import torch
 
 from loop_core.augment import AugmentConfig, augment
 from loop_core.data.model import Dataset
-from loop_core.io import atomic_save_torch, atomic_write_json
+from loop_core.errors import CheckpointError, ConfigError
+from loop_core.io import atomic_save_torch, atomic_write_json, remove_stale_temps
 from loop_core.wrapper import LoopWrapper
 
 CHECKPOINT_LAST = "last.ckpt"
@@ -82,13 +83,49 @@ class TrainConfig:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
-            raise ValueError(f"unknown train option(s) {unknown}; valid: {sorted(known)}")
+            raise ConfigError(f"unknown train option(s) {unknown}; valid: {sorted(known)}")
         if data.get("augment") is not None:
+            if not isinstance(data["augment"], dict):
+                raise ConfigError(f"train.augment={data['augment']!r}: expected a mapping of "
+                                  "augment options or null")
             data["augment"] = dict(data["augment"])
-        if data.get("schedule_on", "time") not in SCHEDULE_ON:
-            raise ValueError(f"train.schedule_on must be one of {SCHEDULE_ON}, got "
-                             f"{data['schedule_on']!r}")
-        return cls(**data)
+        cfg = cls(**data)
+        cfg.check()
+        return cfg
+
+    def check(self) -> None:
+        """Refuse a wrong type or an out-of-range value, naming the key (``ConfigError``)."""
+        def bad(key, want):
+            raise ConfigError(f"train.{key}={getattr(self, key)!r}: expected {want}")
+
+        def is_int(v):
+            return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+        def is_num(v):
+            return is_int(v) or (isinstance(v, (float, np.floating)) and math.isfinite(v))
+
+        for key, low in (("epochs", 1), ("batch_size", 1), ("freeze_backbone_epochs", 0),
+                         ("warmup_steps", 0), ("num_workers", 0), ("val_max_frames", 1)):
+            if not is_int(getattr(self, key)) or getattr(self, key) < low:
+                bad(key, f"a whole number >= {low}")
+        for key in ("lr", "weight_decay", "grad_clip", "min_lr_factor", "val_fraction",
+                    "visibility_threshold"):
+            if not is_num(getattr(self, key)) or getattr(self, key) < 0:
+                bad(key, "a finite number >= 0")
+        if not self.lr > 0:
+            bad("lr", "a positive number, e.g. 1e-3")
+        if not self.val_fraction < 1:
+            bad("val_fraction", "a fraction in [0, 1), e.g. 0.2 (0: no validation)")
+        if not 0 <= self.visibility_threshold <= 1 or not self.min_lr_factor <= 1:
+            bad("visibility_threshold" if self.visibility_threshold > 1 else "min_lr_factor",
+                "a fraction in [0, 1]")
+        if self.lr_schedule not in ("constant", "cosine"):
+            bad("lr_schedule", "constant or cosine")
+        if self.schedule_on not in SCHEDULE_ON:
+            bad("schedule_on", " or ".join(SCHEDULE_ON))
+        if self.time_budget_min is not None and not (is_num(self.time_budget_min)
+                                                     and self.time_budget_min > 0):
+            bad("time_budget_min", "a positive number of minutes or null")
 
 
 # -- data ------------------------------------------------------------------------------------
@@ -285,8 +322,11 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
     state = TrainState()
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     last = out_dir / CHECKPOINT_LAST
+    if rank == 0:  # what a kill during a checkpoint write left behind (never a final name)
+        for name in (CHECKPOINT_LAST, CHECKPOINT_BEST, "history.json", "meta.json"):
+            remove_stale_temps(out_dir, name)
     if resume and last.is_file():
-        ckpt = torch.load(last, map_location="cpu", weights_only=False)
+        ckpt = read_resume_checkpoint(last, meta)
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         state = TrainState(**ckpt["state"])
@@ -459,18 +499,64 @@ def _drop_backbone_grads(model) -> None:
             p.grad = None
 
 
+def plain(obj):
+    """``obj`` with NumPy arrays and scalars turned into lists and Python numbers, so that a
+    checkpoint holds only what ``torch.load(weights_only=True)`` accepts (tensors, dicts, lists,
+    tuples, strings, numbers, booleans, None)."""
+    if isinstance(obj, dict):
+        return {plain(k): plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(plain(v) for v in obj)
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+#: The parts of ``meta`` that a resumed run must share with the checkpoint it resumes.
+RESUME_KEYS = ("detector", "codec", "classes")
+
+
+def read_resume_checkpoint(path: Path, meta: dict) -> dict:
+    """``last.ckpt`` for a resume, refused (naming both) when it was trained with another
+    detector, codec (angle step, symmetry) or class table than this run's ``meta``."""
+    from loop_core.model_io import read_checkpoint
+
+    ckpt = read_checkpoint(path, keys=("model", "meta", "optimizer", "state", "torch_rng"))
+    mine, theirs = plain(meta), ckpt["meta"]
+    for key in RESUME_KEYS:
+        if key == "detector":
+            a, b = (m.get("detector", {}).get("name") for m in (theirs, mine))
+        else:
+            a, b = theirs.get(key), mine.get(key)
+        if a != b:
+            if key == "classes":
+                names = [[c.get("name") for c in x or []] for x in (a, b)]
+                if names[0] != names[1]:
+                    a, b = names
+            raise CheckpointError(
+                f"{path} was trained with {key} {a}, this run has {key} {b}: resuming would "
+                f"mix two models (fix: resume=false with another out=, or the run's own config)")
+    return ckpt
+
+
 def _save(out_dir: Path, model, optimizer, state: TrainState, meta: dict, val_map,
           extras: dict | None = None) -> None:
-    ckpt = {**(extras or {}), "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-            "state": asdict(state), "meta": meta, "torch_rng": torch.get_rng_state()}
-    atomic_save_torch(ckpt, out_dir / CHECKPOINT_LAST)
-    if val_map is not None and val_map > state.best_map:
+    """Write ``best.ckpt`` (when this epoch is the best so far, or without validation) and then
+    ``last.ckpt``, each atomically. ``state.best_map`` is updated before either is written and
+    ``best.ckpt`` goes first, so after a kill at any point ``last.ckpt``'s ``best_map`` is never
+    above the score of the ``best.ckpt`` on disk, and a resumed run never replaces a better one."""
+    is_best = val_map is None or val_map > state.best_map
+    if val_map is not None and is_best:
         state.best_map = float(val_map)
-        ckpt["state"] = asdict(state)
+    ckpt = {**plain(extras or {}), "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "state": plain(asdict(state)), "meta": plain(meta), "torch_rng": torch.get_rng_state()}
+    if is_best:
         atomic_save_torch({k: v for k, v in ckpt.items() if k != "optimizer"},
                           out_dir / CHECKPOINT_BEST)
-    elif val_map is None:
-        atomic_save_torch({k: v for k, v in ckpt.items() if k != "optimizer"},
-                          out_dir / CHECKPOINT_BEST)
+    atomic_save_torch(ckpt, out_dir / CHECKPOINT_LAST)
     atomic_write_json(out_dir / "history.json", state.history)
     atomic_write_json(out_dir / "meta.json", json.loads(json.dumps(meta, default=str)))

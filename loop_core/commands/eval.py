@@ -10,6 +10,7 @@ def main(cfg) -> int:
 
     from loop_core import report
     from loop_core.data.formats.native import read_dataset
+    from loop_core.model_io import check_class_table
     from loop_core.methods import (baseline_predictor, first_frames, loop_predictor,
                                    predict_frames, scene_frames, score)
 
@@ -22,7 +23,8 @@ def main(cfg) -> int:
     if not scenes:
         raise SystemExit(f"no held-out scenes in {cfg.dataset.root}: pass scenes=[...]")
     if cfg.checkpoint is not None:
-        predictor, _ = loop_predictor(cfg.checkpoint, wrapper_overrides=cfg.wrapper)
+        predictor, meta = loop_predictor(cfg.checkpoint, wrapper_overrides=cfg.wrapper)
+        check_class_table(meta, dataset, cfg.checkpoint)
         name = Path(cfg.checkpoint).parent.name
     else:
         fit = first_frames(dataset, split.get("train", []), cfg.visibility_threshold)

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from loop_core.errors import UserError
 
-class FormatError(ValueError):
+
+class FormatError(UserError, ValueError):
     """Bad dataset input.
 
     :param path: the offending file.

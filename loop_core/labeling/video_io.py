@@ -16,11 +16,13 @@ from typing import Iterator
 import cv2
 import numpy as np
 
+from loop_core.errors import UserError
+
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
 
 
-class VideoError(RuntimeError):
+class VideoError(UserError, RuntimeError):
     """A video or image folder that cannot be read; the message names the path and the fix."""
 
 

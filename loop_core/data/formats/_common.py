@@ -67,6 +67,32 @@ def parse_floats(tokens: Sequence[str], path: Path, line: int | None, what: str)
     return out
 
 
+def read_text(path: Path) -> str:
+    """The text of a label/config file, strictly UTF-8 (a UTF-8 BOM is allowed).
+
+    Latin-1, UTF-16, binary or NUL-holding files raise a :class:`FormatError` that names the
+    line of the first bad byte, never a bare ``UnicodeDecodeError``.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise FormatError(path, None, f"cannot read: {exc.strerror}", "check the path") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        kind = ("UTF-16 text" if data[:2] in (b"\xff\xfe", b"\xfe\xff") else
+                f"not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start})")
+        raise FormatError(path, line, f"{kind}; LOOP reads UTF-8 only",
+                          "save the file as UTF-8 (e.g. `iconv -f latin1 -t utf-8`)") from None
+    if "\x00" in text:
+        line = text[:text.index("\x00")].count("\n") + 1
+        raise FormatError(path, line, "binary data (a NUL byte), not a text file",
+                          "point at the label/config file itself, saved as UTF-8 text")
+    return text
+
+
 def clean_name(name: str) -> str:
     """A label name from a foreign tool as a LOOP class name (spaces become underscores)."""
     return "_".join(str(name).split())
@@ -141,10 +167,7 @@ def class_row(c: ClassInfo) -> dict:
 
 def load_yaml(path: Path):
     """``(data, root_node)`` of a YAML file; a syntax error is a :class:`FormatError` at its line."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise FormatError(path, None, f"cannot read: {exc.strerror}", "check the path") from None
+    text = read_text(path)
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
         data = yaml.safe_load(text)
@@ -226,13 +249,13 @@ def load_class_file(path: str | Path) -> list[ClassInfo | str]:
         import json
 
         try:
-            data = json.loads(path.read_text(encoding="utf-8"))
+            data = json.loads(read_text(path))
         except json.JSONDecodeError as exc:
             raise FormatError(path, exc.lineno, f"not valid JSON ({exc.msg})",
                               'write {"0": "name", ...}') from None
         return names_from_mapping(data, path, None)
     names = []
-    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+    for lineno, line in enumerate(read_text(path).splitlines(), start=1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue

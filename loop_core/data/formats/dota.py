@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from loop_core.data.errors import FormatError
-from loop_core.data.formats._common import (IMAGE_EXTENSIONS, SIDECAR_FILE, RawFrame, RawScene,
+from loop_core.data.formats._common import (read_text, IMAGE_EXTENSIONS, SIDECAR_FILE, RawFrame, RawScene,
                                             WritePlan, check_boxes, check_writable, find_image,
                                             finish, fmt,
                                             image_size, parse_floats, read_sidecar, relpath,
@@ -43,10 +43,7 @@ HEADER_KEYS = ("imagesource", "gsd")
 
 def parse_label_file(path: Path) -> tuple[list[str], np.ndarray, np.ndarray, list[int]]:
     """One DOTA label file -> ``(names, obb (N,5), difficult (N,) int, lines)``."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise FormatError(path, None, f"not a text file ({exc.reason})") from None
+    text = read_text(path)
     names, corners, difficult, lines = [], [], [], []
     for lineno, line in enumerate(text.splitlines(), start=1):
         tokens = line.split()

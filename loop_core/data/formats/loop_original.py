@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from loop_core.data.errors import FormatError
-from loop_core.data.formats._common import (SIDECAR_FILE, RawFrame, RawScene, WritePlan,
+from loop_core.data.formats._common import (read_text, SIDECAR_FILE, RawFrame, RawScene, WritePlan,
                                             check_boxes, check_writable, clean_name, coerce_classes,
                                             finish, fmt, image_size, parse_floats, read_sidecar,
                                             sidecar_text)
@@ -46,7 +46,7 @@ def _read_class_map(root: Path) -> dict[int, str] | None:
     if not path.is_file():
         return None
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(read_text(path))
     except json.JSONDecodeError as exc:
         raise FormatError(path, exc.lineno, f"not valid JSON ({exc.msg})",
                           'write {"0": "name", "1": "other"}; the file may be truncated') from None
@@ -69,7 +69,7 @@ def _read_ratios(root: Path) -> dict[str, float]:
     ratios: dict[str, float] = {}
     if not path.is_file():
         return ratios
-    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+    for lineno, line in enumerate(read_text(path).splitlines(), start=1):
         if not line.strip():
             continue
         parts = line.split()
@@ -95,10 +95,7 @@ def _resolve_image(root: Path, scene: str, token: str) -> Path:
 
 def _read_scene(path: Path, root: Path, id_to_name: dict[int, str]) -> RawScene:
     scene = RawScene(path.stem)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise FormatError(path, None, f"not a text file ({exc.reason})") from None
+    text = read_text(path)
     for lineno, line in enumerate(text.splitlines(), start=1):
         tokens = line.split()
         if not tokens:

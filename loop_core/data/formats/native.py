@@ -38,7 +38,7 @@ import numpy as np
 import yaml
 
 from loop_core.data.errors import FormatError
-from loop_core.data.formats._common import (WritePlan, check_scene, check_writable, item_lines,
+from loop_core.data.formats._common import (read_text, WritePlan, check_scene, check_writable, item_lines,
                                             key_line, load_yaml, parse_class_list, unique_names)
 from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
 from loop_core.io import atomic_open, atomic_write_text
@@ -253,10 +253,9 @@ def read_scene_labels(root: Path, rel: str, classes: list[ClassInfo],
                           f"restore it or remove its scene from {root / META_FILE}")
     index = {c.name: i for i, c in enumerate(classes)}
     frames = []
-    with open(path, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            if line.strip():
-                frames.append(parse_frame_line(path, lineno, line, index, root, check_images))
+    for lineno, line in enumerate(read_text(path).split("\n"), start=1):
+        if line.strip():
+            frames.append(parse_frame_line(path, lineno, line, index, root, check_images))
     return frames
 
 

@@ -29,7 +29,7 @@ import numpy as np
 import yaml
 
 from loop_core.data.errors import FormatError
-from loop_core.data.formats._common import (IMAGE_EXTENSIONS, SIDECAR_FILE, RawFrame, RawScene,
+from loop_core.data.formats._common import (read_text, IMAGE_EXTENSIONS, SIDECAR_FILE, RawFrame, RawScene,
                                             WritePlan, check_boxes, check_writable, coerce_classes,
                                             finish, find_image, fmt, image_size, key_line,
                                             load_yaml, names_from_mapping, parse_floats,
@@ -57,10 +57,7 @@ def labels_dir(images: Path) -> Path:
 def parse_label_file(path: Path, width: int, height: int, id_to_name: list[str] | None
                      ) -> tuple[list[str], np.ndarray, list[int]]:
     """One label file -> ``(names, obb (N,5) pixels, lines)``; ids index ``id_to_name``."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise FormatError(path, None, f"not a text file ({exc.reason})") from None
+    text = read_text(path)
     names, corners, lines = [], [], []
     for lineno, line in enumerate(text.splitlines(), start=1):
         tokens = line.split()
