@@ -57,6 +57,27 @@ def assert_same(a: Dataset, b: Dataset, visibility: bool = True, meta: bool = Tr
             assert img_b is not None and np.array_equal(img_a, img_b)
 
 
+def as_yolo_sees(ds: Dataset) -> Dataset:
+    """``ds`` as YOLO-OBB holds it: boxes crossing the image border clipped to the image (the
+    writer's rule, Ultralytics rejects values outside [0, 1]), boxes with no area inside dropped."""
+    from loop_core.geometry import corners_to_obb
+
+    scenes = []
+    for s in ds.scenes:
+        frames = []
+        for f in s.frames:
+            keep, boxes = [], []
+            for i, box in enumerate(f.obb):
+                c = yolo_obb.clipped_corners(box, f.width, f.height)
+                if c is not None:
+                    keep.append(i)
+                    boxes.append(corners_to_obb(c[None])[0])
+            frames.append(Frame(f.image, f.width, f.height, np.array(boxes).reshape(-1, 5),
+                                f.cls[keep], f.visibility[keep]))
+        scenes.append(Scene(s.name, frames, dict(s.meta)))
+    return Dataset(ds.classes, scenes, ds.root, ds.name)
+
+
 # -- registry and round trips -------------------------------------------------------------------
 
 def test_registry_names_the_five_core_formats():
@@ -78,7 +99,8 @@ def test_round_trip(toy, tmp_path, name):
     fmt.write(toy, out)
     back = fmt.read(out)
     # only native and CVAT hold a per-box visibility
-    assert_same(toy, back, visibility=name in ("native", "cvat"))
+    assert_same(as_yolo_sees(toy) if name == "yolo_obb" else toy, back,
+                visibility=name in ("native", "cvat"))
     assert sniff_format(out) == name
 
 
@@ -95,7 +117,7 @@ def test_chain_through_every_format_keeps_boxes_and_headings(toy, tmp_path):
         out = tmp_path / f"{i}_{name}"
         CORE_FORMATS[name].write(current, out)
         current = CORE_FORMATS[name].read(out)
-    assert_same(toy, current, visibility=False)
+    assert_same(as_yolo_sees(toy), current, visibility=False)  # YOLO-OBB clips at the border
 
 
 @pytest.mark.parametrize("name", FOREIGN)
@@ -303,6 +325,8 @@ def test_load_labels_sniffs_single_files(toy, tmp_path):
     paths["cvat"] = tmp_path / "cvat" / "annotations.xml"
     expected = toy.scene("toy_01")
     for name, p in paths.items():
+        if name == "yolo_obb":
+            expected = as_yolo_sees(toy).scene("toy_01")
         assert sniff_format(p) == name
         ds = load_labels(p)
         frames = [f for s in ds.scenes if s.name == "toy_01" for f in s.frames]
@@ -608,7 +632,7 @@ def test_yolo_without_data_yaml_needs_classes(toy, tmp_path):
     assert err.value.path == out / "data.yaml"
     ds = yolo_obb.read(out, classes=toy)  # ids index the given table; sub-folders are scenes
     assert ds.class_names == toy.class_names and [s.name for s in ds.scenes] == ["toy_00", "toy_01"]
-    assert_same(toy, ds, visibility=False)
+    assert_same(as_yolo_sees(toy), ds, visibility=False)
 
 
 def test_load_labels_without_images_for_formats_that_hold_sizes(toy, tmp_path):
@@ -634,5 +658,5 @@ def test_edge_angles_and_border_boxes_round_trip(tmp_path, name):
                  [Scene("s", [Frame("a.png", 120, 90, obb, [0] * len(obb))])], tmp_path / "src")
     CORE_FORMATS[name].write(ds, tmp_path / name)
     back = CORE_FORMATS[name].read(tmp_path / name)
-    assert_same(ds, back, visibility=False)
+    assert_same(as_yolo_sees(ds) if name == "yolo_obb" else ds, back, visibility=False)
     assert ((back.scenes[0].frames[0].obb[:, 4] >= 0) & (back.scenes[0].frames[0].obb[:, 4] < 2 * math.pi)).all()

@@ -98,6 +98,78 @@ def clean_name(name: str) -> str:
     return "_".join(str(name).split())
 
 
+# -- names and paths that must stay inside the dataset ----------------------------------------
+
+def folder_name_problem(name) -> str | None:
+    """Why ``name`` cannot be one folder name inside a dataset (``None`` when it can)."""
+    if not isinstance(name, str) or not name.strip():
+        return f"name {name!r} is empty or not a string"
+    if "/" in name or "\\" in name or name in (".", "..") or "\x00" in name or ":" in name[:2]:
+        return f"name {name!r} is not one folder name (no '/', '\\', '.', '..' or drive)"
+    return None
+
+
+def check_folder_name(name, path: Path, line: int | None, what: str = "scene") -> str:
+    """``name`` if it is a plain folder name, else a :class:`FormatError` at ``path:line``."""
+    problem = folder_name_problem(name)
+    if problem:
+        raise FormatError(path, line, f"{what} {problem}: it would leave the dataset folder",
+                          f"give the {what} a plain name, e.g. wood_00")
+    return name
+
+
+def relative_path_problem(rel) -> str | None:
+    """Why ``rel`` is not a relative path that stays under its root (``None`` when it is)."""
+    if not isinstance(rel, str) or not rel:
+        return f"path {rel!r} is empty or not a string"
+    norm = rel.replace("\\", "/")
+    if norm.startswith("/") or (len(norm) > 1 and norm[1] == ":") or "\x00" in norm:
+        return f"path {rel!r} is absolute"
+    if ".." in norm.split("/"):
+        return f"path {rel!r} has a '..' component"
+    return None
+
+
+def check_relative(rel, path: Path, line: int | None, what: str = "image") -> str:
+    """``rel`` if it is relative and stays under the dataset root, else a :class:`FormatError`."""
+    problem = relative_path_problem(rel)
+    if problem:
+        raise FormatError(path, line, f"{what} {problem}: it leaves the dataset folder",
+                          f"write the {what} path relative to the dataset folder, inside it "
+                          "(move the file into the dataset)")
+    return rel
+
+
+def check_integer(value, path: Path, line: int | None, what: str) -> int:
+    """A whole number (``320`` or ``320.0``); ``320.7``, ``true`` or ``"320"`` are refused."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+            (isinstance(value, float) and not (math.isfinite(value) and value == int(value))):
+        raise FormatError(path, line, f"non-integer {what}: {value!r} is not a whole number",
+                          f"write {what} as an integer")
+    return int(value)
+
+
+def check_number(value, path: Path, line: int | None, what: str) -> float:
+    """A finite JSON/YAML number (``true`` and strings are refused, not coerced)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise FormatError(path, line, f"{what} {value!r} is not a finite number",
+                          "write a plain number")
+    return float(value)
+
+
+def check_unique_images(frames: Iterable[tuple[str, Path, int | None]], root: Path) -> None:
+    """Refuse two frames of one dataset naming the same image (each ``(image, file, line)``)."""
+    seen: dict[str, tuple[Path, int | None]] = {}
+    for image, path, line in frames:
+        key = os.path.normcase(os.path.normpath(os.path.join(str(root), image)))
+        if key in seen:
+            first = seen[key]
+            where = f"{first[0]}:{first[1]}" if first[1] is not None else str(first[0])
+            raise FormatError(path, line, f"image {image!r} is listed twice (first at {where})",
+                              "keep one entry per image; delete the duplicate")
+        seen[key] = (path, line)
+
+
 # -- raw records ------------------------------------------------------------------------------
 
 @dataclass
@@ -151,9 +223,22 @@ def class_from_row(row, path: Path, line: int | None) -> ClassInfo:
     if "ratio" not in row:
         raise FormatError(path, line, f"class {row['name']!r} has no ratio",
                           "give each class its ratio w/h in the nominal pose, e.g. ratio: 2.5")
+    name, ratio = row["name"], row["ratio"]
+    symmetry, textured = row.get("symmetry", 1), row.get("textured", False)
+    if not isinstance(name, str):
+        raise FormatError(path, line, f"class name {name!r} is not a string", "quote the name")
+    if isinstance(ratio, bool) or not isinstance(ratio, (int, float)):
+        raise FormatError(path, line, f"class {name!r}: ratio {ratio!r} is not a number",
+                          "write the ratio w/h as a number, e.g. ratio: 2.5")
+    if isinstance(symmetry, bool) or not isinstance(symmetry, (int, float)) \
+            or symmetry not in SYMMETRY_ORDERS:
+        raise FormatError(path, line, f"class {name!r}: symmetry {symmetry!r} is not one of "
+                          f"{SYMMETRY_ORDERS}", "write symmetry: 0, 1, 2 or 4")
+    if not isinstance(textured, bool):
+        raise FormatError(path, line, f"class {name!r}: textured {textured!r} is not a boolean",
+                          "write textured: true or textured: false (unquoted)")
     try:
-        return ClassInfo(str(row["name"]), float(row["ratio"]),
-                         int(row.get("symmetry", 1)), bool(row.get("textured", False)))
+        return ClassInfo(name, float(ratio), int(symmetry), textured)
     except (TypeError, ValueError) as exc:
         raise FormatError(path, line, f"class entry {row.get('name')!r} is invalid: {exc}",
                           f"ratio must be a positive number (w/h), symmetry one of {SYMMETRY_ORDERS}"
@@ -408,6 +493,11 @@ def finish(raw_scenes: Iterable[RawScene], root: Path, name: str, classes=None,
     given = coerce_classes(classes)
     table = resolve_class_table(given, format_names, sidecar.classes, observed, format_ratios)
     index = {c.name: i for i, c in enumerate(table)}
+    for s in raw_scenes:
+        where = s.frames[0].label_path if s.frames else root
+        check_folder_name(s.name, where, None)
+    check_unique_images(((f.image, f.label_path, f.lines[0] if f.lines else None)
+                         for s in raw_scenes for f in s.frames), root)
     scenes = []
     for s in raw_scenes:
         frames = []
@@ -472,9 +562,16 @@ def _under(path: Path, root: Path) -> bool:
 # -- writing --------------------------------------------------------------------------------------
 
 def check_writable(dataset: Dataset) -> None:
-    """Refuse to write a dataset whose boxes or classes are invalid (nothing is written)."""
+    """Refuse to write a dataset whose boxes, classes or scene names are invalid (nothing is
+    written): a scene name is a folder name, so ``../x`` would write outside the output."""
+    names = [s.name for s in dataset.scenes]
     for s in dataset.scenes:
+        problem = folder_name_problem(s.name)
+        if problem:
+            raise ValueError(f"scene {problem}: it cannot be a folder inside the output")
         check_scene(s, dataset.num_classes)
+    if len(set(names)) != len(names):
+        raise ValueError(f"duplicate scene names: {names}")
 
 
 def check_scene(scene: Scene, num_classes: int) -> None:
@@ -517,7 +614,9 @@ class WritePlan:
     metadata file that names label files not yet written.
     """
 
-    def __init__(self):
+    def __init__(self, root: str | Path | None = None):
+        """:param root: the output folder; :meth:`commit` refuses any file outside it."""
+        self.root = None if root is None else Path(root)
         self._copies: list[tuple[Path, Path]] = []
         self._texts: list[tuple[Path, str]] = []
         self._meta: list[tuple[Path, str]] = []
@@ -536,6 +635,12 @@ class WritePlan:
         self._dirs.append(Path(path))
 
     def commit(self, desc: str = "writing") -> None:
+        if self.root is not None:
+            outside = [p for p in [d for d, _ in self._copies] + [p for p, _ in self._texts]
+                       + [p for p, _ in self._meta] + self._dirs if not _under(p, self.root)]
+            if outside:
+                raise ValueError(f"{len(outside)} file(s) would be written outside {self.root}, "
+                                 f"e.g. {outside[0]}; nothing was written")
         missing = [src for _, src in self._copies if not src.is_file()]
         if missing:
             raise FileNotFoundError(f"{len(missing)} source image(s) missing, e.g. {missing[0]}; "

@@ -35,7 +35,7 @@ from xml.sax.saxutils import escape, quoteattr
 import numpy as np
 
 from loop_core.data.errors import FormatError
-from loop_core.data.formats._common import (SIDECAR_FILE, RawFrame, RawScene, WritePlan,
+from loop_core.data.formats._common import (check_relative, image_size, SIDECAR_FILE, RawFrame, RawScene, WritePlan,
                                             check_boxes, check_writable, clean_name, finish, fmt,
                                             parse_floats, read_sidecar, sidecar_text, unique_names)
 from loop_core.data.model import Dataset
@@ -195,7 +195,16 @@ def read(path, classes=None, check_images: bool = True) -> Dataset:
                               "export again as CVAT for images 1.1") from None
         if width <= 0 or height <= 0:
             raise FormatError(path, im.line, f"<image {name!r}> size {width}x{height} is not positive")
+        check_relative(name, path, im.line, "<image> name")
         image = _resolve_image(root, name)
+        if image is not None and check_images:
+            size = image_size(image)
+            if size is None:
+                raise FormatError(path, im.line, f"image {name!r} ({image}) is not a readable image",
+                                  "restore the image")
+            if size != (width, height):
+                raise FormatError(path, im.line, f"<image {name!r}> says {width}x{height} but the "
+                                  f"file is {size[0]}x{size[1]}", "export the task again")
         if image is None:
             if check_images:
                 raise FormatError(path, im.line, f"image {name!r} is missing (looked in "
@@ -280,7 +289,7 @@ def write(dataset: Dataset, path, copy_images: bool = True) -> Path:
     xml_path = path if path.suffix == ".xml" else path / XML_FILE
     root = xml_path.parent
     check_writable(dataset)
-    plan = WritePlan()
+    plan = WritePlan(root)
     all_names = []
     for s in dataset.scenes:
         names = unique_names(s.frames)

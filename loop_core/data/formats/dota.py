@@ -134,7 +134,7 @@ def write(dataset: Dataset, path, copy_images: bool = True) -> Path:
     """
     root = Path(path)
     check_writable(dataset)
-    plan = WritePlan()
+    plan = WritePlan(root)
     for s in dataset.scenes:
         plan.mkdir(root / s.name / LABELS)
         plan.mkdir(root / s.name / IMAGES)

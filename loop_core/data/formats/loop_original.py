@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from loop_core.data.errors import FormatError
-from loop_core.data.formats._common import (read_text, SIDECAR_FILE, RawFrame, RawScene, WritePlan,
+from loop_core.data.formats._common import (read_text, check_relative, SIDECAR_FILE, RawFrame, RawScene, WritePlan,
                                             check_boxes, check_writable, clean_name, coerce_classes,
                                             finish, fmt, image_size, parse_floats, read_sidecar,
                                             sidecar_text)
@@ -83,13 +83,18 @@ def _read_ratios(root: Path) -> dict[str, float]:
     return ratios
 
 
-def _resolve_image(root: Path, scene: str, token: str) -> Path:
+def _resolve_image(root: Path, scene: str, token: str, path: Path, line: int) -> Path:
+    """The image of a row, always under ``root``. The 2018 release wrote absolute paths of the
+    machine that made it: such a path is read as ``<root>/<scene>/images/<file name>``."""
     p = Path(token)
-    if p.is_absolute():
-        if p.is_file():
-            return p
-        moved = root / scene / "images" / p.name  # a dataset moved from the machine that made it
-        return moved if moved.is_file() else p
+    if p.is_absolute() or (len(token) > 1 and token[1] == ":"):
+        moved = root / scene / "images" / Path(token.replace("\\", "/")).name
+        if moved.is_file():
+            return moved
+        raise FormatError(path, line, f"image {token!r} is an absolute path and "
+                          f"{moved} does not exist", "write the image path relative to the "
+                          "dataset folder (scan_XX/images/0000000.jpg), inside it")
+    check_relative(token, path, line)
     return root / p
 
 
@@ -100,7 +105,7 @@ def _read_scene(path: Path, root: Path, id_to_name: dict[int, str]) -> RawScene:
         tokens = line.split()
         if not tokens:
             continue
-        image = _resolve_image(root, scene.name, tokens[0])
+        image = _resolve_image(root, scene.name, tokens[0], path, lineno)
         size = image_size(image)
         if size is None:
             raise FormatError(path, lineno, f"image {tokens[0]!r} is missing or unreadable "
@@ -182,7 +187,7 @@ def write(dataset: Dataset, path, copy_images: bool = True) -> Path:
         if not s.name or any(ch.isspace() for ch in s.name) or "/" in s.name:
             raise ValueError(f"scene name {s.name!r} cannot be a LOOP scan name (no spaces or /)")
     names = dataset.class_names
-    plan = WritePlan()
+    plan = WritePlan(root)
     for s in dataset.scenes:
         plan.mkdir(root / s.name / "images")
         rows = []

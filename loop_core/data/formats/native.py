@@ -38,7 +38,9 @@ import numpy as np
 import yaml
 
 from loop_core.data.errors import FormatError
-from loop_core.data.formats._common import (read_text, WritePlan, check_scene, check_writable, item_lines,
+from loop_core.data.formats._common import (check_folder_name, check_integer, check_number,
+                                            check_relative, check_unique_images, image_size,
+                                            read_text, WritePlan, check_scene, check_writable, item_lines,
                                             key_line, load_yaml, parse_class_list, unique_names)
 from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
 from loop_core.io import atomic_open, atomic_write_text
@@ -137,7 +139,7 @@ def write_dataset(dataset: Dataset, root: str | Path | None = None) -> Path:
     root = Path(dataset.root if root is None else root)
     check_writable(dataset)
     _check_scene_names(dataset)
-    plan = WritePlan()
+    plan = WritePlan(root)
     for scene in dataset.scenes:
         plan.text(root / labels_path(scene.name), scene_text(scene, dataset.classes))
     plan.meta(root / META_FILE, meta_text(dataset))
@@ -158,7 +160,7 @@ def write(dataset: Dataset, path: str | Path, copy_images: bool = True) -> Path:
     same_root = root.resolve() == Path(dataset.root).resolve()
     if same_root or not copy_images:
         return write_dataset(dataset, root)
-    plan = WritePlan()
+    plan = WritePlan(root)
     scenes = []
     for s in dataset.scenes:
         plan.mkdir(root / "scenes" / s.name / "images")
@@ -195,17 +197,28 @@ def parse_frame_line(path: Path, lineno: int, line: str, index: dict[str, int],
     if not isinstance(rec, dict) or not isinstance(rec.get("image"), str) or not rec["image"]:
         raise FormatError(path, lineno, "a frame record needs an 'image' key (a path string)",
                           'write {"image": "scenes/<scene>/images/000000.jpg", ...}')
-    try:
-        width, height = int(rec["width"]), int(rec["height"])
-    except (KeyError, TypeError, ValueError):
-        raise FormatError(path, lineno, "missing or non-integer 'width'/'height'",
-                          "give the image size in pixels") from None
+    check_relative(rec["image"], path, lineno)
+    if "width" not in rec or "height" not in rec:
+        raise FormatError(path, lineno, "missing 'width'/'height'", "give the image size in pixels")
+    width = check_integer(rec["width"], path, lineno, "'width'")
+    height = check_integer(rec["height"], path, lineno, "'height'")
     if width <= 0 or height <= 0:
         raise FormatError(path, lineno, f"image size {width}x{height} is not positive",
                           "give the image size in pixels")
-    if check_images and not (root / rec["image"]).is_file():
-        raise FormatError(path, lineno, f"image {rec['image']!r} does not exist under {root}",
-                          "restore the image or remove its line")
+    if check_images:
+        image = root / rec["image"]
+        if not image.is_file():
+            raise FormatError(path, lineno, f"image {rec['image']!r} does not exist under {root}",
+                              "restore the image or remove its line")
+        size = image_size(image)
+        if size is None:
+            raise FormatError(path, lineno, f"image {rec['image']!r} is not a readable image "
+                              "(empty, truncated or not an image file)",
+                              "restore the image or remove its line")
+        if size != (width, height):
+            raise FormatError(path, lineno, f"the line says {width}x{height} but image "
+                              f"{rec['image']!r} is {size[0]}x{size[1]}",
+                              "fix width/height, or relabel the resized image")
     instances = rec.get("instances", [])
     if not isinstance(instances, list):
         raise FormatError(path, lineno, "'instances' must be a list", 'write "instances": [...]')
@@ -221,20 +234,18 @@ def parse_frame_line(path: Path, lineno: int, line: str, index: dict[str, int],
         obb = inst.get("obb")
         if not (isinstance(obb, list) and len(obb) == 5):
             raise FormatError(path, lineno, f"instance {j}: 'obb' must be [cx, cy, w, h, theta]")
-        try:
-            obb = [float(v) for v in obb]
-        except (TypeError, ValueError):
-            raise FormatError(path, lineno, f"instance {j}: 'obb' has a non-number") from None
+        if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in obb):
+            raise FormatError(path, lineno, f"instance {j}: 'obb' has a non-number {obb}",
+                              "write five plain numbers [cx, cy, w, h, theta]")
+        obb = [float(v) for v in obb]
         if not all(math.isfinite(v) for v in obb):
             raise FormatError(path, lineno, f"instance {j}: 'obb' has NaN or infinity",
                               "fix or delete the instance")
         if obb[2] <= 0 or obb[3] <= 0:
             raise FormatError(path, lineno, f"instance {j}: box size must be positive, got "
                               f"w={obb[2]}, h={obb[3]}", "fix or delete the instance")
-        try:
-            v = float(inst.get("visibility", 1.0))
-        except (TypeError, ValueError):
-            v = float("nan")
+        v = inst.get("visibility", 1.0)
+        v = float("nan") if isinstance(v, bool) or not isinstance(v, (int, float)) else float(v)
         if not 0.0 <= v <= 1.0:
             raise FormatError(path, lineno, f"instance {j}: visibility must be a number in [0, 1]",
                               "write the fraction of the part inside the image")
@@ -252,10 +263,12 @@ def read_scene_labels(root: Path, rel: str, classes: list[ClassInfo],
         raise FormatError(path, None, "label file does not exist",
                           f"restore it or remove its scene from {root / META_FILE}")
     index = {c.name: i for i, c in enumerate(classes)}
-    frames = []
+    frames, lines = [], []
     for lineno, line in enumerate(read_text(path).split("\n"), start=1):
         if line.strip():
             frames.append(parse_frame_line(path, lineno, line, index, root, check_images))
+            lines.append(lineno)
+    check_unique_images(((f.image, path, n) for f, n in zip(frames, lines)), root)
     return frames
 
 
@@ -283,16 +296,18 @@ def read_dataset(root: str | Path, check_images: bool = True) -> Dataset:
         if not isinstance(entry, dict) or not isinstance(entry.get("name"), str):
             raise FormatError(path, line, f"scene entry {i} needs a 'name'",
                               "write {name: wood_00, labels: scenes/wood_00/labels.jsonl}")
-        name = entry["name"]
+        name = check_folder_name(entry["name"], path, line)
         if name in seen:
             raise FormatError(path, line, f"scene {name!r} is listed twice", "give scenes unique names")
         seen.add(name)
         meta_i = entry.get("meta") or {}
         if not isinstance(meta_i, dict):
             raise FormatError(path, line, f"scene {name!r}: 'meta' must be a mapping")
-        frames = read_scene_labels(root, entry.get("labels", labels_path(name)), classes,
-                                   check_images)
+        rel = check_relative(entry.get("labels", labels_path(name)), path, line, "labels")
+        frames = read_scene_labels(root, rel, classes, check_images)
         scenes.append(Scene(name, frames, dict(meta_i)))
+    check_unique_images(((f.image, root / labels_path(s.name), None)
+                         for s in scenes for f in s.frames), root)
     return Dataset(classes, scenes, root, str(meta.get("name", root.name)))
 
 

@@ -13,8 +13,10 @@ keys, every sub-folder of ``images/`` is one. Folders are resolved against ``pat
 an existing folder, otherwise against the ``data.yaml`` folder (LOOP writes no ``path:``, so
 Ultralytics too resolves them against the ``data.yaml`` folder and the export can be moved).
 
-Corners are divided by the image width/height; a part that crosses the image border keeps
-corners slightly outside ``[0, 1]`` (Ultralytics clips them). Ultralytics itself has no heading:
+Corners are divided by the image width/height. Ultralytics drops a label file with a value
+outside ``[0, 1]`` as corrupt, so a part that crosses the image border is written clipped to the
+image (:func:`clipped_corners`: its visible part, not the whole part; docs/formats.md says what
+is lost) and a part with under 1 px^2 inside is left out. Ultralytics itself has no heading:
 it refits every box with ``minAreaRect`` and keeps an angle in ``[0, pi/2)``. LOOP writes the
 corners in its own order ``p0..p3`` (first edge = heading) and reads the first edge back as the
 heading, so the heading survives a round trip through LOOP's own reader, not through Ultralytics.
@@ -154,6 +156,10 @@ def _read_scene(images: Path, split: str, root: Path, id_to_name: list[str]) -> 
     scene = RawScene(name, meta={"split": split})
     files = sorted(p for p in images.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
     stems = {p.stem for p in files}
+    if len(stems) != len(files):
+        dup = sorted(p.name for p in files if sum(q.stem == p.stem for q in files) > 1)
+        raise FormatError(images, None, f"images {dup} share a name, so one label file would "
+                          "label them all", "keep one image per name")
     if labels.is_dir():
         for orphan in sorted(labels.glob("*.txt")):
             if orphan.stem not in stems:
@@ -222,11 +228,80 @@ def _images_dir_of(labels: Path) -> Path:
     raise ValueError(f"{labels} has no 'labels' component, so its images folder is unknown")
 
 
+#: A box with less than this many square pixels inside the image is not written.
+MIN_CLIPPED_AREA = 1.0
+
+
+def clip_polygon(poly: np.ndarray, width: float, height: float) -> np.ndarray:
+    """The part of a convex polygon ``(K, 2)`` inside ``[0, width] x [0, height]``
+    (Sutherland-Hodgman against the four image edges; the vertex order is kept)."""
+    out = np.asarray(poly, dtype=np.float64)
+    for axis, limit, keep_below in ((0, 0.0, False), (0, width, True), (1, 0.0, False),
+                                    (1, height, True)):
+        if len(out) == 0:
+            break
+        d = out[:, axis] - limit
+        inside = d <= 0 if keep_below else d >= 0
+        pts = []
+        for i in range(len(out)):
+            j = (i + 1) % len(out)
+            if inside[i]:
+                pts.append(out[i])
+            if inside[i] != inside[j]:
+                t = d[i] / (d[i] - d[j])
+                pts.append(out[i] + t * (out[j] - out[i]))
+        out = np.array(pts).reshape(-1, 2)
+    return out
+
+
+def _area(poly: np.ndarray) -> float:
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def clipped_corners(obb: np.ndarray, width: int, height: int) -> np.ndarray | None:
+    """Four points inside the image for one box, or ``None`` when too little of it is inside.
+
+    A box inside the image keeps its corners. A box that crosses the border is clipped to the
+    image (polygon clipping, up to 8 vertices), reduced to its 4 vertices of largest area (a
+    triangle gets the midpoint of its longest edge), and started at the edge closest to the
+    heading, so the first edge still points along the part.
+    """
+    corners = obb_to_corners(obb)[0]
+    if ((corners >= 0) & (corners <= [width, height])).all():
+        return corners
+    poly = clip_polygon(corners, width, height)
+    if len(poly) < 3 or _area(poly) < MIN_CLIPPED_AREA:
+        return None
+    if len(poly) == 3:
+        k = int(np.argmax(np.linalg.norm(np.roll(poly, -1, axis=0) - poly, axis=1)))
+        poly = np.insert(poly, k + 1, 0.5 * (poly[k] + poly[(k + 1) % 3]), axis=0)
+    elif len(poly) > 4:
+        from itertools import combinations
+
+        best = max(combinations(range(len(poly)), 4), key=lambda ix: _area(poly[list(ix)]))
+        poly = poly[list(best)]
+    heading = np.array([np.cos(obb[4]), np.sin(obb[4])])
+    edges = np.roll(poly, -1, axis=0) - poly
+    k = int(np.argmax(edges @ heading / np.maximum(np.linalg.norm(edges, axis=1), 1e-12)))
+    return np.roll(poly, -k, axis=0)
+
+
 def label_text(frame) -> str:
-    """The label file of one frame: corners in LOOP's order, normalised by the image size."""
-    corners = obb_to_corners(frame.obb) / np.array([frame.width, frame.height], float)
-    rows = [" ".join([str(int(c))] + [fmt(v) for v in xy])
-            for c, xy in zip(frame.cls, corners.reshape(-1, 8))]
+    """The label file of one frame: corners in LOOP's order, normalised by the image size.
+
+    Every value is in ``[0, 1]``, Ultralytics' rule (its label check drops a file with one value
+    outside): a box crossing the border is clipped to the image (:func:`clipped_corners`); one
+    with less than ``MIN_CLIPPED_AREA`` inside is left out.
+    """
+    size = np.array([frame.width, frame.height], float)
+    rows = []
+    for c, box in zip(frame.cls, frame.obb):
+        corners = clipped_corners(box, frame.width, frame.height)
+        if corners is None:
+            continue
+        xy = np.clip(corners / size, 0.0, 1.0)  # only float rounding: corners are inside
+        rows.append(" ".join([str(int(c))] + [fmt(v) for v in xy.reshape(-1)]))
     return "".join(r + "\n" for r in rows)
 
 
@@ -238,7 +313,7 @@ def write(dataset: Dataset, path, copy_images: bool = True) -> Path:
     """
     root = Path(path)
     check_writable(dataset)
-    plan = WritePlan()
+    plan = WritePlan(root)
     train, val = [], []
     for s in dataset.scenes:
         plan.mkdir(root / "images" / s.name)
