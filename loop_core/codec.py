@@ -40,6 +40,9 @@ DEFAULT_RATIO_WEIGHT = 3.0
 # Slack when counting bins, so that floating point (2*pi / (pi/18) = 36.000000000000004) does not
 # add a bin: k = ceil(P / step - _BIN_SLACK).
 _BIN_SLACK = 1e-9
+#: The finest angle step: 720 bins per class. A finer one (1e-3 degrees: 360,000 bins) is no
+#: detector's class count, only a typo.
+MIN_STEP_DEG = 0.5
 
 
 def _as_int_array(values, name: str) -> np.ndarray:
@@ -81,9 +84,10 @@ class AngleCodec:
         if num_classes < 1:
             raise ValueError(f"num_classes must be >= 1, got {num_classes}")
         step_deg = float(step_deg)
-        if not (np.isfinite(step_deg) and 0.0 < step_deg <= 360.0):
-            raise ValueError(f"step_deg must be in (0, 360] degrees, got {step_deg} "
-                             "(the paper uses 5, 10, 20, 30 or 45)")
+        if not (np.isfinite(step_deg) and MIN_STEP_DEG <= step_deg <= 360.0):
+            raise ValueError(f"step_deg must be in [{MIN_STEP_DEG:g}, 360] degrees, got {step_deg} "
+                             f"(at most {360 / MIN_STEP_DEG:.0f} bins per class; the paper uses "
+                             "5, 10, 20, 30 or 45)")
         if symmetry is None:
             sym = np.ones(num_classes, dtype=np.int64)
         else:

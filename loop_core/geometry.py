@@ -14,6 +14,14 @@ Convention (DESIGN.md section 1), pinned here once:
 * An axis-aligned box (AABB) is ``(x1, y1, x2, y2)`` floats: the tight hull of the four corners.
 
 All functions are pure and vectorised over the leading axis; shapes are in the docstrings.
+
+Non-finite input: the elementwise primitives (``obb_to_corners``, ``corners_to_obb``,
+``obb_to_aabb``, ``normalize_angle``, ``transform_obbs``) keep IEEE semantics on purpose, like
+NumPy and torchvision: a row with NaN gives a NaN row and leaves the other rows exact, with no
+check on the hot path. NaN never gets that far from a file: every dataset reader refuses it at
+its file and line. The metrics (``iou_matrix``, ``oiou_matrix``, ``iou_pairs``, ``oiou_pairs``)
+refuse non-finite boxes, negative sizes and coordinates or sizes beyond ``MAX_COORD`` pixels
+(their products would overflow), with a ``ValueError`` naming the row.
 """
 
 from __future__ import annotations
@@ -139,13 +147,23 @@ _MASK_CELLS = 1 << 20
 _REL_TOL = 1e-10
 
 
+#: Largest centre coordinate or size (pixels) the metrics accept: beyond it, the products of
+#: the polygon clipping lose all precision long before they overflow (1e155 gave 0 and warnings).
+MAX_COORD = 1e9
+
+
 def _checked_obbs(obb, name: str) -> np.ndarray:
-    """``as_obbs`` plus the checks every metric needs: finite values, non-negative sizes."""
+    """``as_obbs`` plus the checks every metric needs: finite values, non-negative sizes,
+    coordinates and sizes within ``MAX_COORD``."""
     arr = as_obbs(obb)
     if not np.isfinite(arr).all():
         bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
         raise ValueError(f"{name}: row {bad} is not finite ({arr[bad].tolist()}); "
                          "drop or repair boxes with NaN/inf before computing IoU")
+    if len(arr) and np.abs(arr[:, :4]).max() > MAX_COORD:
+        bad = int(np.flatnonzero((np.abs(arr[:, :4]) > MAX_COORD).any(axis=1))[0])
+        raise ValueError(f"{name}: row {bad} is too large ({arr[bad].tolist()}); centres and "
+                         f"sizes must be within {MAX_COORD:g} pixels")
     if (arr[:, 2:4] < 0).any():
         bad = int(np.flatnonzero((arr[:, 2:4] < 0).any(axis=1))[0])
         raise ValueError(f"{name}: row {bad} has a negative width or height ({arr[bad].tolist()}); "

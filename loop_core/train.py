@@ -139,7 +139,10 @@ def bgr_to_tensor(image: np.ndarray) -> torch.Tensor:
 def read_image(path: Path) -> np.ndarray:
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
-        raise FileNotFoundError(f"cannot read image {path} (missing or not an image)")
+        from loop_core.data.errors import FormatError
+
+        raise FormatError(path, None, "cannot read image (missing, empty or not an image)",
+                          "restore the image, or remove its frame from the labels")
     return image
 
 
