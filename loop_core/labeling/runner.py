@@ -31,7 +31,7 @@ import numpy as np
 
 from loop_core.data.formats import native
 from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
-from loop_core.io import atomic_open, atomic_write_json, atomic_write_text
+from loop_core.io import atomic_open, atomic_write_json, atomic_write_text, remove_stale_temps
 from loop_core.labeling import first_labels, quality, report
 from loop_core.labeling.propagate import Options, Propagator
 from loop_core.labeling.video_io import VideoSource, find_videos
@@ -181,9 +181,38 @@ def _visibility(boxes: np.ndarray, shape) -> np.ndarray:
     return inside.mean(axis=1)
 
 
-def _init_pool(lock) -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """Make this worker process end when the labelling process that started it dies, even by
+    ``kill -9`` (which runs no clean-up): Linux's ``PR_SET_PDEATHSIG``, and elsewhere a daemon
+    thread that watches the parent id. A worker left behind would go on writing the dataset."""
+    import signal
+    import threading
+
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent_pid:  # the parent died before the line above
+        os._exit(1)
+
+    def watch():
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="loop-parent-watch", daemon=True).start()
+
+
+def _init_pool(lock, parent_pid: int | None = None) -> None:
     from tqdm import tqdm
 
+    if parent_pid is not None:
+        _die_with_parent(parent_pid)
     tqdm.set_lock(lock)  # the workers' frame bars share the terminal without tearing
 
 
@@ -201,16 +230,27 @@ def _worker(job: LabelJob) -> dict:
                 "error": f"{type(exc).__name__}: {exc}"}
 
 
-def write_dataset_meta(out: Path, classes: list[ClassInfo], name: str) -> Path:
-    """``dataset.yaml`` listing every finished scene under ``out`` (rebuilt on each run)."""
-    scenes = []
+def complete_summaries(out: Path) -> list[dict]:
+    """The summaries of every finished video under ``out`` (sorted by name)."""
+    found = []
     for rep in sorted((Path(out) / REPORT_DIR).glob(f"*/{SUMMARY_FILE}")):
-        summary = json.loads(rep.read_text())
-        if summary.get("complete"):
-            scenes.append(Scene(summary["name"], [], {"source": summary["video"],
-                                                      "labelled_from": summary["first"],
-                                                      "accepted_fraction":
-                                                          round(summary["accepted_fraction"], 4)}))
+        try:
+            summary = json.loads(rep.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+            continue  # not a completion mark
+        if isinstance(summary, dict) and summary.get("complete"):
+            found.append(summary)
+    return found
+
+
+def write_dataset_meta(out: Path, classes: list[ClassInfo], name: str) -> Path:
+    """``dataset.yaml`` listing every finished scene under ``out`` (rebuilt after each video)."""
+    scenes = []
+    for summary in complete_summaries(out):
+        scenes.append(Scene(summary["name"], [], {"source": summary["video"],
+                                                  "labelled_from": summary["first"],
+                                                  "accepted_fraction":
+                                                      round(summary["accepted_fraction"], 4)}))
     return native.write_meta(Dataset(classes, scenes, Path(out), name), out)
 
 
@@ -230,32 +270,79 @@ def label_all(video: str | Path, first: str | Path, out: str | Path, *,
     videos = find_videos(video)
     labels = first_labels.load_dataset(first, first_format, classes)
     firsts = first_labels.pick(labels, [v.name for v in videos])
+    check_class_table(out, list(labels.classes))
     done = [v.name for v in videos if not force and is_done(out, v.name)]
     pending = [v for v in videos if v.name not in done]
+    dataset_name = name or out.name
+    # Kill safety: from here on, dataset.yaml lists only videos whose completion mark exists.
+    # A video about to be (re)labelled loses its mark first, and dataset.yaml is rewritten
+    # without it, before its folder is touched; it is listed again once its mark is written.
+    out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out)
+    remove_stale_temps(out / REPORT_DIR)
+    for v in pending:
+        mark = report_dir(out, v.name) / SUMMARY_FILE
+        if mark.exists():
+            mark.unlink()
+    write_dataset_meta(out, list(labels.classes), dataset_name)
     opts = dict(options or {})
     n_workers = max(1, min(workers or os.cpu_count() or 1, len(pending) or 1))
     jobs = [LabelJob(v, firsts[v.name], list(labels.classes), out, opts, preview_every,
                      jpeg_quality=jpeg_quality, progress=progress) for v in pending]
     results = []
+
+    def finished(res: dict) -> None:
+        results.append(res)
+        if res.get("complete"):  # list it now: a kill later keeps what is done
+            write_dataset_meta(out, list(labels.classes), dataset_name)
+
     if n_workers == 1:
-        results = [_worker(j) for j in jobs]
+        for j in jobs:
+            finished(_worker(j))
     else:
         from tqdm import tqdm
 
         ctx = mp.get_context("spawn")  # no fork of a process holding OpenCV's thread pool
         lock = ctx.RLock()
         tqdm.set_lock(lock)
-        with ctx.Pool(n_workers, initializer=_init_pool, initargs=(lock,)) as pool:
+        with ctx.Pool(n_workers, initializer=_init_pool, initargs=(lock, os.getpid())) as pool:
             for res in tqdm(pool.imap_unordered(_worker, jobs), total=len(jobs), desc="videos",
                             unit="video", disable=not progress, position=0):
-                results.append(res)
-    write_dataset_meta(out, list(labels.classes), name or out.name)
-    finished = sorted((r for r in results if r.get("complete")), key=lambda r: r["name"])
+                finished(res)
+    write_dataset_meta(out, list(labels.classes), dataset_name)
+    now = sorted((r for r in results if r.get("complete")), key=lambda r: r["name"])
     failed = [r for r in results if not r.get("complete")]
     overall = {
-        "out": str(out), "videos": finished, "skipped": done, "failed": failed,
-        "warnings": [f"{r['name']}: {w}" for r in finished for w in r["warnings"]]
+        "out": str(out), "videos": now, "skipped": done, "failed": failed,
+        "warnings": [f"{r['name']}: {w}" for r in now for w in r["warnings"]]
                     + [f"{r['name']}: FAILED {r['error']}" for r in failed],
     }
-    atomic_write_json(out / REPORT_DIR / SUMMARY_FILE, overall)
+    # the file covers the whole output: the videos skipped as finished keep their summaries
+    on_disk = {**overall, "videos": complete_summaries(out),
+               "labelled_this_run": [r["name"] for r in now]}
+    atomic_write_json(out / REPORT_DIR / SUMMARY_FILE, on_disk)
     return overall
+
+
+def check_class_table(out: Path, classes: list[ClassInfo]) -> None:
+    """Refuse to add videos to ``out`` when its ``dataset.yaml`` has another class table: the
+    scenes already there were labelled against it, and one table must describe them all."""
+    from loop_core.data.errors import FormatError
+    from loop_core.data.formats._common import class_row, item_lines, load_yaml, parse_class_list
+
+    path = Path(out) / native.META_FILE
+    if not path.is_file():
+        return
+    meta, node = load_yaml(path)
+    if not isinstance(meta, dict) or meta.get("format") != native.FORMAT_NAME:
+        raise FormatError(path, None, "this is not a LOOP dataset.yaml",
+                          "label into a new out= folder")
+    theirs = parse_class_list(meta.get("classes"), path, item_lines(node, "classes"))
+    if [class_row(c) for c in theirs] != [class_row(c) for c in classes]:
+        def show(table):
+            return ", ".join(f"{c.name} (ratio {c.ratio:g}, symmetry {c.symmetry})" for c in table)
+
+        raise FormatError(path, None, f"the dataset's class table [{show(theirs)}] differs from "
+                          f"the first labels' [{show(classes)}]",
+                          "label into a new out= folder, or use the class table of this dataset "
+                          "(classes=...)")
