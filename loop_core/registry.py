@@ -7,6 +7,8 @@ import importlib.metadata as metadata
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from loop_core.errors import UserError
+
 KINDS = ("detector", "baseline")
 CONFIG_GROUP = "detector"
 
@@ -18,8 +20,8 @@ HOW_TO_INSTALL = (
 )
 
 
-class RegistryError(LookupError):
-    """A plugin name that is unknown or registered twice."""
+class RegistryError(UserError, LookupError):
+    """A plugin name that is unknown or registered twice (a user error: one line, exit 2)."""
 
 
 @dataclass(frozen=True)

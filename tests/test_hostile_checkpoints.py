@@ -135,13 +135,42 @@ def test_cli_predict_and_eval_refuse_a_crafted_checkpoint_without_traceback(tmp_
     image = toy.image_path(toy.scenes[0].frames[0])
     for args in (["predict", f"checkpoint={files[0]}", f"images={image}", f"out={tmp_path}/p"],
                  ["eval", f"checkpoint={files[1]}", f"dataset.root={toy.root}",
-                  "scenes=[toy_01]"]):
+                  "scenes=[toy_01]"],
+                 ["export", f"checkpoint={files[0]}", f"out={tmp_path}/m.onnx"],
+                 ["servo", f"checkpoint={files[1]}", "scenes=1", f"out={tmp_path}/s"]):
         out = subprocess.run([str(LOOP), *args], capture_output=True, text=True, timeout=300,
                              cwd=tmp_path)
         assert out.returncode == 2, out.stderr
         assert "Traceback" not in out.stderr + out.stdout
         assert "not a LOOP checkpoint" in out.stderr
     assert not marker.exists()
+
+
+def test_cli_user_errors_of_train_and_predict_are_one_line(tmp_path, toy):
+    """A FormatError (train on a latin-1 dataset.yaml) and a checkpoint whose detector is not
+    installed here (predict) print one line and exit 2, with no traceback around them."""
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "dataset.yaml").write_bytes("name: caf\xe9\n".encode("latin-1"))
+    _train(toy, tmp_path / "m", epochs=1)  # its detector is registered in this process only
+    image = toy.image_path(toy.scenes[0].frames[0])
+    for args, message in ((["train", f"dataset.root={bad}", f"out={tmp_path}/r"], "UTF-8"),
+                          (["predict", f"checkpoint={tmp_path}/m/last.ckpt",
+                            f"images={image}", f"out={tmp_path}/p"], NAME)):
+        out = subprocess.run([str(LOOP), *args], capture_output=True, text=True, timeout=300,
+                             cwd=tmp_path)
+        assert out.returncode == 2, out.stdout + out.stderr
+        assert "Traceback" not in out.stderr + out.stdout and message in out.stderr
+        assert len([ln for ln in out.stderr.splitlines() if ln.startswith("loop ")]) == 1
+
+
+def test_a_file_that_is_no_video_is_a_user_error(tmp_path):
+    from loop_core.commands.predict import frames_of
+
+    not_video = tmp_path / "notes.mp4"
+    not_video.write_bytes(b"hello")
+    with pytest.raises(UserError, match="notes.mp4"):
+        list(frames_of(not_video))
 
 
 # -- item 5: resume keeps the best, refuses another model, survives a kill at any write -----
