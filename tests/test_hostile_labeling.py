@@ -242,3 +242,14 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path, big_clip):
         for p in workers:
             if _alive(p):
                 os.kill(p, signal.SIGKILL)
+
+
+def test_a_video_whose_name_is_no_folder_name_is_refused(tmp_path, clip):
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    (videos / "..mp4").write_bytes(b"x")  # its stem is "."
+    (tmp_path / "out" / "scenes" / "keep").mkdir(parents=True)
+    first = _first_labels(tmp_path / "first", ["v1"], clip)
+    with pytest.raises(ValueError, match="folder"):
+        _label(videos / "..mp4", first, tmp_path / "out")
+    assert (tmp_path / "out" / "scenes" / "keep").is_dir()

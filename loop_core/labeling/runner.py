@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from loop_core.data.formats import native
+from loop_core.data.formats._common import folder_name_problem
 from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
 from loop_core.io import atomic_open, atomic_write_json, atomic_write_text, remove_stale_temps
 from loop_core.labeling import first_labels, quality, report
@@ -268,6 +269,11 @@ def label_all(video: str | Path, first: str | Path, out: str | Path, *,
     """
     out = Path(out)
     videos = find_videos(video)
+    for v in videos:  # a video's name becomes a folder under out/scenes and out/labeling
+        problem = folder_name_problem(v.name)
+        if problem:
+            raise ValueError(f"{v.path}: video {problem}, so it cannot name a scene folder "
+                             "(fix: rename the file or folder)")
     labels = first_labels.load_dataset(first, first_format, classes)
     firsts = first_labels.pick(labels, [v.name for v in videos])
     check_class_table(out, list(labels.classes))
