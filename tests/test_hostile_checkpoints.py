@@ -130,20 +130,32 @@ def test_resume_from_a_crafted_last_ckpt_does_not_run_it(toy, tmp_path):
     assert not marker.exists()
 
 
-def test_cli_predict_and_eval_refuse_a_crafted_checkpoint_without_traceback(tmp_path, toy):
+def _cli_refuses_crafted(tmp_path, toy, commands):
     files, marker = _crafted(tmp_path)
     image = toy.image_path(toy.scenes[0].frames[0])
-    for args in (["predict", f"checkpoint={files[0]}", f"images={image}", f"out={tmp_path}/p"],
-                 ["eval", f"checkpoint={files[1]}", f"dataset.root={toy.root}",
-                  "scenes=[toy_01]"],
-                 ["export", f"checkpoint={files[0]}", f"out={tmp_path}/m.onnx"],
-                 ["servo", f"checkpoint={files[1]}", "scenes=1", f"out={tmp_path}/s"]):
-        out = subprocess.run([str(LOOP), *args], capture_output=True, text=True, timeout=300,
-                             cwd=tmp_path)
+    args_of = {
+        "predict": ["predict", f"checkpoint={files[0]}", f"images={image}", f"out={tmp_path}/p"],
+        "eval": ["eval", f"checkpoint={files[1]}", f"dataset.root={toy.root}", "scenes=[toy_01]"],
+        "export": ["export", f"checkpoint={files[0]}", f"out={tmp_path}/m.onnx"],
+        "servo": ["servo", f"checkpoint={files[1]}", "scenes=1", f"out={tmp_path}/s"],
+    }
+    for command in commands:
+        out = subprocess.run([str(LOOP), *args_of[command]], capture_output=True, text=True,
+                             timeout=300, cwd=tmp_path)
         assert out.returncode == 2, out.stderr
         assert "Traceback" not in out.stderr + out.stdout
         assert "not a LOOP checkpoint" in out.stderr
     assert not marker.exists()
+
+
+def test_cli_predict_and_eval_refuse_a_crafted_checkpoint_without_traceback(tmp_path, toy):
+    _cli_refuses_crafted(tmp_path, toy, ["predict", "eval"])
+
+
+@pytest.mark.slow
+def test_cli_export_and_servo_refuse_a_crafted_checkpoint_without_traceback(tmp_path, toy):
+    """The same path as predict (``model_io.load_model``); slow: two more CLI start-ups."""
+    _cli_refuses_crafted(tmp_path, toy, ["export", "servo"])
 
 
 def test_cli_user_errors_of_train_and_predict_are_one_line(tmp_path, toy):
@@ -252,14 +264,14 @@ def test_bad_train_values_are_config_errors(key, value):
         TrainConfig.from_mapping({key: value})
 
 
-def test_cli_train_bad_epochs_is_one_line_and_nonzero(tmp_path, toy):
-    for value in ("abc", "-1"):
-        out = subprocess.run([str(LOOP), "train", f"dataset.root={toy.root}",
-                              f"train.epochs={value}", f"out={tmp_path}/run"],
-                             capture_output=True, text=True, timeout=300, cwd=tmp_path)
-        assert out.returncode == 2, out.stdout + out.stderr
-        assert "Traceback" not in out.stderr and "train.epochs" in out.stderr
-        assert not (tmp_path / "run" / "done.json").exists()
+@pytest.mark.parametrize("value", ["abc", pytest.param("-1", marks=pytest.mark.slow)])
+def test_cli_train_bad_epochs_is_one_line_and_nonzero(tmp_path, toy, value):
+    out = subprocess.run([str(LOOP), "train", f"dataset.root={toy.root}",
+                          f"train.epochs={value}", f"out={tmp_path}/run"],
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "Traceback" not in out.stderr and "train.epochs" in out.stderr
+    assert not (tmp_path / "run" / "done.json").exists()
 
 
 def test_eval_refuses_a_checkpoint_of_another_class_table(toy, tmp_path):

@@ -301,6 +301,16 @@ def test_class_table_coercions_are_refused(toy, field, value, message):
     assert err.value.line is not None
 
 
+def test_classes_argument_mappings_are_not_coerced_either():
+    from loop_core.data.formats._common import coerce_classes
+
+    for row in ({"name": "a", "ratio": 1.0, "symmetry": 1.9},
+                {"name": "a", "ratio": 1.0, "textured": "false"}):
+        with pytest.raises(ValueError, match="symmetry|textured"):
+            coerce_classes([row])
+    assert coerce_classes([{"name": "a", "ratio": 2, "symmetry": 2}])[0] == ClassInfo("a", 2.0, 2)
+
+
 @pytest.mark.parametrize("content", [b"", b"not an image at all"])
 def test_empty_or_garbage_images_are_refused_when_read(toy, content):
     toy.image_path(toy.scenes[0].frames[1]).write_bytes(content)

@@ -400,8 +400,10 @@ def coerce_classes(classes) -> list[ClassInfo | str] | None:
         elif isinstance(c, dict):
             if "name" not in c or "ratio" not in c:
                 raise TypeError(f"classes= mapping {c!r} needs at least 'name' and 'ratio'")
-            out.append(ClassInfo(str(c["name"]), float(c["ratio"]),
-                                 int(c.get("symmetry", 1)), bool(c.get("textured", False))))
+            try:  # the same strict row rules as a dataset.yaml (no quiet coercion)
+                out.append(class_from_row(c, Path("classes="), None))
+            except FormatError as exc:
+                raise ValueError(f"classes= entry {c!r}: {exc.problem}") from None
         else:
             raise TypeError(f"classes= entries must be ClassInfo, names or mappings, got {c!r}")
     names = [c.name if isinstance(c, ClassInfo) else c for c in out]
