@@ -149,14 +149,6 @@ def check_integer(value, path: Path, line: int | None, what: str) -> int:
     return int(value)
 
 
-def check_number(value, path: Path, line: int | None, what: str) -> float:
-    """A finite JSON/YAML number (``true`` and strings are refused, not coerced)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise FormatError(path, line, f"{what} {value!r} is not a finite number",
-                          "write a plain number")
-    return float(value)
-
-
 def check_unique_images(frames: Iterable[tuple[str, Path, int | None]], root: Path) -> None:
     """Refuse two frames of one dataset naming the same image (each ``(image, file, line)``)."""
     seen: dict[str, tuple[Path, int | None]] = {}

@@ -35,9 +35,10 @@ from xml.sax.saxutils import escape, quoteattr
 import numpy as np
 
 from loop_core.data.errors import FormatError
-from loop_core.data.formats._common import (check_relative, image_size, SIDECAR_FILE, RawFrame, RawScene, WritePlan,
-                                            check_boxes, check_writable, clean_name, finish, fmt,
-                                            parse_floats, read_sidecar, sidecar_text, unique_names)
+from loop_core.data.formats._common import (SIDECAR_FILE, RawFrame, RawScene, WritePlan,
+                                            check_boxes, check_relative, check_writable, clean_name,
+                                            finish, fmt, image_size, parse_floats, read_sidecar,
+                                            sidecar_text, unique_names)
 from loop_core.data.model import Dataset
 from loop_core.geometry import corners_to_obb, normalize_angle
 

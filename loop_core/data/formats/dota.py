@@ -27,11 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from loop_core.data.errors import FormatError
-from loop_core.data.formats._common import (read_text, IMAGE_EXTENSIONS, SIDECAR_FILE, RawFrame, RawScene,
+from loop_core.data.formats._common import (IMAGE_EXTENSIONS, SIDECAR_FILE, RawFrame, RawScene,
                                             WritePlan, check_boxes, check_writable, find_image,
-                                            finish, fmt,
-                                            image_size, parse_floats, read_sidecar, relpath,
-                                            sidecar_text, unique_names)
+                                            finish, fmt, image_size, parse_floats, read_sidecar,
+                                            read_text, relpath, sidecar_text, unique_names)
 from loop_core.data.model import Dataset
 from loop_core.geometry import corners_to_obb, obb_to_corners
 

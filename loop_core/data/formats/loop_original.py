@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from loop_core.data.errors import FormatError
-from loop_core.data.formats._common import (read_text, check_relative, SIDECAR_FILE, RawFrame, RawScene, WritePlan,
-                                            check_boxes, check_writable, clean_name, coerce_classes,
-                                            finish, fmt, image_size, parse_floats, read_sidecar,
-                                            sidecar_text)
+from loop_core.data.formats._common import (SIDECAR_FILE, RawFrame, RawScene, WritePlan,
+                                            check_boxes, check_relative, check_writable, clean_name,
+                                            coerce_classes, finish, fmt, image_size, parse_floats,
+                                            read_sidecar, read_text, sidecar_text)
 from loop_core.data.model import Dataset
 from loop_core.geometry import corners_to_obb, obb_to_corners
 

@@ -38,10 +38,11 @@ import numpy as np
 import yaml
 
 from loop_core.data.errors import FormatError
-from loop_core.data.formats._common import (check_folder_name, check_integer, check_number,
-                                            check_relative, check_unique_images, image_size,
-                                            read_text, WritePlan, check_scene, check_writable, item_lines,
-                                            key_line, load_yaml, parse_class_list, unique_names)
+from loop_core.data.formats._common import (WritePlan, check_folder_name, check_integer,
+                                            check_relative, check_scene,
+                                            check_unique_images, check_writable, image_size,
+                                            item_lines, key_line, load_yaml, parse_class_list,
+                                            read_text, unique_names)
 from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
 from loop_core.io import atomic_open, atomic_write_text
 

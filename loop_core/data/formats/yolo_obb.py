@@ -31,11 +31,12 @@ import numpy as np
 import yaml
 
 from loop_core.data.errors import FormatError
-from loop_core.data.formats._common import (read_text, IMAGE_EXTENSIONS, SIDECAR_FILE, RawFrame, RawScene,
+from loop_core.data.formats._common import (IMAGE_EXTENSIONS, SIDECAR_FILE, RawFrame, RawScene,
                                             WritePlan, check_boxes, check_writable, coerce_classes,
-                                            finish, find_image, fmt, image_size, key_line,
+                                            find_image, finish, fmt, image_size, key_line,
                                             load_yaml, names_from_mapping, parse_floats,
-                                            read_sidecar, relpath, sidecar_text, unique_names)
+                                            read_sidecar, read_text, relpath, sidecar_text,
+                                            unique_names)
 from loop_core.data.model import Dataset
 from loop_core.geometry import corners_to_obb, obb_to_corners
 
