@@ -26,19 +26,33 @@ def to_plain(cfg) -> dict:
 
 def make_codec(classes: list[ClassInfo], codec_cfg) -> AngleCodec:
     """The codec of ``conf/codec/*.yaml`` for a class table (symmetry from it when enabled)."""
+    from loop_core.errors import ConfigError
+
     codec_cfg = to_plain(codec_cfg)
     symmetry = [c.symmetry for c in classes] if codec_cfg.get("use_symmetry", True) else None
-    return AngleCodec(len(classes), step_deg=float(codec_cfg["angle_step"]), symmetry=symmetry)
+    step = codec_cfg.get("angle_step")
+    if isinstance(step, bool) or not isinstance(step, (int, float)):
+        raise ConfigError(f"codec.angle_step={step!r}: expected a number of degrees, e.g. 10")
+    try:
+        return AngleCodec(len(classes), step_deg=float(step), symmetry=symmetry)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"codec.angle_step={step!r}: {exc}") from None
 
 
 def make_wrapper(classes: list[ClassInfo], codec: AngleCodec, wrapper_cfg=None,
                  overrides=None) -> LoopWrapper:
     """The wrapper of ``wrapper_cfg`` (``conf/wrapper/*.yaml``), with ``overrides`` on top."""
+    from loop_core.errors import ConfigError
+
     base, over = to_plain(wrapper_cfg), to_plain(overrides)
     config = {**base, **over}
     if isinstance(base.get("pose"), dict) and isinstance(over.get("pose"), dict):
         config["pose"] = {**base["pose"], **over["pose"]}  # `wrapper.pose.enabled=false` keeps the rest
-    return LoopWrapper(codec, [c.ratio for c in classes], WrapperConfig(**config))
+    try:
+        wrapper_config = WrapperConfig(**config)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"wrapper: {exc}") from None
+    return LoopWrapper(codec, [c.ratio for c in classes], wrapper_config)
 
 
 #: The value of a detector's ``class_groups`` option that the core fills in (hookspecs).

@@ -274,6 +274,16 @@ def test_cli_train_bad_epochs_is_one_line_and_nonzero(tmp_path, toy, value):
     assert not (tmp_path / "run" / "done.json").exists()
 
 
+@pytest.mark.parametrize("codec,wrapper", [({"angle_step": "abc"}, {}),
+                                           ({"angle_step": 1e-3}, {}),
+                                           ({"angle_step": 10}, {"no_such_option": 1})])
+def test_bad_codec_and_wrapper_values_are_config_errors(toy, codec, wrapper):
+    from loop_core.model_io import make_codec, make_wrapper
+
+    with pytest.raises(ConfigError, match="codec|wrapper"):
+        make_wrapper(toy.classes, make_codec(toy.classes, codec), wrapper)
+
+
 def test_eval_refuses_a_checkpoint_of_another_class_table(toy, tmp_path):
     from loop_core.data.model import ClassInfo, Dataset
     from loop_core.model_io import check_class_table
