@@ -215,6 +215,18 @@ def test_resume_with_another_angle_step_or_class_table_is_refused(toy, tmp_path)
         _train(toy, tmp_path, epochs=2, resume=True, step=45.0)
 
 
+def test_temporaries_of_a_kill_9_are_removed_by_the_resume(toy, tmp_path):
+    """A real ``kill -9`` runs no clean-up, so atomic_open's temporary stays: the resume drops it."""
+    _train(toy, tmp_path, epochs=1)
+    stale = [tmp_path / ".last.ckpt.k9xyz.tmp", tmp_path / ".best.ckpt.k9xyz.tmp"]
+    for p in stale:
+        p.write_bytes(b"half a checkpoint")
+    keep = tmp_path / "notes.tmp"
+    keep.write_text("not LOOP's")
+    _train(toy, tmp_path, epochs=2, resume=True)
+    assert not any(p.exists() for p in stale) and keep.exists()
+
+
 class _Killed(BaseException):
     """A kill: not an Exception, so no handler of LOOP's swallows it."""
 

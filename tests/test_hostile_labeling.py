@@ -155,6 +155,19 @@ def test_a_killed_forced_relabel_never_lists_a_half_written_scene(tmp_path, clip
     assert n > 5
 
 
+def test_temporaries_of_a_kill_9_are_removed_by_the_rerun(tmp_path, clip):
+    names = ["v1"]
+    videos = _videos(tmp_path / "videos", names, clip)
+    first = _first_labels(tmp_path / "first", names, clip)
+    out = tmp_path / "out"
+    (out / "labeling").mkdir(parents=True)
+    stale = [out / ".dataset.yaml.k9xyz.tmp", out / "labeling" / ".summary.json.k9xyz.tmp"]
+    for p in stale:
+        p.write_text("half")
+    _label(videos, first, out)
+    assert not any(p.exists() for p in stale)
+
+
 def test_another_class_table_is_refused_and_nothing_changes(tmp_path, clip):
     names = ["v1"]
     videos = _videos(tmp_path / "videos", names, clip)
