@@ -555,7 +555,7 @@ def _save(out_dir: Path, model, optimizer, state: TrainState, meta: dict, val_ma
     is_best = val_map is None or val_map > state.best_map
     if val_map is not None and is_best:
         state.best_map = float(val_map)
-    ckpt = {**(extras or {}), "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+    ckpt = {**plain(extras or {}), "model": model.state_dict(), "optimizer": optimizer.state_dict(),
             "state": plain(asdict(state)), "meta": plain(meta), "torch_rng": torch.get_rng_state()}
     if is_best:
         atomic_save_torch({k: v for k, v in ckpt.items() if k != "optimizer"},
