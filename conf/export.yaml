@@ -1,4 +1,4 @@
-# `loop export checkpoint=runs/models/yolov3_10/best.ckpt out=model.onnx`
+# `loop export checkpoint=runs/models/yolov3_tiny_10/best.ckpt out=model.onnx`
 # ONNX graph of the detector + <out stem>.loop.json for loop_core.export.postprocess.
 defaults:
   - config

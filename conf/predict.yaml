@@ -5,7 +5,10 @@ defaults:
 
 checkpoint: ???           # a checkpoint written by `loop train`
 images: ???               # an image, a folder of images, or a video file
-out: ???                  # predictions.jsonl + rendered/ images
-score_threshold: 0.3      # predictions below this are neither written nor drawn
+out: ???                  # predictions.jsonl, summary.json + rendered/ images
+score_threshold: auto     # predictions below this are neither written nor drawn. auto: the threshold
+                          # that maximised the F-score on the validation frames when the checkpoint
+                          # was written (stored in it by `loop train`); 0 for older checkpoints
 render: true              # draw OBB, heading arrow, name and score on each image
+list_images: true         # print each image's count of parts
 batch_size: 4

@@ -8,7 +8,7 @@ defaults:
   - _self_
   - optional experiment: null
 
-out: runs/models/${detector.name}_${codec.angle_step}   # checkpoints, history.json, meta.json
+out: null                 # checkpoints, history.json, meta.json (default: runs/models/<detector preset>_<angle step>, e.g. runs/models/yolov3_tiny_10)
 scenes: null              # scene names to train on (default: every scene whose split is train)
 resume: false             # continue a killed run from out/last.ckpt
 progress: true

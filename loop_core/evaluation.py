@@ -493,3 +493,29 @@ def evaluate(gts: Sequence[Mapping], preds: Sequence[Mapping], num_classes: int,
                       textured=textured)
     ev.process(gts, preds)
     return ev.evaluate()
+
+
+def best_score_threshold(result: Mapping) -> dict | None:
+    """The confidence threshold of the precision/recall grid (0.00, 0.05, ..., 1.00) that
+    maximises the pooled F-score of ``result`` (an :func:`evaluate` result).
+
+    Pooled (micro) over the classes: ``F(t) = 2 TP(t) / (num_pred(t) + num_gt)``, the F-score of
+    the boxes a user keeps with ``score >= t``. Of equal F-scores the highest threshold wins (it
+    keeps fewer boxes for the same result). ``loop train`` stores it in the checkpoint, and
+    ``loop predict`` uses it as its default ``score_threshold``.
+
+    :returns: ``{"score_threshold", "fscore", "precision", "recall"}`` or ``None`` when the
+        result has no ground truth.
+    """
+    curves = result["pr_curve"]["per_class"]
+    num_gt = sum(c["num_gt"] for c in curves)
+    if not num_gt:
+        return None
+    thresholds = result["pr_curve"]["thresholds"]
+    tp = np.sum([c["tp"] for c in curves], axis=0).astype(float)
+    num_pred = np.sum([c["num_pred"] for c in curves], axis=0).astype(float)
+    fscore = 2.0 * tp / (num_pred + num_gt)
+    best = int(np.flatnonzero(fscore >= fscore.max() - 1e-12)[-1])
+    return {"score_threshold": float(thresholds[best]), "fscore": float(fscore[best]),
+            "precision": float(tp[best] / num_pred[best]) if num_pred[best] else 0.0,
+            "recall": float(tp[best] / num_gt)}

@@ -354,11 +354,14 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
                 result = validate(model, wrapper, dataset, val_items, cfg.visibility_threshold)
                 if result["mAP"] is not None:  # None when no validation frame has a part
                     record["val_mAP"] = float(result["mAP"])
+                    _store_score_threshold(meta, record, result)
             state.history.append(record)
             _save(out_dir, model, optimizer, state, meta, record.get("val_mAP"))
             log(f"epoch {state.epoch}/{cfg.epochs}: "
                 + ", ".join(f"{k} {v:.3f}" for k, v in record["losses"].items())
                 + (f", val mAP {record['val_mAP']:.3f}" if "val_mAP" in record else "")
+                + (f", val F {record['val_fscore']:.3f} at score >= {record['val_score_threshold']:g}"
+                   if "val_fscore" in record else "")
                 + f" ({record['images_per_s']:.1f} img/s, {state.elapsed_s / 60:.1f} min)")
         if out_of_time:
             if rank == 0:
@@ -373,8 +376,11 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
 
 def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cfg, out_dir,
                 seed: int = 0, resume: bool = False, progress: bool = True,
-                log: Callable[[str], None] = print) -> TrainState:
+                log: Callable[[str], None] = print, preset: str | None = None) -> TrainState:
     """Build the plugin's detector, codec and wrapper from configs and :func:`fit` it.
+
+    :param preset: the detector preset the user picked (``yolov3_tiny``), named in the log and
+        stored in the checkpoint's meta (``detector_preset``); default: the plugin's name.
 
     A finished run (``out_dir/done.json``) is not trained again when ``resume`` is set: its
     state is returned as it is, so a rerun of a comparison skips finished models.
@@ -396,7 +402,10 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     if hasattr(model, "prepare"):  # e.g. YOLOv3's anchors from k-means on the training AABBs
         model.prepare(training_boxes_wh(dataset, wrapper, cfg.visibility_threshold))
     meta = make_meta(detector_cfg, codec, dataset.classes, wrapper)
-    log(f"training {meta['detector']['name']} x LOOP_{codec.step_deg:g} ({codec.num_expanded} "
+    plugin = meta["detector"]["name"]
+    meta["detector_preset"] = preset or plugin
+    name = plugin if meta["detector_preset"] == plugin else f"{preset} (plugin {plugin})"
+    log(f"training {name} x LOOP_{codec.step_deg:g} ({codec.num_expanded} "
         f"expanded classes) on {len(dataset.scenes)} scenes, "
         f"{sum(len(s) for s in dataset.scenes)} frames -> {out_dir}")
     state = fit(model, wrapper, dataset, cfg, out_dir, meta, seed=seed, resume=resume,
@@ -404,6 +413,21 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     if int(os.environ.get("RANK", "0")) == 0:
         atomic_write_json(done, asdict(state))
     return state
+
+
+def _store_score_threshold(meta: dict, record: dict, result: dict) -> None:
+    """The validation's F-maximising score threshold, into the epoch's record and ``meta``
+    (so every checkpoint carries the threshold of its own epoch: ``loop predict``'s default)."""
+    from loop_core.evaluation import best_score_threshold
+
+    best = best_score_threshold(result)
+    if best is None:
+        return
+    record["val_score_threshold"] = best["score_threshold"]
+    record["val_fscore"] = round(best["fscore"], 4)
+    meta["score_threshold"] = {"value": best["score_threshold"], "epoch": record["epoch"],
+                               "source": "validation F-score",
+                               **{k: round(best[k], 4) for k in ("fscore", "precision", "recall")}}
 
 
 def _drop_backbone_grads(model) -> None:

@@ -32,11 +32,14 @@ def main(cfg) -> int:
     except (VideoError, FormatError, FileNotFoundError, ValueError, TypeError) as exc:
         print(f"loop label: {exc}")
         return 2
-    rows = [("video", "frames", "accepted", "rejected", "refreshes", "median inliers",
-             "median rms px", "seconds")]
+    # frames = labelled (frame 0, by hand) + accepted (propagated) + rejected; "kept" is the
+    # share of the frames in the dataset (labelled + accepted)
+    rows = [("video", "frames", "labelled", "accepted", "rejected", "kept", "refreshes",
+             "median inliers", "median rms px", "seconds")]
     for s in result["videos"]:
-        rows.append((s["name"], str(s["frames"]), f"{100 * s['accepted_fraction']:.1f}%",
-                     str(s["rejected"]), str(s["keyframe_refreshes"]),
+        rows.append((s["name"], str(s["frames"]), str(s.get("labelled", 1)), str(s["accepted"]),
+                     str(s["rejected"]), f"{100 * s['accepted_fraction']:.1f}%",
+                     str(s["keyframe_refreshes"]),
                      _num(s["median_inliers"], ".0f"), _num(s["median_rms"], ".2f"),
                      _num(s["wall_seconds"], ".1f")))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]

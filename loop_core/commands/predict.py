@@ -1,8 +1,19 @@
-"""``loop predict``: oriented predictions (native-format lines) and rendered images."""
+"""``loop predict``: oriented predictions (native-format lines) and rendered images.
+
+The default ``score_threshold: auto`` is the threshold that maximised the F-score on the
+validation frames when the checkpoint was written (``loop train`` stores it in the checkpoint's
+meta, ``score_threshold``); a checkpoint without it (written before) keeps every prediction the
+wrapper gives (its own floor, ``wrapper.score_threshold``), the ones ``loop eval`` scores.
+Each image's count of parts is printed, then a summary (also ``out/summary.json``), and a hint
+when most detections sit under the threshold.
+"""
 
 from __future__ import annotations
 
 HELP = "predict oriented boxes on images or a video with a trained model, and render them"
+
+#: ``score_threshold`` of a checkpoint that stores none: keep what the wrapper keeps (as ``loop eval``)
+FALLBACK_THRESHOLD = 0.0
 
 
 def frames_of(path):
@@ -30,6 +41,77 @@ def frames_of(path):
         yield name, frame
 
 
+def resolve_threshold(value, meta: dict) -> tuple[float, str]:
+    """``(threshold, where it comes from)`` for the ``score_threshold`` option (a number or
+    ``auto``: the checkpoint's validation threshold, else :data:`FALLBACK_THRESHOLD`)."""
+    if value is None or str(value).strip().lower() == "auto":
+        stored = meta.get("score_threshold") or {}
+        if "value" in stored:
+            how = (f"auto: it maximised the F-score ({stored.get('fscore', float('nan')):.3f}) on "
+                   f"the validation frames at epoch {stored.get('epoch', '?')} of training")
+            return float(stored["value"]), how
+        return FALLBACK_THRESHOLD, ("auto: this checkpoint stores no validation threshold (it "
+                                    "predates them), so every prediction the wrapper keeps is "
+                                    "written, as `loop eval` scores them")
+    try:
+        threshold = float(value)
+    except (TypeError, ValueError):
+        raise SystemExit(f"score_threshold={value!r} is neither a number nor `auto`") from None
+    if not 0.0 <= threshold <= 1.0:
+        raise SystemExit(f"score_threshold={threshold:g} is outside [0, 1] (scores are in [0, 1])")
+    return threshold, "given"
+
+
+class Tally:
+    """Counts over a prediction run: per image, per class, and the scores under the threshold."""
+
+    def __init__(self, names: list[str], threshold: float):
+        self.names, self.threshold = names, threshold
+        self.images = 0
+        self.kept: list[int] = []
+        self.per_class = {n: 0 for n in names}
+        self.under_scores: list[float] = []
+        self.kept_scores: list[float] = []
+
+    def add(self, cls, score, keep) -> None:
+        self.images += 1
+        self.kept.append(int(keep.sum()))
+        for c in cls[keep].tolist():
+            self.per_class[self.names[c]] += 1
+        self.kept_scores += score[keep].tolist()
+        self.under_scores += score[~keep].tolist()
+
+    def summary(self) -> dict:
+        import numpy as np
+
+        kept = np.asarray(self.kept or [0])
+        total = len(self.kept_scores) + len(self.under_scores)
+        return {
+            "images": self.images, "parts": int(kept.sum()) if self.kept else 0,
+            "parts_per_image": {"mean": round(float(kept.mean()), 3), "min": int(kept.min()),
+                                "max": int(kept.max())},
+            "per_class": dict(self.per_class),
+            "score_threshold": self.threshold,
+            "detections": total, "under_threshold": len(self.under_scores),
+            "median_score": round(float(np.median(self.kept_scores + self.under_scores)), 4)
+            if total else None,
+        }
+
+    def hint(self) -> str | None:
+        """A hint when most detections scored under the threshold (the threshold hides them)."""
+        import numpy as np
+
+        total = len(self.kept_scores) + len(self.under_scores)
+        if not total or len(self.under_scores) <= 0.5 * total:
+            return None
+        median = float(np.median(self.under_scores))
+        return (f"hint: {len(self.under_scores)} of {total} detections ({100 * len(self.under_scores) / total:.0f}%) "
+                f"scored under score_threshold={self.threshold:g} and were left out (their median "
+                f"score is {median:.2f}); a short-trained model scores right detections low: try "
+                f"score_threshold={max(0.01, np.floor(100 * median) / 100):g}, check them with "
+                "`loop eval`, or train longer")
+
+
 def main(cfg) -> int:
     import json
     from itertools import islice
@@ -39,20 +121,25 @@ def main(cfg) -> int:
     from tqdm.auto import tqdm
 
     from loop_core.draw import draw_obbs
-    from loop_core.io import atomic_open, atomic_write_bytes
+    from loop_core.io import atomic_open, atomic_write_bytes, atomic_write_json
     from loop_core.methods import loop_predictor
     from loop_core.model_io import classes_of
 
     predictor, meta = loop_predictor(cfg.checkpoint, batch_size=int(cfg.batch_size))
     names = [c.name for c in classes_of(meta)]
+    threshold, how = resolve_threshold(cfg.score_threshold, meta)
+    print(f"score_threshold {threshold:g} ({how})")
     out = Path(cfg.out)
     stream = frames_of(cfg.images)
-    count = 0
-    with atomic_open(out / "predictions.jsonl", "w") as fh, tqdm(desc="predict", unit="img") as bar:
+    tally = Tally(names, threshold)
+    each = bool(cfg.get("list_images", True))
+    with atomic_open(out / "predictions.jsonl", "w") as fh, \
+            tqdm(desc="predict", unit="img", disable=not cfg.get("progress", True)) as bar:
         while chunk := list(islice(stream, int(cfg.batch_size))):
             for (name, image), pred in zip(chunk, predictor([im for _, im in chunk])):
-                keep = pred["score"] >= cfg.score_threshold
+                keep = pred["score"] >= threshold
                 obb, cls, score = pred["obb"][keep], pred["cls"][keep], pred["score"][keep]
+                tally.add(pred["cls"], pred["score"], keep)
                 fh.write(json.dumps({
                     "image": name, "width": image.shape[1], "height": image.shape[0],
                     "instances": [{"class": names[c], "obb": [float(v) for v in o],
@@ -62,7 +149,22 @@ def main(cfg) -> int:
                     canvas = draw_obbs(image.copy(), obb, cls, names, score)
                     ok, buf = cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 90])
                     atomic_write_bytes(out / "rendered" / f"{Path(name).stem}.jpg", buf.tobytes())
-                count += 1
+                if each:
+                    tqdm.write(f"{name}: {len(obb)} part{'s' if len(obb) != 1 else ''}"
+                               + (f" ({int((~keep).sum())} under the threshold)" if (~keep).any() else ""))
             bar.update(len(chunk))
-    print(f"{count} images -> {out / 'predictions.jsonl'}" + (f", {out / 'rendered'}/" if cfg.render else ""))
+    summary = tally.summary()
+    atomic_write_json(out / "summary.json", summary)
+    per_image = summary["parts_per_image"]
+    classes = ", ".join(f"{n} {k}" for n, k in summary["per_class"].items() if k)
+    print(f"{summary['images']} images, {summary['parts']} parts (per image: mean "
+          f"{per_image['mean']:.1f}, min {per_image['min']}, max {per_image['max']})"
+          + (f": {classes}" if classes else ""))
+    print(f"{summary['under_threshold']} of {summary['detections']} detections under "
+          f"score_threshold={threshold:g}")
+    hint = tally.hint()
+    if hint:
+        print(hint)
+    print(f"-> {out / 'predictions.jsonl'}, {out / 'summary.json'}"
+          + (f", {out / 'rendered'}/" if cfg.render else ""))
     return 0

@@ -5,19 +5,28 @@ from __future__ import annotations
 HELP = "train a LOOP model (any detector plugin x angle codec) on a labelled dataset"
 
 
+def default_out(cfg, preset: str) -> str:
+    """``runs/models/<detector preset>_<angle step>``, e.g. ``runs/models/yolov3_tiny_10``."""
+    return f"runs/models/{preset}_{float(cfg.codec.angle_step):g}"
+
+
 def main(cfg) -> int:
+    from loop_core.commands._common import detector_preset, require_dataset
     from loop_core.data.formats.native import read_dataset
     from loop_core.train import train_model
 
-    dataset = read_dataset(cfg.dataset.root)
+    root = require_dataset(cfg, "train")
+    dataset = read_dataset(root)
     names = list(cfg.scenes) if cfg.scenes else dataset.split().get("train", [])
     if not names:
-        raise SystemExit(f"no training scenes in {cfg.dataset.root} (no scene has split 'train'); "
+        raise SystemExit(f"no training scenes in {root} (no scene has split 'train'); "
                          f"pass scenes=[...]")
+    preset = detector_preset(cfg)
+    out = cfg.out if cfg.out is not None else default_out(cfg, preset)
     state = train_model(dataset.subset(names), cfg.detector, cfg.codec, cfg.wrapper, cfg.train,
-                        cfg.out, seed=int(cfg.seed), resume=bool(cfg.resume),
-                        progress=bool(cfg.progress))
+                        out, seed=int(cfg.seed), resume=bool(cfg.resume),
+                        progress=bool(cfg.progress), preset=preset)
     best = max((h.get("val_mAP", -1) for h in state.history), default=-1)
     print(f"done: {state.epoch} epochs, {state.elapsed_s / 60:.1f} min"
-          + (f", best val mAP {best:.3f}" if best >= 0 else "") + f"; checkpoints in {cfg.out}")
+          + (f", best val mAP {best:.3f}" if best >= 0 else "") + f"; checkpoints in {out}")
     return 0

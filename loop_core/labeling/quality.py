@@ -344,8 +344,10 @@ def summarize(records: list[QualityRecord], thresholds: SummaryThresholds | None
         warnings.append(f"{jumps} frames rejected as implausible jumps: if the camera really "
                         "moves that fast, raise max_rotation_deg / max_scale_step / "
                         "max_translation (per-frame limits)")
+    # frames = labelled (frame 0, by hand) + accepted (propagated, trusted) + rejected
     return {
         "frames": n,
+        "labelled": sum(r.status == LABELLED for r in records),
         "accepted": len(acc),
         "rejected": len(rej),
         "accepted_fraction": ratio,

@@ -254,7 +254,8 @@ def label_all(video: str | Path, first: str | Path, out: str | Path, *,
     failed = [r for r in results if not r.get("complete")]
     overall = {
         "out": str(out), "videos": finished, "skipped": done, "failed": failed,
-        "warnings": [f"{r['name']}: {w}" for r in finished for w in r["warnings"]]
+        "warnings": first_labels.class_table_warnings(first, labels, first_format, classes)
+                    + [f"{r['name']}: {w}" for r in finished for w in r["warnings"]]
                     + [f"{r['name']}: FAILED {r['error']}" for r in failed],
     }
     atomic_write_json(out / REPORT_DIR / SUMMARY_FILE, overall)
