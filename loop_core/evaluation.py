@@ -504,8 +504,9 @@ def best_score_threshold(result: Mapping) -> dict | None:
     keeps fewer boxes for the same result). ``loop train`` stores it in the checkpoint, and
     ``loop predict`` uses it as its default ``score_threshold``.
 
-    :returns: ``{"score_threshold", "fscore", "precision", "recall"}`` or ``None`` when the
-        result has no ground truth.
+    :returns: ``{"score_threshold", "fscore", "precision", "recall"}``, or ``None`` when the
+        result has no ground truth or no true positive at any threshold (no threshold is better
+        than another then).
     """
     curves = result["pr_curve"]["per_class"]
     num_gt = sum(c["num_gt"] for c in curves)
@@ -515,6 +516,8 @@ def best_score_threshold(result: Mapping) -> dict | None:
     tp = np.sum([c["tp"] for c in curves], axis=0).astype(float)
     num_pred = np.sum([c["num_pred"] for c in curves], axis=0).astype(float)
     fscore = 2.0 * tp / (num_pred + num_gt)
+    if not fscore.max() > 0:
+        return None
     best = int(np.flatnonzero(fscore >= fscore.max() - 1e-12)[-1])
     return {"score_threshold": float(thresholds[best]), "fscore": float(fscore[best]),
             "precision": float(tp[best] / num_pred[best]) if num_pred[best] else 0.0,

@@ -112,6 +112,19 @@ class Tally:
                 "`loop eval`, or train longer")
 
 
+def image_line(name: str, cls, keep, names: list[str]) -> str:
+    """``000012.jpg: 3 parts (glue 2, clip 1); 4 under the threshold``."""
+    from collections import Counter
+
+    kept = Counter(names[c] for c in cls[keep].tolist())
+    n = sum(kept.values())
+    line = f"{name}: {n} part{'s' if n != 1 else ''}"
+    if kept:
+        line += " (" + ", ".join(f"{k} {v}" for k, v in sorted(kept.items())) + ")"
+    under = int((~keep).sum())
+    return line + (f"; {under} under the threshold" if under else "")
+
+
 def main(cfg) -> int:
     import json
     from itertools import islice
@@ -132,9 +145,9 @@ def main(cfg) -> int:
     out = Path(cfg.out)
     stream = frames_of(cfg.images)
     tally = Tally(names, threshold)
-    each = bool(cfg.get("list_images", True))
+    each = bool(cfg.get("list_images", True))  # the per-image lines are the progress then
     with atomic_open(out / "predictions.jsonl", "w") as fh, \
-            tqdm(desc="predict", unit="img", disable=not cfg.get("progress", True)) as bar:
+            tqdm(desc="predict", unit="img", disable=each or not cfg.get("progress", True)) as bar:
         while chunk := list(islice(stream, int(cfg.batch_size))):
             for (name, image), pred in zip(chunk, predictor([im for _, im in chunk])):
                 keep = pred["score"] >= threshold
@@ -150,8 +163,7 @@ def main(cfg) -> int:
                     ok, buf = cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 90])
                     atomic_write_bytes(out / "rendered" / f"{Path(name).stem}.jpg", buf.tobytes())
                 if each:
-                    tqdm.write(f"{name}: {len(obb)} part{'s' if len(obb) != 1 else ''}"
-                               + (f" ({int((~keep).sum())} under the threshold)" if (~keep).any() else ""))
+                    print(image_line(name, cls, keep, names), flush=True)
             bar.update(len(chunk))
     summary = tally.summary()
     atomic_write_json(out / "summary.json", summary)

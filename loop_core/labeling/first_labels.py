@@ -57,29 +57,29 @@ def load_dataset(path: str | Path, format: str | None = None, classes=None) -> D
     return native.read_dataset(root, check_images=False)
 
 
-def _sniffs(path: Path) -> bool:
+def _sniff(path: Path) -> str | None:
     from loop_core.data.formats import FormatError, sniff_format
 
     try:
-        sniff_format(path)
-        return True
+        return sniff_format(path)
     except (FormatError, OSError):
-        return False
+        return None
 
 
 def find_exports(path: Path) -> list[tuple[str, Path]]:
     """``[(video name, export path)]`` when ``path`` is a folder of exports, one per video:
-    several ``<video>.xml`` files (and sub-folders that hold labels), or, in a folder that is no
-    labelled dataset itself, sub-folders ``<video>/`` that each hold labels; ``[]`` otherwise."""
+    ``<video>.xml`` files and ``<video>/`` sub-folders that each hold labels (two or more in all,
+    or sub-folders in a folder that is no labelled dataset itself); ``[]`` otherwise."""
     path = Path(path)
     if not path.is_dir():
         return []
     xmls = [(p.stem, p) for p in sorted(path.glob("*.xml")) if p.is_file()]
-    folders = [(d.name, d) for d in sorted(path.iterdir()) if d.is_dir() and _sniffs(d)]
+    folders = [(d.name, d) for d in sorted(path.iterdir()) if d.is_dir() and _sniff(d)]
     if len(xmls) >= 2:
         return xmls + folders
-    if not xmls and folders and not _sniffs(path):
-        return folders
+    top = _sniff(path)
+    if top is None or (top == "cvat" and xmls and folders):
+        return xmls + folders
     return []
 
 
