@@ -500,8 +500,8 @@ def best_score_threshold(result: Mapping) -> dict | None:
     maximises the pooled F-score of ``result`` (an :func:`evaluate` result).
 
     Pooled (micro) over the classes: ``F(t) = 2 TP(t) / (num_pred(t) + num_gt)``, the F-score of
-    the boxes a user keeps with ``score >= t``. Of equal F-scores the highest threshold wins (it
-    keeps fewer boxes for the same result). ``loop train`` stores it in the checkpoint, and
+    the boxes a user keeps with ``score >= t``. Of a run of thresholds with the same F-score,
+    the middle one wins: the farthest from both the lowest right and the highest wrong score. ``loop train`` stores it in the checkpoint, and
     ``loop predict`` uses it as its default ``score_threshold``.
 
     :returns: ``{"score_threshold", "fscore", "precision", "recall"}``, or ``None`` when the
@@ -518,7 +518,9 @@ def best_score_threshold(result: Mapping) -> dict | None:
     fscore = 2.0 * tp / (num_pred + num_gt)
     if not fscore.max() > 0:
         return None
-    best = int(np.flatnonzero(fscore >= fscore.max() - 1e-12)[-1])
+    tied = np.flatnonzero(fscore >= fscore.max() - 1e-12)
+    run = np.split(tied, np.flatnonzero(np.diff(tied) > 1) + 1)[0]  # the first run of the best
+    best = int(run[(len(run) - 1) // 2])
     return {"score_threshold": float(thresholds[best]), "fscore": float(fscore[best]),
             "precision": float(tp[best] / num_pred[best]) if num_pred[best] else 0.0,
             "recall": float(tp[best] / num_gt)}

@@ -123,11 +123,14 @@ def test_the_guide_runs_as_written(workspace, capsys, monkeypatch):
     assert "parts_a: 16 frames = 1 labelled + " in printed["python"][0]
     # train: the preset is named; the checkpoint stores the validation's F-maximising threshold
     assert "training yolov3_tiny (plugin yolov3) x LOOP_30" in printed["train"]
+    # (a model trained for seconds may find no part right on validation: no threshold then)
     meta = torch.load(workspace / "runs/mine/best.ckpt", weights_only=False)["meta"]
     assert meta["detector_preset"] == "yolov3_tiny"
-    assert 0.0 <= meta["score_threshold"]["value"] <= 1.0
+    stored = meta.get("score_threshold", {}).get("value")
+    assert (stored is not None) == ("val F " in printed["train"])
     # predict: the threshold it used and why, a count per image and the summary
-    assert f"score_threshold {meta['score_threshold']['value']:g} (auto" in printed["predict"]
+    assert (f"score_threshold {stored:g} (auto: it maximised" if stored is not None else
+            "score_threshold 0 (auto: this checkpoint stores no validation") in printed["predict"]
     assert len(re.findall(r"^\d{6}\.jpg: \d+ parts?", printed["predict"], flags=re.M)) == FRAMES
     lines = (workspace / "runs/mine/predictions/predictions.jsonl").read_text().splitlines()
     pred_summary = json.loads((workspace / "runs/mine/predictions/summary.json").read_text())
@@ -135,5 +138,12 @@ def test_the_guide_runs_as_written(workspace, capsys, monkeypatch):
     assert pred_summary["parts"] == sum(len(json.loads(x)["instances"]) for x in lines)
     # export: the graph, its sidecar (with the threshold) and the onnxruntime check
     sidecar = json.loads((workspace / "runs/mine/model.loop.json").read_text())
-    assert sidecar["score_threshold"] == meta["score_threshold"]
+    assert sidecar.get("score_threshold") == meta.get("score_threshold")
     assert "onnxruntime vs PyTorch" in printed["export"]
+    # the README's ONNX example runs too, on a frame of the user's dataset
+    readme = (ROOT / "README.md").read_text()
+    onnx_block = re.search(r"\*\*Running the ONNX model\*\*.*?```python\n(.*?)```", readme,
+                           re.S).group(1)
+    (workspace / "frame.jpg").write_bytes(
+        (workspace / "data/mine/scenes/parts_a/images/000000.jpg").read_bytes())
+    exec(compile(onnx_block, "README.md", "exec"), {})

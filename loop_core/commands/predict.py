@@ -2,8 +2,8 @@
 
 The default ``score_threshold: auto`` is the threshold that maximised the F-score on the
 validation frames when the checkpoint was written (``loop train`` stores it in the checkpoint's
-meta, ``score_threshold``); a checkpoint without it (written before) keeps every prediction the
-wrapper gives (its own floor, ``wrapper.score_threshold``), the ones ``loop eval`` scores.
+meta, ``score_threshold``); a checkpoint without it (written before, or whose validation found
+no part right) keeps every prediction the wrapper gives (its own floor, ``wrapper.score_threshold``), the ones ``loop eval`` scores.
 Each image's count of parts is printed, then a summary (also ``out/summary.json``), and a hint
 when most detections sit under the threshold.
 """
@@ -51,8 +51,9 @@ def resolve_threshold(value, meta: dict) -> tuple[float, str]:
                    f"the validation frames at epoch {stored.get('epoch', '?')} of training")
             return float(stored["value"]), how
         return FALLBACK_THRESHOLD, ("auto: this checkpoint stores no validation threshold (it "
-                                    "predates them), so every prediction the wrapper keeps is "
-                                    "written, as `loop eval` scores them")
+                                    "predates them, or its validation found no part right), so "
+                                    "every prediction the wrapper keeps is written, as `loop eval` "
+                                    "scores them")
     try:
         threshold = float(value)
     except (TypeError, ValueError):
@@ -97,19 +98,24 @@ class Tally:
             if total else None,
         }
 
-    def hint(self) -> str | None:
-        """A hint when most detections scored under the threshold (the threshold hides them)."""
+    def hint(self, stored: float | None = None) -> str | None:
+        """A hint when most detections scored under the threshold (the threshold hides them);
+        ``stored``: the checkpoint's validation threshold, proposed when it is lower."""
         import numpy as np
 
         total = len(self.kept_scores) + len(self.under_scores)
         if not total or len(self.under_scores) <= 0.5 * total:
             return None
         median = float(np.median(self.under_scores))
-        return (f"hint: {len(self.under_scores)} of {total} detections ({100 * len(self.under_scores) / total:.0f}%) "
-                f"scored under score_threshold={self.threshold:g} and were left out (their median "
-                f"score is {median:.2f}); a short-trained model scores right detections low: try "
-                f"score_threshold={max(0.01, np.floor(100 * median) / 100):g}, check them with "
-                "`loop eval`, or train longer")
+        if stored is not None and stored < self.threshold:
+            proposal = f"score_threshold=auto ({stored:g}, the best on this model's validation frames)"
+        else:
+            proposal = f"score_threshold={max(0.01, np.floor(100 * median) / 100):g}"
+        return (f"hint: {len(self.under_scores)} of {total} detections "
+                f"({100 * len(self.under_scores) / total:.0f}%) scored under "
+                f"score_threshold={self.threshold:g} and were left out (their median score is "
+                f"{median:.2f}); a short-trained model scores right detections low: try "
+                f"{proposal}, check with `loop eval`, or train longer")
 
 
 def image_line(name: str, cls, keep, names: list[str]) -> str:
@@ -163,7 +169,7 @@ def main(cfg) -> int:
                     ok, buf = cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 90])
                     atomic_write_bytes(out / "rendered" / f"{Path(name).stem}.jpg", buf.tobytes())
                 if each:
-                    print(image_line(name, cls, keep, names), flush=True)
+                    print(image_line(name, pred["cls"], keep, names), flush=True)
             bar.update(len(chunk))
     summary = tally.summary()
     atomic_write_json(out / "summary.json", summary)
@@ -174,7 +180,7 @@ def main(cfg) -> int:
           + (f": {classes}" if classes else ""))
     print(f"{summary['under_threshold']} of {summary['detections']} detections under "
           f"score_threshold={threshold:g}")
-    hint = tally.hint()
+    hint = tally.hint((meta.get("score_threshold") or {}).get("value"))
     if hint:
         print(hint)
     print(f"-> {out / 'predictions.jsonl'}, {out / 'summary.json'}"
