@@ -5,9 +5,10 @@ defaults:
   - _self_
 
 video: ???                # a video file, an image folder, or a folder of videos / image folders
-first: ???                # frame-0 labels: a labelled dataset (native, original LOOP, DOTA, CVAT)
+first: ???                # frame-0 labels: a labelled dataset (native, original LOOP, DOTA, CVAT, YOLO-OBB),
+                          # or a folder of exports, one per video, named after it (labels/<video>.xml or labels/<video>/)
 first_format: null        # force the labels' format instead of sniffing it (e.g. native, dota)
-classes: null             # optional class file / list overriding the labels' class table
+classes: null             # optional class file / list overriding the labels' class table (e.g. loop.yaml: textured flags)
 out: ???                  # the native dataset to write (plus labeling/ reports)
 name: null                # dataset name in dataset.yaml (default: the out folder's name)
 workers: null             # processes for a folder of videos (null: one per CPU)

@@ -421,7 +421,8 @@ def _store_score_threshold(meta: dict, record: dict, result: dict) -> None:
     from loop_core.evaluation import best_score_threshold
 
     best = best_score_threshold(result)
-    if best is None:
+    if best is None:  # no part found right: no threshold is better than another
+        meta.pop("score_threshold", None)
         return
     record["val_score_threshold"] = best["score_threshold"]
     record["val_fscore"] = round(best["fscore"], 4)

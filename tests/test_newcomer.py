@@ -64,9 +64,9 @@ def test_training_stores_the_threshold_in_the_epoch_record_and_meta():
     assert record["val_score_threshold"] == pytest.approx(0.1)
     assert meta["score_threshold"]["value"] == pytest.approx(0.1)
     assert meta["score_threshold"]["epoch"] == 3 and meta["score_threshold"]["fscore"] == 1.0
-    meta, record = {}, {"epoch": 1}
+    record = {"epoch": 4}  # a later epoch that finds nothing right carries no threshold
     _store_score_threshold(meta, record, _result([], [0.4]))
-    assert meta == {} and "val_score_threshold" not in record
+    assert "score_threshold" not in meta and "val_score_threshold" not in record
 
 
 def test_resolve_threshold():
