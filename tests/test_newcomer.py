@@ -219,6 +219,12 @@ def test_train_without_a_dataset_names_dataset_root(tmp_path, compose):
     message = str(exc.value.code)
     assert f"dataset.root={tmp_path / 'nothing'} does not exist" in message
     assert "loop train dataset.root=" in message and "loop label" in message
+    from loop_core.commands import eval as eval_command
+
+    (tmp_path / "empty").mkdir()
+    cfg = compose("eval", [f"dataset.root={tmp_path / 'empty'}", "method=sift"])
+    with pytest.raises(SystemExit, match=r"dataset.root=.*empty holds no dataset.yaml"):
+        eval_command.main(cfg)
 
 
 # -- 5. parts imported with names only ---------------------------------------------------------

@@ -16,7 +16,9 @@ def main(cfg) -> int:
     if (cfg.checkpoint is None) == (cfg.method is None):
         raise SystemExit("give exactly one of checkpoint=PATH (a LOOP model) or method=NAME "
                          "(a baseline plugin, see `loop plugins`)")
-    dataset = read_dataset(cfg.dataset.root)
+    from loop_core.commands._common import require_dataset
+
+    dataset = read_dataset(require_dataset(cfg, "eval"))
     split = dataset.split()
     scenes = list(cfg.scenes) if cfg.scenes else split.get("simple", []) + split.get("hard", [])
     if not scenes:
