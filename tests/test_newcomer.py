@@ -132,7 +132,7 @@ def test_predict_prints_counts_per_image_a_summary_and_uses_the_stored_threshold
     assert summary["images"] == 3 and summary["parts"] == 6
     assert summary["per_class"] == {"glue": 3, "clip": 3}
     assert summary["parts_per_image"] == {"mean": 2.0, "min": 0, "max": 4}
-    assert "3 images, 6 parts" in out and "hint" not in out
+    assert "3 images, 6 parts" in out and "\nhint:" not in out
     lines = (tmp_path / "out" / "predictions.jsonl").read_text().splitlines()
     assert [len(json.loads(x)["instances"]) for x in lines] == [4, 2, 0]
 
@@ -144,6 +144,10 @@ def test_predict_hints_when_most_scores_sit_under_the_threshold(tmp_path, compos
     assert "im_0.jpg: 1 part (glue 1); 3 under the threshold" in out
     hint = next(line for line in out.splitlines() if line.startswith("hint:"))
     assert "5 of 6 detections" in hint and "score_threshold=auto (0.1," in hint
+    # the validation's own threshold gets no hint, even with most detections under it
+    stored_high = {**META, "score_threshold": {"value": 0.3, "fscore": 0.9, "epoch": 4}}
+    out, summary = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto", stored_high)
+    assert summary["under_threshold"] == 5 and "\nhint:" not in out
     # without a stored threshold the hint proposes the hidden detections' median score
     out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, 0.3, {"classes": META["classes"]})
     assert "try score_threshold=0.15," in out

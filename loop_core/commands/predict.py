@@ -5,7 +5,7 @@ validation frames when the checkpoint was written (``loop train`` stores it in t
 meta, ``score_threshold``); a checkpoint without it (written before, or whose validation found
 no part right) keeps every prediction the wrapper gives (its own floor, ``wrapper.score_threshold``), the ones ``loop eval`` scores.
 Each image's count of parts is printed, then a summary (also ``out/summary.json``), and a hint
-when most detections sit under the threshold.
+when most detections sit under a threshold that was not chosen on validation (a given one).
 """
 
 from __future__ import annotations
@@ -180,7 +180,10 @@ def main(cfg) -> int:
           + (f": {classes}" if classes else ""))
     print(f"{summary['under_threshold']} of {summary['detections']} detections under "
           f"score_threshold={threshold:g}")
-    hint = tally.hint((meta.get("score_threshold") or {}).get("value"))
+    stored = (meta.get("score_threshold") or {}).get("value")
+    # a threshold chosen on the validation frames needs no hint: the detections under it are
+    # mostly wrong ones there (the wrapper keeps up to max_detections per image)
+    hint = None if how.startswith("auto: it maximised") else tally.hint(stored)
     if hint:
         print(hint)
     print(f"-> {out / 'predictions.jsonl'}, {out / 'summary.json'}"
