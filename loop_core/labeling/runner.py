@@ -320,7 +320,8 @@ def label_all(video: str | Path, first: str | Path, out: str | Path, *,
     failed = [r for r in results if not r.get("complete")]
     overall = {
         "out": str(out), "videos": now, "skipped": done, "failed": failed,
-        "warnings": [f"{r['name']}: {w}" for r in now for w in r["warnings"]]
+        "warnings": first_labels.class_table_warnings(first, labels, first_format, classes)
+                    + [f"{r['name']}: {w}" for r in now for w in r["warnings"]]
                     + [f"{r['name']}: FAILED {r['error']}" for r in failed],
     }
     # the file covers the whole output: the videos skipped as finished keep their summaries
