@@ -234,3 +234,60 @@ def test_sampling_follows_the_pixel_convention():
     img = np.random.default_rng(0).random((20, 30)).astype(np.float32)
     p = np.array([1.0, 0.0, 15.0, 10.0])
     assert np.allclose(sample(img, p, (30, 20)), img, atol=1e-5)
+
+
+def test_on_the_realistic_renderer_another_instance_another_light(tmp_path):
+    """Templates learnt from one generated scene (the demo preset: a lamp fixed in the room,
+    relief, per-instance colour, wear and print offset, defocus, vignetting) refine coarse
+    detections of *other instances* of the parts in another scene: the template is never the
+    frame's exact appearance."""
+    from loop_core.data.formats.native import read_dataset
+    from loop_core.pose.stage import learn_refiner
+    from loop_core.synth.generate import generate
+    from loop_core.synth.presets import preset_params
+    from loop_core.train import read_image
+
+    params = preset_params("demo")
+    params = type(params).from_dict({**_plain(params), "scenes": {"wood": 2}, "held_out": {},
+                                     "frames": 12, "parts": ["battery_green", "box_yellow",
+                                                             "artifact_white", "clip"]})
+    generate(params, tmp_path, "t", workers=1, progress=False, contact_sheets=False)
+    data = read_dataset(tmp_path)
+    train = data.subset([data.scenes[0].name])
+    refiner = learn_refiner(train, [(0, i) for i in range(len(train.scenes[0].frames))],
+                            PoseConfig(min_score=0.0), log=lambda *_: None)
+    rng = np.random.default_rng(0)
+    centre, heading, flips, accepted = [], [], 0, []
+    for frame in data.scenes[1].frames[::3]:
+        image = read_image(data.image_path(frame))
+        det = frame.obb.copy()
+        k = len(det)
+        det[:, :2] += rng.normal(0, 4.0, (k, 2))
+        det[:, 4] += rng.uniform(-np.radians(5), np.radians(5), k) + np.pi * (np.arange(k) % 2)
+        out = refiner.refine(image, {"obb": det, "cls": frame.cls.copy(),
+                                     "score": np.linspace(0.9, 0.5, k)})
+        for o, c, ok in zip(out["obb"], out["cls"], out["pose_ok"]):
+            accepted.append(ok)
+            if not ok:  # a failed fit keeps the detector's pose (on_fail: keep)
+                continue
+            j = np.flatnonzero(frame.cls == c)[0]
+            e = errors(o, frame.obb[j])
+            centre.append(e[0]), heading.append(e[1])
+            flips += e[1] > 90
+    assert flips == 0 and np.mean(accepted) >= 0.85, (flips, np.mean(accepted))
+    assert np.median(centre) < 1.0 and np.median(heading) < 1.0, (np.median(centre),
+                                                                  np.median(heading))
+
+
+def _plain(params):
+    from dataclasses import asdict, is_dataclass
+
+    def conv(v):
+        if is_dataclass(v):
+            return {k: conv(x) for k, x in asdict(v).items()}
+        if isinstance(v, tuple):
+            return list(v)
+        if isinstance(v, dict):
+            return {k: conv(x) for k, x in v.items()}
+        return v
+    return conv(params)
