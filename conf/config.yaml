@@ -6,7 +6,9 @@ defaults:
   - codec: default       # conf/codec/*.yaml: angle step, symmetry handling, u2o method
   - _self_
 
+# Options of every command (`loop <command> --help` lists them under "options of every command"):
 seed: 0                  # seed of numpy and torch in training and evaluation (the generator has its own: dataset.synth.seed)
+progress: true           # progress bars (false: none, e.g. in logs and CI)
 runs_dir: runs           # Hydra writes each run's resolved config and log below this folder
 
 hydra:

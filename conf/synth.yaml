@@ -12,7 +12,6 @@ variant: video            # video: the generator | stitched: LOOP^S (template cr
 out: null                 # output folder (default: dataset.root; variant stitched: <source>_stitched)
 overwrite: false          # regenerate scenes made with another recipe (complete ones are skipped otherwise)
 workers: 0                # processes (0: one per CPU; 1: in this process)
-progress: true
 contact_sheets: true      # <out>/contact_sheets/<scene>.png: frames with the ground truth drawn
 source: null              # stitched / random: the dataset to take crops from (default: dataset.root,
                           # generated first if missing)

@@ -11,4 +11,3 @@ defaults:
 out: runs/models/${detector.name}_${codec.angle_step}   # checkpoints, history.json, meta.json
 scenes: null              # scene names to train on (default: every scene whose split is train)
 resume: false             # continue a killed run from out/last.ckpt
-progress: true

@@ -1,8 +1,14 @@
 """The ``loop`` console script: ``loop <command> [hydra overrides]``.
 
 Each command composes its config from ``conf/<command>.yaml`` (which starts from
-``conf/config.yaml``) with Hydra, so overrides, ``--cfg job``, ``--help`` and multirun (``-m``)
-work the Hydra way. Plugins are loaded first, so their configs exist as ``detector=<name>``.
+``conf/config.yaml``) with Hydra, so overrides, ``--cfg job``, ``--info`` and multirun (``-m``)
+work the Hydra way, with Hydra's flags anywhere among the overrides. ``loop <command> --help``
+shows the command's own options (its ``conf/<command>.yaml``), the options common to every
+command and the config groups; ``--hydra-help`` is Hydra's. Plugins are loaded first, so their
+configs exist as ``detector=<name>``.
+
+Multirun jobs get their own output folders: a job's ``out`` becomes ``<out>/<swept key=value,...>``
+(Hydra's ``override_dirname`` of the swept keys only), unless ``out`` is itself swept.
 """
 
 from __future__ import annotations
@@ -11,6 +17,9 @@ import sys
 
 from loop_core import commands
 from loop_core.registry import HOW_TO_INSTALL
+
+#: Options every command has (``conf/config.yaml``); `+key=` on one of them is a mistake.
+COMMON_OPTIONS = ("seed", "progress", "runs_dir")
 
 
 def _usage(available: dict[str, str]) -> str:
@@ -40,6 +49,130 @@ def _check_detector_override(args: list[str]) -> str | None:
     return None
 
 
+# -- Hydra's flags anywhere among the overrides ------------------------------------------------
+
+def split_hydra_args(args: list[str]) -> tuple[list[str], list[str]]:
+    """``(hydra flags with their values, overrides)``: the flags may come anywhere.
+
+    Hydra's own parser (argparse, one positional ``overrides`` list) rejects overrides that come
+    after a flag; this walks Hydra's option table instead, so ``loop train a=1 -m b=2,3`` works.
+    A flag with an optional value (``--info [all|config|...]``) takes the next word only when it
+    is one of its choices.
+    """
+    from hydra._internal.utils import get_args_parser
+
+    takes: dict[str, tuple] = {}  # option string -> (nargs, choices)
+    for action in get_args_parser()._actions:
+        for option in action.option_strings:
+            takes[option] = (action.nargs, action.choices)
+    flags, overrides = [], []
+    i = 0
+    while i < len(args):
+        arg = args[i]
+        option = arg.split("=", 1)[0]
+        if arg.startswith("-") and option in takes:
+            flags.append(arg)
+            nargs, choices = takes[option]
+            wants_value = "=" not in arg and i + 1 < len(args)
+            if wants_value and nargs is None:  # a required value: --cfg job, -cn NAME
+                flags.append(args[i + 1])
+                i += 1
+            elif wants_value and nargs == "?" and choices and args[i + 1] in choices:
+                flags.append(args[i + 1])
+                i += 1
+        else:
+            overrides.append(arg)
+        i += 1
+    return flags, overrides
+
+
+def sweep_keys(overrides: list[str]) -> tuple[list[str], list[str]]:
+    """``(swept keys, other keys)`` of the overrides; the others are left out of a multirun job's
+    folder name (``hydra.job.override_dirname``)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides(overrides)
+    swept = sorted({o.key_or_group for o in parsed if o.is_sweep_override()})
+    return swept, sorted({o.key_or_group for o in parsed} - set(swept))
+
+
+def _check_common_options(args: list[str]) -> str | None:
+    """``+progress=false`` adds a key that exists already: Hydra would refuse it obscurely."""
+    for arg in args:
+        key, sep, value = arg.partition("=")
+        if sep and key.startswith("+") and not key.startswith("++") and key[1:] in COMMON_OPTIONS:
+            return (f"{key[1:]} is an option of every command; write {key[1:]}={value} "
+                    f"(without the +)")
+    return None
+
+
+# -- `loop <command> --help` -------------------------------------------------------------------
+
+def _own_options(path) -> list[str]:
+    """The lines of a command's yaml file after its ``defaults:`` list (the command's options)."""
+    lines = path.read_text().splitlines()
+    out, in_defaults = [], False
+    for line in lines:
+        if line.startswith("defaults:"):
+            in_defaults = True
+            continue
+        if in_defaults and (line.startswith(" ") or line.startswith("-") or not line.strip()):
+            continue
+        in_defaults = False
+        if line.startswith("hydra:"):
+            break  # the rest configures Hydra itself, not the command
+        out.append(line)
+    while out and not out[-1].strip():
+        out.pop()
+    return out
+
+
+def _groups(conf, name: str) -> list[tuple[str, str, list[str]]]:
+    """``(group, default, options)`` of the config groups a command composes."""
+    import yaml
+
+    from loop_core.plugins import default_registry
+
+    chosen: dict[str, str] = {}
+    for file in ("config.yaml", f"{name}.yaml"):
+        for entry in yaml.safe_load((conf / file).read_text()).get("defaults", []):
+            if isinstance(entry, dict):
+                for key, value in entry.items():
+                    group = key.split(" ")[-1]
+                    if not group.startswith(("override", "hydra")) and (conf / group).is_dir():
+                        chosen[group] = "none" if value is None else str(value)
+    rows = []
+    for group, default in chosen.items():
+        options = {p.stem for p in (conf / group).glob("*.yaml")}
+        if group == "detector":
+            options |= set(default_registry().names("detector"))
+        rows.append((group, default, sorted(options)))
+    return rows
+
+
+def command_help(name: str) -> str:
+    """``loop <name> --help``: what the command does, its own options first, then the rest."""
+    from loop_core.paths import conf_dir
+
+    conf = conf_dir()
+    help_line = commands.available()[name]
+    lines = [f"loop {name}: {help_line}", "",
+             f"usage: loop {name} [key=value ...] [-m] [--cfg job] [--info] [--hydra-help]", "",
+             f"options of `loop {name}` (conf/{name}.yaml):"]
+    lines += ["  " + line if line.strip() else "" for line in _own_options(conf / f"{name}.yaml")]
+    lines += ["", "options of every command (conf/config.yaml):"]
+    lines += ["  " + line for line in _own_options(conf / "config.yaml")
+              if line.split(":")[0] in COMMON_OPTIONS]
+    groups = _groups(conf, name)
+    if groups:
+        lines += ["", "config groups (choose with group=option; each option is conf/<group>/<option>.yaml):"]
+        width = max(len(g) for g, _, _ in groups)
+        lines += [f"  {g:<{width}}  default {d}; options: {', '.join(o)}" for g, d, o in groups]
+    lines += ["", f"`loop {name} [overrides] --cfg job` prints the whole composed config, "
+              f"`-m key=a,b` sweeps (each job in its own out folder), `--hydra-help` is Hydra's help."]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     available = commands.available()
@@ -50,14 +183,35 @@ def main(argv: list[str] | None = None) -> int:
     if name not in available:
         print(f"loop: unknown command {name!r}\n\n{_usage(available)}", file=sys.stderr)
         return 2
-    error = _check_detector_override(rest)
+    flags, overrides = split_hydra_args(rest)
+    if "--help" in flags or "-h" in flags:
+        print(command_help(name))
+        return 0
+    error = _check_detector_override(overrides) or _check_common_options(overrides)
     if error:
         print(f"loop {name}: {error}", file=sys.stderr)
         return 2
-    return run_hydra(name, rest)
+    return run_hydra(name, overrides, flags)
 
 
-def run_hydra(name: str, args: list[str]) -> int:
+def _job_out(cfg) -> None:
+    """In a multirun job, ``cfg.out`` gets the job's own sub-folder (named by its swept keys)."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+    from omegaconf import open_dict
+
+    if not HydraConfig.initialized() or HydraConfig.get().mode != RunMode.MULTIRUN:
+        return
+    if cfg.get("out") is None:
+        return
+    hc = HydraConfig.get()
+    sub = hc.job.override_dirname or f"job{hc.job.num}"
+    with open_dict(cfg):
+        cfg.out = f"{cfg.out}/{sub}"
+    print(f"[multirun] job {hc.job.num}: out={cfg.out}")
+
+
+def run_hydra(name: str, args: list[str], flags: list[str] = ()) -> int:
     """Compose ``conf/<name>.yaml`` with ``args`` through ``hydra.main`` and run the command."""
     import hydra
 
@@ -68,6 +222,8 @@ def run_hydra(name: str, args: list[str]) -> int:
 
     def task(cfg):
         try:
+            if per_job_out:
+                _job_out(cfg)
             code = module.main(cfg)
         except SystemExit as exc:  # a command's own "stop with this message"
             if isinstance(exc.code, str):
@@ -75,12 +231,18 @@ def run_hydra(name: str, args: list[str]) -> int:
                 status["code"] = 2
                 return None
             raise
-        status["code"] = int(code or 0)
+        status["code"] = max(status["code"], int(code or 0))  # a multirun: the worst job
         return code
 
     task.__name__ = name
+    extra = [f"hydra.job.name={name}"]
+    per_job_out = False
+    if "-m" in flags or "--multirun" in flags:
+        swept, others = sweep_keys(list(args))
+        per_job_out = "out" not in swept  # `out=a,b`: the jobs have their own folders already
+        extra.append("hydra.job.config.override_dirname.exclude_keys=[" + ",".join(others) + "]")
     saved = sys.argv
-    sys.argv = [f"loop {name}", f"hydra.job.name={name}", *args]
+    sys.argv = [f"loop {name}", *flags, *extra, *args]
     try:
         hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name=name)(task)()
     except SystemExit as exc:  # Hydra exits on composition errors (after printing them)

@@ -38,3 +38,111 @@ def test_unknown_detector_exits_nonzero_and_names_the_available_ones():
 def test_plugins_command_runs():
     out = subprocess.run([str(LOOP), "plugins"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
+
+
+# -- Hydra's flags anywhere among the overrides (issue 21) -----------------------------------
+
+def test_hydra_flags_are_taken_anywhere_among_the_overrides():
+    from loop_core.cli import split_hydra_args
+
+    flags, overrides = split_hydra_args(["a=1", "-m", "b=2,3", "--cfg", "job", "c=[1,2]",
+                                         "--info", "x=1", "--info", "defaults", "--resolve"])
+    assert flags == ["-m", "--cfg", "job", "--info", "--info", "defaults", "--resolve"]
+    assert overrides == ["a=1", "b=2,3", "c=[1,2]", "x=1"]
+    assert split_hydra_args(["--cfg=job", "-p", "detector", "d=4"]) == (
+        ["--cfg=job", "-p", "detector"], ["d=4"])
+
+
+def test_sweep_keys_tell_swept_keys_from_the_others():
+    from loop_core.cli import sweep_keys
+
+    swept, others = sweep_keys(["a=1", "b=2,3", "+c=x", "rerun=[loop_10@ssdlite]", "d=range(1,3)"])
+    assert swept == ["b", "d"] and others == ["a", "c", "rerun"]
+
+
+def _loop(*args, timeout=120):
+    return subprocess.run([str(LOOP), *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_cfg_job_after_an_override_prints_the_composed_config():
+    out = _loop("compare", "detector=ssdlite", "--cfg", "job")  # the issue's failing example
+    assert out.returncode == 0, out.stderr
+    assert "ssdlite320_mobilenet_v3_large" in out.stdout and "unrecognized" not in out.stderr
+    out = _loop("train", "--cfg", "job", "codec.angle_step=20", "-p", "codec")
+    assert out.returncode == 0, out.stderr
+    assert "angle_step: 20" in out.stdout and "detector" not in out.stdout
+
+
+def test_info_after_an_override():
+    out = _loop("compare", "experiment=smoke", "--info", "defaults")
+    assert out.returncode == 0, out.stderr
+    assert "experiment/smoke" in out.stdout
+
+
+def test_multirun_flag_after_an_override_runs_every_job(tmp_path):
+    # `loop plugins` is the cheapest command; the sweep must give two jobs, not an argparse error
+    out = _loop("plugins", f"runs_dir={tmp_path}", "-m", "seed=0,1")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.count("yolov3") >= 2 and "unrecognized arguments" not in out.stderr
+
+
+# -- each command's own --help, and the options of every command (issue 20, points 4 and 7) ---
+
+def test_command_help_shows_its_own_options_first():
+    out = _loop("label", "video=x", "--help")  # --help anywhere, overrides or not
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0].startswith("loop label: ")
+    own = out.stdout.index("options of `loop label`")
+    assert out.stdout.index("video:") > own and out.stdout.index("propagate:") > own
+    assert out.stdout.index("options of every command") > out.stdout.index("propagate:")
+    assert "synth:" not in out.stdout and "lift_cycles" not in out.stdout  # not the generator's
+    assert "progress:" in out.stdout.split("options of every command", 1)[1]
+    groups = out.stdout.split("config groups", 1)[1]
+    assert "dataset" in groups and "demo, paper, tiny" in groups
+
+
+def test_train_help_lists_its_groups_with_the_plugins_detectors():
+    out = _loop("train", "--help")
+    assert out.returncode == 0, out.stderr
+    groups = out.stdout.split("config groups", 1)[1]
+    detector = next(line for line in groups.splitlines() if line.strip().startswith("detector"))
+    assert "default yolov3_tiny" in detector and "ssdlite" in detector and "yolov3" in detector
+    assert "resume:" in out.stdout.split("options of every command")[0]
+
+
+def test_every_command_has_the_common_options():
+    from hydra import compose, initialize_config_dir
+
+    from loop_core.cli import COMMON_OPTIONS
+    from loop_core.paths import conf_dir
+    from loop_core.plugins import default_registry
+
+    default_registry()
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        for name in commands.available():
+            cfg = compose(config_name=name, overrides=["progress=false"])
+            for option in COMMON_OPTIONS:
+                assert option in cfg, (name, option)
+            assert cfg.progress is False, name
+
+
+def test_progress_is_accepted_by_predict_and_plus_progress_is_refused():
+    out = _loop("predict", "progress=false", "--cfg", "job")
+    assert out.returncode == 0, out.stderr
+    assert "progress: false" in out.stdout
+    for command in ("predict", "train"):
+        out = _loop(command, "+progress=false")
+        assert out.returncode == 2
+        assert "write progress=false (without the +)" in out.stderr
+
+
+def test_commands_that_draw_progress_bars_read_the_common_option():
+    """A command module that draws a bar (tqdm, or a helper's progress argument) reads
+    cfg.progress, so `progress=false` is never ignored."""
+    import inspect
+
+    for name in commands.available():
+        source = inspect.getsource(commands.load(name))
+        if "tqdm" in source or "progress=" in source:
+            assert "cfg.progress" in source, name

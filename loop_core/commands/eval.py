@@ -31,7 +31,7 @@ def main(cfg) -> int:
     results = {}
     for scene in scenes:
         frames = scene_frames(dataset, [scene], cfg.visibility_threshold, int(cfg.every))
-        preds = predict_frames(predictor, dataset, frames, progress=f"{name} on {scene}")
+        preds = predict_frames(predictor, dataset, frames, progress=f"{name} on {scene}" if cfg.progress else None)
         results[scene] = score(dataset, frames, preds, iou_threshold=cfg.iou_threshold,
                                score_threshold=cfg.score_threshold)
         print(f"\n## {name} on {scene} (mAP {results[scene]['mAP'] or 0:.3f})\n")

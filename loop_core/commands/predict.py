@@ -48,7 +48,7 @@ def main(cfg) -> int:
     out = Path(cfg.out)
     stream = frames_of(cfg.images)
     count = 0
-    with atomic_open(out / "predictions.jsonl", "w") as fh, tqdm(desc="predict", unit="img") as bar:
+    with atomic_open(out / "predictions.jsonl", "w") as fh, tqdm(desc="predict", unit="img", disable=not cfg.progress) as bar:
         while chunk := list(islice(stream, int(cfg.batch_size))):
             for (name, image), pred in zip(chunk, predictor([im for _, im in chunk])):
                 keep = pred["score"] >= cfg.score_threshold

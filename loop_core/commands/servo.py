@@ -54,7 +54,8 @@ def main(cfg) -> int:
         raise SystemExit(f"conf/servo.yaml: laws={laws}; choose among {', '.join(LAWS)}")
     factory, detector_info = make_detector_factory(cfg, servo.score_floor)
     strip = (int(cfg.strip.scene), str(cfg.strip.part)) if cfg.get("strip") else None
-    result = run_cell(factory, cell, servo, laws, int(cfg.scenes), int(cfg.seed), gripper, strip)
+    result = run_cell(factory, cell, servo, laws, int(cfg.scenes), int(cfg.seed), gripper, strip,
+                      progress=bool(cfg.progress))
     summary = summarize(result, servo.symmetric_parts)
     config = {"detector": detector_info, "servo": to_plain(cfg.servo), "cell": to_plain(cfg.cell),
               "gripper": to_plain(cfg.gripper), "scenes": int(cfg.scenes), "seed": int(cfg.seed),
