@@ -17,7 +17,6 @@ finished and ``rerun=[cell]`` redoes one cell alone:
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -72,28 +71,36 @@ class Plan:
     synthetic_step: float
     baselines: list
     only: list | None
+    detectors: list = (None,)  # names in the method ids (``None``: the run's own detector)
 
     def methods(self) -> list[str]:
-        names = [f"loop_{s:g}" for s in self.steps]
-        if self.synthetic:
-            names.append(f"loop_{self.synthetic_step:g}_S")
+        names = []
+        for det in self.detectors:
+            names += [loop_method(s, False, det) for s in self.steps]
+            if self.synthetic:
+                names.append(loop_method(self.synthetic_step, True, det))
         names += list(self.baselines)
         return [m for m in names if not self.only or m in self.only]
 
 
 def method_label(name: str) -> str:
-    """``loop_10`` -> ``LOOP_10``, ``loop_10_S`` -> ``LOOP_10^S``, ``sift`` -> ``SIFT``."""
+    """``loop_10`` -> ``LOOP_10``, ``loop_10_S`` -> ``LOOP_10^S``, ``sift`` -> ``SIFT``,
+    ``loop_10@ssdlite`` -> ``LOOP_10 ssdlite``."""
     if name.startswith("loop_"):
-        rest = name[5:]
-        return "LOOP_" + (rest[:-2] + "^S" if rest.endswith("_S") else rest)
+        base, _, det = name.partition("@")
+        rest = base[5:]
+        label = "LOOP_" + (rest[:-2] + "^S" if rest.endswith("_S") else rest)
+        return f"{label} {det}" if det else label
     return name.upper()
 
 
 def latex_label(name: str) -> str:
     if name.startswith("loop_"):
-        rest = name[5:]
+        base, _, det = name.partition("@")
+        rest = base[5:]
         sup = r"^S" if rest.endswith("_S") else ""
-        return rf"$\mathrm{{LOOP}}_{{{rest.removesuffix('_S')}}}{sup}$"
+        label = rf"$\mathrm{{LOOP}}_{{{rest.removesuffix('_S')}}}{sup}$"
+        return f"{label} " + det.replace("_", r"\_") if det else label
     return name.upper()
 
 
@@ -194,13 +201,14 @@ def stitched_variant(dataset: Dataset, out: Path, cfg, log) -> dict:
     return {"dataset": str(root)}
 
 
-def train_cell(dataset_root: str, out: Path, step: float, cfg, log) -> dict:
+def train_cell(dataset_root: str, out: Path, step: float, cfg, log, detector=None) -> dict:
     from loop_core.train import train_model
 
     labelled = native.read_dataset(dataset_root)
     names = labelled.split().get("train", [])
     codec = {**to_plain(cfg.codec), "angle_step": step}
-    state = train_model(labelled.subset(names), cfg.detector, codec, cfg.wrapper, cfg.train, out,
+    detector = cfg.detector if detector is None else detector
+    state = train_model(labelled.subset(names), detector, codec, cfg.wrapper, cfg.train, out,
                         seed=int(cfg.seed), resume=True, progress=bool(cfg.progress), log=log)
     return {"checkpoint": str(out / "best.ckpt"), "epochs": state.epoch,
             "train_minutes": round(state.elapsed_s / 60, 2), "history": state.history}
@@ -212,7 +220,7 @@ def eval_cell(predictor, dataset: Dataset, out: Path, name: str, cfg) -> dict:
 
     split = dataset.split()
     results, all_frames, all_preds = {}, [], []
-    timing = []
+    timing, pose = [], {}
     for label in SCENES:
         names = split.get(SPLIT_OF[label], [])
         if not names:
@@ -223,53 +231,223 @@ def eval_cell(predictor, dataset: Dataset, out: Path, name: str, cfg) -> dict:
                                progress=f"{name} on {label}" if cfg.progress else None)
         timing.append((time.perf_counter() - start) / max(1, len(frames)))
         results[label] = score(dataset, frames, preds, iou_threshold=cfg.iou_threshold)
+        pose[label] = pose_errors(dataset, frames, preds, float(cfg.iou_threshold))
         atomic_write_json(out / f"predictions_{label}.json", predictions_to_json(frames, preds))
         all_frames += frames
         all_preds += preds
     results["Overall"] = score(dataset, all_frames, all_preds, iou_threshold=cfg.iou_threshold)
+    pose["Overall"] = pose_errors(dataset, all_frames, all_preds, float(cfg.iou_threshold))
     atomic_write_json(out / "results.json", results)
     return {"results": str(out / "results.json"),
             "seconds_per_frame": round(float(np.mean(timing)), 4) if timing else None,
-            "mAP": {k: v["mAP"] for k, v in results.items()}}
+            "frames": len(all_frames),
+            "mAP": {k: v["mAP"] for k, v in results.items()}, "pose": pose}
+
+
+def pose_errors(dataset: Dataset, frames, preds, iou_threshold: float = 0.5) -> dict:
+    """Pose errors of the true positives of the VOC rule (every prediction, in descending score;
+    each takes the ground truth of its class of highest IoU, a hit when that IoU exceeds the
+    threshold and the ground truth is still free): median centre error (px) and median heading
+    error (degrees, modulo each part's period; round parts have none)."""
+    from loop_core.geometry import iou_matrix
+
+    symmetry = np.asarray(dataset.symmetry, dtype=int)
+    centre, angle = [], []
+    for frame, pred in zip(frames, preds):
+        obb, cls = np.asarray(pred["obb"]).reshape(-1, 5), np.asarray(pred["cls"], int)
+        if not len(cls) or not len(frame.cls):
+            continue
+        iou = iou_matrix(obb, frame.obb)
+        iou[cls[:, None] != frame.cls[None, :]] = 0.0
+        taken = np.zeros(len(frame.cls), bool)
+        for i in np.argsort(-np.asarray(pred["score"]), kind="stable"):
+            j = int(iou[i].argmax())
+            if iou[i, j] <= iou_threshold or taken[j]:
+                continue
+            taken[j] = True
+            centre.append(float(np.hypot(*(obb[i, :2] - frame.obb[j, :2]))))
+            s = symmetry[frame.cls[j]]
+            if s > 0:
+                period = 2 * np.pi / s
+                d = (obb[i, 4] - frame.obb[j, 4]) % period
+                angle.append(float(np.degrees(min(d, period - d))))
+    return {"matched": len(centre),
+            "centre_px": float(np.median(centre)) if centre else None,
+            "angle_deg": float(np.median(angle)) if angle else None}
+
+
+# -- what each cell depends on ------------------------------------------------------------------
+
+#: Options that change how a step runs, not what it computes: never inputs of a cell.
+NOT_INPUTS = {"label": ("workers",), "train": ("num_workers",)}
+
+
+def _without(node, keys) -> dict:
+    plain = to_plain(node)
+    return {k: v for k, v in plain.items() if k not in keys}
+
+
+def plugin_version(name: str) -> str | None:
+    """``distribution==version`` of a registered plugin (its code decides the results)."""
+    from loop_core.plugins import default_registry
+
+    try:
+        entry = default_registry().get(name)
+    except (KeyError, ValueError):
+        return None
+    return f"{entry.distribution}=={entry.version}"
+
+
+def core_version() -> str:
+    import loop_core
+
+    return loop_core.__version__
+
+
+def label_inputs(cfg, data: dict) -> dict:
+    """Auto-labels: the training scenes' content, the labeller's options, the core's version."""
+    return {"data": data, "label": _without(cfg.label, NOT_INPUTS["label"]), "core": core_version()}
+
+
+def stitched_inputs(cfg, data: dict) -> dict:
+    return {"data": data, "seed": int(cfg.seed), "core": core_version()}
+
+
+def train_inputs(cfg, detector, step: float, data: dict) -> dict:
+    """A trained model: its training data, detector (config and plugin version), codec, schedule
+    and seed. Not the wrapper: training reads only the codec from it (targets are o2u of the
+    labels); NMS, refinement, score rules, pose refinement (any wrapper option, present or to come)
+    are inference options, inputs of the evaluation cells."""
+    node = to_plain(detector)
+    return {"data": data, "detector": node, "plugin": plugin_version(str(node.get("name"))),
+            "codec": {**to_plain(cfg.codec), "angle_step": float(step)},
+            "train": _without(cfg.train, NOT_INPUTS["train"]), "seed": int(cfg.seed),
+            "core": core_version()}
+
+
+def eval_inputs(cfg, data: dict, **what) -> dict:
+    """An evaluation: what is evaluated (``what``), the held-out scenes' content, the protocol."""
+    return {**what, "data": data, "protocol": {
+        "iou_threshold": float(cfg.iou_threshold), "every": int(cfg.every),
+        "visibility_threshold": float(cfg.visibility_threshold)}, "core": core_version()}
+
+
+def detector_choices(cfg) -> list[tuple[str | None, object]]:
+    """``[(name for method ids, detector config)]``: ``detectors=[a,b]`` composes each preset
+    (with this run's other overrides); without it, the run's own ``detector`` (name ``None``:
+    the method ids stay ``loop_<step>``)."""
+    names = list(cfg.get("detectors") or [])
+    if not names:
+        return [(None, cfg.detector)]
+    if len(set(names)) != len(names):
+        raise SystemExit(f"detectors={names} names a detector twice")
+    return [(name, compose_detector(name)) for name in names]
+
+
+def compose_detector(name: str):
+    """The ``detector`` node of ``loop compare detector=<name>`` with this run's other overrides."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.hydra_config import HydraConfig
+
+    from loop_core.paths import conf_dir
+    from loop_core.plugins import default_registry
+
+    default_registry()  # the plugins' config nodes exist for `detector=<plugin>`
+    overrides = []
+    if HydraConfig.initialized():
+        overrides = [o for o in HydraConfig.get().overrides.task
+                     if o.split("=", 1)[0].lstrip("+~") not in ("detector", "detectors")]
+    overrides.append(f"detector={name}")
+    if GlobalHydra.instance().is_initialized():
+        return compose(config_name="compare", overrides=overrides).detector
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        return compose(config_name="compare", overrides=overrides).detector
+
+
+def loop_method(step: float, synthetic: bool, detector: str | None) -> str:
+    """``loop_10``, ``loop_10_S``; with a detector name ``loop_10@ssdlite``."""
+    name = f"loop_{step:g}" + ("_S" if synthetic else "")
+    return name if detector is None else f"{name}@{detector}"
+
+
+def parse_loop_method(name: str) -> tuple[float, bool, str | None]:
+    """``loop_10_S@ssdlite`` -> ``(10.0, True, "ssdlite")``."""
+    base, _, detector = name.partition("@")
+    rest = base[5:]
+    return float(rest.removesuffix("_S")), rest.endswith("_S"), detector or None
 
 
 # -- the whole protocol ----------------------------------------------------------------------
 
 def run(cfg, log: Callable[[str], None] = print) -> dict:
     """Run (or resume) the comparison described by ``cfg`` (``conf/compare.yaml``)."""
+    from loop_core.cells import Cells, dataset_fingerprint
     from loop_core.methods import baseline_predictor, first_frames, loop_predictor
 
     out = Path(cfg.out)
-    outputs = {"labels": [out / "labels", out / "first_frames"], "stitched": [out / "stitched"]}
-    for name in cfg.rerun or []:
-        for stale in (*outputs.get(name, [out / "methods" / name]), out / "cells" / f"{name}.json",
-                      out / "cells" / f"eval_{name}.json"):
-            if stale.is_dir():
-                shutil.rmtree(stale)
-            elif stale.exists():
-                stale.unlink()
-    cells = Cells(out, cfg.rerun, log)
+    rerun = [str(n) for n in cfg.rerun or []]
+    rerun += [f"eval_{n}" for n in rerun if not n.startswith("eval_") and n not in ("labels", "stitched")]
+    cells = Cells(out, rerun, log, on_change=str(cfg.get("on_change", "auto")),
+                  out_hint=str(cfg.out))
+    detectors = detector_choices(cfg)
     plan = Plan(list(cfg.steps), bool(cfg.synthetic), float(cfg.synthetic_step),
-                list(cfg.baselines), list(cfg.only) if cfg.only else None)
+                list(cfg.baselines), list(cfg.only) if cfg.only else None,
+                [name for name, _ in detectors])
     dataset = ensure_data(cfg, log)
-    labels = cells.run("labels", lambda: label_training_scenes(dataset, out, cfg, log))
-    train_root = labels["dataset"] if cfg.train_on == "auto_labels" else str(dataset.root)
+    split = dataset.split()
+    train_scenes = split.get("train", [])
+    held_out = [n for label in SCENES for n in split.get(SPLIT_OF[label], [])]
+    train_data = dataset_fingerprint(dataset, train_scenes)
+    held_data = dataset_fingerprint(dataset, held_out)
+    labels = cells.run("labels", lambda: label_training_scenes(dataset, out, cfg, log),
+                       label_inputs(cfg, train_data), kind="labels",
+                       outputs=[out / "labels", out / "first_frames", out / "videos"])
     evals = {}
     for name in plan.methods():
         mdir = out / "methods" / name
         if name.startswith("loop_"):
-            synthetic = name.endswith("_S")
-            step = float(name[5:].removesuffix("_S"))
+            step, synthetic, det_name = parse_loop_method(name)
+            detector = dict(detectors)[det_name]
             if synthetic:
-                root = cells.run("stitched", lambda: stitched_variant(dataset, out, cfg, log))["dataset"]
+                stitched = cells.run("stitched", lambda: stitched_variant(dataset, out, cfg, log),
+                                     stitched_inputs(cfg, train_data), kind="stitched",
+                                     outputs=[out / "stitched"])
+                root, data = stitched["dataset"], {"upstream": {"stitched": stitched["id"]}}
+            elif cfg.train_on == "auto_labels":
+                root, data = labels["dataset"], {"upstream": {"labels": labels["id"]}}
             else:
-                root = train_root
-            trained = cells.run(name, lambda: train_cell(root, mdir, step, cfg, log))
-            make = lambda: loop_predictor(trained["checkpoint"])[0]  # noqa: E731
+                root, data = str(dataset.root), {"ground_truth": train_data}
+            trained = cells.run(
+                name, lambda: train_cell(root, mdir, step, cfg, log, detector),
+                {"upstream": data.pop("upstream", {}), **train_inputs(cfg, detector, step, data)},
+                kind="train", outputs=[mdir])
+            make = lambda: loop_predictor(trained["checkpoint"], wrapper_overrides=cfg.wrapper)[0]  # noqa: E731
+            what = {"upstream": {name: trained["id"]}, "wrapper": to_plain(cfg.wrapper)}
+            outputs = [mdir / "results.json", *(mdir / f"predictions_{s}.json" for s in SCENES)]
         else:
-            fit = first_frames(dataset, dataset.split().get("train", []), cfg.visibility_threshold)
+            fit = first_frames(dataset, train_scenes, cfg.visibility_threshold)
             make = lambda: baseline_predictor(name, None, fit, cache=mdir / "templates.pkl")  # noqa: E731
-        evals[name] = cells.run(f"eval_{name}", lambda: eval_cell(make(), dataset, mdir, name, cfg))
+            what = {"method": name, "plugin": plugin_version(name), "fit": train_data,
+                    "seed": int(cfg.seed)}
+            outputs = [mdir]
+        evals[name] = cells.run(f"eval_{name}", lambda: eval_cell(make(), dataset, mdir, name, cfg),
+                                eval_inputs(cfg, held_data, **what), kind="eval", outputs=outputs)
+        if name.startswith("loop_"):
+            evals[name] = {**evals[name], "train": {k: trained.get(k) for k in
+                                                    ("train_minutes", "epochs", "checkpoint")},
+                           "detector": det_name or _detector_label(detector)}
     from loop_core.compare_report import write_compare_report
 
     return write_compare_report(out, dataset, plan, labels, evals, cfg, log)
+
+
+def _detector_label(detector) -> str:
+    """The preset's name when Hydra knows it (``detector=ssdlite``), else the plugin's."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if HydraConfig.initialized():
+        choice = HydraConfig.get().runtime.choices.get("detector")
+        if choice:
+            return str(choice)
+    return str(detector.get("name"))

@@ -5,6 +5,8 @@
     table1_simple.{md,tex,csv}   per-part P/R/F/IoU/OIoU, LOOP vs baselines, Simple scene
     table2_hard.{md,tex,csv}     the same on the Hard scene
     table3_map.{md,tex,csv}      mAP per LOOP model: Simple, Hard, Overall
+    models.{md,csv}              one row per method (each LOOP model: detector x step): mAP, F,
+                                 OIoU, pose errors, ms per frame, img/s, training minutes
     pr_steps_<scene>.png         precision/recall per angle step (the paper's figure, left column)
     pr_parts_<scene>.png         precision/recall per part of the best model (right column)
     qualitative_<scene>_<i>.jpg  the detector's unoriented boxes beside the oriented result
@@ -35,11 +37,102 @@ def _load(evals: dict) -> dict[str, dict]:
 
 
 def main_loop_method(results: dict[str, dict]) -> str | None:
-    """The LOOP model of the tables 1-2: LOOP_10 if present, else the best overall mAP."""
-    loops = [m for m in results if m.startswith("loop_") and not m.endswith("_S")]
-    if "loop_10" in loops:
-        return "loop_10"
-    return max(loops, key=lambda m: results[m]["Overall"]["mAP"] or 0, default=None)
+    """The LOOP model of the tables 1-2: LOOP_10 if present, else the best overall mAP (the first
+    detector's, when several are compared)."""
+    mains = main_loop_methods(results)
+    return mains[0] if mains else None
+
+
+def main_loop_methods(results: dict[str, dict]) -> list[str]:
+    """One LOOP model per detector (in the order of the results): its LOOP_10 if present, else
+    its best overall mAP. Models ``loop_<step>@<detector>``; ``loop_<step>`` when one detector."""
+    by_detector: dict[str, list[str]] = {}
+    for m in results:
+        base, _, det = m.partition("@")
+        if m.startswith("loop_") and not base.endswith("_S"):
+            by_detector.setdefault(det, []).append(m)
+    mains = []
+    for det, loops in by_detector.items():
+        ten = "loop_10" + (f"@{det}" if det else "")
+        mains.append(ten if ten in loops else
+                     max(loops, key=lambda m: results[m]["Overall"]["mAP"] or 0))
+    return mains
+
+
+def _fmt(value, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def models_rows(results: dict[str, dict], evals: dict) -> list[dict]:
+    """One row per method: what a user picks a detector from (accuracy, pose, speed, cost)."""
+    rows = []
+    for m in results:
+        ev = evals.get(m, {})
+        overall = results[m].get("Overall", {})
+        glob = overall.get("groups", {}).get("global", {})
+        pose = (ev.get("pose") or {}).get("Overall", {})
+        spf = ev.get("seconds_per_frame")
+        train = ev.get("train") or {}
+        step = None
+        if m.startswith("loop_"):
+            from loop_core.compare import parse_loop_method
+
+            step = parse_loop_method(m)[0]
+        rows.append({
+            "method": m, "detector": ev.get("detector", m if not m.startswith("loop_") else None),
+            "angle_step": step,
+            "mAP_simple": results[m].get("Simple", {}).get("mAP"),
+            "mAP_hard": results[m].get("Hard", {}).get("mAP"),
+            "mAP_overall": overall.get("mAP"),
+            "fscore": glob.get("fscore"), "oiou": glob.get("oiou"),
+            "centre_px": pose.get("centre_px"), "angle_deg": pose.get("angle_deg"),
+            "ms_per_frame": None if spf is None else 1000 * spf,
+            "img_per_s": None if not spf else 1 / spf,
+            "train_minutes": train.get("train_minutes"), "epochs": train.get("epochs"),
+        })
+    return rows
+
+
+MODEL_COLUMNS = (("method", "method", None), ("detector", "detector", None),
+                 ("angle_step", "step", "g"), ("mAP_simple", "mAP Simple", 2),
+                 ("mAP_hard", "mAP Hard", 2), ("mAP_overall", "mAP Overall", 2),
+                 ("fscore", "F (global)", 2), ("oiou", "OIoU (global)", 2),
+                 ("centre_px", "centre err px", 1), ("angle_deg", "heading err deg", 1),
+                 ("ms_per_frame", "ms/frame", 0), ("img_per_s", "img/s", 1),
+                 ("train_minutes", "train min", 1), ("epochs", "epochs", "g"))
+
+
+def models_table(rows: list[dict]) -> str:
+    """The rows of :func:`models_rows` as Markdown (pose errors: medians over the true
+    positives of all held-out frames)."""
+    from loop_core.compare import method_label
+
+    def cell(key, value, digits):
+        if value is None:
+            return "-"
+        if key == "method":
+            return method_label(value)
+        if digits is None:
+            return str(value)
+        return f"{value:g}" if digits == "g" else f"{value:.{digits}f}"
+
+    lines = ["| " + " | ".join(h for _, h, _ in MODEL_COLUMNS) + " |",
+             "|" + " --- |" * len(MODEL_COLUMNS)]
+    for row in rows:
+        lines.append("| " + " | ".join(cell(k, row[k], d) for k, _, d in MODEL_COLUMNS) + " |")
+    return "\n".join(lines)
+
+
+def models_csv(rows: list[dict]) -> str:
+    import csv
+    import io
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=[k for k, _, _ in MODEL_COLUMNS], lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: ("" if row[k] is None else row[k]) for k, _, _ in MODEL_COLUMNS})
+    return buf.getvalue()
 
 
 def summary_table(results: dict[str, dict], methods: list[str], scene: str) -> str:
@@ -103,9 +196,10 @@ def write_compare_report(out: Path, dataset: Dataset, plan, labels: dict, evals:
 
     rdir = Path(out) / "report"
     results = _load(evals)
-    main = main_loop_method(results)
-    table_methods = [m for m in [*plan.baselines, main, *(m for m in results if m.endswith("_S"))]
-                     if m in results]
+    mains = main_loop_methods(results)
+    main = mains[0] if mains else None
+    synthetic = [m for m in results if m.partition("@")[0].endswith("_S")]
+    table_methods = [m for m in [*plan.baselines, *mains, *synthetic] if m in results]
     labels_by = {method_label(m): latex_label(m) for m in results}
     summaries = []
     for number, scene in ((1, "Simple"), (2, "Hard")):
@@ -144,12 +238,18 @@ def write_compare_report(out: Path, dataset: Dataset, plan, labels: dict, evals:
                                   rdir, scene, int(cfg.qualitative))
     label_md = label_quality_table(labels.get("quality", {}))
     report.write_text(rdir / "labels.md", label_md + "\n")
+    rows = models_rows(results, evals)
+    models_md = models_table(rows)
+    report.write_text(rdir / "models.md", models_md + "\n")
+    report.write_text(rdir / "models.csv", models_csv(rows))
+    summaries.append("**Every method on the held-out scenes** (pose errors: medians over the "
+                     "true positives; ms/frame: prediction only, on this machine)\n\n" + models_md)
     summary = "\n\n".join(summaries)
     report.write_text(rdir / "summary.md", summary + "\n")
     everything = {
         "methods": {m: {"results": results[m], **{k: v for k, v in evals[m].items() if k != "results"}}
                     for m in results},
-        "main_loop_model": main, "labels": labels,
+        "main_loop_model": main, "main_loop_models": mains, "models": rows, "labels": labels,
         "config": OmegaConf.to_container(cfg, resolve=True),
         "files": {"figures": figures, "qualitative": images},
     }

@@ -1,0 +1,245 @@
+"""Resumable cells that know what they were computed from (``loop compare``'s bookkeeping).
+
+A cell is one step of a long job (label the training scenes, train one model, evaluate one
+method). When it finishes, ``<out>/cells/<name>.json`` records its result and its **inputs**: the
+configuration it depends on (a plain dict; each cell kind lists its own keys, see
+``loop_core.compare``) and the ids of the cells it reads. A rerun reuses a finished cell only when
+its recorded inputs equal the new ones. Otherwise, by ``on_change``:
+
+* ``stop``: the run stops and says which inputs differ and how to keep both (another ``out=``)
+  or replace the old result (``rerun=[name]`` or ``on_change=recompute``);
+* ``recompute``: the cell's old outputs are removed and it runs again;
+* ``auto`` (default): ``stop`` for the cells whose outputs are costly to remake (trained models,
+  labels), ``recompute`` for the others (evaluations).
+
+A cell whose only changed inputs are the ids of upstream cells is recomputed whatever the policy:
+those cells were recomputed in this run (by ``rerun=`` or a policy), and their consumers follow.
+A cell that was started but not finished (``<name>.started.json``) is resumed only with the same
+inputs; with other inputs the same policy applies to its partial outputs.
+
+Keys that appear in the inputs (a new option of a config node) count as changes, so a cell made
+before an option existed is not silently taken for one made with it; a cell kind that must not
+depend on a node's new options says so by listing the keys it depends on instead of the node.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+import uuid
+from pathlib import Path
+from typing import Callable, Iterable
+
+from loop_core.io import atomic_write_json
+
+POLICIES = ("auto", "stop", "recompute")
+#: Cell kinds whose outputs are costly to remake: ``on_change=auto`` stops rather than replace them.
+COSTLY = ("labels", "stitched", "train")
+UPSTREAM = "upstream"  # the inputs key holding ``{cell name: cell id}`` of the cells read
+
+
+class StaleCell(SystemExit):
+    """A finished (or started) cell was made from other inputs; the message says what to do."""
+
+
+def digest(value) -> str:
+    """A short stable hash of a JSON-able value (key order does not matter)."""
+    text = json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.blake2b(text.encode(), digest_size=10).hexdigest()
+
+
+def file_digest(paths: Iterable[Path], h=None) -> str:
+    """Hash of the bytes of ``paths`` in order (a missing file hashes as its name)."""
+    h = h or hashlib.blake2b(digest_size=10)
+    for path in paths:
+        path = Path(path)
+        h.update(path.name.encode())
+        if path.is_file():
+            with open(path, "rb") as fh:
+                while chunk := fh.read(1 << 20):
+                    h.update(chunk)
+        else:
+            h.update(b"<missing>")
+    return h.hexdigest()
+
+
+def scene_fingerprint(dataset, name: str) -> str:
+    """Hash of one scene's content: its labels (every frame's record) and its images' bytes."""
+    scene = dataset.scene(name)
+    h = hashlib.blake2b(digest_size=10)
+    h.update(json.dumps(scene.meta, sort_keys=True, default=str).encode())
+    for frame in scene.frames:
+        h.update(json.dumps([frame.image, frame.obb.round(6).tolist(), frame.cls.tolist(),
+                             frame.visibility.round(6).tolist()]).encode())
+    return file_digest((dataset.root / f.image for f in scene.frames), h)
+
+
+def dataset_fingerprint(dataset, scenes: Iterable[str] | None = None) -> dict:
+    """``{"classes": hash of the class table, "scenes": {name: content hash}}``."""
+    names = [s.name for s in dataset.scenes] if scenes is None else list(scenes)
+    classes = [{k: getattr(c, k) for k in ("name", "ratio", "symmetry", "textured")}
+               for c in dataset.classes]
+    return {"classes": digest(classes), "scenes": {n: scene_fingerprint(dataset, n) for n in names}}
+
+
+def flatten(value, prefix: str = "") -> dict:
+    """``{"a.b": leaf}`` of nested dicts (lists are leaves)."""
+    if isinstance(value, dict) and value:
+        out = {}
+        for k, v in value.items():
+            out.update(flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: value}
+
+
+def differences(old: dict | None, new: dict, limit: int = 8) -> list[str]:
+    """``key: old -> new`` lines of two input dicts (absent keys say so)."""
+    if old is None:
+        return ["(recorded before cells kept their inputs)"]
+    a, b = flatten(old), flatten(new)
+    lines = []
+    for key in sorted(set(a) | set(b)):
+        if a.get(key, KeyError) != b.get(key, KeyError):
+            show = lambda d: "(absent)" if key not in d else json.dumps(d[key], default=str)  # noqa: E731
+            lines.append(f"{key}: {show(a)} -> {show(b)}")
+    if len(lines) > limit:
+        lines = lines[:limit] + [f"... and {len(lines) - limit} more"]
+    return lines
+
+
+def only_upstream_changed(old: dict | None, new: dict) -> bool:
+    if old is None:
+        return False
+    strip = lambda d: {k: v for k, v in d.items() if k != UPSTREAM}  # noqa: E731
+    return strip(old) == strip(new) and old.get(UPSTREAM) != new.get(UPSTREAM)
+
+
+class Cells:
+    """Completion marks with inputs under ``<out>/cells/<name>.json``.
+
+    :param rerun: cell names to recompute whatever they record.
+    :param on_change: ``auto``, ``stop`` or ``recompute`` (module docstring).
+    :param out_hint: how the user's run names its output folder, for the "keep both" advice.
+    """
+
+    def __init__(self, out: Path, rerun=(), log: Callable[[str], None] = print,
+                 on_change: str = "auto", out_hint: str | None = None):
+        if on_change not in POLICIES:
+            raise SystemExit(f"on_change={on_change!r}; choose one of {', '.join(POLICIES)}")
+        self.out = Path(out)
+        self.dir = self.out / "cells"
+        self.rerun = set(rerun or ())
+        self.log = log
+        self.on_change = on_change
+        self.out_hint = out_hint or str(out)
+        self.recomputed: list[str] = []
+
+    def path(self, name: str) -> Path:
+        return self.dir / f"{name}.json"
+
+    def started_path(self, name: str) -> Path:
+        return self.dir / f"{name}.started.json"
+
+    def load(self, name: str) -> dict | None:
+        path = self.path(name)
+        return json.loads(path.read_text()) if path.is_file() else None
+
+    def id(self, name: str) -> str | None:
+        """The id of a finished cell (changes whenever it is recomputed)."""
+        mark = self.load(name)
+        return None if mark is None else mark.get("id")
+
+    def _policy(self, kind: str) -> str:
+        if self.on_change == "auto":
+            return "stop" if kind in COSTLY else "recompute"
+        return self.on_change
+
+    def _stale(self, name: str, kind: str, old: dict | None, inputs: dict, started: bool) -> None:
+        """Decide about a cell recorded with other inputs: return to recompute, raise to stop."""
+        what = "was started" if started else "was computed"
+        diff = differences(old, inputs)
+        if only_upstream_changed(old, inputs):
+            self.log(f"[compare] {name}: the cells it reads were recomputed; recomputing it")
+            return
+        if self._policy(kind) == "recompute":
+            self.log(f"[compare] {name}: {what} from other inputs ({'; '.join(diff)}); recomputing")
+            return
+        raise StaleCell(
+            f"{name} in {self.out} {what} from other inputs than this run's:\n  "
+            + "\n  ".join(diff)
+            + f"\nTo keep both, give this run another folder (out={self.out_hint}_2, or any new path);"
+            f" to replace the old {name}, add rerun=[{name}] (or on_change=recompute for every cell"
+            f" that differs).")
+
+    def run(self, name: str, fn: Callable[[], dict], inputs: dict | None = None,
+            kind: str = "eval", outputs: Iterable[Path] = ()) -> dict:
+        """The result of cell ``name``: reused when finished with the same ``inputs``, else
+        computed by ``fn()`` (after removing ``outputs`` when they belong to other inputs)."""
+        inputs = {} if inputs is None else json.loads(json.dumps(inputs, default=str))
+        mark = self.load(name)
+        started = self.started_path(name)
+        fresh = name in self.rerun
+        if mark is not None and not fresh:
+            if mark.get("inputs") == inputs:
+                self.log(f"[compare] {name}: done earlier with the same inputs, skipped "
+                         f"(rerun=[{name}] to redo it)")
+                return mark
+            self._stale(name, kind, mark.get("inputs"), inputs, started=False)
+            fresh = True
+        elif started.is_file() and not fresh:
+            old = json.loads(started.read_text()).get("inputs")
+            if old != inputs:
+                self._stale(name, kind, old, inputs, started=True)
+                fresh = True
+        if fresh:
+            self.recomputed.append(name)
+            for stale in (*outputs, self.path(name), started):
+                stale = Path(stale)
+                if stale.is_dir():
+                    shutil.rmtree(stale)
+                elif stale.exists():
+                    stale.unlink()
+        self.log(f"[compare] {name} ...")
+        atomic_write_json(started, {"cell": name, "kind": kind, "inputs": inputs,
+                                    "started": time.strftime("%Y-%m-%dT%H:%M:%S")})
+        start = time.perf_counter()
+        result = fn()
+        result = {**result, "cell": name, "kind": kind, "id": uuid.uuid4().hex[:12],
+                  "seconds": round(time.perf_counter() - start, 1), "inputs": inputs,
+                  "code": code_version(), "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        atomic_write_json(self.path(name), result)
+        started.unlink(missing_ok=True)
+        return result
+
+
+_CODE: dict | None = None
+
+
+def code_version() -> dict:
+    """``{"loop_core": version, "git": commit[+dirty]}``: recorded in every cell, for the record.
+
+    Commits are recorded, not compared (a rerun after an update reuses the cells; ``rerun=`` redoes
+    them); the versions that change results (the detector plugin's, the core's) are inputs of the
+    cells they affect.
+    """
+    global _CODE
+    if _CODE is None:
+        import subprocess
+
+        import loop_core
+
+        git = None
+        try:
+            root = Path(loop_core.__file__).resolve().parents[1]
+            sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+                                 capture_output=True, text=True, timeout=10)
+            if sha.returncode == 0:
+                dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "-uno"],
+                                       capture_output=True, text=True, timeout=10).stdout.strip()
+                git = sha.stdout.strip() + ("+dirty" if dirty else "")
+        except (OSError, subprocess.SubprocessError):
+            pass
+        _CODE = {"loop_core": loop_core.__version__, "git": git}
+    return _CODE
