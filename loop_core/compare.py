@@ -385,6 +385,8 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
     from loop_core.cells import Cells, dataset_fingerprint
     from loop_core.methods import baseline_predictor, first_frames, loop_predictor
 
+    if cfg.get("gather"):
+        return gather(cfg, log)
     out = Path(cfg.out)
     rerun = [str(n) for n in cfg.rerun or []]
     rerun += [f"eval_{n}" for n in rerun if not n.startswith("eval_") and n not in ("labels", "stitched")]
@@ -433,6 +435,7 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
             outputs = [mdir]
         evals[name] = cells.run(f"eval_{name}", lambda: eval_cell(make(), dataset, mdir, name, cfg),
                                 eval_inputs(cfg, held_data, **what), kind="eval", outputs=outputs)
+        evals[name] = {**evals[name], "dir": str(mdir)}
         if name.startswith("loop_"):
             evals[name] = {**evals[name], "train": {k: trained.get(k) for k in
                                                     ("train_minutes", "epochs", "checkpoint")},
@@ -451,3 +454,63 @@ def _detector_label(detector) -> str:
         if choice:
             return str(choice)
     return str(detector.get("name"))
+
+
+def gathered_folders(gather) -> list[Path]:
+    """The comparison folders named by ``gather``: each entry a finished ``loop compare`` folder
+    (``report/results.json``), or a folder of them (a multirun's ``out``: its jobs' folders)."""
+    entries = [gather] if isinstance(gather, str) else list(gather)
+    folders = []
+    for entry in map(Path, entries):
+        if (entry / "report" / "results.json").is_file():
+            folders.append(entry)
+            continue
+        jobs = sorted(p for p in entry.glob("*") if (p / "report" / "results.json").is_file())
+        if not jobs:
+            raise SystemExit(f"gather: {entry} is no finished `loop compare` folder (no "
+                             f"report/results.json) and holds none; run the comparison first")
+        folders += jobs
+    return folders
+
+
+def gather(cfg, log: Callable[[str], None] = print) -> dict:
+    """One report in ``out`` from finished comparisons (``gather=[DIR, ...]``, e.g. the jobs of
+    ``loop compare -m detector=a,b``): every LOOP model of each (``loop_<step>@<detector>``) and
+    the baselines of the first. They must have evaluated the same held-out data with the same
+    protocol (their cells say so); otherwise this stops and names the difference."""
+    from loop_core.cells import differences, dataset_fingerprint
+    from loop_core.compare_report import write_compare_report
+
+    sources = gathered_folders(cfg.gather)
+    dataset = ensure_data(cfg, log)
+    split = dataset.split()
+    held_out = [n for label in SCENES for n in split.get(SPLIT_OF[label], [])]
+    reference = {"data": dataset_fingerprint(dataset, held_out),
+                 "protocol": eval_inputs(cfg, {})["protocol"]}
+    evals, labels, baselines, names = {}, None, [], []
+    for src in sources:
+        done = json.loads((src / "report" / "results.json").read_text())
+        labels = labels or done.get("labels", {})
+        for name, entry in done["methods"].items():
+            inputs = entry.get("inputs") or {}
+            seen = {"data": inputs.get("data"), "protocol": inputs.get("protocol")}
+            if seen != reference:
+                raise SystemExit(f"gather: {src}'s {name} was evaluated on other data or with "
+                                 f"another protocol than this run's:\n  "
+                                 + "\n  ".join(differences(seen, reference))
+                                 + "\n(dataset= / dataset.root= and the protocol options must be "
+                                   "those of the gathered runs)")
+            if name.startswith("loop_"):
+                key = name if "@" in name else f"{name}@{entry.get('detector') or src.name}"
+            else:
+                if name in baselines:
+                    continue
+                baselines.append(key := name)
+            if key in evals:
+                raise SystemExit(f"gather: {key} comes from two of the gathered folders; "
+                                 f"gather runs of different detectors")
+            evals[key] = {**entry, "dir": entry.get("dir")}
+            names.append(key)
+    plan = Plan(list(cfg.steps), bool(cfg.synthetic), float(cfg.synthetic_step), baselines, None)
+    log(f"[compare] gathered {len(evals)} methods from {len(sources)} folders: {', '.join(names)}")
+    return write_compare_report(Path(cfg.out), dataset, plan, labels or {}, evals, cfg, log)

@@ -33,7 +33,9 @@ GROUP_METRICS = ("precision", "recall", "fscore", "iou", "oiou")
 
 
 def _load(evals: dict) -> dict[str, dict]:
-    return {name: json.loads(Path(e["results"]).read_text()) for name, e in evals.items()}
+    """Each method's results: the file a cell names, or the dict a gathered report holds."""
+    return {name: e["results"] if isinstance(e["results"], dict)
+            else json.loads(Path(e["results"]).read_text()) for name, e in evals.items()}
 
 
 def main_loop_method(results: dict[str, dict]) -> str | None:
@@ -234,7 +236,8 @@ def write_compare_report(out: Path, dataset: Dataset, plan, labels: dict, evals:
             report.write_figure(rdir / f"pr_parts_{scene.lower()}.png", fig)
             figures.append(f"pr_parts_{scene.lower()}.png")
         if main and scene != "Overall":
-            images += qualitative(dataset, Path(out) / "methods" / main / f"predictions_{scene}.json",
+            mdir = Path(evals[main].get("dir") or Path(out) / "methods" / main)
+            images += qualitative(dataset, mdir / f"predictions_{scene}.json",
                                   rdir, scene, int(cfg.qualitative))
     label_md = label_quality_table(labels.get("quality", {}))
     report.write_text(rdir / "labels.md", label_md + "\n")

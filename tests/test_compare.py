@@ -59,3 +59,204 @@ def test_reduced_compare_end_to_end(tmp_path):
     again = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0
     assert again.stdout.count("skipped") >= 5
+
+
+# -- cells that know what they were computed from (issue 21) ---------------------------------
+
+def _quiet(*_):
+    pass
+
+
+def test_a_cell_is_reused_only_with_the_same_inputs(tmp_path):
+    from loop_core.cells import Cells, StaleCell
+
+    calls = []
+    cells = Cells(tmp_path, log=_quiet)
+    first = cells.run("loop_10", lambda: calls.append(1) or {"x": 1}, {"detector": {"name": "a"}},
+                      kind="train")
+    assert cells.run("loop_10", lambda: calls.append(2) or {"x": 2}, {"detector": {"name": "a"}},
+                     kind="train")["id"] == first["id"]
+    (tmp_path / "methods").mkdir()
+    (tmp_path / "methods" / "best.ckpt").write_text("old model")
+    with pytest.raises(StaleCell) as err:
+        cells.run("loop_10", lambda: calls.append(3) or {"x": 3}, {"detector": {"name": "b"}},
+                  kind="train", outputs=[tmp_path / "methods"])
+    message = str(err.value)
+    assert 'detector.name: "a" -> "b"' in message
+    assert "out=" in message and "rerun=[loop_10]" in message and "on_change=recompute" in message
+    assert (tmp_path / "methods" / "best.ckpt").is_file()  # nothing removed when stopping
+    assert calls == [1]
+    again = Cells(tmp_path, log=_quiet, on_change="recompute").run(
+        "loop_10", lambda: calls.append(4) or {"x": 4}, {"detector": {"name": "b"}}, kind="train",
+        outputs=[tmp_path / "methods"])
+    assert again["x"] == 4 and again["id"] != first["id"] and calls == [1, 4]
+    assert not (tmp_path / "methods").exists()  # the old model's outputs went with it
+
+
+def test_auto_recomputes_evaluations_and_stops_for_costly_cells(tmp_path):
+    from loop_core.cells import Cells, StaleCell
+
+    cells = Cells(tmp_path, log=_quiet)  # on_change=auto
+    cells.run("eval_loop_10", lambda: {"x": 1}, {"wrapper": {"nms": "per_base_class"}})
+    assert cells.run("eval_loop_10", lambda: {"x": 2}, {"wrapper": {"nms": "per_base_class",
+                                                                    "pose": {"iters": 2}}})["x"] == 2
+    for kind in ("labels", "train", "stitched"):
+        cells.run(kind, lambda: {"x": 1}, {"seed": 0}, kind=kind)
+        with pytest.raises(StaleCell):
+            cells.run(kind, lambda: {"x": 2}, {"seed": 1}, kind=kind)
+    with pytest.raises(StaleCell):
+        Cells(tmp_path, log=_quiet, on_change="stop").run("eval_loop_10", lambda: {}, {"other": 1})
+    with pytest.raises(SystemExit):
+        Cells(tmp_path, on_change="sometimes")
+
+
+def test_new_option_counts_as_a_change_and_marks_without_inputs_are_not_trusted(tmp_path):
+    from loop_core.cells import Cells, StaleCell, differences
+
+    assert differences({"wrapper": {"nms": "x"}}, {"wrapper": {"nms": "x", "pose": {"on": True}}}) \
+        == ["wrapper.pose.on: (absent) -> true"]
+    (tmp_path / "cells").mkdir()
+    (tmp_path / "cells" / "loop_10.json").write_text('{"checkpoint": "x"}')  # an older mark
+    with pytest.raises(StaleCell, match="recorded before cells kept their inputs"):
+        Cells(tmp_path, log=_quiet).run("loop_10", lambda: {}, {"seed": 0}, kind="train")
+
+
+def test_consumers_follow_a_recomputed_upstream_cell_whatever_the_policy(tmp_path):
+    from loop_core.cells import Cells
+
+    cells = Cells(tmp_path, log=_quiet, on_change="stop")
+    up = cells.run("labels", lambda: {}, {"seed": 0}, kind="labels")
+    cells.run("loop_10", lambda: {"x": 1}, {"upstream": {"labels": up["id"]}, "seed": 0}, kind="train")
+    up2 = Cells(tmp_path, rerun=["labels"], log=_quiet).run("labels", lambda: {}, {"seed": 0},
+                                                            kind="labels")
+    assert up2["id"] != up["id"]
+    assert cells.run("loop_10", lambda: {"x": 2}, {"upstream": {"labels": up2["id"]}, "seed": 0},
+                     kind="train")["x"] == 2
+
+
+def test_an_interrupted_cell_resumes_only_with_its_inputs(tmp_path):
+    from loop_core.cells import Cells, StaleCell
+
+    def killed():
+        raise KeyboardInterrupt
+
+    cells = Cells(tmp_path, log=_quiet)
+    with pytest.raises(KeyboardInterrupt):
+        cells.run("loop_10", killed, {"seed": 0}, kind="train")
+    assert (tmp_path / "cells" / "loop_10.started.json").is_file()
+    with pytest.raises(StaleCell, match="was started from other inputs"):
+        cells.run("loop_10", lambda: {}, {"seed": 1}, kind="train")
+    assert cells.run("loop_10", lambda: {"x": 1}, {"seed": 0}, kind="train")["x"] == 1
+    assert not (tmp_path / "cells" / "loop_10.started.json").exists()
+
+
+def test_dataset_fingerprint_follows_labels_and_image_bytes(tmp_path):
+    import numpy as np
+
+    from loop_core.cells import dataset_fingerprint
+    from loop_core.data.formats import native
+    from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
+
+    root = tmp_path / "ds"
+    for scene in ("a", "b"):
+        (root / "scenes" / scene / "images").mkdir(parents=True)
+        (root / "scenes" / scene / "images" / "000000.jpg").write_bytes(b"pixels " + scene.encode())
+    frames = {s: [Frame(f"scenes/{s}/images/000000.jpg", 64, 48, np.array([[10, 10, 8, 4, 0.5]]),
+                        np.array([0]))] for s in ("a", "b")}
+    ds = Dataset([ClassInfo("glue", 2.0)], [Scene(s, f, {"split": "train"}) for s, f in frames.items()],
+                 root, "t")
+    base = dataset_fingerprint(ds)
+    assert dataset_fingerprint(ds) == base and set(base["scenes"]) == {"a", "b"}
+    (root / "scenes" / "a" / "images" / "000000.jpg").write_bytes(b"pixels A")
+    changed = dataset_fingerprint(ds)
+    assert changed["scenes"]["a"] != base["scenes"]["a"] and changed["scenes"]["b"] == base["scenes"]["b"]
+    ds.scene("b").frames[0].obb[0, 4] = 0.6
+    assert dataset_fingerprint(ds)["scenes"]["b"] != base["scenes"]["b"]
+    assert native  # the format module is what the fingerprint reads in real runs
+
+
+def _compare_cfg(*overrides):
+    from hydra import compose, initialize_config_dir
+
+    from loop_core.paths import conf_dir
+    from loop_core.plugins import default_registry
+
+    default_registry()
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        return compose(config_name="compare", overrides=list(overrides))
+
+
+def test_training_cells_ignore_inference_options_and_evaluations_do_not():
+    from omegaconf import open_dict
+
+    from loop_core.compare import eval_inputs, train_inputs
+
+    cfg = _compare_cfg()
+    with_pose = _compare_cfg("wrapper.nms=per_expanded_class", "train.num_workers=3",
+                             "label.workers=2")
+    with open_dict(with_pose):
+        with_pose.wrapper.pose = {"iterations": 3}  # a new inference option, as a later wrapper has
+    assert train_inputs(cfg, cfg.detector, 10, {}) == train_inputs(with_pose, with_pose.detector, 10, {})
+    ev = lambda c: eval_inputs(c, {}, wrapper=dict(c.wrapper))  # noqa: E731
+    assert ev(cfg) != ev(with_pose)
+    for override in ("detector=ssdlite", "train.lr=0.01", "seed=1", "codec.use_symmetry=false",
+                     "train=smoke"):
+        other = _compare_cfg(override)
+        assert train_inputs(other, other.detector, 10, {}) != train_inputs(cfg, cfg.detector, 10, {}), override
+    assert train_inputs(cfg, cfg.detector, 20, {}) != train_inputs(cfg, cfg.detector, 10, {})
+    assert train_inputs(cfg, cfg.detector, 10, {})["plugin"].startswith("loop-yolov3")
+
+
+def test_detectors_compose_each_preset_with_the_runs_other_overrides():
+    from loop_core.compare import detector_choices
+
+    cfg = _compare_cfg("detectors=[yolov3_tiny,ssdlite]")
+    choices = detector_choices(cfg)
+    assert [n for n, _ in choices] == ["yolov3_tiny", "ssdlite"]
+    assert choices[0][1].name == "yolov3" and choices[1][1].variant == "ssdlite320_mobilenet_v3_large"
+    assert detector_choices(_compare_cfg())[0][0] is None
+    with pytest.raises(SystemExit, match="twice"):
+        detector_choices(_compare_cfg("detectors=[ssdlite,ssdlite]"))
+
+
+def test_cross_detector_report_has_a_column_per_model(tmp_path):
+    from loop_core.compare import Plan
+    from loop_core.compare_report import main_loop_methods, models_rows, models_table, summary_table
+
+    def result(m):
+        group = {k: m for k in ("precision", "recall", "fscore", "iou", "oiou")}
+        return {"mAP": m, "groups": {"global": group, "Textured": group, "Untextured": group}}
+
+    plan = Plan([10, 20], False, 10, ["sift"], None, ["yolov3_tiny", "ssdlite"])
+    maps = {"loop_10@yolov3_tiny": 0.5, "loop_20@yolov3_tiny": 0.6, "loop_10@ssdlite": 0.3,
+            "loop_20@ssdlite": 0.7, "sift": 0.4}
+    assert list(maps) == plan.methods()
+    results = {m: {s: result(v) for s in ("Simple", "Hard", "Overall")} for m, v in maps.items()}
+    evals = {m: {"seconds_per_frame": 0.05, "pose": {"Overall": {"centre_px": 1.5, "angle_deg": 2.0}},
+                 **({"train": {"train_minutes": 3.0, "epochs": 4}, "detector": m.split("@")[1]}
+                    if "@" in m else {})} for m in maps}
+    assert main_loop_methods(results) == ["loop_10@yolov3_tiny", "loop_10@ssdlite"]
+    rows = models_rows(results, evals)
+    table = models_table(rows)
+    assert "| LOOP_20 ssdlite | ssdlite | 20 | 0.70 |" in table
+    assert "| SIFT | sift | - |" in table and "| 50 | 20.0 | 3.0 | 4 |" in table
+    summary = summary_table(results, ["sift", "loop_10@yolov3_tiny", "loop_10@ssdlite"], "Simple")
+    assert "| SIFT | LOOP_10 yolov3_tiny | LOOP_10 ssdlite |" in summary
+
+
+def test_pose_errors_of_the_true_positives():
+    import numpy as np
+
+    from loop_core.compare import pose_errors
+    from loop_core.data.model import ClassInfo, Dataset, Frame
+
+    ds = Dataset([ClassInfo("glue", 2.0, symmetry=1), ClassInfo("box", 1.5, symmetry=2)], [], "/nonexistent", "t")
+    gt = Frame("x.jpg", 200, 200, np.array([[50, 50, 40, 20, 0.1], [150, 150, 30, 20, 0.0]]),
+               np.array([0, 1]))
+    pred = {"obb": np.array([[52, 50, 40, 20, 0.1 + np.radians(4)], [150, 150, 30, 20, np.pi + 0.1],
+                             [51, 50, 40, 20, 0.1]]),
+            "cls": np.array([0, 1, 0]), "score": np.array([0.9, 0.8, 0.1])}
+    errors = pose_errors(ds, [gt], [pred])
+    assert errors["matched"] == 2  # the low-scored duplicate is no true positive
+    assert errors["centre_px"] == pytest.approx(1.0)  # median of 2 and 0
+    assert errors["angle_deg"] == pytest.approx((4 + np.degrees(0.1)) / 2)  # the box: modulo pi
