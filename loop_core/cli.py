@@ -40,8 +40,9 @@ def _check_detector_override(args: list[str]) -> str | None:
     known = set(registry.names()) | presets
     for arg in args:
         key, sep, value = arg.partition("=")
-        if sep and key.lstrip("+~") == "detector":
-            for name in value.split(","):  # a multirun sweep lists several
+        if sep and key.lstrip("+~") in ("detector", "detectors"):
+            # a multirun sweep (detector=a,b) or `loop compare detectors=[a,b]` lists several
+            for name in value.strip("[]").split(","):
                 name = name.strip()
                 if name and name not in known:
                     return (f"unknown detector {name!r}. Available detectors: "

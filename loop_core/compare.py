@@ -396,6 +396,11 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
     plan = Plan(list(cfg.steps), bool(cfg.synthetic), float(cfg.synthetic_step),
                 list(cfg.baselines), list(cfg.only) if cfg.only else None,
                 [name for name, _ in detectors])
+    known = {"labels", "stitched", *plan.methods(), *(f"eval_{m}" for m in plan.methods())}
+    unknown = sorted({str(n) for n in cfg.rerun or []} - known)
+    if unknown:
+        raise SystemExit(f"rerun={unknown}: no such cell in this comparison; its cells: "
+                         f"{', '.join(sorted(known))}")
     dataset = ensure_data(cfg, log)
     split = dataset.split()
     train_scenes = split.get("train", [])

@@ -146,3 +146,9 @@ def test_commands_that_draw_progress_bars_read_the_common_option():
         source = inspect.getsource(commands.load(name))
         if "tqdm" in source or "progress=" in source:
             assert "cfg.progress" in source, name
+
+
+def test_unknown_detector_in_a_detectors_list_is_named():
+    out = _loop("compare", "detectors=[yolov3_tiny,no_such_detector]")
+    assert out.returncode == 2
+    assert "unknown detector 'no_such_detector'" in out.stderr

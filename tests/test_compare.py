@@ -260,3 +260,10 @@ def test_pose_errors_of_the_true_positives():
     assert errors["matched"] == 2  # the low-scored duplicate is no true positive
     assert errors["centre_px"] == pytest.approx(1.0)  # median of 2 and 0
     assert errors["angle_deg"] == pytest.approx((4 + np.degrees(0.1)) / 2)  # the box: modulo pi
+
+
+def test_rerun_of_a_cell_that_does_not_exist_is_refused():
+    from loop_core.compare import run
+
+    with pytest.raises(SystemExit, match=r"rerun=\['loop_7'\]: no such cell.*loop_30"):
+        run(_compare_cfg("experiment=smoke", "rerun=[loop_7]"), log=_quiet)
