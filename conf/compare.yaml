@@ -27,8 +27,9 @@ train_on: auto_labels           # auto_labels: labels propagated from each scene
                                 # paper); ground_truth: the generator's exact labels (an upper bound)
 only: null                      # run only these cells/methods, e.g. [loop_10, sift]
 rerun: null                     # redo these cells, e.g. [loop_10] (its evaluation follows)
-gather: null                    # [DIR, ...]: no new cells; one report in `out` from finished comparisons
-                                # (e.g. the jobs of `-m detector=a,b`: gather=[OUT/detector=a,OUT/detector=b])
+gather: null                    # DIR or [DIR, ...]: no new cells; one report in `out` from finished
+                                # comparisons, or folders of them (the jobs of `-m detector=a,b
+                                # out=OUT`: gather=OUT); same held-out data and protocol required
 on_change: auto                 # a finished cell recorded with other inputs than this run's:
                                 # stop (say which differ; keep both with another out=), recompute
                                 # (replace it), auto: stop for labels and trained models, recompute
