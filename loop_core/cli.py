@@ -186,7 +186,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     flags, overrides = split_hydra_args(rest)
     if "--help" in flags or "-h" in flags:
-        print(command_help(name))
+        try:
+            print(command_help(name), flush=True)
+        except BrokenPipeError:  # `loop label --help | head`
+            import os
+
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     error = _check_detector_override(overrides) or _check_common_options(overrides)
     if error:
