@@ -220,7 +220,7 @@ def eval_cell(predictor, dataset: Dataset, out: Path, name: str, cfg) -> dict:
 
     split = dataset.split()
     results, all_frames, all_preds = {}, [], []
-    timing, pose = [], {}
+    timing = []
     for label in SCENES:
         names = split.get(SPLIT_OF[label], [])
         if not names:
@@ -231,49 +231,15 @@ def eval_cell(predictor, dataset: Dataset, out: Path, name: str, cfg) -> dict:
                                progress=f"{name} on {label}" if cfg.progress else None)
         timing.append((time.perf_counter() - start) / max(1, len(frames)))
         results[label] = score(dataset, frames, preds, iou_threshold=cfg.iou_threshold)
-        pose[label] = pose_errors(dataset, frames, preds, float(cfg.iou_threshold))
         atomic_write_json(out / f"predictions_{label}.json", predictions_to_json(frames, preds))
         all_frames += frames
         all_preds += preds
     results["Overall"] = score(dataset, all_frames, all_preds, iou_threshold=cfg.iou_threshold)
-    pose["Overall"] = pose_errors(dataset, all_frames, all_preds, float(cfg.iou_threshold))
     atomic_write_json(out / "results.json", results)
     return {"results": str(out / "results.json"),
             "seconds_per_frame": round(float(np.mean(timing)), 4) if timing else None,
             "frames": len(all_frames),
-            "mAP": {k: v["mAP"] for k, v in results.items()}, "pose": pose}
-
-
-def pose_errors(dataset: Dataset, frames, preds, iou_threshold: float = 0.5) -> dict:
-    """Pose errors of the true positives of the VOC rule (every prediction, in descending score;
-    each takes the ground truth of its class of highest IoU, a hit when that IoU exceeds the
-    threshold and the ground truth is still free): median centre error (px) and median heading
-    error (degrees, modulo each part's period; round parts have none)."""
-    from loop_core.geometry import iou_matrix
-
-    symmetry = np.asarray(dataset.symmetry, dtype=int)
-    centre, angle = [], []
-    for frame, pred in zip(frames, preds):
-        obb, cls = np.asarray(pred["obb"]).reshape(-1, 5), np.asarray(pred["cls"], int)
-        if not len(cls) or not len(frame.cls):
-            continue
-        iou = iou_matrix(obb, frame.obb)
-        iou[cls[:, None] != frame.cls[None, :]] = 0.0
-        taken = np.zeros(len(frame.cls), bool)
-        for i in np.argsort(-np.asarray(pred["score"]), kind="stable"):
-            j = int(iou[i].argmax())
-            if iou[i, j] <= iou_threshold or taken[j]:
-                continue
-            taken[j] = True
-            centre.append(float(np.hypot(*(obb[i, :2] - frame.obb[j, :2]))))
-            s = symmetry[frame.cls[j]]
-            if s > 0:
-                period = 2 * np.pi / s
-                d = (obb[i, 4] - frame.obb[j, 4]) % period
-                angle.append(float(np.degrees(min(d, period - d))))
-    return {"matched": len(centre),
-            "centre_px": float(np.median(centre)) if centre else None,
-            "angle_deg": float(np.median(angle)) if angle else None}
+            "mAP": {k: v["mAP"] for k, v in results.items()}}
 
 
 # -- what each cell depends on ------------------------------------------------------------------
@@ -313,16 +279,39 @@ def stitched_inputs(cfg, data: dict) -> dict:
     return {"data": data, "seed": int(cfg.seed), "core": core_version()}
 
 
+#: The wrapper options that training reads (dotted paths): whether the pose stage's templates are
+#: learnt and how. Every other wrapper option (NMS, refinement, scores, the pose stage's fitting,
+#: and any option added later) is an inference option: an input of the evaluation cells only.
+TRAIN_WRAPPER_KEYS = ("pose.enabled", "pose.learn")
+
+
+def _pick(tree: dict, paths) -> dict:
+    """The sub-tree of ``tree`` at the dotted ``paths`` (missing ones left out)."""
+    out: dict = {}
+    for path in paths:
+        node, keys = tree, path.split(".")
+        for key in keys:
+            if not isinstance(node, dict) or key not in node:
+                break
+            node = node[key]
+        else:
+            target = out
+            for key in keys[:-1]:
+                target = target.setdefault(key, {})
+            target[keys[-1]] = node
+    return out
+
+
 def train_inputs(cfg, detector, step: float, data: dict) -> dict:
-    """A trained model: its training data, detector (config and plugin version), codec, schedule
-    and seed. Not the wrapper: training reads only the codec from it (targets are o2u of the
-    labels); NMS, refinement, score rules, pose refinement (any wrapper option, present or to come)
-    are inference options, inputs of the evaluation cells."""
+    """A trained model: its training data, detector (config and plugin version), codec, schedule,
+    seed, and the wrapper options training reads (``TRAIN_WRAPPER_KEYS``: the pose stage's
+    templates are learnt by training). Targets are o2u of the labels (the codec); the wrapper's
+    inference options are inputs of the evaluation cells, which apply them to the checkpoint."""
     node = to_plain(detector)
     return {"data": data, "detector": node, "plugin": plugin_version(str(node.get("name"))),
             "codec": {**to_plain(cfg.codec), "angle_step": float(step)},
             "train": _without(cfg.train, NOT_INPUTS["train"]), "seed": int(cfg.seed),
-            "core": core_version()}
+            "wrapper": _pick(to_plain(cfg.wrapper), TRAIN_WRAPPER_KEYS), "core": core_version()}
 
 
 def eval_inputs(cfg, data: dict, **what) -> dict:
@@ -346,17 +335,27 @@ def train_defaults(detector) -> dict:
         plugin = dict(default_registry().get(str(to_plain(detector).get("name"))).config)
     except (KeyError, ValueError):
         plugin = {}
-    return {"train": train, "detector": plugin}
+    return {"train": train, "detector": plugin,
+            "wrapper": _pick(wrapper_defaults(), TRAIN_WRAPPER_KEYS)}
 
 
-def eval_defaults() -> dict:
-    """The code's defaults of an evaluation's options: the wrapper's dataclass (``pose`` and any
-    other option it gains come with their defaults)."""
+def wrapper_defaults() -> dict:
+    """The wrapper's options at the code's defaults (its dataclasses, the pose stage's included)."""
     from dataclasses import asdict
 
     from loop_core.wrapper import WrapperConfig
 
-    return {"wrapper": asdict(WrapperConfig())}
+    from loop_core.pose.stage import PoseConfig
+    from loop_core.pose.templates import TemplateConfig
+
+    return {**asdict(WrapperConfig()),
+            "pose": {**asdict(PoseConfig()), "learn": asdict(TemplateConfig())}}
+
+
+def eval_defaults() -> dict:
+    """The code's defaults of an evaluation's options: the wrapper's (``pose`` and any option it
+    gains come with their defaults)."""
+    return {"wrapper": wrapper_defaults()}
 
 
 def detector_choices(cfg) -> list[tuple[str | None, object]]:

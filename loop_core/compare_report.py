@@ -72,7 +72,7 @@ def models_rows(results: dict[str, dict], evals: dict) -> list[dict]:
         ev = evals.get(m, {})
         overall = results[m].get("Overall", {})
         glob = overall.get("groups", {}).get("global", {})
-        pose = (ev.get("pose") or {}).get("Overall", {})
+        pose = overall.get("pose", {}).get("global", {})  # evaluate()'s, over the true positives
         spf = ev.get("seconds_per_frame")
         train = ev.get("train") or {}
         step = None
@@ -87,7 +87,8 @@ def models_rows(results: dict[str, dict], evals: dict) -> list[dict]:
             "mAP_hard": results[m].get("Hard", {}).get("mAP"),
             "mAP_overall": overall.get("mAP"),
             "fscore": glob.get("fscore"), "oiou": glob.get("oiou"),
-            "centre_px": pose.get("centre_px"), "angle_deg": pose.get("angle_deg"),
+            "centre_px": pose.get("median_centre_px"), "angle_deg": pose.get("median_heading_deg"),
+            "flip_rate": pose.get("flip_rate"),
             "ms_per_frame": None if spf is None else 1000 * spf,
             "img_per_s": None if not spf else 1 / spf,
             "train_minutes": train.get("train_minutes"), "epochs": train.get("epochs"),
@@ -100,6 +101,7 @@ MODEL_COLUMNS = (("method", "method", None), ("detector", "detector", None),
                  ("mAP_hard", "mAP Hard", 2), ("mAP_overall", "mAP Overall", 2),
                  ("fscore", "F (global)", 2), ("oiou", "OIoU (global)", 2),
                  ("centre_px", "centre err px", 1), ("angle_deg", "heading err deg", 1),
+                 ("flip_rate", "flipped", 2),
                  ("ms_per_frame", "ms/frame", 0), ("img_per_s", "img/s", 1),
                  ("train_minutes", "train min", 1), ("epochs", "epochs", "g"))
 

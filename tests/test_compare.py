@@ -191,20 +191,27 @@ def test_training_cells_ignore_inference_options_and_evaluations_do_not():
 
     from loop_core.compare import eval_inputs, train_inputs
 
+    def train(c):
+        return train_inputs(c, c.detector, 10, {})
+
+    def ev(c):
+        return eval_inputs(c, {}, wrapper=dict(c.wrapper))
+
     cfg = _compare_cfg()
-    with_pose = _compare_cfg("wrapper.nms=per_expanded_class", "train.num_workers=3",
-                             "label.workers=2")
-    with open_dict(with_pose):
-        with_pose.wrapper.pose = {"iterations": 3}  # a new inference option, as a later wrapper has
-    assert train_inputs(cfg, cfg.detector, 10, {}) == train_inputs(with_pose, with_pose.detector, 10, {})
-    ev = lambda c: eval_inputs(c, {}, wrapper=dict(c.wrapper))  # noqa: E731
-    assert ev(cfg) != ev(with_pose)
+    inference = _compare_cfg("wrapper.nms=per_expanded_class", "wrapper.pose.min_ncc=0.5",
+                             "wrapper.pose.on_fail=drop", "train.num_workers=3", "label.workers=2")
+    with open_dict(inference):
+        inference.wrapper.new_inference_option = 3  # an option added later to the wrapper
+        inference.wrapper.pose.new_fit_option = True
+    assert train(cfg) == train(inference)
+    assert ev(cfg) != ev(inference)
+    assert train(cfg)["wrapper"] == {"pose": {"enabled": True, "learn": dict(cfg.wrapper.pose.learn)}}
     for override in ("detector=ssdlite", "train.lr=0.01", "seed=1", "codec.use_symmetry=false",
-                     "train=smoke"):
+                     "train=smoke", "wrapper.pose.enabled=false", "wrapper.pose.learn.max_len=32"):
         other = _compare_cfg(override)
-        assert train_inputs(other, other.detector, 10, {}) != train_inputs(cfg, cfg.detector, 10, {}), override
-    assert train_inputs(cfg, cfg.detector, 20, {}) != train_inputs(cfg, cfg.detector, 10, {})
-    assert train_inputs(cfg, cfg.detector, 10, {})["plugin"].startswith("loop-yolov3")
+        assert train(other) != train(cfg), override
+    assert train_inputs(cfg, cfg.detector, 20, {}) != train(cfg)
+    assert train(cfg)["plugin"].startswith("loop-yolov3")
 
 
 def test_detectors_compose_each_preset_with_the_runs_other_overrides():
@@ -232,34 +239,19 @@ def test_cross_detector_report_has_a_column_per_model(tmp_path):
             "loop_20@ssdlite": 0.7, "sift": 0.4}
     assert list(maps) == plan.methods()
     results = {m: {s: result(v) for s in ("Simple", "Hard", "Overall")} for m, v in maps.items()}
-    evals = {m: {"seconds_per_frame": 0.05, "pose": {"Overall": {"centre_px": 1.5, "angle_deg": 2.0}},
+    for m in results:
+        results[m]["Overall"]["pose"] = {"global": {"median_centre_px": 1.5, "median_heading_deg": 2.0,
+                                                    "flip_rate": 0.25}}
+    evals = {m: {"seconds_per_frame": 0.05,
                  **({"train": {"train_minutes": 3.0, "epochs": 4}, "detector": m.split("@")[1]}
                     if "@" in m else {})} for m in maps}
     assert main_loop_methods(results) == ["loop_10@yolov3_tiny", "loop_10@ssdlite"]
     rows = models_rows(results, evals)
     table = models_table(rows)
     assert "| LOOP_20 ssdlite | ssdlite | 20 | 0.70 |" in table
-    assert "| SIFT | sift | - |" in table and "| 50 | 20.0 | 3.0 | 4 |" in table
+    assert "| SIFT | sift | - |" in table and "| 1.5 | 2.0 | 0.25 | 50 | 20.0 | 3.0 | 4 |" in table
     summary = summary_table(results, ["sift", "loop_10@yolov3_tiny", "loop_10@ssdlite"], "Simple")
     assert "| SIFT | LOOP_10 yolov3_tiny | LOOP_10 ssdlite |" in summary
-
-
-def test_pose_errors_of_the_true_positives():
-    import numpy as np
-
-    from loop_core.compare import pose_errors
-    from loop_core.data.model import ClassInfo, Dataset, Frame
-
-    ds = Dataset([ClassInfo("glue", 2.0, symmetry=1), ClassInfo("box", 1.5, symmetry=2)], [], "/nonexistent", "t")
-    gt = Frame("x.jpg", 200, 200, np.array([[50, 50, 40, 20, 0.1], [150, 150, 30, 20, 0.0]]),
-               np.array([0, 1]))
-    pred = {"obb": np.array([[52, 50, 40, 20, 0.1 + np.radians(4)], [150, 150, 30, 20, np.pi + 0.1],
-                             [51, 50, 40, 20, 0.1]]),
-            "cls": np.array([0, 1, 0]), "score": np.array([0.9, 0.8, 0.1])}
-    errors = pose_errors(ds, [gt], [pred])
-    assert errors["matched"] == 2  # the low-scored duplicate is no true positive
-    assert errors["centre_px"] == pytest.approx(1.0)  # median of 2 and 0
-    assert errors["angle_deg"] == pytest.approx((4 + np.degrees(0.1)) / 2)  # the box: modulo pi
 
 
 def test_rerun_of_a_cell_that_does_not_exist_is_refused():
