@@ -17,11 +17,12 @@ those cells were recomputed in this run (by ``rerun=`` or a policy), and their c
 A cell that was started but not finished (``<name>.started.json``) is resumed only with the same
 inputs; with other inputs the same policy applies to its partial outputs.
 
-New options: a key present on one side only (an option added to, or removed from, a config node
-since the cell was made) is no change when its value is the code's default for it (``defaults``:
-the dataclass or plugin default, which is the behaviour the code had before the option existed);
-at any other value it is a change. A cell kind that must not depend on a node at all leaves it out
-of its inputs (trained models and the wrapper's inference options, ``loop_core.compare``).
+Keys that appear in the inputs (a new option of a config node) count as changes, so a cell made
+before an option existed is not silently taken for one made with it (a code default is not always
+the old behaviour: ``wrapper.pose.enabled`` defaults to true, and a model trained before the pose
+stage has no templates); a cell kind that must not depend on a node's new options says so by
+listing the keys it depends on instead of the node (training cells and the wrapper,
+``loop_core.compare.TRAIN_WRAPPER_KEYS``).
 """
 
 from __future__ import annotations
@@ -96,20 +97,13 @@ def flatten(value, prefix: str = "") -> dict:
     return {prefix[:-1]: value}
 
 
-def differences(old: dict | None, new: dict, defaults: dict | None = None,
-                limit: int = 8) -> list[str]:
-    """``key: old -> new`` lines of two input dicts (absent keys say so); a key on one side only
-    whose value is its entry in ``defaults`` (nested like the inputs) is no difference."""
+def differences(old: dict | None, new: dict, limit: int = 8) -> list[str]:
+    """``key: old -> new`` lines of two input dicts (absent keys say so)."""
     if old is None:
         return ["(recorded before cells kept their inputs)"]
     a, b = flatten(old), flatten(new)
-    known = flatten(json.loads(json.dumps(defaults or {}, default=str)))
     lines = []
     for key in sorted(set(a) | set(b)):
-        if (key in a) != (key in b):
-            value = a[key] if key in a else b[key]
-            if key in known and known[key] == value:
-                continue  # an option that appeared (or went) at the code's default
         if a.get(key, KeyError) != b.get(key, KeyError):
             show = lambda d: "(absent)" if key not in d else json.dumps(d[key], default=str)  # noqa: E731
             lines.append(f"{key}: {show(a)} -> {show(b)}")
@@ -118,11 +112,11 @@ def differences(old: dict | None, new: dict, defaults: dict | None = None,
     return lines
 
 
-def only_upstream_changed(old: dict | None, new: dict, defaults: dict | None = None) -> bool:
+def only_upstream_changed(old: dict | None, new: dict) -> bool:
     if old is None:
         return False
     strip = lambda d: {k: v for k, v in d.items() if k != UPSTREAM}  # noqa: E731
-    return not differences(strip(old), strip(new), defaults) and old.get(UPSTREAM) != new.get(UPSTREAM)
+    return strip(old) == strip(new) and old.get(UPSTREAM) != new.get(UPSTREAM)
 
 
 class Cells:
@@ -165,12 +159,11 @@ class Cells:
             return "stop" if kind in COSTLY else "recompute"
         return self.on_change
 
-    def _stale(self, name: str, kind: str, old: dict | None, inputs: dict, started: bool,
-               defaults: dict | None) -> None:
+    def _stale(self, name: str, kind: str, old: dict | None, inputs: dict, started: bool) -> None:
         """Decide about a cell recorded with other inputs: return to recompute, raise to stop."""
         what = "was started" if started else "was computed"
-        diff = differences(old, inputs, defaults)
-        if only_upstream_changed(old, inputs, defaults):
+        diff = differences(old, inputs)
+        if only_upstream_changed(old, inputs):
             self.log(f"[compare] {name}: the cells it reads were recomputed; recomputing it")
             return
         if self._policy(kind) == "recompute":
@@ -184,28 +177,24 @@ class Cells:
             f" that differs).")
 
     def run(self, name: str, fn: Callable[[], dict], inputs: dict | None = None,
-            kind: str = "eval", outputs: Iterable[Path] = (), defaults: dict | None = None) -> dict:
+            kind: str = "eval", outputs: Iterable[Path] = ()) -> dict:
         """The result of cell ``name``: reused when finished with the same ``inputs``, else
-        computed by ``fn()`` (after removing ``outputs`` when they belong to other inputs).
-
-        :param defaults: the code's defaults of options that may appear in ``inputs`` (nested like
-            them): an option recorded on one side only at its default is no change.
-        """
+        computed by ``fn()`` (after removing ``outputs`` when they belong to other inputs)."""
         inputs = {} if inputs is None else json.loads(json.dumps(inputs, default=str))
         mark = self.load(name)
         started = self.started_path(name)
         fresh = name in self.rerun
         if mark is not None and not fresh:
-            if not differences(mark.get("inputs"), inputs, defaults):
+            if mark.get("inputs") == inputs:
                 self.log(f"[compare] {name}: done earlier with the same inputs, skipped "
                          f"(rerun=[{name}] to redo it)")
                 return mark
-            self._stale(name, kind, mark.get("inputs"), inputs, started=False, defaults=defaults)
+            self._stale(name, kind, mark.get("inputs"), inputs, started=False)
             fresh = True
         elif started.is_file() and not fresh:
             old = json.loads(started.read_text()).get("inputs")
-            if differences(old, inputs, defaults):
-                self._stale(name, kind, old, inputs, started=True, defaults=defaults)
+            if old != inputs:
+                self._stale(name, kind, old, inputs, started=True)
                 fresh = True
         if fresh:
             self.recomputed.append(name)

@@ -321,43 +321,6 @@ def eval_inputs(cfg, data: dict, **what) -> dict:
         "visibility_threshold": float(cfg.visibility_threshold)}, "core": core_version()}
 
 
-def train_defaults(detector) -> dict:
-    """The code's defaults of a training cell's options (an option added later at its default is
-    no change): the training schedule's and augmentation's dataclasses, the plugin's config."""
-    from dataclasses import asdict
-
-    from loop_core.augment import AugmentConfig
-    from loop_core.plugins import default_registry
-    from loop_core.train import TrainConfig
-
-    train = {**asdict(TrainConfig()), "augment": asdict(AugmentConfig())}
-    try:
-        plugin = dict(default_registry().get(str(to_plain(detector).get("name"))).config)
-    except (KeyError, ValueError):
-        plugin = {}
-    return {"train": train, "detector": plugin,
-            "wrapper": _pick(wrapper_defaults(), TRAIN_WRAPPER_KEYS)}
-
-
-def wrapper_defaults() -> dict:
-    """The wrapper's options at the code's defaults (its dataclasses, the pose stage's included)."""
-    from dataclasses import asdict
-
-    from loop_core.wrapper import WrapperConfig
-
-    from loop_core.pose.stage import PoseConfig
-    from loop_core.pose.templates import TemplateConfig
-
-    return {**asdict(WrapperConfig()),
-            "pose": {**asdict(PoseConfig()), "learn": asdict(TemplateConfig())}}
-
-
-def eval_defaults() -> dict:
-    """The code's defaults of an evaluation's options: the wrapper's (``pose`` and any option it
-    gains come with their defaults)."""
-    return {"wrapper": wrapper_defaults()}
-
-
 def detector_choices(cfg) -> list[tuple[str | None, object]]:
     """``[(name for method ids, detector config)]``: ``detectors=[a,b]`` composes each preset
     (with this run's other overrides); without it, the run's own ``detector`` (name ``None``:
@@ -454,7 +417,7 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
             trained = cells.run(
                 name, lambda: train_cell(root, mdir, step, cfg, log, detector),
                 {"upstream": data.pop("upstream", {}), **train_inputs(cfg, detector, step, data)},
-                kind="train", outputs=[mdir], defaults=train_defaults(detector))
+                kind="train", outputs=[mdir])
             make = lambda: loop_predictor(trained["checkpoint"], wrapper_overrides=cfg.wrapper)[0]  # noqa: E731
             what = {"upstream": {name: trained["id"]}, "wrapper": to_plain(cfg.wrapper)}
             outputs = [mdir / "results.json", *(mdir / f"predictions_{s}.json" for s in SCENES)]
@@ -465,8 +428,7 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
                     "seed": int(cfg.seed)}
             outputs = [mdir]
         evals[name] = cells.run(f"eval_{name}", lambda: eval_cell(make(), dataset, mdir, name, cfg),
-                                eval_inputs(cfg, held_data, **what), kind="eval", outputs=outputs,
-                                defaults=eval_defaults())
+                                eval_inputs(cfg, held_data, **what), kind="eval", outputs=outputs)
         evals[name] = {**evals[name], "dir": str(mdir)}
         if name.startswith("loop_"):
             evals[name] = {**evals[name], "train": {k: trained.get(k) for k in

@@ -261,34 +261,14 @@ def test_rerun_of_a_cell_that_does_not_exist_is_refused():
         run(_compare_cfg("experiment=smoke", "rerun=[loop_7]"), log=_quiet)
 
 
-def test_an_option_that_appears_at_its_code_default_is_no_change(tmp_path):
-    from loop_core.cells import Cells, StaleCell, differences
-
-    defaults = {"wrapper": {"pose": {"iterations": 0}}}
-    old, new = {"wrapper": {"nms": "x"}}, {"wrapper": {"nms": "x", "pose": {"iterations": 0}}}
-    assert differences(old, new, defaults) == []
-    assert differences(old, {"wrapper": {"nms": "x", "pose": {"iterations": 3}}}, defaults) == \
-        ["wrapper.pose.iterations: (absent) -> 3"]
-    assert differences(new, old, defaults) == []  # an option removed at its default: no change
-    cells = Cells(tmp_path, log=_quiet, on_change="stop")
-    first = cells.run("eval_loop_10", lambda: {}, old, defaults=defaults)
-    assert cells.run("eval_loop_10", lambda: {}, new, defaults=defaults)["id"] == first["id"]
-    with pytest.raises(StaleCell):
-        cells.run("eval_loop_10", lambda: {}, {"wrapper": {"nms": "x", "pose": {"iterations": 3}}},
-                  defaults=defaults)
-
-
-def test_training_defaults_come_from_the_code():
-    from loop_core.cells import differences
-    from loop_core.compare import train_defaults, train_inputs
+def test_a_model_trained_before_an_option_existed_is_not_taken_for_a_new_one(tmp_path):
+    from loop_core.cells import Cells, StaleCell
+    from loop_core.compare import train_inputs
 
     cfg = _compare_cfg()
     new = train_inputs(cfg, cfg.detector, 10, {})
-    defaults = train_defaults(cfg.detector)
-    older = {**new, "train": {k: v for k, v in new["train"].items() if k != "grad_clip"},
-             "detector": {k: v for k, v in new["detector"].items() if k != "kmeans_seed"}}
-    assert new["train"]["grad_clip"] == defaults["train"]["grad_clip"]
-    assert differences(older, new, defaults) == []  # options added at their defaults
-    augment = {k: v for k, v in new["train"]["augment"].items() if k != "paste_prob"}
-    older = {**new, "train": {**new["train"], "augment": augment}}
-    assert differences(older, new, defaults) == ["train.augment.paste_prob: (absent) -> 0.5"]
+    before_pose = {k: v for k, v in new.items() if k != "wrapper"}  # a model without templates
+    cells = Cells(tmp_path, log=_quiet)
+    cells.run("loop_10", lambda: {}, before_pose, kind="train")
+    with pytest.raises(StaleCell, match="wrapper.pose.enabled: \\(absent\\) -> true"):
+        cells.run("loop_10", lambda: {}, new, kind="train")
