@@ -17,6 +17,7 @@ finished and ``rerun=[cell]`` redoes one cell alone:
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -367,6 +368,29 @@ def parse_loop_method(name: str) -> tuple[float, bool, str | None]:
     return float(rest.removesuffix("_S")), rest.endswith("_S"), detector or None
 
 
+def _forget_other_data(out: Path, root: Path, log) -> None:
+    """Finished cells computed on another generated dataset (a new recipe or generator version,
+    see ``loop_core.synth.generate.dataset_fingerprint``) are stale: they are redone."""
+    from loop_core.synth.generate import dataset_fingerprint
+
+    mark = out / "cells" / "data.json"
+    now = dataset_fingerprint(root)
+    cells = [c for c in (out / "cells").glob("*.json") if c.name != mark.name]
+    if mark.is_file():
+        stale = json.loads(mark.read_text()).get("fingerprint") != now
+    else:  # results of an older LOOP that kept no mark: data written after them are new data
+        stamps = list((Path(root) / "scenes").glob("*/synth.json"))
+        stale = bool(cells and stamps) and max(p.stat().st_mtime for p in stamps) > min(
+            c.stat().st_mtime for c in cells)
+    if cells and stale:
+        log(f"[compare] {root} was generated again since these results (new recipe or generator "
+            f"version): every cell of {out} is redone")
+        for stale in (out / "cells", out / "labels", out / "first_frames", out / "stitched",
+                      out / "methods"):
+            shutil.rmtree(stale, ignore_errors=True)
+    atomic_write_json(mark, {"fingerprint": now, "root": str(root)})
+
+
 # -- the whole protocol ----------------------------------------------------------------------
 
 def run(cfg, log: Callable[[str], None] = print) -> dict:
@@ -391,6 +415,9 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
         raise SystemExit(f"rerun={unknown}: no such cell in this comparison; its cells: "
                          f"{', '.join(sorted(known))}")
     dataset = ensure_data(cfg, log)
+    # a generated dataset made again (new recipe or generator version): every cell is redone;
+    # any other change of the data shows in the cells' own inputs (their scenes' content hashes)
+    _forget_other_data(out, dataset.root, log)
     split = dataset.split()
     train_scenes = split.get("train", [])
     held_out = [n for label in SCENES for n in split.get(SPLIT_OF[label], [])]

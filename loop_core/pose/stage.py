@@ -3,11 +3,12 @@
 The detector finds a part and gives a coarse pose (its AABB, an angle bin, the class ratio);
 :class:`PoseRefiner` turns it into a precise one:
 
-1. the candidate headings are the detector's and, for a part whose heading is meaningful
-   (symmetry order 1), the opposite one, so a heading cannot stay flipped;
-2. from each candidate, :func:`loop_core.pose.align.align` fits centre, heading and scale to the
-   blurred template (the coarse level); the candidate that correlates best wins and is finished
-   at the fine levels (sub-pixel, sub-degree);
+1. an exhaustive search (:func:`loop_core.pose.align.search`, normalised cross-correlation at
+   half resolution) over headings within ``search_deg`` of the detector's and, for a part whose
+   heading is meaningful (symmetry order 1), of the opposite one, so a heading cannot stay
+   flipped, and over translations within ``search_radius`` of its centre, picks a start;
+2. from it, :func:`loop_core.pose.align.align` fits centre, heading and scale to the template
+   (Gauss-Newton, sub-pixel, sub-degree);
 3. the fit is accepted when its correlation
    reaches ``min_ncc`` and it stayed near the detection (``max_shift``, ``max_scale``),
    otherwise it failed and ``on_fail`` says what happens to the detection: ``keep`` its coarse
@@ -24,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from loop_core.pose.align import Template, align
+from loop_core.pose.align import Template, align, search
 from loop_core.pose.templates import TemplateConfig, antialias, gray, scale_bucket
 from loop_core.pose.warp import obb_from_params, params_from_obb, with_heading
 
@@ -39,6 +40,13 @@ class PoseConfig:
     :param enabled: run the stage (when the model carries templates).
     :param min_score: detections scoring less are passed through unrefined (cost control).
     :param flip: also try the opposite heading for parts of symmetry order 1.
+    :param search_deg: heading offsets (degrees) around the detector's that the exhaustive search
+        tries (and around the opposite heading, with ``flip``).
+    :param search_radius: translation search radius, in part widths.
+    :param heading_prior: correlation that a start at the edge of ``search_deg`` gives up
+        against one at the detector's heading (quadratic in between).
+    :param end_margin: both ends are aligned unless the search scores one this much below the
+        other (the final choice between them is made at full resolution).
     :param min_ncc: a fit whose correlation is lower has failed.
     :param max_shift: a fit whose centre moved more than this fraction of the part's width has
         failed.
@@ -54,6 +62,10 @@ class PoseConfig:
     enabled: bool = True
     min_score: float = 0.02
     flip: bool = True
+    search_deg: tuple = (-20.0, -15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0, 20.0)
+    search_radius: float = 0.6
+    end_margin: float = 0.2
+    heading_prior: float = 0.1
     min_ncc: float = 0.35
     max_shift: float = 0.6
     max_scale: float = 1.35
@@ -79,6 +91,8 @@ class PoseConfig:
             raise ValueError(f"unknown wrapper.pose option(s) {unknown}; valid: {sorted(known)}")
         if data.get("learn") is not None:
             data["learn"] = dict(data["learn"])
+        if data.get("search_deg") is not None:
+            data["search_deg"] = tuple(float(v) for v in data["search_deg"])
         return cls(**data)
 
 
@@ -120,17 +134,30 @@ class PoseRefiner:
         order = self.symmetry[cls]
         p0 = params_from_obb(obb, template.top_w)
         image = images.for_scale(float(np.hypot(p0[0], p0[1])))
-        candidates = [(p0, False)]
-        if cfg.flip and order == 1:
-            candidates.append((with_heading(p0, np.pi), True))
-        # every candidate at the coarse level, the best one finished at the fine levels
+        # an exhaustive search over headings near the detector's (and the opposite ones) and
+        # translations near its centre gives the best start at each end; Gauss-Newton from
+        # each end that the search could not rule out, and the best full-resolution fit wins
+        offsets = np.radians(np.asarray(cfg.search_deg, dtype=np.float64)) if order != 0 else np.zeros(1)
+        ends = [offsets] + ([offsets + np.pi] if cfg.flip and order == 1 else [])
+        found = search(image, template, p0, np.concatenate(ends), cfg.search_radius * template.top_h)
+        # a mild prior for the detector's own heading: an offset of the full search range costs
+        # `heading_prior` of correlation (a clutter edge that lines up far away loses to the part)
+        span = max(float(np.abs(offsets).max()), 1e-9)
+        prior = cfg.heading_prior * (np.abs(offsets) / span) ** 2
+        starts = []
+        for i in range(len(ends)):
+            block = found[i * len(offsets):(i + 1) * len(offsets)]
+            j = int(np.argmax([f.score - prior[k] for k, f in enumerate(block)]))
+            starts.append(block[j])
+        top = max(f.score for f in starts)
         best = None
-        for p, flipped in candidates:
-            coarse = align(image, template, p, rotation=order != 0, levels=slice(0, 1))
-            if best is None or coarse.ncc > best[0].ncc:
-                best = (coarse, flipped)
-        coarse, flipped = best
-        result = align(image, template, coarse.params, rotation=order != 0, levels=slice(1, None))
+        for end, start in enumerate(starts):
+            if start.score < top - cfg.end_margin:
+                continue
+            result = align(image, template, start.params, rotation=order != 0)
+            if best is None or result.ncc > best[0].ncc:
+                best = (result, end == 1)
+        result, flipped = best
         refined = obb_from_params(result.params, template.top_w, template.top_h)
         if order == 0:
             refined[4] = obb[4]
