@@ -154,7 +154,6 @@ def test_dataset_fingerprint_follows_labels_and_image_bytes(tmp_path):
     import numpy as np
 
     from loop_core.cells import dataset_fingerprint
-    from loop_core.data.formats import native
     from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
 
     root = tmp_path / "ds"
@@ -172,7 +171,6 @@ def test_dataset_fingerprint_follows_labels_and_image_bytes(tmp_path):
     assert changed["scenes"]["a"] != base["scenes"]["a"] and changed["scenes"]["b"] == base["scenes"]["b"]
     ds.scene("b").frames[0].obb[0, 4] = 0.6
     assert dataset_fingerprint(ds)["scenes"]["b"] != base["scenes"]["b"]
-    assert native  # the format module is what the fingerprint reads in real runs
 
 
 def _compare_cfg(*overrides):
