@@ -227,6 +227,8 @@ def run_hydra(name: str, args: list[str], flags: list[str] = ()) -> int:
     status = {"code": 0}
 
     def task(cfg):
+        from loop_core.errors import UserError
+
         try:
             if per_job_out:
                 _job_out(cfg)
@@ -237,6 +239,10 @@ def run_hydra(name: str, args: list[str], flags: list[str] = ()) -> int:
                 status["code"] = 2
                 return None
             raise
+        except UserError as exc:  # a bad file, config or option: one line, no traceback
+            print(f"loop {name}: {exc}", file=sys.stderr)
+            status["code"] = 2
+            return None
         status["code"] = max(status["code"], int(code or 0))  # a multirun: the worst job
         return code
 

@@ -29,9 +29,8 @@ import numpy as np
 from loop_core.data.errors import FormatError
 from loop_core.data.formats._common import (IMAGE_EXTENSIONS, SIDECAR_FILE, RawFrame, RawScene,
                                             WritePlan, check_boxes, check_writable, find_image,
-                                            finish, fmt,
-                                            image_size, parse_floats, read_sidecar, relpath,
-                                            sidecar_text, unique_names)
+                                            finish, fmt, image_size, parse_floats, read_sidecar,
+                                            read_text, relpath, sidecar_text, unique_names)
 from loop_core.data.model import Dataset
 from loop_core.geometry import corners_to_obb, obb_to_corners
 
@@ -43,10 +42,7 @@ HEADER_KEYS = ("imagesource", "gsd")
 
 def parse_label_file(path: Path) -> tuple[list[str], np.ndarray, np.ndarray, list[int]]:
     """One DOTA label file -> ``(names, obb (N,5), difficult (N,) int, lines)``."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise FormatError(path, None, f"not a text file ({exc.reason})") from None
+    text = read_text(path)
     names, corners, difficult, lines = [], [], [], []
     for lineno, line in enumerate(text.splitlines(), start=1):
         tokens = line.split()
@@ -137,7 +133,7 @@ def write(dataset: Dataset, path, copy_images: bool = True) -> Path:
     """
     root = Path(path)
     check_writable(dataset)
-    plan = WritePlan()
+    plan = WritePlan(root)
     for s in dataset.scenes:
         plan.mkdir(root / s.name / LABELS)
         plan.mkdir(root / s.name / IMAGES)

@@ -24,9 +24,9 @@ import numpy as np
 
 from loop_core.data.errors import FormatError
 from loop_core.data.formats._common import (SIDECAR_FILE, RawFrame, RawScene, WritePlan,
-                                            check_boxes, check_writable, clean_name, coerce_classes,
-                                            finish, fmt, image_size, parse_floats, read_sidecar,
-                                            sidecar_text)
+                                            check_boxes, check_relative, check_writable, clean_name,
+                                            coerce_classes, finish, fmt, image_size, parse_floats,
+                                            read_sidecar, read_text, sidecar_text)
 from loop_core.data.model import Dataset
 from loop_core.geometry import corners_to_obb, obb_to_corners
 
@@ -46,7 +46,7 @@ def _read_class_map(root: Path) -> dict[int, str] | None:
     if not path.is_file():
         return None
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(read_text(path))
     except json.JSONDecodeError as exc:
         raise FormatError(path, exc.lineno, f"not valid JSON ({exc.msg})",
                           'write {"0": "name", "1": "other"}; the file may be truncated') from None
@@ -69,7 +69,7 @@ def _read_ratios(root: Path) -> dict[str, float]:
     ratios: dict[str, float] = {}
     if not path.is_file():
         return ratios
-    for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+    for lineno, line in enumerate(read_text(path).splitlines(), start=1):
         if not line.strip():
             continue
         parts = line.split()
@@ -83,27 +83,29 @@ def _read_ratios(root: Path) -> dict[str, float]:
     return ratios
 
 
-def _resolve_image(root: Path, scene: str, token: str) -> Path:
+def _resolve_image(root: Path, scene: str, token: str, path: Path, line: int) -> Path:
+    """The image of a row, always under ``root``. The 2018 release wrote absolute paths of the
+    machine that made it: such a path is read as ``<root>/<scene>/images/<file name>``."""
     p = Path(token)
-    if p.is_absolute():
-        if p.is_file():
-            return p
-        moved = root / scene / "images" / p.name  # a dataset moved from the machine that made it
-        return moved if moved.is_file() else p
+    if p.is_absolute() or (len(token) > 1 and token[1] == ":"):
+        moved = root / scene / "images" / Path(token.replace("\\", "/")).name
+        if moved.is_file():
+            return moved
+        raise FormatError(path, line, f"image {token!r} is an absolute path and "
+                          f"{moved} does not exist", "write the image path relative to the "
+                          "dataset folder (scan_XX/images/0000000.jpg), inside it")
+    check_relative(token, path, line)
     return root / p
 
 
 def _read_scene(path: Path, root: Path, id_to_name: dict[int, str]) -> RawScene:
     scene = RawScene(path.stem)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise FormatError(path, None, f"not a text file ({exc.reason})") from None
+    text = read_text(path)
     for lineno, line in enumerate(text.splitlines(), start=1):
         tokens = line.split()
         if not tokens:
             continue
-        image = _resolve_image(root, scene.name, tokens[0])
+        image = _resolve_image(root, scene.name, tokens[0], path, lineno)
         size = image_size(image)
         if size is None:
             raise FormatError(path, lineno, f"image {tokens[0]!r} is missing or unreadable "
@@ -185,7 +187,7 @@ def write(dataset: Dataset, path, copy_images: bool = True) -> Path:
         if not s.name or any(ch.isspace() for ch in s.name) or "/" in s.name:
             raise ValueError(f"scene name {s.name!r} cannot be a LOOP scan name (no spaces or /)")
     names = dataset.class_names
-    plan = WritePlan()
+    plan = WritePlan(root)
     for s in dataset.scenes:
         plan.mkdir(root / s.name / "images")
         rows = []
