@@ -153,7 +153,7 @@ def main(cfg) -> int:
     tally = Tally(names, threshold)
     each = bool(cfg.get("list_images", True))  # the per-image lines are the progress then
     with atomic_open(out / "predictions.jsonl", "w") as fh, \
-            tqdm(desc="predict", unit="img", disable=each or not cfg.get("progress", True)) as bar:
+            tqdm(desc="predict", unit="img", disable=each or not cfg.progress) as bar:
         while chunk := list(islice(stream, int(cfg.batch_size))):
             for (name, image), pred in zip(chunk, predictor([im for _, im in chunk])):
                 keep = pred["score"] >= threshold
