@@ -89,6 +89,8 @@ def _figures(name: str, res: dict) -> dict:
         "labels.under_0.8_pct": round(100 * sum(v["under_0.8"] * n for v, n in zip(q, w))
                                       / max(sum(w), 1), 3),
         "labels.warnings": len(labels.get("warnings", [])),
+        "labels.last_frame_corner_px": round(sum(v["last_frame_corner_error_px"] for v in q)
+                                             / max(len(q), 1), 3),
     }
     for method in ("sift", "bold", "loop_10"):
         path = runs / "methods" / method / "results.json"
@@ -107,6 +109,7 @@ def _figures(name: str, res: dict) -> dict:
 
 def _table(figs: dict, names: list[str]) -> str:
     cols = [("labels mean IoU", "labels.mean_iou"), ("labels accepted %", "labels.accepted_pct"),
+            ("labels corner px, last frame", "labels.last_frame_corner_px"),
             ("SIFT F S/H", ("sift.Simple.F", "sift.Hard.F")),
             ("SIFT mAP S/H", ("sift.Simple.mAP", "sift.Hard.mAP")),
             ("BOLD F S/H", ("bold.Simple.F", "bold.Hard.F")),
@@ -118,7 +121,9 @@ def _table(figs: dict, names: list[str]) -> str:
             vals = [figs.get(f"{name}.{k}") for k in key]
             return " / ".join("-" if v is None else f"{v:.3f}" for v in vals)
         v = figs.get(f"{name}.{key}")
-        return "-" if v is None else (f"{v:.4f}" if "iou" in key else f"{v:.1f}")
+        if v is None:
+            return "-"
+        return f"{v:.4f}" if "iou" in key else f"{v:.2f}" if "px" in key else f"{v:.1f}"
 
     lines = ["| renderer | " + " | ".join(c for c, _ in cols) + " |",
              "| --- |" + " --- |" * len(cols)]

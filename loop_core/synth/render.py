@@ -358,9 +358,9 @@ class Table:
         img = warp(self.canvas, h0 @ self.canvas_to_mm, size, cv2.BORDER_REFLECT)
         dyn = np.nonzero(self.dynamic)[0]
         spec = self._specular(camera, poses)
-        h0 = camera.plane_to_image(0.0)
+        planes = {h: camera.plane_to_image(h) for h in np.unique(lay.heights[dyn])}
         for k in dyn[np.argsort(lay.heights[dyn], kind="stable")]:  # taller parts drawn on top
-            hk = camera.plane_to_image(lay.heights[k])
+            hk = planes[lay.heights[k]]
             pose = _pose_matrix(*poses[k])
             m = hk @ pose @ self.sprites[k].sprite_to_part()
             if self.relief:
