@@ -34,12 +34,12 @@ VISIBILITY = 0.5  # ground truths at least this visible are counted (as for the 
 
 
 def demo_dataset():
-    """The demo dataset (generated with ``loop synth`` when ``data/demo`` does not exist)."""
+    """The demo dataset (``loop synth`` first: it generates ``data/demo`` when missing and
+    regenerates scenes made by an older generator; complete scenes are skipped)."""
     from loop_core.data.formats.native import read_dataset
 
-    if not (DEMO / "dataset.yaml").exists():
-        loop = Path(sys.executable).with_name("loop")
-        subprocess.run([str(loop), "synth"], cwd=ROOT, check=True)
+    loop = Path(sys.executable).with_name("loop")
+    subprocess.run([str(loop), "synth", "progress=false"], cwd=ROOT, check=True)
     return read_dataset(DEMO)
 
 
