@@ -130,9 +130,10 @@ class Appearance:
     """One part instance as the realism effects see it (built by :func:`make_appearance`).
 
     ``sprite``: the part's sprite (lit, varied); ``alpha_u8``: its silhouette; ``thickness``
-    (mm); ``wall_bgr``: albedo of its side faces; ``spec_*``: the half-resolution maps of the
-    highlight (world-frame normals, gloss times alpha, and table mm offsets of each cell from the
-    part's centre), or ``None`` without lighting.
+    (mm); ``wall_bgr``: albedo of its side faces; ``spec_f``, ``spec_g``, ``spec_shape``: the
+    half-resolution maps of the highlight (world-frame normals and normals times each cell's
+    table-mm offset from the part's centre; gloss times alpha), ``None`` without lighting;
+    ``bgra_u8``: the sprite as uint8 for the per-frame warps.
     """
 
     sprite: Sprite

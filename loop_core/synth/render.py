@@ -244,12 +244,6 @@ def add_highlight(dst: np.ndarray, spec: np.ndarray, m: np.ndarray) -> None:
     dst[y0:y1, x0:x1] = cv2.add(dst[y0:y1, x0:x1], cv2.merge([sw, sw, sw]))
 
 
-def _margin_mm(cfg: RealismConfig) -> float:
-    """Sprite margin: the default 1.5 mm (the side faces are drawn from the silhouette's own
-    warp at the table, not from sprite pixels, so they need no room in the sprite)."""
-    return 1.5
-
-
 # -- the prepared table ---------------------------------------------------------------------
 
 @dataclass
@@ -309,7 +303,7 @@ class Table:
             for k, i in enumerate(layout.parts):
                 rng = np.random.default_rng([int(instance_seed), 19, k]) if rz.instance > 0 else None
                 self.apps.append(make_appearance(int(i), self.r, float(layout.poses[k, 2]),
-                                                 layout.poses[k, :2], rz, rng, _margin_mm(rz)))
+                                                 layout.poses[k, :2], rz, rng))
             self.sprites = [a.sprite for a in self.apps]
         else:
             self.sprites = [part_sprite(i, self.r) for i in layout.parts]
