@@ -108,11 +108,13 @@ def test_highlight_moves_with_the_camera_and_only_on_the_part():
     assert s1[ah == 0].max() == 0 and s2[ah == 0].max() == 0
 
 
-def test_lighting_changes_only_the_parts_pixels_and_no_label():
+@pytest.mark.parametrize("effect", ["lighting", "instance"])
+def test_lighting_and_instances_change_only_the_parts_pixels_and_no_label(effect):
     lay = Layout([GLUE, BOX], [[-60, 0, 0.3], [70, 10, 2.0]])
     cam = Camera.nominal(320, 240, height_mm=480).with_pose(yaw=0.2, x_mm=5)
     off, obb0, vis0 = _table(lay).render(cam)
-    on, obb1, vis1 = _table(lay, lighting=1.0).render(cam)
+    on, obb1, vis1 = Table(lay, GREY, 1.6, (-300, -250, 300, 250), shadow=None,
+                           realism=RealismConfig(**{effect: 1.0}), instance_seed=3).render(cam)
     np.testing.assert_array_equal(obb0, obb1)
     np.testing.assert_array_equal(vis0, vis1)
     from matplotlib.path import Path as MPath
