@@ -11,8 +11,13 @@ demo uses 2). LOOP_10 (10 CPU minutes of training per variant) joins with ``LOOP
 it is off by default. Everything is resumable (compare's cells): a rerun only does what is
 missing, e.g. the LOOP rows after the baselines.
 
-    python -m bench realism_ablation
-    LOOP_REALISM_LOOP=1 LOOP_REALISM_EVERY=2 python -m bench realism_ablation
+    python -m bench realism_ablation                          # SIFT, BOLD, labels
+    LOOP_REALISM_LOOP=1 python -m bench realism_ablation      # + LOOP_10 (10 CPU min a row)
+    LOOP_REALISM_LOOP=1 LOOP_REALISM_ONLY=off,all python -m bench realism_ablation
+
+``LOOP_REALISM_ONLY`` picks variants (``off,all,only_<effect>,all_but_<effect>``). Another
+``LOOP_REALISM_EVERY`` gets folders of its own (``runs/realism_ablation/every<N>/``), so the
+methods of one table are always scored on the same frames.
 
 The table is printed and written to ``bench/results/realism_ablation.md``.
 """
@@ -60,7 +65,9 @@ def compose(overrides: list[str]):
 def run_variant(name: str, realism: dict, every: int, loop: bool, quick: bool = False) -> dict:
     from loop_core.compare import run
 
-    base = OUT / ("quick_" + name if quick else name)
+    # compare's cells do not record `every`: another frame step gets folders of its own
+    base = OUT if every == 4 else OUT / f"every{every}"
+    base = base / ("quick_" + name if quick else name)
     only = ["sift", "bold"] + (["loop_10"] if loop else [])
     over = ["experiment=demo", f"out={base / 'runs'}", f"dataset.root={base / 'data'}",
             f"every={every}", f"only=[{','.join(only)}]", "progress=false", "qualitative=0"]
