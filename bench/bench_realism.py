@@ -11,8 +11,13 @@ demo uses 2). LOOP_10 (10 CPU minutes of training per variant) joins with ``LOOP
 it is off by default. Everything is resumable (compare's cells): a rerun only does what is
 missing, e.g. the LOOP rows after the baselines.
 
-    python -m bench realism_ablation
-    LOOP_REALISM_LOOP=1 LOOP_REALISM_EVERY=2 python -m bench realism_ablation
+    python -m bench realism_ablation                          # SIFT, BOLD, labels
+    LOOP_REALISM_LOOP=1 python -m bench realism_ablation      # + LOOP_10 (10 CPU min a row)
+    LOOP_REALISM_LOOP=1 LOOP_REALISM_ONLY=off,all python -m bench realism_ablation
+
+``LOOP_REALISM_ONLY`` picks variants (``off,all,only_<effect>,all_but_<effect>``). Another
+``LOOP_REALISM_EVERY`` gets folders of its own (``runs/realism_ablation/every<N>/``), so the
+methods of one table are always scored on the same frames.
 
 The table is printed and written to ``bench/results/realism_ablation.md``.
 """
@@ -60,7 +65,9 @@ def compose(overrides: list[str]):
 def run_variant(name: str, realism: dict, every: int, loop: bool, quick: bool = False) -> dict:
     from loop_core.compare import run
 
-    base = OUT / ("quick_" + name if quick else name)
+    # compare's cells do not record `every`: another frame step gets folders of its own
+    base = OUT if every == 4 else OUT / f"every{every}"
+    base = base / ("quick_" + name if quick else name)
     only = ["sift", "bold"] + (["loop_10"] if loop else [])
     over = ["experiment=demo", f"out={base / 'runs'}", f"dataset.root={base / 'data'}",
             f"every={every}", f"only=[{','.join(only)}]", "progress=false", "qualitative=0"]
@@ -89,6 +96,8 @@ def _figures(name: str, res: dict) -> dict:
         "labels.under_0.8_pct": round(100 * sum(v["under_0.8"] * n for v, n in zip(q, w))
                                       / max(sum(w), 1), 3),
         "labels.warnings": len(labels.get("warnings", [])),
+        "labels.last_frame_corner_px": round(sum(v["last_frame_corner_error_px"] for v in q)
+                                             / max(len(q), 1), 3),
     }
     for method in ("sift", "bold", "loop_10"):
         path = runs / "methods" / method / "results.json"
@@ -107,6 +116,7 @@ def _figures(name: str, res: dict) -> dict:
 
 def _table(figs: dict, names: list[str]) -> str:
     cols = [("labels mean IoU", "labels.mean_iou"), ("labels accepted %", "labels.accepted_pct"),
+            ("labels corner px, last frame", "labels.last_frame_corner_px"),
             ("SIFT F S/H", ("sift.Simple.F", "sift.Hard.F")),
             ("SIFT mAP S/H", ("sift.Simple.mAP", "sift.Hard.mAP")),
             ("BOLD F S/H", ("bold.Simple.F", "bold.Hard.F")),
@@ -118,7 +128,9 @@ def _table(figs: dict, names: list[str]) -> str:
             vals = [figs.get(f"{name}.{k}") for k in key]
             return " / ".join("-" if v is None else f"{v:.3f}" for v in vals)
         v = figs.get(f"{name}.{key}")
-        return "-" if v is None else (f"{v:.4f}" if "iou" in key else f"{v:.1f}")
+        if v is None:
+            return "-"
+        return f"{v:.4f}" if "iou" in key else f"{v:.2f}" if "px" in key else f"{v:.1f}"
 
     lines = ["| renderer | " + " | ".join(c for c, _ in cols) + " |",
              "| --- |" + " --- |" * len(cols)]

@@ -244,12 +244,6 @@ def add_highlight(dst: np.ndarray, spec: np.ndarray, m: np.ndarray) -> None:
     dst[y0:y1, x0:x1] = cv2.add(dst[y0:y1, x0:x1], cv2.merge([sw, sw, sw]))
 
 
-def _margin_mm(cfg: RealismConfig) -> float:
-    """Sprite margin: the default 1.5 mm (the side faces are drawn from the silhouette's own
-    warp at the table, not from sprite pixels, so they need no room in the sprite)."""
-    return 1.5
-
-
 # -- the prepared table ---------------------------------------------------------------------
 
 @dataclass
@@ -309,7 +303,7 @@ class Table:
             for k, i in enumerate(layout.parts):
                 rng = np.random.default_rng([int(instance_seed), 19, k]) if rz.instance > 0 else None
                 self.apps.append(make_appearance(int(i), self.r, float(layout.poses[k, 2]),
-                                                 layout.poses[k, :2], rz, rng, _margin_mm(rz)))
+                                                 layout.poses[k, :2], rz, rng))
             self.sprites = [a.sprite for a in self.apps]
         else:
             self.sprites = [part_sprite(i, self.r) for i in layout.parts]
@@ -358,9 +352,9 @@ class Table:
         img = warp(self.canvas, h0 @ self.canvas_to_mm, size, cv2.BORDER_REFLECT)
         dyn = np.nonzero(self.dynamic)[0]
         spec = self._specular(camera, poses)
-        h0 = camera.plane_to_image(0.0)
+        planes = {h: camera.plane_to_image(h) for h in np.unique(lay.heights[dyn])}
         for k in dyn[np.argsort(lay.heights[dyn], kind="stable")]:  # taller parts drawn on top
-            hk = camera.plane_to_image(lay.heights[k])
+            hk = planes[lay.heights[k]]
             pose = _pose_matrix(*poses[k])
             m = hk @ pose @ self.sprites[k].sprite_to_part()
             if self.relief:
