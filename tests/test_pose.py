@@ -255,7 +255,7 @@ def test_on_the_realistic_renderer_another_instance_another_light(tmp_path):
     data = read_dataset(tmp_path)
     train = data.subset([data.scenes[0].name])
     refiner = learn_refiner(train, [(0, i) for i in range(len(train.scenes[0].frames))],
-                            PoseConfig(min_score=0.0), log=lambda *_: None)
+                            PoseConfig(min_score=0.0, on_fail="keep"), log=lambda *_: None)
     rng = np.random.default_rng(0)
     centre, heading, flips, accepted = [], [], 0, []
     for frame in data.scenes[1].frames[::3]:

@@ -11,7 +11,8 @@ synthetic: false
 out: runs/demo
 train:
   # A fixed amount of work, so the demo's figures do not depend on how loaded the machine is:
-  # 10 epochs (about 9.5 min on an idle 2-core machine); the clock is only a safety cap.
+  # 10 epochs (about 10.5 min on an idle 2-core Intel Xeon VM); the clock
+  # is only a safety cap.
   epochs: 10
   schedule_on: steps
   time_budget_min: 20

@@ -14,7 +14,7 @@ pose:                    # the pose stage (loop_core/pose, docs/pose.md): each d
   min_ncc: 0.35          # a fit whose template correlation is lower has failed ...
   max_shift: 0.6         # ... or whose centre moved more than this fraction of the part's width
   max_scale: 1.35        # ... or whose size changed by more than this factor
-  on_fail: keep          # keep (the detector's pose), lower (score x fail_score) or drop
+  on_fail: drop          # drop (measured best: fewest flips, best F), keep (the detector's pose) or lower (score x fail_score)
   fail_score: 0.5
   nms_iou: 0.5           # refined detections of one part overlapping more than this are merged
   learn:                 # how templates are learnt (loop_core.pose.templates.TemplateConfig)

@@ -70,7 +70,7 @@ class PoseConfig:
     min_ncc: float = 0.35
     max_shift: float = 0.6
     max_scale: float = 1.35
-    on_fail: str = "keep"
+    on_fail: str = "drop"
     fail_score: float = 0.5
     nms_iou: float = 0.5
     learn: dict = field(default_factory=dict)
