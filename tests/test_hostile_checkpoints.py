@@ -18,13 +18,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
-from toydata import make_toy_dataset  # noqa: E402
+from toydata import make_toy_dataset, register_fcos_tiny  # noqa: E402
 
 from loop_core import io as loop_io  # noqa: E402
 from loop_core.codec import AngleCodec  # noqa: E402
 from loop_core.errors import CheckpointError, ConfigError, UserError  # noqa: E402
 from loop_core.model_io import load_model, make_meta, read_checkpoint  # noqa: E402
-from loop_core.plugins import default_registry  # noqa: E402
 from loop_core.train import TrainConfig, TrainState, _save, fit  # noqa: E402
 from loop_core.wrapper import LoopWrapper  # noqa: E402
 
@@ -34,10 +33,7 @@ LOOP = Path(sys.executable).parent / "loop"
 
 @pytest.fixture(scope="module", autouse=True)
 def registered():
-    registry = default_registry()
-    if NAME not in registry:
-        registry.add(NAME, build_fcos_tiny, CONFIG)
-    torch.set_num_threads(2)
+    register_fcos_tiny(NAME)
 
 
 @pytest.fixture(scope="module")

@@ -15,11 +15,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
-from toydata import make_toy_dataset  # noqa: E402
+from loop_fcos_tiny.plugin import CONFIG  # noqa: E402
+from toydata import make_toy_dataset, register_fcos_tiny  # noqa: E402
 
 from loop_core.model_io import load_model  # noqa: E402
-from loop_core.plugins import default_registry  # noqa: E402
 from loop_core.train import predict_oriented, read_image, train_model  # noqa: E402
 
 NAME = "fcos_tiny_pose"
@@ -29,10 +28,7 @@ TRAIN = {"epochs": 1, "freeze_backbone_epochs": 0, "batch_size": 2, "val_fractio
 
 @pytest.fixture(scope="module", autouse=True)
 def registered():
-    registry = default_registry()
-    if NAME not in registry:
-        registry.add(NAME, build_fcos_tiny, CONFIG)
-    torch.set_num_threads(2)
+    register_fcos_tiny(NAME)
 
 
 @pytest.fixture(scope="module")

@@ -13,12 +13,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
-from toydata import make_toy_dataset  # noqa: E402
+from toydata import make_toy_dataset, register_fcos_tiny  # noqa: E402
 
 from loop_core.codec import AngleCodec  # noqa: E402
 from loop_core.data.formats.native import read_dataset  # noqa: E402
 from loop_core.model_io import load_model, make_meta  # noqa: E402
-from loop_core.plugins import default_registry  # noqa: E402
 from loop_core.train import TrainConfig, fit, predict_oriented, read_image, split_frames  # noqa: E402
 from loop_core.wrapper import LoopWrapper  # noqa: E402
 
@@ -27,10 +26,7 @@ NAME = "fcos_tiny_inprocess"
 
 @pytest.fixture(scope="module", autouse=True)
 def registered():
-    registry = default_registry()
-    if NAME not in registry:
-        registry.add(NAME, build_fcos_tiny, CONFIG)
-    torch.set_num_threads(2)
+    register_fcos_tiny(NAME)
 
 
 @pytest.fixture(scope="module")

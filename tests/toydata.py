@@ -44,3 +44,17 @@ def make_toy_dataset(root: Path, scenes: int = 2, frames: int = 6, size=(128, 96
     dataset = Dataset(CLASSES, out, root, "toy")
     native.write_dataset(dataset)
     return dataset
+
+
+def register_fcos_tiny(name: str) -> None:
+    """Register the fixture plugin's FCOS detector under ``name`` in the default registry (once
+    per process) and train on 2 torch threads: what the training tests share."""
+    import torch
+    from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny
+
+    from loop_core.plugins import default_registry
+
+    registry = default_registry()
+    if name not in registry:
+        registry.add(name, build_fcos_tiny, CONFIG)
+    torch.set_num_threads(2)
