@@ -50,9 +50,9 @@ def pose_table(result: dict, per_part: bool = False) -> dict:
 def ensure_pose_stage(checkpoint: Path, labels_root: Path) -> Path:
     """``checkpoint`` itself when it carries templates, else a copy with templates learnt from
     the labels it was trained on (``runs/demo/labels``)."""
-    import torch
+    from loop_core.model_io import read_checkpoint
 
-    if "pose" in torch.load(checkpoint, map_location="cpu", weights_only=True):
+    if "pose" in read_checkpoint(checkpoint):
         return checkpoint
     from loop_core.data.formats.native import read_dataset
     from loop_core.pose.stage import add_to_checkpoint

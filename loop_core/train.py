@@ -26,7 +26,7 @@ import torch
 from loop_core.augment import AugmentConfig, augment
 from loop_core.data.model import Dataset
 from loop_core.errors import CheckpointError, ConfigError
-from loop_core.io import atomic_save_torch, atomic_write_json, remove_stale_temps
+from loop_core.io import atomic_save_torch, atomic_write_json, json_default, remove_stale_temps
 from loop_core.wrapper import LoopWrapper
 
 CHECKPOINT_LAST = "last.ckpt"
@@ -535,12 +535,8 @@ def plain(obj):
         return {plain(k): plain(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return type(obj)(plain(v) for v in obj)
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
+    if isinstance(obj, (np.ndarray, np.generic, Path)):
+        return json_default(obj)
     return obj
 
 

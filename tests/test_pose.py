@@ -248,7 +248,7 @@ def test_on_the_realistic_renderer_another_instance_another_light(tmp_path):
     from loop_core.train import read_image
 
     params = preset_params("demo")
-    params = type(params).from_dict({**_plain(params), "scenes": {"wood": 2}, "held_out": {},
+    params = type(params).from_dict({**params.to_dict(), "scenes": {"wood": 2}, "held_out": {},
                                      "frames": 12, "parts": ["battery_green", "box_yellow",
                                                              "artifact_white", "clip"]})
     generate(params, tmp_path, "t", workers=1, progress=False, contact_sheets=False)
@@ -278,16 +278,3 @@ def test_on_the_realistic_renderer_another_instance_another_light(tmp_path):
     assert np.median(centre) < 1.0 and np.median(heading) < 1.0, (np.median(centre),
                                                                   np.median(heading))
 
-
-def _plain(params):
-    from dataclasses import asdict, is_dataclass
-
-    def conv(v):
-        if is_dataclass(v):
-            return {k: conv(x) for k, x in asdict(v).items()}
-        if isinstance(v, tuple):
-            return list(v)
-        if isinstance(v, dict):
-            return {k: conv(x) for k, x in v.items()}
-        return v
-    return conv(params)

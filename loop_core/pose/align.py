@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from loop_core.pose.warp import compose, sample
+from loop_core.pose.warp import compose, sample, with_heading
 
 #: Gaussian blur (template pixels) of the coarse-to-fine levels, coarse first.
 LEVELS = (3.0, 1.5, 0.0)
@@ -241,8 +241,6 @@ def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radi
     :param radius: translation search radius, template pixels.
     :return: the best translation of each heading, in the order of ``headings``.
     """
-    from loop_core.pose.warp import sample as sample_at, with_heading
-
     edges_t, face_t, (fx, fy) = template.search_templates()
     th, tw = edges_t.shape
     r = max(1, int(round(radius / 2.0)))
@@ -253,7 +251,7 @@ def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radi
         p = with_heading(np.asarray(p0, dtype=np.float64), float(delta))
         half = p.copy()
         half[:2] *= 2.0  # two image pixels per search pixel along each template axis
-        patch = blur(sample_at(image, half, size), sigma)
+        patch = blur(sample(image, half, size), sigma)
         gu, gv = gradients(patch)
         score = cv2.matchTemplate(cv2.magnitude(gu, gv), edges_t, cv2.TM_CCOEFF_NORMED)
         if face_t is not None:
