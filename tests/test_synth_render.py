@@ -174,3 +174,18 @@ def test_tilt_and_heights_keep_ground_truth_consistent():
     alpha, obb, vis, _ = _alpha(Layout([k], [[10.0, -5.0, 0.7]]), tilted)
     mask = alpha > 0.5
     assert _iou(mask, _polygon_mask(obb_to_corners(obb)[0], mask.shape)) > 0.9
+
+
+def test_packaged_photographs_read_without_skimage_io_are_skimage_s_own_pixels():
+    """The generator reads skimage.data's files with Pillow (no skimage.io / SciPy import in the
+    workers): every photograph must be exactly what skimage.data returns."""
+    import skimage.data
+
+    from loop_core.synth import textures
+
+    for name in textures.SKIMAGE_PHOTOS:
+        fast = textures._skimage_file(name)
+        assert fast is not None, name
+        ref = getattr(skimage.data, name)()
+        assert fast.dtype == ref.dtype and fast.shape == ref.shape, name
+        np.testing.assert_array_equal(fast, ref, err_msg=name)

@@ -39,15 +39,49 @@ def _sklearn_image(name: str) -> np.ndarray:
     return img
 
 
+# skimage.data's function name -> its file in the installed package's data folder
+_SKIMAGE_FILES = {"astronaut": "astronaut.png", "chelsea": "chelsea.png", "coffee": "coffee.png",
+                  "rocket": "rocket.jpg", "camera": "camera.png", "brick": "brick.png",
+                  "grass": "grass.png", "gravel": "gravel.png",
+                  "hubble_deep_field": "hubble_deep_field.jpg", "immunohistochemistry": "ihc.png",
+                  "colorwheel": "color.png", "moon": "moon.png", "coins": "coins.png",
+                  "cell": "cell.png", "text": "text.png", "page": "page.png",
+                  "clock": "clock_motion.png"}
+
+
+def _skimage_file(name: str) -> np.ndarray | None:
+    """One of ``skimage.data``'s photographs read straight from the installed package's file with
+    Pillow, the decoder skimage's own ``imread`` uses (the same pixels, tested), without importing
+    ``skimage.io`` and SciPy (about 2 s of CPU in every generator worker); ``None`` when the
+    file is not where this version of scikit-image keeps it."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.find_spec("skimage")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    path = Path(list(spec.submodule_search_locations)[0]) / "data" / _SKIMAGE_FILES[name]
+    if not path.is_file():
+        return None
+    from PIL import Image
+
+    with Image.open(path) as im:
+        if im.mode not in ("L", "RGB", "RGBA"):
+            return None
+        return np.asarray(im)
+
+
 @lru_cache(maxsize=None)
 def photo(name: str) -> np.ndarray:
     """A packaged photograph by name (see ``PHOTOS``) as BGR ``uint8`` ``(H, W, 3)``; read-only."""
     if name in SKLEARN_PHOTOS:
         img = _sklearn_image(name)
     elif name in SKIMAGE_PHOTOS:
-        import skimage.data
+        img = _skimage_file(name)
+        if img is None:  # another layout of the package: its public loader
+            import skimage.data
 
-        img = getattr(skimage.data, name)()
+            img = getattr(skimage.data, name)()
         if img.dtype == bool:
             img = img.astype(np.uint8) * 255
         if img.ndim == 2:
