@@ -29,15 +29,19 @@ CHECKPOINT = Path(os.environ.get("LOOP_SERVO_CHECKPOINT",
 
 
 def _settings():
-    """The defaults of conf/servo.yaml as the dataclasses run_cell takes."""
+    """The defaults of conf/servo.yaml (composed as `loop servo` does: the cell's realism is the
+    demo dataset's) as the dataclasses run_cell takes."""
+    from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
+    from loop_core.paths import conf_dir
     from loop_core.servo.episode import ServoConfig
     from loop_core.servo.grasp import Gripper
     from loop_core.servo.oracle import OracleNoise
     from loop_core.servo.run import CellConfig
 
-    raw = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "servo.yaml"))
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        raw = OmegaConf.to_container(compose(config_name="servo"), resolve=True)
 
     def tuples(d):
         return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}

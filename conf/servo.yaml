@@ -40,6 +40,9 @@ servo:
                           # true detections often score 0.1-0.3 (0.3 lost most targets)
   track_score: 0.03       # least score of a detection that continues the track (near its last place,
                           # same class): views of a tracked part that score 0.03-0.09 are not misses
+  search_deg: 30.0        # before the first pick, each missed view turns the camera by this much
+                          # about its axis (the part stays in view, seen at another heading and
+                          # light); 0: hold still and wait, the paper's loop
 
 gripper:
   jaw_tol_mm: 8.0         # the true centre must be this close to the gripper centre
@@ -60,3 +63,6 @@ cell:                     # the eye-in-hand camera (the demo data's camera by de
   shadow: 0.3
   noise_sigma: 2.0        # sensor noise, grey levels
   start_offset: 0.5       # start: target centre up to this fraction of the image half-size off-centre
+  realism: ${oc.select:dataset.synth.realism,null}   # the generator's appearance effects in every view
+                          # (lamp fixed in the room, relief, per-instance variation, lens): the
+                          # dataset's own by default (the demo's: on); null or all 0: flat parts

@@ -122,6 +122,32 @@ def test_weak_views_of_a_tracked_target_are_not_misses(sim):
     assert eps[0.03].success and eps[0.03].misses == 0
 
 
+def test_search_turns_the_camera_until_the_target_is_found(sim):
+    """A detector that sees the part only at some image headings (as a model that misses a part
+    in some views): holding still never finds it, the yaw search does, then converges."""
+    oracle = OracleDetector(OracleNoise(position_px=0.5, angle_deg=0.5), np.random.default_rng(0))
+
+    def picky(image, truth):
+        det = oracle(image, truth)
+        ok = np.cos(det["obb"][:, 4] - 2.5) > 0.8  # only near image heading 2.5 rad
+        return {k: v[ok] for k, v in det.items()}
+
+    eps = {}
+    for search in (0.0, 30.0):
+        sim.reset(_start(sim, 0, 0.3))
+        cfg = ServoConfig(search_deg=search, max_steps=40)
+        eps[search] = run_episode(sim, picky, cfg, GLUE, 0)
+    assert not eps[0.0].converged and eps[0.0].misses == 41
+    assert eps[30.0].misses >= 1 and eps[30.0].trace["pose"][1, 2] != eps[30.0].trace["pose"][0, 2]
+    # found after turning (not in the first view), and the search stops once it is found:
+    # the views before the find are one yaw step apart
+    seen = ~np.isnan(eps[30.0].trace["e_t_px"])
+    first = int(np.argmax(seen))
+    assert seen.any() and first >= 1
+    yaws = eps[30.0].trace["pose"][: first + 1, 2]
+    np.testing.assert_allclose(np.mod(np.diff(yaws), 2 * np.pi), np.radians(30.0), atol=1e-9)
+
+
 def test_unknown_target_picks_the_most_confident_part_and_grasps_it(sim):
     sim.reset(_start(sim, 2, 0.5, offset=(0.0, 0.0)))
     det = OracleDetector(OracleNoise(position_px=0.5, angle_deg=0.5), np.random.default_rng(0))

@@ -78,6 +78,40 @@ def test_view_renders_the_scene(sim):
     assert image[y - 3:y + 3, x - 3:x + 3].mean() > image[5:15, 5:15].mean() + 10  # a part, not the table
 
 
+def test_realism_lights_the_parts_and_keeps_the_ground_truth():
+    """With the generator's lamp and lens (no relief: the top face stays on the table) the views
+    are the flat scene's, shaded: the part's pixels differ, the corners darken, and the ground
+    truth is the flat scene's, whatever the camera's yaw."""
+    from loop_core.synth.realism import RealismConfig
+
+    layout = Layout([part_index("box_yellow")], [[0.0, 0.0, 0.0]])
+    rz = RealismConfig(lighting=1.0, vignetting=0.3)
+    flat = EyeInHand(layout, CAM, background="homogeneous", shadow=0.0)
+    lit = EyeInHand(layout, CAM, background="homogeneous", shadow=0.0, realism=rz)
+    for yaw in (0.0, 2.0):
+        flat.reset(Pose(0.0, 0.0, yaw))
+        lit.reset(Pose(0.0, 0.0, yaw))
+        (fi, fo, fv), (li, lo, lv) = flat.view(), lit.view()
+        np.testing.assert_allclose(lo, fo, atol=1e-9)
+        np.testing.assert_allclose(lv, fv, atol=1e-9)
+        part = np.abs(li[105:135, 145:175].astype(float) - fi[105:135, 145:175]).mean()
+        assert part > 2.0  # shaded by the lamp
+        assert li[:8, :8].mean() < 0.85 * fi[:8, :8].mean()  # vignetting
+
+
+def test_relief_raises_the_top_face_and_stays_in_the_canvas_scale():
+    from loop_core.synth.realism import RealismConfig
+
+    layout = Layout([part_index("glue")], [[0.0, 0.0, 0.3]])
+    flat = EyeInHand(layout, CAM, background="black", shadow=0.0)
+    raised = EyeInHand(layout, CAM, background="black", shadow=0.0,
+                       realism=RealismConfig(relief=1.0))
+    assert raised.table.r >= CAM.scale(8.0) - 1e-9  # the canvas is fine enough for the top face
+    a, b = flat.view()[1][0], raised.view()[1][0]
+    assert b[2] > a[2] and b[3] > a[3]  # nearer the camera: larger
+    np.testing.assert_allclose(b[[0, 1, 4]], a[[0, 1, 4]], atol=1e-6)
+
+
 def test_tilted_camera_is_refused():
     with pytest.raises(ValueError, match="parallel"):
         EyeInHand(Layout([0], [[0, 0, 0]]), CAM.with_pose(tilt=(0.1, 0.0)))

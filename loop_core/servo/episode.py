@@ -55,6 +55,10 @@ class ServoConfig:
     :param acquire_score: the least score of the first pick of the target.
     :param track_score: the least score of a detection that continues the track (see the module
         docstring); detectors must return detections down to ``min(acquire_score, track_score)``.
+    :param search_deg: while no target has been picked, each missed view turns the camera about
+        its optical axis by this many degrees before the next view (a search that keeps an
+        off-centre part in view and shows it at other headings, under another part of the
+        lamp's light); 0: the camera holds still, as after a miss of a tracked target.
     """
 
     law: str = "plain"
@@ -68,6 +72,7 @@ class ServoConfig:
     symmetric_parts: tuple[str, ...] = DEFAULT_SYMMETRIC
     acquire_score: float = 0.0
     track_score: float = 0.0
+    search_deg: float = 0.0
 
     def __post_init__(self):
         if self.law not in LAWS:
@@ -205,7 +210,9 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
                 rows[k].append(np.nan)
             if steps >= cfg.max_steps:
                 break
-            steps += 1  # a miss costs a step: the camera waits for the next view
+            if track_xy is None and cfg.search_deg:  # nothing picked yet: look again, turned
+                sim.move(np.zeros(2), float(np.radians(cfg.search_deg)))
+            steps += 1  # a miss costs a step (the camera waits, or searches, for the next view)
             continue
         track_xy = image_to_table(camera, obs[:2])
         e_t = obs[:2] - sim.centre

@@ -12,6 +12,7 @@ the law's alone.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -23,6 +24,7 @@ from loop_core.servo.sim import EyeInHand, Pose, camera_to_table_velocity
 from loop_core.synth.backgrounds import FAMILIES
 from loop_core.synth.camera import Camera
 from loop_core.synth.parts import PART_NAMES, part_index
+from loop_core.synth.realism import RealismConfig
 from loop_core.synth.render import Layout, make_layout
 
 DetectorFactory = Callable[[np.random.Generator], Callable]
@@ -35,6 +37,9 @@ class CellConfig:
     :param parts: part names laid on the table in each scene (``None``: all 12).
     :param targets: the parts servoed in each scene (``None``: every part of ``parts``).
     :param noise_sigma: sensor noise of each view (grey levels).
+    :param realism: the generator's appearance effects in every view (a
+        :class:`~loop_core.synth.realism.RealismConfig` or its mapping, as ``synth.realism``;
+        ``None``: the flat parts). ``conf/servo.yaml`` sets the demo data's.
     """
 
     width: int = 640
@@ -50,8 +55,13 @@ class CellConfig:
     shadow: float = 0.3
     noise_sigma: float = 2.0
     start_offset: float = 0.5
+    realism: RealismConfig | None = None
 
     def __post_init__(self):
+        if isinstance(self.realism, Mapping):
+            object.__setattr__(self, "realism", RealismConfig(**self.realism))
+        if self.realism is not None:
+            self.realism.validate()
         for group in ("parts", "targets"):
             unknown = [n for n in (getattr(self, group) or ()) if n not in PART_NAMES]
             if unknown:
@@ -130,7 +140,7 @@ def run_cell(make_detector: DetectorFactory, cell: CellConfig = CellConfig(),
                            "poses": layout.poses.tolist()})
         sim = EyeInHand(layout, camera, background=family, background_seed=bseed,
                         shadow=cell.shadow, noise_sigma=cell.noise_sigma,
-                        rng=np.random.default_rng([seed, s, 99]))
+                        rng=np.random.default_rng([seed, s, 99]), realism=cell.realism)
         for name in targets:
             cls = part_index(name)
             where = np.nonzero(layout.parts == cls)[0]

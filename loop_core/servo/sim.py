@@ -5,7 +5,9 @@ The robot's state is the camera pose ``(x_mm, y_mm, yaw)`` over the table (the f
 ``psi`` has image heading ``psi - yaw``). The camera height and intrinsics are fixed and known,
 and the image plane stays parallel to the table (the paper's set-up). Each view is rendered by the
 generator's renderer (:class:`loop_core.synth.render.Table`, built once per scene over an extent
-that covers every pose the camera can reach), with optional sensor noise.
+that covers every pose the camera can reach), with the generator's realism effects when given
+(lighting fixed in the room, relief, per-instance variation, defocus and vignetting: the views a
+real cell sees, :mod:`loop_core.synth.realism`) and optional sensor noise.
 
 The gripper is mounted on the same flange: its centre is on the camera's optical axis and its
 jaws close along the camera's image y axis, so a camera centred on a part at image heading 0
@@ -21,6 +23,8 @@ import numpy as np
 
 from loop_core.geometry import obb_to_corners
 from loop_core.synth.camera import Camera, project
+from loop_core.synth.realism import (THICKNESS_MM, RealismConfig, apply_vignetting, defocus, defocus_sigma_px,
+                                     vignetting_map)
 from loop_core.synth.render import Layout, ShadowConfig, Table
 
 
@@ -73,12 +77,15 @@ class EyeInHand:
         covers the layout plus this margin plus the footprint's half-diagonal.
     :param noise_sigma: Gaussian sensor noise (grey levels) added to each view; 0 for none.
     :param rng: the noise generator (required when ``noise_sigma > 0``).
+    :param realism: the generator's appearance effects (``None`` or all strengths 0: the flat,
+        template-like parts); the instances' variation is drawn from ``background_seed``.
     """
 
     def __init__(self, layout: Layout, camera: Camera, start: Pose = Pose(0.0, 0.0, 0.0),
                  background="homogeneous",
                  background_seed: int = 0, reach_mm: float = 150.0, shadow: float = 0.3,
-                 noise_sigma: float = 0.0, rng: np.random.Generator | None = None):
+                 noise_sigma: float = 0.0, rng: np.random.Generator | None = None,
+                 realism: RealismConfig | None = None):
         if any(abs(t) > 1e-12 for t in camera.tilt):
             raise ValueError("EyeInHand: the image plane is parallel to the table; use tilt=(0, 0)")
         self.layout = layout
@@ -94,11 +101,20 @@ class EyeInHand:
         pad = reach_mm + half_diag + 20.0
         lo = np.floor(np.minimum(corners.min(0), [start.x_mm, start.y_mm]) - pad)
         hi = np.ceil(np.maximum(corners.max(0), [start.x_mm, start.y_mm]) + pad)
+        rz = realism if realism is not None and realism.active else None
         top = float(layout.heights.max()) if len(layout) else 0.0
+        if rz is not None and rz.relief > 0:  # the top faces are raised by the parts' thickness
+            top += max(THICKNESS_MM.values()) * rz.relief
         r = float(np.ceil(camera.scale(top) * 20) / 20)  # as the generator: >= the view's scale
         self.table = Table(layout, background, r, (*lo, *hi),
                            shadow=ShadowConfig(strength=shadow) if shadow > 0 else None,
-                           background_seed=background_seed)
+                           background_seed=background_seed, realism=rz,
+                           instance_seed=background_seed)
+        self.realism = rz
+        self._vignetting = (None if rz is None else
+                            vignetting_map(camera.width, camera.height, camera.fx, rz.vignetting))
+        self._defocus_px = (0.0 if rz is None else
+                            defocus_sigma_px(camera.height_mm, camera.fx, rz, camera.height_mm))
 
     def reset(self, pose: Pose, rng: np.random.Generator | None = None) -> None:
         """Put the camera at ``pose`` (and, if given, use ``rng`` for the sensor noise)."""
@@ -122,6 +138,8 @@ class EyeInHand:
     def view(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(image BGR uint8 (H, W, 3), ground-truth obb (N, 5) px, visibility (N,))``."""
         image, obb, vis = self.table.render(self.camera)
+        if self.realism is not None:  # the lens: the camera height is fixed, so is the blur
+            image = apply_vignetting(defocus(image, self._defocus_px), self._vignetting)
         if self.noise_sigma > 0:
             noisy = image.astype(np.float32) + self.rng.normal(0, self.noise_sigma, image.shape)
             image = np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
