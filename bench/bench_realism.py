@@ -14,6 +14,16 @@ missing, e.g. the LOOP rows after the baselines.
     python -m bench realism_ablation                          # SIFT, BOLD, labels
     LOOP_REALISM_LOOP=1 python -m bench realism_ablation      # + LOOP_10 (10 CPU min a row)
     LOOP_REALISM_LOOP=1 LOOP_REALISM_ONLY=off,all python -m bench realism_ablation
+    python -m bench realism_ablation_loop                     # LOOP_10 rows, own results file
+
+``realism_ablation_loop`` is the same protocol with LOOP_10 in every row, over the rows that
+matter for a trained detector (off, all on, and the lamp, the relief and the per-instance
+variation alone: the three effects that change a part's appearance; defocus and vignetting
+alone moved the baselines by no more than this protocol's spread), into
+``bench/results/realism_ablation_loop.{json,md}``, so the baselines-only table keeps its twelve
+rows. LOOP_10 trains as in ``make demo``: 10 fixed epochs (``train.schedule_on=steps``), with
+the demo's 20-minute safety cap raised to 90 minutes here so that a loaded machine gives the same
+model, only later.
 
 ``LOOP_REALISM_ONLY`` picks variants (``off,all,only_<effect>,all_but_<effect>``). Another
 ``LOOP_REALISM_EVERY`` gets folders of its own (``runs/realism_ablation/every<N>/``), so the
@@ -71,6 +81,8 @@ def run_variant(name: str, realism: dict, every: int, loop: bool, quick: bool = 
     only = ["sift", "bold"] + (["loop_10"] if loop else [])
     over = ["experiment=demo", f"out={base / 'runs'}", f"dataset.root={base / 'data'}",
             f"every={every}", f"only=[{','.join(only)}]", "progress=false", "qualitative=0"]
+    if loop:  # the demo's fixed 10 epochs; the clock only as a cap a loaded machine cannot hit
+        over += ["train.time_budget_min=90"]
     over += [f"dataset.synth.realism.{k}={v}" for k, v in realism.items()]
     if quick:
         over += ["dataset.synth.frames=8"]
@@ -111,6 +123,10 @@ def _figures(name: str, res: dict) -> dict:
             fig[f"{method}.{scene}.F"] = round(float(g["fscore"]), 3)
             fig[f"{method}.{scene}.mAP"] = round(float(results[scene]["mAP"]), 3)
             fig[f"{method}.{scene}.OIoU"] = round(float(g["oiou"]), 3)
+            pose = results[scene].get("pose") or {}
+            for key in ("flip_rate", "median_heading_deg", "median_centre_px"):
+                if pose.get(key) is not None:
+                    fig[f"{method}.{scene}.{key}"] = round(float(pose[key]), 4)
     return {f"{name}.{k}": v for k, v in fig.items()}
 
 
@@ -121,7 +137,13 @@ def _table(figs: dict, names: list[str]) -> str:
             ("SIFT mAP S/H", ("sift.Simple.mAP", "sift.Hard.mAP")),
             ("BOLD F S/H", ("bold.Simple.F", "bold.Hard.F")),
             ("BOLD mAP S/H", ("bold.Simple.mAP", "bold.Hard.mAP")),
-            ("LOOP_10 mAP S/H", ("loop_10.Simple.mAP", "loop_10.Hard.mAP"))]
+            ("LOOP_10 F S/H", ("loop_10.Simple.F", "loop_10.Hard.F")),
+            ("LOOP_10 mAP S/H", ("loop_10.Simple.mAP", "loop_10.Hard.mAP")),
+            ("LOOP_10 flips S/H", ("loop_10.Simple.flip_rate", "loop_10.Hard.flip_rate")),
+            ("LOOP_10 heading deg S/H", ("loop_10.Simple.median_heading_deg",
+                                         "loop_10.Hard.median_heading_deg")),
+            ("LOOP_10 centre px S/H", ("loop_10.Simple.median_centre_px",
+                                       "loop_10.Hard.median_centre_px"))]
 
     def cell(name, key):
         if isinstance(key, tuple):
@@ -132,6 +154,11 @@ def _table(figs: dict, names: list[str]) -> str:
             return "-"
         return f"{v:.4f}" if "iou" in key else f"{v:.2f}" if "px" in key else f"{v:.1f}"
 
+    def measured(key):
+        keys = key if isinstance(key, tuple) else (key,)
+        return any(figs.get(f"{n}.{k}") is not None for n in names for k in keys)
+
+    cols = [(c, k) for c, k in cols if not c.startswith("LOOP_10") or measured(k)]
     lines = ["| renderer | " + " | ".join(c for c, _ in cols) + " |",
              "| --- |" + " --- |" * len(cols)]
     for n in names:
@@ -139,20 +166,16 @@ def _table(figs: dict, names: list[str]) -> str:
     return "\n".join(lines)
 
 
-@benchmark("realism_ablation", "demo comparison per renderer: realism effects off, all on, each "
-                               "alone: label propagation, SIFT, BOLD (LOOP_10 with "
-                               "LOOP_REALISM_LOOP=1)")
-def realism_ablation(quick: bool) -> dict:
+def _ablation(quick: bool, loop: bool, default_only: str | None, table_name: str) -> dict:
     import cv2
 
     cv2.setNumThreads(1)
     rows = os.environ.get("LOOP_REALISM_ROWS", "alone")
     every = int(os.environ.get("LOOP_REALISM_EVERY", "4"))
-    loop = os.environ.get("LOOP_REALISM_LOOP", "0") not in ("0", "", "false")
     chosen = variants(rows)
-    if os.environ.get("LOOP_REALISM_ONLY"):
-        chosen = {k: v for k, v in chosen.items()
-                  if k in os.environ["LOOP_REALISM_ONLY"].split(",")}
+    only = os.environ.get("LOOP_REALISM_ONLY") or default_only
+    if only:
+        chosen = {k: v for k, v in chosen.items() if k in only.split(",")}
     if quick:
         chosen = {k: chosen[k] for k in ("off", "all")}
         every, loop = 6, False
@@ -167,6 +190,24 @@ def realism_ablation(quick: bool) -> dict:
     if not quick:
         from loop_core import report
 
-        report.write_text(RESULTS_DIR / "realism_ablation.md", table + "\n")
+        report.write_text(RESULTS_DIR / f"{table_name}.md", table + "\n")
     figures["load_avg_1min"] = round(os.getloadavg()[0], 2)
     return figures
+
+
+@benchmark("realism_ablation", "demo comparison per renderer: realism effects off, all on, each "
+                               "alone: label propagation, SIFT, BOLD (LOOP_10 with "
+                               "LOOP_REALISM_LOOP=1)")
+def realism_ablation(quick: bool) -> dict:
+    loop = os.environ.get("LOOP_REALISM_LOOP", "0") not in ("0", "", "false")
+    return _ablation(quick, loop, None, "realism_ablation")
+
+
+LOOP_ROWS = "off,all,only_lighting,only_relief,only_instance"
+
+
+@benchmark("realism_ablation_loop", "the realism ablation with LOOP_10 (10 fixed epochs) in every "
+                                    "row: off, all on, lamp / relief / instance alone; labels, "
+                                    "SIFT, BOLD in the same run")
+def realism_ablation_loop(quick: bool) -> dict:
+    return _ablation(quick, True, LOOP_ROWS, "realism_ablation_loop")
