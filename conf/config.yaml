@@ -10,6 +10,7 @@ defaults:
 seed: 0                  # seed of numpy and torch in training and evaluation (the generator has its own: dataset.synth.seed)
 progress: true           # progress bars (false: none, e.g. in logs and CI)
 runs_dir: runs           # Hydra writes each run's resolved config and log below this folder
+device: ${oc.env:LOOP_DEVICE,auto}  # where models train and predict: auto (CUDA when there is a GPU, else the CPU), cpu, cuda, cuda:N (docs/gpu.md)
 
 hydra:
   job:

@@ -19,7 +19,7 @@ from loop_core import commands
 from loop_core.registry import HOW_TO_INSTALL
 
 #: Options every command has (``conf/config.yaml``); `+key=` on one of them is a mistake.
-COMMON_OPTIONS = ("seed", "progress", "runs_dir")
+COMMON_OPTIONS = ("seed", "progress", "runs_dir", "device")
 
 
 def _usage(available: dict[str, str]) -> str:
@@ -232,6 +232,9 @@ def run_hydra(name: str, args: list[str], flags: list[str] = ()) -> int:
         try:
             if per_job_out:
                 _job_out(cfg)
+            from loop_core import device
+
+            device.set_default(cfg.get("device"))  # where models train and predict (docs/gpu.md)
             code = module.main(cfg)
         except SystemExit as exc:  # a command's own "stop with this message"
             if isinstance(exc.code, str):

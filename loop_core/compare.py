@@ -245,8 +245,12 @@ def eval_cell(predictor, dataset: Dataset, out: Path, name: str, cfg) -> dict:
 
 # -- what each cell depends on ------------------------------------------------------------------
 
-#: Options that change how a step runs, not what it computes: never inputs of a cell.
-NOT_INPUTS = {"label": ("workers",), "train": ("num_workers",)}
+#: Options that change how a step runs, not what it computes: never inputs of a cell. The
+#: device and the precision (``device``, ``train.amp``) are how a model was trained too: its
+#: checkpoint records them (``meta["trained_on"]``), and a comparison made on a GPU is reused
+#: by a rerun on a CPU (docs/gpu.md).
+NOT_INPUTS = {"label": ("workers",),
+              "train": ("num_workers", "pin_memory", "persistent_workers", "amp")}
 
 
 def _without(node, keys) -> dict:

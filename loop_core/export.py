@@ -60,7 +60,9 @@ def export_onnx(model: torch.nn.Module, meta: dict, path: str | Path, height: in
     """Export ``model`` (eval mode) to ``path`` (atomic) and write its sidecar; returns ``path``."""
     path = Path(path)
     model.eval()
-    example = torch.rand(3, height, width)
+    from loop_core.device import model_device
+
+    example = torch.rand(3, height, width).to(model_device(model))  # traced where the model is
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         with atomic_open(path, "wb") as fh:

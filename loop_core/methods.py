@@ -19,15 +19,17 @@ from loop_core.evaluation import evaluate
 Predictor = Callable[[Sequence[np.ndarray]], list]
 
 
-def loop_predictor(checkpoint: str | Path, batch_size: int = 8, wrapper_overrides=None):
+def loop_predictor(checkpoint: str | Path, batch_size: int = 8, wrapper_overrides=None,
+                   device=None):
     """``(predictor, meta)`` of a checkpoint written by ``loop train`` (wrapper options may be
-    overridden, e.g. ``{"nms": "per_expanded_class"}``)."""
+    overridden, e.g. ``{"nms": "per_expanded_class"}``), its model on ``device`` (default: the
+    process's device, :mod:`loop_core.device`)."""
     import torch
 
     from loop_core.model_io import load_model
     from loop_core.train import predict_oriented
 
-    model, wrapper, meta = load_model(checkpoint, wrapper_overrides)
+    model, wrapper, meta = load_model(checkpoint, wrapper_overrides, device=device)
 
     def predict(images):
         with torch.inference_mode():

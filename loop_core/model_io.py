@@ -125,13 +125,18 @@ def read_checkpoint(path: str | Path, keys=("model", "meta")) -> dict:
     return ckpt
 
 
-def load_model(checkpoint: str | Path, wrapper_overrides=None):
+def load_model(checkpoint: str | Path, wrapper_overrides=None, device=None):
     """``(model in eval mode, wrapper, meta)`` from a checkpoint written by ``loop train``
     (the wrapper carries the checkpoint's pose stage when it has one).
 
     :param wrapper_overrides: wrapper options to change at inference (e.g. ``{"nms":
         "per_expanded_class"}`` for the ablation); the rest come from the checkpoint.
+    :param device: where the model runs (``auto``, ``cpu``, ``cuda``, ``cuda:N``; default: the
+        process's device, :mod:`loop_core.device`). The checkpoint is read onto the CPU whatever
+        device trained it (``meta["trained_on"]``), then the model is moved.
     """
+    from loop_core import device as devices
+
     path = Path(checkpoint)
     ckpt = read_checkpoint(path)
     meta = ckpt["meta"]
@@ -147,6 +152,7 @@ def load_model(checkpoint: str | Path, wrapper_overrides=None):
     wrapper.attach_pose(ckpt.get("pose"))
     model = build_detector(meta["detector"], codec)
     model.load_state_dict(ckpt["model"])
+    model.to(devices.resolve(device))
     model.eval()
     return model, wrapper, meta
 

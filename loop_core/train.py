@@ -5,7 +5,15 @@ A detector plugin's module follows torchvision's detection contract (see
 epochs (the paper's schedule), shows a progress bar with the losses, validates mAP in oriented
 space each epoch, writes atomic checkpoints each epoch and resumes a killed run. Launched with
 ``torchrun --nproc-per-node N``, it trains with ``torch.distributed`` (gloo on the CPU, nccl on
-GPUs).
+GPUs, each rank on ``cuda:$LOCAL_RANK``).
+
+Device, workers and precision (``loop_core.device``, docs/gpu.md): the model trains on the run's
+``device`` (the CPU or a CUDA device); DataLoader workers, pinned memory and mixed precision are
+``train.num_workers``, ``train.pin_memory`` and ``train.amp``, whose ``auto`` values keep the CPU
+path exactly as it was (no worker, no pinning, float32). Every sample's augmentation and the
+epoch's order are functions of ``(seed, epoch, index)`` alone, so any number of workers gives
+the same batches and a resumed run continues as the uninterrupted one. Checkpoints hold CPU
+tensors and record the device in ``meta["trained_on"]``.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ import cv2
 import numpy as np
 import torch
 
+from loop_core import device as devices
 from loop_core.augment import AugmentConfig, augment
 from loop_core.data.model import Dataset
 from loop_core.errors import CheckpointError, ConfigError
@@ -54,7 +63,13 @@ class TrainConfig:
     :param val_fraction: every ``round(1/val_fraction)``-th frame of the training scenes is held
         out for validation (the paper's 80/20 split); 0 disables validation.
     :param val_max_frames: at most this many validation frames (evenly spaced).
-    :param num_workers: DataLoader worker processes.
+    :param num_workers: DataLoader worker processes, or ``auto``: 0 on the CPU (a worker would
+        take a core from training: the CPU path is unchanged), ``min(8, CPUs / processes - 1)``
+        on a GPU (see :func:`loop_core.device.resolve_num_workers`).
+    :param pin_memory: page-locked batches for a fast copy to the GPU (``auto``: on CUDA only).
+    :param persistent_workers: keep the workers alive from one epoch to the next (with workers).
+    :param amp: mixed precision: ``auto`` (bf16 on a CUDA device that supports it, else fp16
+        with a gradient scaler; off on the CPU), ``off``, ``bf16`` or ``fp16`` (CUDA only).
     :param grad_clip: clip the gradient norm to this (0: off).
     :param visibility_threshold: instances less visible than this are not targets.
     :param augment: :class:`loop_core.augment.AugmentConfig` fields, or ``None`` for none.
@@ -72,7 +87,10 @@ class TrainConfig:
     schedule_on: str = "time"
     val_fraction: float = 0.2
     val_max_frames: int = 200
-    num_workers: int = 0
+    num_workers: int | str = "auto"
+    pin_memory: bool | str = "auto"
+    persistent_workers: bool = True
+    amp: str = "auto"
     grad_clip: float = 10.0
     visibility_threshold: float = 0.5
     augment: dict | None = field(default_factory=dict)
@@ -105,7 +123,7 @@ class TrainConfig:
             return is_int(v) or (isinstance(v, (float, np.floating)) and math.isfinite(v))
 
         for key, low in (("epochs", 1), ("batch_size", 1), ("freeze_backbone_epochs", 0),
-                         ("warmup_steps", 0), ("num_workers", 0), ("val_max_frames", 1)):
+                         ("warmup_steps", 0), ("val_max_frames", 1)):
             if not is_int(getattr(self, key)) or getattr(self, key) < low:
                 bad(key, f"a whole number >= {low}")
         for key in ("lr", "weight_decay", "grad_clip", "min_lr_factor", "val_fraction",
@@ -119,6 +137,14 @@ class TrainConfig:
         if not 0 <= self.visibility_threshold <= 1 or not self.min_lr_factor <= 1:
             bad("visibility_threshold" if self.visibility_threshold > 1 else "min_lr_factor",
                 "a fraction in [0, 1]")
+        if not (self.num_workers == "auto" or (is_int(self.num_workers) and self.num_workers >= 0)):
+            bad("num_workers", "auto or a whole number >= 0 (0: load in the training process)")
+        if not (self.pin_memory == "auto" or isinstance(self.pin_memory, bool)):
+            bad("pin_memory", "auto, true or false")
+        if not isinstance(self.persistent_workers, bool):
+            bad("persistent_workers", "true or false")
+        if self.amp not in devices.AMP_MODES:
+            bad("amp", " or ".join(devices.AMP_MODES))
         if self.lr_schedule not in ("constant", "cosine"):
             bad("lr_schedule", "constant or cosine")
         if self.schedule_on not in SCHEDULE_ON:
@@ -130,10 +156,17 @@ class TrainConfig:
 
 # -- data ------------------------------------------------------------------------------------
 
-def bgr_to_tensor(image: np.ndarray) -> torch.Tensor:
-    """HxWx3 uint8 BGR -> float32 (3,H,W) RGB in [0,1] (the detectors' input)."""
+def bgr_to_tensor(image: np.ndarray, device=None) -> torch.Tensor:
+    """HxWx3 uint8 BGR -> float32 (3,H,W) RGB in [0,1] (the detectors' input).
+
+    :param device: where the tensor goes (default: the CPU); the uint8 image is copied there
+        first (a quarter of the bytes) and converted on the device.
+    """
     rgb = np.ascontiguousarray(image[:, :, ::-1])
-    return torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
+    tensor = torch.from_numpy(rgb)
+    if device is not None and torch.device(device).type != "cpu":
+        tensor = tensor.to(device)
+    return tensor.permute(2, 0, 1).float().div_(255.0)
 
 
 def read_image(path: Path) -> np.ndarray:
@@ -169,7 +202,10 @@ class DetectionSamples(torch.utils.data.Dataset):
     """Frames of a LOOP dataset as detector samples: ``(image tensor, {"boxes", "labels"})``.
 
     Augmentation (when given) is drawn from a generator seeded by ``(seed, epoch, index)``, so a
-    run is reproducible whatever the number of workers; call :meth:`set_epoch` each epoch.
+    run is reproducible whatever the number of workers. An item is asked for by its index (the
+    epoch of :meth:`set_epoch`) or by an ``(epoch, index)`` pair, what :class:`EpochIndices`
+    yields: persistent workers hold their own copy of this object, which ``set_epoch`` in the
+    training process does not reach.
     """
 
     def __init__(self, dataset: Dataset, items, wrapper: LoopWrapper,
@@ -188,12 +224,15 @@ class DetectionSamples(torch.utils.data.Dataset):
         si, fi = self.items[index]
         return self.dataset.scenes[si].frames[fi]
 
-    def __getitem__(self, index: int):
+    def __getitem__(self, index):
+        epoch = self.epoch
+        if isinstance(index, tuple):
+            epoch, index = index
         frame = self.frame(index).visible(self.visibility_threshold)
         image = read_image(self.dataset.image_path(frame))
         obb, cls = frame.obb, frame.cls
         if self.augment_cfg is not None:
-            rng = np.random.default_rng([self.seed, self.epoch, index])
+            rng = np.random.default_rng([self.seed, epoch, index])
             donor = None
             if self.augment_cfg.paste_prob > 0 and len(self) > 1:
                 other = self.frame(int(rng.integers(len(self))))
@@ -215,17 +254,124 @@ def collate(batch):
     return list(images), list(targets)
 
 
+class EpochShuffle(torch.utils.data.Sampler):
+    """A permutation of ``range(n)`` that depends on ``(seed, epoch)`` alone.
+
+    It is the order every LOOP run had before workers existed, so the CPU path keeps its batches:
+    the loader shuffled with ``torch.Generator().manual_seed(seed * 1000 + epoch)``, and two
+    iterators were made of it each epoch (``tqdm.auto`` makes one in its constructor and drops
+    it), each drawing its workers' base seed from that generator before the permutation. Here the
+    two draws are made explicitly, and no loader state is involved: a loader with persistent
+    workers (which draws no base seed after its first epoch) shuffles as one without, and a
+    resumed run as the uninterrupted one.
+    """
+
+    def __init__(self, n: int, seed: int):
+        self.n, self.seed, self.epoch = int(n), int(seed), 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        generator = torch.Generator().manual_seed(self.seed * 1000 + self.epoch)
+        for _ in range(2):  # the base seeds of the two iterators (see above)
+            torch.empty((), dtype=torch.int64).random_(generator=generator)
+        yield from torch.randperm(self.n, generator=generator).tolist()
+
+
+class EpochIndices(torch.utils.data.Sampler):
+    """``(epoch, index)`` pairs of a sampler with ``set_epoch`` (:class:`EpochShuffle`,
+    ``DistributedSampler``): each item carries its epoch to whichever worker loads it."""
+
+    def __init__(self, base):
+        self.base, self.epoch = base, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+        self.base.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __iter__(self):
+        epoch = self.epoch
+        for index in self.base:
+            yield epoch, index
+
+
+def _worker_init(_worker_id: int) -> None:
+    """A DataLoader worker: one OpenCV thread (the workers are the parallelism)."""
+    cv2.setNumThreads(1)
+
+
+def make_loader(samples: DetectionSamples, cfg: TrainConfig, seed: int, device: torch.device,
+                rank: int = 0, world: int = 1):
+    """The training DataLoader: shuffled by ``(seed, epoch)`` (split over the ranks when
+    distributed), ``cfg.num_workers`` workers (``auto`` resolved for ``device``), pinned memory
+    and persistent workers as configured. Call ``loader.sampler.set_epoch(epoch)`` each epoch.
+
+    :return: ``(loader, number of workers, pinned)``.
+    """
+    if world > 1:
+        base = torch.utils.data.distributed.DistributedSampler(samples, world, rank, seed=seed)
+    else:
+        base = EpochShuffle(len(samples), seed)
+    workers = devices.resolve_num_workers(cfg.num_workers, device, world)
+    pin = devices.resolve_pin_memory(cfg.pin_memory, device)
+    extra = {}
+    if workers:
+        extra = {"persistent_workers": bool(cfg.persistent_workers), "worker_init_fn": _worker_init}
+    loader = torch.utils.data.DataLoader(
+        samples, batch_size=cfg.batch_size, sampler=EpochIndices(base), num_workers=workers,
+        collate_fn=collate, generator=torch.Generator().manual_seed(seed), drop_last=False,
+        pin_memory=pin, **extra)
+    return loader, workers, pin
+
+
 # -- distributed -----------------------------------------------------------------------------
 
-def distributed_setup() -> tuple[int, int]:
-    """Join the process group when launched by ``torchrun``; ``(rank, world_size)``."""
+def training_device(spec=None) -> torch.device:
+    """The device this process trains on (``spec``: a ``device`` option, ``None``: the process
+    default). Under ``torchrun`` (``WORLD_SIZE`` > 1) a CUDA run puts each rank on
+    ``cuda:$LOCAL_RANK`` (made the current device); ``cuda:N`` is refused there, since every rank
+    would take the same card (choose cards with ``CUDA_VISIBLE_DEVICES``)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return devices.resolve(spec)
+    text = devices.default_spec() if spec is None else devices.parse(spec)
+    if text == "cpu" or (text == "auto" and not torch.cuda.is_available()):
+        return torch.device("cpu")
+    if ":" in text:
+        raise ConfigError(f"device={text} under torchrun ({world} processes): each rank trains on "
+                          f"cuda:$LOCAL_RANK; use device=cuda (or auto) and pick the cards with "
+                          f"CUDA_VISIBLE_DEVICES")
+    devices.resolve("cuda")  # no CUDA here: the error that says so
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    count = torch.cuda.device_count()
+    if local >= count:
+        raise ConfigError(f"LOCAL_RANK={local}, but this node has {count} CUDA device(s): start at "
+                          f"most {count} processes per node (torchrun --nproc-per-node {count})")
+    torch.cuda.set_device(local)
+    return torch.device("cuda", local)
+
+
+def distributed_setup(device=None) -> tuple[int, int]:
+    """Join the process group when launched by ``torchrun``; ``(rank, world_size)``.
+
+    :param device: the device this process trains on (:func:`training_device`): nccl for CUDA,
+        gloo for the CPU (default: the process's training device).
+    """
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return 0, 1
     import torch.distributed as dist
 
     if not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        device = training_device() if device is None else torch.device(device)
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     return dist.get_rank(), world
 
 
@@ -274,10 +420,11 @@ def predict_oriented(model: torch.nn.Module, wrapper: LoopWrapper, images: Itera
     :param refine: run the wrapper's pose stage (when it has one) on each image.
     """
     model.eval()
+    device = devices.model_device(model)
     out, batch = [], []
 
     def flush():
-        for im, raw in zip(batch, model([bgr_to_tensor(im) for im in batch])):
+        for im, raw in zip(batch, model([bgr_to_tensor(im, device) for im in batch])):
             out.append(wrapper.decode(raw["boxes"].cpu().numpy(), raw["labels"].cpu().numpy(),
                                       raw["scores"].cpu().numpy(), image=im if refine else None))
         batch.clear()
@@ -307,23 +454,32 @@ def validate(model, wrapper: LoopWrapper, dataset: Dataset, items, visibility_th
 def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: TrainConfig,
         out_dir: str | Path, meta: dict, seed: int = 0, resume: bool = False,
         progress: bool = True, log: Callable[[str], None] = print,
-        extras: dict | None = None) -> TrainState:
+        extras: dict | None = None, device=None) -> TrainState:
     """Train ``model`` on ``dataset`` (oriented labels), checkpointing to ``out_dir``.
 
     :param meta: what rebuilds the model from a checkpoint alone (detector name and config,
-        codec, class table, wrapper config); stored in every checkpoint.
+        codec, class table, wrapper config); stored in every checkpoint, with
+        ``meta["trained_on"]`` (device, precision, processes) added here.
     :param resume: continue from ``out_dir/last.ckpt`` when it exists.
     :param extras: more entries of every checkpoint (e.g. ``{"pose": templates}``), plain values
         and tensors only.
+    :param device: ``auto``, ``cpu``, ``cuda`` or ``cuda:N`` (default: the process's device,
+        see :mod:`loop_core.device`); the model is moved there.
     :return: the final :class:`TrainState` (history of losses and validation mAP per epoch).
     """
     from tqdm.auto import tqdm
 
-    rank, world = distributed_setup()
+    device = training_device(device)
+    rank, world = distributed_setup(device)
+    amp = devices.resolve_amp(cfg.amp, device)
     seed_everything(seed + rank)
     out_dir = Path(out_dir)
     state = TrainState()
+    model.to(device)
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True  # one camera: the same input size every step
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scaler = torch.amp.GradScaler("cuda") if amp == "fp16" else None
     last = out_dir / CHECKPOINT_LAST
     if rank == 0:  # what a kill during a checkpoint write left behind (never a final name)
         for name in (CHECKPOINT_LAST, CHECKPOINT_BEST, "history.json", "meta.json"):
@@ -331,9 +487,13 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
     if resume and last.is_file():
         ckpt = read_resume_checkpoint(last, meta)
         model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
+        optimizer.load_state_dict(ckpt["optimizer"])  # its state follows the parameters' device
         state = TrainState(**ckpt["state"])
         torch.set_rng_state(ckpt["torch_rng"])
+        if device.type == "cuda" and "cuda_rng" in ckpt:
+            torch.cuda.set_rng_state(ckpt["cuda_rng"], device)
+        if scaler is not None and "scaler" in ckpt:
+            scaler.load_state_dict(ckpt["scaler"])
         if rank == 0:
             log(f"resumed from {last} after epoch {state.epoch} (step {state.step})")
     if state.epoch >= cfg.epochs:
@@ -342,19 +502,23 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
     train_items, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
     aug = AugmentConfig(**cfg.augment) if cfg.augment is not None else None
     samples = DetectionSamples(dataset, train_items, wrapper, aug, seed, cfg.visibility_threshold)
-    sampler = None
-    if world > 1:
-        sampler = torch.utils.data.distributed.DistributedSampler(samples, world, rank, seed=seed)
-    generator = torch.Generator().manual_seed(seed)
-    loader = torch.utils.data.DataLoader(
-        samples, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler,
-        num_workers=cfg.num_workers, collate_fn=collate, generator=generator, drop_last=False)
+    loader, workers, pinned = make_loader(samples, cfg, seed, device, rank, world)
+    meta["trained_on"] = {**devices.info(device), "amp": amp, "processes": world,
+                          "num_workers": workers}
     net = model
     if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=True)
     total_steps = cfg.epochs * len(loader)
     budget_s = 60.0 * cfg.time_budget_min if cfg.time_budget_min else math.inf
 
+    if rank == 0:
+        log(f"device {devices.describe(device)}; precision "
+            f"{'float32' if amp == 'off' else amp + ' autocast' + (' + grad scaler' if scaler else '')}; "
+            f"{workers} data-loading worker(s)" + (", pinned memory" if pinned else "")
+            + (f"; {world} processes ({'nccl' if device.type == 'cuda' else 'gloo'})"
+               if world > 1 else ""))
     # The paper freezes an ImageNet backbone while the new head settles; a backbone that starts
     # from random weights has nothing to protect, so it trains from the first step.
     if rank == 0 and cfg.schedule_on == "steps":
@@ -369,40 +533,63 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
         if world == 1:  # DDP needs a fixed set of trainable parameters: it drops their grads instead
             _set_backbone_trainable(model, not frozen)
         samples.set_epoch(epoch)
-        if sampler is not None:
-            sampler.set_epoch(epoch)
-        # The generator is reseeded per epoch so a resumed run shuffles as the uninterrupted one.
-        generator.manual_seed(seed * 1000 + epoch)
+        # The order is a function of (seed, epoch): a resumed run shuffles as the uninterrupted one.
+        loader.sampler.set_epoch(epoch)
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
         model.train()
         sums: dict[str, float] = {}
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}" + (" (backbone frozen)" if frozen else ""),
+        # a bar beside the loader, not around it: tqdm.auto would make (and drop) an iterator of
+        # it, which starts and stops the workers once more
+        bar = tqdm(total=len(loader),
+                   desc=f"epoch {epoch + 1}/{cfg.epochs}" + (" (backbone frozen)" if frozen else ""),
                    disable=not progress or rank != 0, leave=False, dynamic_ncols=True)
         started = time.perf_counter()
         out_of_time, seen = False, 0
-        for images, targets in bar:
+        for images, targets in loader:
             factor = _lr_factor(cfg, state, total_steps)
             for group in optimizer.param_groups:
                 group["lr"] = cfg.lr * factor
-            losses = net(images, targets)
+            images, targets = devices.to_device(images, targets, device)
+            with devices.autocast(amp, device):
+                losses = net(images, targets)
             loss = sum(losses.values())
-            if not torch.isfinite(loss):
+            # one read-back per step: the total and each term (a GPU is synchronised once)
+            values = torch.cat([loss.detach().float().reshape(-1)]
+                               + [v.detach().float().reshape(-1) for v in losses.values()]).tolist()
+            if not all(math.isfinite(v) for v in values):
+                hint = (f" (mixed precision {amp}: try train.amp=off, or bf16 where the card has it)"
+                        if amp != "off" else "")
                 raise FloatingPointError(f"non-finite loss at epoch {epoch + 1}, step {state.step}: "
-                                         f"{ {k: float(v) for k, v in losses.items()} }")
+                                         f"{dict(zip(losses, values[1:]))}{hint}")
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            if scaler is not None:
+                scaler.scale(loss).backward()
+            else:
+                loss.backward()
             if world > 1 and frozen:
                 _drop_backbone_grads(model)
+            if scaler is not None:
+                scaler.unscale_(optimizer)  # clip the true gradients
             if cfg.grad_clip:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            optimizer.step()
+            if scaler is not None:
+                scaler.step(optimizer)  # skipped when the scaled gradients overflowed
+                scaler.update()
+            else:
+                optimizer.step()
             state.step += 1
             seen += len(images)
-            for k, v in losses.items():
-                sums[k] = sums.get(k, 0.0) + float(v.detach())
-            bar.set_postfix(loss=f"{float(loss.detach()):.3f}", lr=f"{cfg.lr * factor:.1e}")
+            for k, v in zip(losses, values[1:]):
+                sums[k] = sums.get(k, 0.0) + v
+            bar.update(1)
+            bar.set_postfix(loss=f"{values[0]:.3f}", lr=f"{cfg.lr * factor:.1e}")
             if state.elapsed_s + time.perf_counter() - started > budget_s:
                 out_of_time = True
                 break
+        bar.close()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
         epoch_s = time.perf_counter() - started
         state.elapsed_s += epoch_s
         state.epoch = epoch + 1
@@ -410,6 +597,8 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
         record = {"epoch": state.epoch, "steps": state.step, "elapsed_s": round(state.elapsed_s, 1),
                   "images_per_s": round(seen / max(epoch_s, 1e-9), 2),
                   "losses": {k: v / batches for k, v in sums.items()}}
+        if device.type == "cuda":
+            record["gpu_mem_mib"] = devices.peak_memory_mib(device)
         if rank == 0:
             if val_items:
                 result = validate(model, wrapper, dataset, val_items, cfg.visibility_threshold)
@@ -417,13 +606,15 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
                     record["val_mAP"] = float(result["mAP"])
                     _store_score_threshold(meta, record, result)
             state.history.append(record)
-            _save(out_dir, model, optimizer, state, meta, record.get("val_mAP"), extras)
+            _save(out_dir, model, optimizer, state, meta, record.get("val_mAP"), extras, scaler)
             log(f"epoch {state.epoch}/{cfg.epochs}: "
                 + ", ".join(f"{k} {v:.3f}" for k, v in record["losses"].items())
                 + (f", val mAP {record['val_mAP']:.3f}" if "val_mAP" in record else "")
                 + (f", val F {record['val_fscore']:.3f} at score >= {record['val_score_threshold']:g}"
                    if "val_fscore" in record else "")
-                + f" ({record['images_per_s']:.1f} img/s, {state.elapsed_s / 60:.1f} min)")
+                + f" ({record['images_per_s']:.1f} img/s, {state.elapsed_s / 60:.1f} min"
+                + (f", {record['gpu_mem_mib']:.0f} MiB GPU" if "gpu_mem_mib" in record else "")
+                + ")")
         if out_of_time:
             if rank == 0:
                 if cfg.schedule_on == "steps":
@@ -443,8 +634,12 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
 
 def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cfg, out_dir,
                 seed: int = 0, resume: bool = False, progress: bool = True,
-                log: Callable[[str], None] = print, preset: str | None = None) -> TrainState:
+                log: Callable[[str], None] = print, preset: str | None = None,
+                device=None) -> TrainState:
     """Build the plugin's detector, codec and wrapper from configs and :func:`fit` it.
+
+    :param device: where to train (``auto``, ``cpu``, ``cuda``, ``cuda:N``; default: the
+        process's device, :mod:`loop_core.device`).
 
     :param preset: the detector preset the user picked (``yolov3_tiny``), named in the log and
         stored in the checkpoint's meta (``detector_preset``); default: the plugin's name.
@@ -480,7 +675,7 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     if pose is not None:
         extras["pose"] = pose
     state = fit(model, wrapper, dataset, cfg, out_dir, meta, seed=seed, resume=resume,
-                progress=progress, log=log, extras=extras)
+                progress=progress, log=log, extras=extras, device=device)
     if int(os.environ.get("RANK", "0")) == 0:
         atomic_write_json(done, asdict(state))
     return state
@@ -568,16 +763,28 @@ def read_resume_checkpoint(path: Path, meta: dict) -> dict:
 
 
 def _save(out_dir: Path, model, optimizer, state: TrainState, meta: dict, val_map,
-          extras: dict | None = None) -> None:
+          extras: dict | None = None, scaler=None) -> None:
     """Write ``best.ckpt`` (when this epoch is the best so far, or without validation) and then
     ``last.ckpt``, each atomically. ``state.best_map`` is updated before either is written and
     ``best.ckpt`` goes first, so after a kill at any point ``last.ckpt``'s ``best_map`` is never
-    above the score of the ``best.ckpt`` on disk, and a resumed run never replaces a better one."""
+    above the score of the ``best.ckpt`` on disk, and a resumed run never replaces a better one.
+
+    Every tensor is written on the CPU (a model trained on a GPU loads on a machine without one);
+    a CUDA run adds its CUDA generator's state (``cuda_rng``) and an fp16 run its gradient
+    scaler's (``scaler``), for an exact resume."""
     is_best = val_map is None or val_map > state.best_map
     if val_map is not None and is_best:
         state.best_map = float(val_map)
-    ckpt = {**plain(extras or {}), "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+    weights, moments = model.state_dict(), optimizer.state_dict()
+    on = devices.model_device(model)
+    if on.type != "cpu":
+        weights, moments = devices.to_cpu(weights), devices.to_cpu(moments)
+    ckpt = {**plain(extras or {}), "model": weights, "optimizer": moments,
             "state": plain(asdict(state)), "meta": plain(meta), "torch_rng": torch.get_rng_state()}
+    if on.type == "cuda":
+        ckpt["cuda_rng"] = torch.cuda.get_rng_state(on)
+    if scaler is not None:
+        ckpt["scaler"] = scaler.state_dict()
     if is_best:
         atomic_save_torch({k: v for k, v in ckpt.items() if k != "optimizer"},
                           out_dir / CHECKPOINT_BEST)

@@ -11,7 +11,12 @@ time_budget_min: null     # minutes; training stops (with a checkpoint) when it 
 schedule_on: time         # what the cosine decay follows: time (the budget's elapsed fraction) or steps (epochs; the budget is then only a cap)
 val_fraction: 0.2         # the paper's 80/20 split of the training scenes' frames
 val_max_frames: 200
-num_workers: 0
+num_workers: auto         # DataLoader worker processes; auto: 0 on the CPU (the training process loads:
+                          # a worker would take one of its cores), min(8, CPUs - 1) per process on a GPU
+pin_memory: auto          # page-locked batches for a fast copy to the GPU (auto: on CUDA only)
+persistent_workers: true  # workers live from one epoch to the next (with num_workers > 0)
+amp: auto                 # mixed precision: auto (bf16 on a CUDA card that has it, else fp16 + grad
+                          # scaler; float32 on the CPU), off, bf16, fp16 (CUDA only). docs/gpu.md
 grad_clip: 10.0
 visibility_threshold: ${oc.select:dataset.visibility_threshold,0.5}  # less visible instances are not targets
 augment:

@@ -25,6 +25,9 @@ def main(cfg) -> int:
     if not scenes:
         raise SystemExit(f"no held-out scenes in {cfg.dataset.root}: pass scenes=[...]")
     if cfg.checkpoint is not None:
+        from loop_core.device import announce
+
+        announce()
         predictor, meta = loop_predictor(cfg.checkpoint, wrapper_overrides=cfg.wrapper)
         check_class_table(meta, dataset, cfg.checkpoint)
         name = Path(cfg.checkpoint).parent.name

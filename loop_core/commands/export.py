@@ -14,6 +14,7 @@ def compare_with_onnxruntime(model, onnx_path, meta, height: int, width: int,
     import onnxruntime as ort
     import torch
 
+    from loop_core.device import model_device
     from loop_core.export import postprocess
 
     bgr = None
@@ -28,7 +29,7 @@ def compare_with_onnxruntime(model, onnx_path, meta, height: int, width: int,
         image = torch.from_numpy(np.random.default_rng(seed).random((3, height, width),
                                                                     dtype=np.float32))
     with torch.no_grad():
-        ref = model([image])[0]
+        ref = {k: v.cpu() for k, v in model([image.to(model_device(model))])[0].items()}
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     boxes, labels, scores = session.run(None, {"image": image.numpy()})
     if len(boxes) != len(ref["boxes"]):
@@ -46,6 +47,9 @@ def main(cfg) -> int:
     from loop_core.export import export_onnx, sidecar_path, write_pose_templates
     from loop_core.model_io import load_model
 
+    from loop_core.device import announce
+
+    announce()
     model, wrapper, meta = load_model(cfg.checkpoint)
     path = export_onnx(model, meta, cfg.out, int(cfg.height), int(cfg.width), int(cfg.opset))
     print(f"wrote {path} and {sidecar_path(path)}")

@@ -144,6 +144,9 @@ def main(cfg) -> int:
     from loop_core.methods import loop_predictor
     from loop_core.model_io import classes_of
 
+    from loop_core.device import announce
+
+    announce()
     predictor, meta = loop_predictor(cfg.checkpoint, batch_size=int(cfg.batch_size))
     names = [c.name for c in classes_of(meta)]
     threshold, how = resolve_threshold(cfg.score_threshold, meta)

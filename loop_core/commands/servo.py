@@ -13,6 +13,9 @@ def make_detector_factory(cfg, score_floor: float):
     from loop_core.servo.oracle import OracleDetector, OracleNoise
 
     if cfg.checkpoint:
+        from loop_core.device import announce
+
+        announce()
         det = checkpoint_detector(cfg.checkpoint, score_floor)
         return (lambda rng: det), {"kind": "checkpoint", "checkpoint": str(cfg.checkpoint),
                                    "score_floor": score_floor}

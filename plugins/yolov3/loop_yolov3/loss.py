@@ -91,7 +91,8 @@ def assign_targets(targets: list[dict], anchors: torch.Tensor, strides, shapes) 
     batch = torch.cat([torch.full((len(t["boxes"]),), i, dtype=torch.long, device=device)
                        for i, t in enumerate(targets)])
     wh = (boxes[:, 2:] - boxes[:, :2]).clamp(min=1e-3)
-    best = _wh_iou(wh, anchors).argmax(1) if len(boxes) else torch.zeros(0, dtype=torch.long)
+    best = (_wh_iou(wh, anchors).argmax(1) if len(boxes)
+            else torch.zeros(0, dtype=torch.long, device=device))
     centre = (boxes[:, :2] + boxes[:, 2:]) / 2
     out = []
     for level, (stride, (h, w)) in enumerate(zip(strides, shapes)):
@@ -154,6 +155,9 @@ def yolo_loss(preds: dict[int, tuple], targets: list[dict], anchors: torch.Tenso
     if box_loss not in ("giou", "mse"):
         raise ValueError(f"detector.box_loss={box_loss!r}: choose one of giou, mse")
     w = {**DEFAULT_WEIGHTS, **(weights or {})}
+    # in float32 under mixed precision too: box centres of a 416 px input need more than bf16's
+    # 8 bits (a no-op for float32 maps)
+    preds = {s: (p.float(), pc.float()) for s, (p, pc) in preds.items()}
     strides = sorted(preds)
     num_a = anchors.shape[0] // len(strides)
     shapes = [tuple(preds[s][0].shape[2:4]) for s in strides]
