@@ -8,7 +8,7 @@ PIP := $(PY) -m pip --disable-pip-version-check
 PLUGINS := plugins/yolov3 plugins/ssd plugins/fasterrcnn baselines/sift baselines/bold
 PYTEST_ARGS ?=
 
-.PHONY: install demo test test-slow bench clean-venv
+.PHONY: install demo test test-slow bench wheels clean-venv
 
 install: $(VENV)/.loop-installed
 
@@ -41,6 +41,16 @@ test-slow: install
 
 bench: install
 	$(PY) -m bench $(BENCH_ARGS)
+
+# The wheels a GPU machine without a package registry lacks (its image has PyTorch but no Hydra):
+# pure-Python wheels into .wheels/ (ignored), which bench/device_check.sh installs with --no-index
+# (docs/gpu.md). Carry .wheels with the tree to that machine.
+WHEELS := .wheels
+HYDRA_WHEELS := hydra-core==1.3.8 omegaconf==2.3.1
+wheels: | $(PY)
+	$(PIP) download -q --no-deps --only-binary=:all: -d $(WHEELS) $(HYDRA_WHEELS)
+	$(PIP) wheel -q --no-deps -w $(WHEELS) antlr4-python3-runtime==4.9.3
+	ls $(WHEELS)
 
 clean-venv:
 	rm -rf $(VENV)

@@ -7,6 +7,9 @@ import os
 import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# The suite trains on the CPU wherever it runs (its exactness tests are CPU facts: a GPU's sums are
+# not bit-reproducible); tests/test_device.py names `cuda` where it means the GPU.
+os.environ.setdefault("LOOP_DEVICE", "cpu")
 
 
 @pytest.fixture

@@ -96,7 +96,7 @@ def test_cpu_is_always_there():
 def test_auto_takes_cuda_when_there_is_one():
     want = "cuda" if HAS_CUDA else "cpu"
     assert devices.resolve("auto").type == want
-    assert devices.resolve().type == want  # the process default is auto
+    assert devices.resolve().type == "cpu"  # this suite's default (conftest: LOOP_DEVICE=cpu)
 
 
 @no_cuda
