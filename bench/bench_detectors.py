@@ -78,9 +78,18 @@ def synthetic_batch(n: int, h: int, w: int, seed: int = 0):
 
 
 def measure(name: str, quick: bool = False) -> dict:
-    """Figures of one model, in this process: latency (ms/frame), train images/s, peak RSS (MiB)."""
+    """Figures of one model, in this process: latency (ms/frame), train images/s, peak RSS (MiB),
+    on the device of ``LOOP_DEVICE`` (default auto: a GPU when there is one; docs/gpu.md)."""
     import numpy as np
     import torch
+
+    from loop_core.device import resolve
+
+    device = resolve()
+
+    def sync():  # device work is asynchronous: the clock is read once it is done
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
 
     torch.set_num_threads(1 if quick else THREADS)
     torch.manual_seed(0)
@@ -97,16 +106,21 @@ def measure(name: str, quick: bool = False) -> dict:
         wh = torch.cat([t["boxes"] for t in targets]).numpy()
         model.prepare(wh[:, 2:] - wh[:, :2], (480, 640))
     out = {"params_M": round(sum(p.numel() for p in model.parameters()) / 1e6, 2)}
+    if device.type != "cpu":
+        out["device"] = str(device)
+    model.to(device)
     model.eval()
     repeats = 1 if quick else 5
     with torch.no_grad():
         for label, (h, w) in sizes.items():
-            frame = [torch.rand(3, h, w)]
+            frame = [torch.rand(3, h, w).to(device)]
             model(frame)  # warm-up
             times = []
             for _ in range(repeats):
+                sync()
                 t = time.perf_counter()
                 model(frame)
+                sync()
                 times.append(time.perf_counter() - t)
             out[f"latency_ms_{label}"] = round(1000 * float(np.median(times)), 1)
     model.train()
@@ -114,13 +128,17 @@ def measure(name: str, quick: bool = False) -> dict:
     steps = 1 if quick else 3
     opt = torch.optim.SGD(model.parameters(), lr=1e-4)
     imgs, tgts = synthetic_batch(batch, *sizes["320x240" if quick else "640x480"])
+    imgs = [im.to(device) for im in imgs]
+    tgts = [{k: v.to(device) for k, v in t.items()} for t in tgts]
     times = []
     for _ in range(steps + 1):  # the first step warms up
+        sync()
         t = time.perf_counter()
         loss = sum(model(imgs, tgts).values())
         opt.zero_grad()
         loss.backward()
         opt.step()
+        sync()
         times.append(time.perf_counter() - t)
     out["train_images_per_s"] = round(batch / float(np.median(times[1:])), 2)
     out["peak_rss_MiB"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
