@@ -62,7 +62,9 @@ LOOP=("$PY" -m loop_core.cli)
 "${LOOP[@]}" plugins
 
 step "device tests (tests/test_device.py)"
-"$PY" -m pytest tests/test_device.py -q -p no:cacheprovider 2>&1 | tee "$OUT/tests.txt" | tail -n 12
+TESTS_RC=0   # a failing test does not stop the measurement; the script's status says it at the end
+"$PY" -m pytest tests/test_device.py -q -p no:cacheprovider > "$OUT/tests.txt" 2>&1 || TESTS_RC=$?
+tail -n 12 "$OUT/tests.txt"
 
 step "data: loop synth dataset=$DATASET"
 "${LOOP[@]}" synth "dataset=$DATASET" progress=false contact_sheets=false
@@ -76,4 +78,5 @@ step "figures"
 "$PY" -m bench.device_check --run "$WORK" --dataset "data/$DATASET" --device "$DEVICE" \
   --out "$OUT" "${LATENCY[@]}"
 cp "$WORK/methods/loop_10/history.json" "$OUT/history.json"
-step "done in $(( $(date +%s) - START )) s; results in $OUT"
+step "done in $(( $(date +%s) - START )) s; results in $OUT; device tests: $([ $TESTS_RC = 0 ] && echo passed || echo "FAILED (status $TESTS_RC, $OUT/tests.txt)")"
+exit $TESTS_RC
