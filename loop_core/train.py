@@ -319,7 +319,9 @@ def make_loader(samples: DetectionSamples, cfg: TrainConfig, seed: int, device: 
         base = torch.utils.data.distributed.DistributedSampler(samples, world, rank, seed=seed)
     else:
         base = EpochShuffle(len(samples), seed)
-    workers = devices.resolve_num_workers(cfg.num_workers, device, world)
+    # the processes that share this node's CPUs (torchrun sets LOCAL_WORLD_SIZE)
+    local = int(os.environ.get("LOCAL_WORLD_SIZE", world))
+    workers = devices.resolve_num_workers(cfg.num_workers, device, local)
     pin = devices.resolve_pin_memory(cfg.pin_memory, device)
     extra = {}
     if workers:
