@@ -123,7 +123,7 @@ def _figures(name: str, res: dict) -> dict:
             fig[f"{method}.{scene}.F"] = round(float(g["fscore"]), 3)
             fig[f"{method}.{scene}.mAP"] = round(float(results[scene]["mAP"]), 3)
             fig[f"{method}.{scene}.OIoU"] = round(float(g["oiou"]), 3)
-            pose = results[scene].get("pose") or {}
+            pose = (results[scene].get("pose") or {}).get("global") or {}  # evaluate()'s
             for key in ("flip_rate", "median_heading_deg", "median_centre_px"):
                 if pose.get(key) is not None:
                     fig[f"{method}.{scene}.{key}"] = round(float(pose[key]), 4)
