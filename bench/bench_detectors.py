@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from bench.harness import benchmark
+from loop_core import contracts
 
 ROOT = Path(__file__).resolve().parent.parent
 NUM_CLASSES = 432
@@ -48,12 +49,16 @@ def plugin_entry(plugin: str):
 
 
 def detector_config(plugin: str, preset: str | None) -> dict:
-    """The plugin's registered defaults with ``conf/detector/<preset>.yaml`` applied on top."""
+    """The plugin's registered defaults with its preset ``detector/<preset>.yaml`` (shipped in
+    the plugin's package, ``loop_<plugin>/conf``) applied on top."""
+    from importlib.resources import files
+
     from omegaconf import OmegaConf
 
     cfg = dict(plugin_entry(plugin).config)
     if preset:
-        node = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "detector" / f"{preset}.yaml"))
+        path = files(f"loop_{plugin}.conf") / "detector" / f"{preset}.yaml"
+        node = OmegaConf.to_container(OmegaConf.load(str(path)))
         defaults = node.pop("defaults", [])
         if plugin not in defaults:
             raise ValueError(f"conf/detector/{preset}.yaml: defaults must list {plugin!r}")
@@ -102,7 +107,7 @@ def measure(name: str, quick: bool = False) -> dict:
     model = plugin_entry(plugin).factory(NUM_CLASSES, config)
     sizes = {"320x240": (240, 320)} if quick else {"320x240": (240, 320), "640x480": (480, 640)}
     images, targets = synthetic_batch(8, 480, 640)
-    if hasattr(model, "prepare"):
+    if contracts.has_prepare(model):  # optional (loop_core.contracts.Detector)
         wh = torch.cat([t["boxes"] for t in targets]).numpy()
         model.prepare(wh[:, 2:] - wh[:, :2], (480, 640))
     out = {"params_M": round(sum(p.numel() for p in model.parameters()) / 1e6, 2)}

@@ -61,15 +61,9 @@ def variants(rows: str = "alone") -> dict[str, dict]:
 
 
 def compose(overrides: list[str]):
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
+    from loop_core.config import compose as loop_compose
 
-    from loop_core.paths import conf_dir
-    from loop_core.plugins import default_registry
-
-    default_registry()
-    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        return hydra_compose(config_name="compare", overrides=overrides)
+    return loop_compose("compare", overrides)
 
 
 def run_variant(name: str, realism: dict, every: int, loop: bool, quick: bool = False) -> dict:

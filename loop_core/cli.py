@@ -1,11 +1,13 @@
 """The ``loop`` console script: ``loop <command> [hydra overrides]``.
 
-Each command composes its config from ``conf/<command>.yaml`` (which starts from
-``conf/config.yaml``) with Hydra, so overrides, ``--cfg job``, ``--info`` and multirun (``-m``)
-work the Hydra way, with Hydra's flags anywhere among the overrides. ``loop <command> --help``
-shows the command's own options (its ``conf/<command>.yaml``), the options common to every
+Each command composes its config from ``<command>.yaml`` of the core's configs
+(``loop_core/conf/``, which starts from ``config.yaml``) with Hydra, so overrides, ``--cfg job``,
+``--info`` and multirun (``-m``) work the Hydra way, with Hydra's flags anywhere among the
+overrides. ``loop <command> --help`` shows the command's own options, the options common to every
 command and the config groups; ``--hydra-help`` is Hydra's. Plugins are loaded first, so their
-configs exist as ``detector=<name>``.
+configs exist as ``detector=<name>`` and their config folders (presets) are on Hydra's search
+path (``loop_core.config``: ``--config-dir DIR``, ``$LOOP_CONF`` and ``hydra.searchpath=[...]``
+add the user's own folders, which override the shipped ones).
 
 Multirun jobs get their own output folders: a job's ``out`` becomes ``<out>/<swept key=value,...>``
 (Hydra's ``override_dirname`` of the swept keys only), unless ``out`` is itself swept.
@@ -30,13 +32,13 @@ def _usage(available: dict[str, str]) -> str:
     return "\n".join(lines)
 
 
-def _check_detector_override(args: list[str]) -> str | None:
+def _check_detector_override(args: list[str], user_dirs=()) -> str | None:
     """An error message when ``detector=<name>`` names no registered plugin or preset."""
-    from loop_core.paths import conf_dir
+    from loop_core.config import group_options
     from loop_core.plugins import default_registry
 
     registry = default_registry()
-    presets = {p.stem for p in (conf_dir() / "detector").glob("*.yaml")}
+    presets = set(group_options("detector", user_dirs)) | set(registry.preset_names("detector"))
     known = set(registry.names()) | presets
     for arg in args:
         key, sep, value = arg.partition("=")
@@ -128,43 +130,46 @@ def _own_options(path) -> list[str]:
     return out
 
 
-def _groups(conf, name: str) -> list[tuple[str, str, list[str]]]:
-    """``(group, default, options)`` of the config groups a command composes."""
+def _groups(name: str, user_dirs=()) -> list[tuple[str, str, list[str]]]:
+    """``(group, default, options)`` of the config groups a command composes (options from every
+    folder of the search path: the core's, the plugins' presets, the user's)."""
     import yaml
 
+    from loop_core.config import find, group_options, groups
     from loop_core.plugins import default_registry
 
+    known = groups(user_dirs) | {"detector"}
     chosen: dict[str, str] = {}
     for file in ("config.yaml", f"{name}.yaml"):
-        for entry in yaml.safe_load((conf / file).read_text()).get("defaults", []):
+        for entry in yaml.safe_load(find(file, user_dirs).read_text()).get("defaults", []):
             if isinstance(entry, dict):
                 for key, value in entry.items():
                     group = key.split(" ")[-1]
-                    if not group.startswith(("override", "hydra")) and (conf / group).is_dir():
+                    if not group.startswith(("override", "hydra")) and group in known:
                         chosen[group] = "none" if value is None else str(value)
     rows = []
     for group, default in chosen.items():
-        options = {p.stem for p in (conf / group).glob("*.yaml")}
+        options = set(group_options(group, user_dirs))
         if group == "detector":
             options |= set(default_registry().names("detector"))
         rows.append((group, default, sorted(options)))
     return rows
 
 
-def command_help(name: str) -> str:
+def command_help(name: str, user_dirs=()) -> str:
     """``loop <name> --help``: what the command does, its own options first, then the rest."""
-    from loop_core.paths import conf_dir
+    from loop_core.config import find
 
-    conf = conf_dir()
     help_line = commands.available()[name]
     lines = [f"loop {name}: {help_line}", "",
              f"usage: loop {name} [key=value ...] [-m] [--cfg job] [--info] [--hydra-help]", "",
              f"options of `loop {name}` (conf/{name}.yaml):"]
-    lines += ["  " + line if line.strip() else "" for line in _own_options(conf / f"{name}.yaml")]
+    lines += ["  " + line if line.strip() else ""
+              for line in _own_options(find(f"{name}.yaml", user_dirs))]
     lines += ["", "options of every command (conf/config.yaml):"]
-    lines += ["  " + line for line in _own_options(conf / "config.yaml")
+    lines += ["  " + line for line in _own_options(find("config.yaml", user_dirs))
               if line.split(":")[0] in COMMON_OPTIONS]
-    groups = _groups(conf, name)
+    groups = _groups(name, user_dirs)
     if groups:
         lines += ["", "config groups (choose with group=option; each option is conf/<group>/<option>.yaml):"]
         width = max(len(g) for g, _, _ in groups)
@@ -185,19 +190,43 @@ def main(argv: list[str] | None = None) -> int:
         print(f"loop: unknown command {name!r}\n\n{_usage(available)}", file=sys.stderr)
         return 2
     flags, overrides = split_hydra_args(rest)
+    from loop_core.config import split_searchpath_override
+    from loop_core.errors import UserError
+
+    try:
+        user_dirs, overrides = split_searchpath_override(overrides)
+        user_dirs = [*_config_dir_flag(flags), *user_dirs]
+    except UserError as exc:
+        print(f"loop {name}: {exc}", file=sys.stderr)
+        return 2
     if "--help" in flags or "-h" in flags:
         try:
-            print(command_help(name), flush=True)
+            print(command_help(name, user_dirs), flush=True)
         except BrokenPipeError:  # `loop label --help | head`
             import os
 
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    error = _check_detector_override(overrides) or _check_common_options(overrides)
+    try:
+        error = _check_detector_override(overrides, user_dirs) or _check_common_options(overrides)
+    except UserError as exc:  # e.g. a plugin's preset that clashes with another's
+        error = str(exc)
     if error:
         print(f"loop {name}: {error}", file=sys.stderr)
         return 2
-    return run_hydra(name, overrides, flags)
+    return run_hydra(name, overrides, flags, user_dirs)
+
+
+def _config_dir_flag(flags: list[str]) -> list[str]:
+    """The folder of Hydra's ``--config-dir DIR`` / ``-cd DIR`` flag (for LOOP's own listings;
+    Hydra itself puts it at the head of its search path)."""
+    for i, flag in enumerate(flags):
+        for option in ("--config-dir", "-cd"):
+            if flag == option and i + 1 < len(flags):
+                return [flags[i + 1]]
+            if flag.startswith(option + "="):
+                return [flag.split("=", 1)[1]]
+    return []
 
 
 def _job_out(cfg) -> None:
@@ -217,11 +246,17 @@ def _job_out(cfg) -> None:
     print(f"[multirun] job {hc.job.num}: out={cfg.out}")
 
 
-def run_hydra(name: str, args: list[str], flags: list[str] = ()) -> int:
-    """Compose ``conf/<name>.yaml`` with ``args`` through ``hydra.main`` and run the command."""
+def run_hydra(name: str, args: list[str], flags: list[str] = (), user_dirs=()) -> int:
+    """Compose ``<name>.yaml`` with ``args`` through ``hydra.main`` and run the command.
+
+    The primary config is looked up on LOOP's search path (``loop_core.config.search_path``:
+    the user's folders, the checkout's ``conf/``, the core's ``pkg://loop_core.conf``, the
+    plugins' folders), given to Hydra as its ``hydra.searchpath``.
+    """
     import hydra
 
-    from loop_core.paths import conf_dir
+    from loop_core.config import activate, set_user_dirs
+    from loop_core.plugins import default_registry
 
     module = commands.load(name)
     status = {"code": 0}
@@ -250,6 +285,10 @@ def run_hydra(name: str, args: list[str], flags: list[str] = ()) -> int:
         return code
 
     task.__name__ = name
+    flag_dirs = _config_dir_flag(list(flags))
+    default_registry()
+    activate()
+    set_user_dirs([d for d in user_dirs if d not in flag_dirs])
     extra = [f"hydra.job.name={name}"]
     per_job_out = False
     if "-m" in flags or "--multirun" in flags:
@@ -259,7 +298,8 @@ def run_hydra(name: str, args: list[str], flags: list[str] = ()) -> int:
     saved = sys.argv
     sys.argv = [f"loop {name}", *flags, *extra, *args]
     try:
-        hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name=name)(task)()
+        hydra.main(version_base="1.3", config_path="pkg://loop_core.conf",
+                   config_name=name)(task)()
     except SystemExit as exc:  # Hydra exits on composition errors (after printing them)
         return exc.code if isinstance(exc.code, int) else 1
     finally:

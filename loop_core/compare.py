@@ -340,23 +340,16 @@ def detector_choices(cfg) -> list[tuple[str | None, object]]:
 
 def compose_detector(name: str):
     """The ``detector`` node of ``loop compare detector=<name>`` with this run's other overrides."""
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
     from hydra.core.hydra_config import HydraConfig
 
-    from loop_core.paths import conf_dir
-    from loop_core.plugins import default_registry
+    from loop_core.config import compose
 
-    default_registry()  # the plugins' config nodes exist for `detector=<plugin>`
     overrides = []
     if HydraConfig.initialized():
         overrides = [o for o in HydraConfig.get().overrides.task
                      if o.split("=", 1)[0].lstrip("+~") not in ("detector", "detectors")]
     overrides.append(f"detector={name}")
-    if GlobalHydra.instance().is_initialized():
-        return compose(config_name="compare", overrides=overrides).detector
-    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        return compose(config_name="compare", overrides=overrides).detector
+    return compose("compare", overrides).detector
 
 
 def loop_method(step: float, synthetic: bool, detector: str | None) -> str:

@@ -13,6 +13,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from loop_core import contracts
 from loop_core.data.model import Dataset, Frame
 from loop_core.evaluation import evaluate
 
@@ -48,11 +49,12 @@ def baseline_predictor(name: str, cfg, fit_dataset: Dataset, cache: str | Path |
         raise ValueError(f"{name!r} is a {entry.kind}; train it with `loop train detector={name}`")
     config = {**entry.config, **to_plain(cfg or {})}
     baseline = entry.factory(fit_dataset.num_classes, config)
-    if cache is not None and Path(cache).is_file() and hasattr(baseline, "load"):
+    cached = cache is not None and contracts.can_cache(baseline)  # optional: save + load
+    if cached and Path(cache).is_file():
         baseline.load(cache)
     else:
         baseline.fit(fit_dataset, config)
-        if cache is not None and hasattr(baseline, "save"):
+        if cached:
             baseline.save(cache)
     return baseline.predict
 

@@ -1,19 +1,27 @@
-"""Where LOOP finds its configuration folder and writes its runs."""
+"""Where LOOP's own configuration folder is (package data: ``loop_core/conf``).
+
+The configs a command composes come from a search path of several folders (the user's, the
+core's, the plugins'): see :mod:`loop_core.config`; :func:`conf_dir` is only the core's.
+"""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
+#: The folder above the package (a source checkout's root, or site-packages for a wheel).
 REPO_ROOT = Path(__file__).resolve().parents[1]
+#: The core's configs, shipped inside the package (Hydra's ``pkg://loop_core.conf``).
+CORE_CONF_DIR = Path(__file__).resolve().parent / "conf"
 
 
 def conf_dir() -> Path:
-    """The Hydra config folder: ``$LOOP_CONF`` if set, else ``conf/`` beside the package."""
-    path = Path(os.environ.get("LOOP_CONF", REPO_ROOT / "conf")).resolve()
-    if not (path / "config.yaml").is_file():
+    """The core's config folder (``loop_core/conf``, inside the installed package).
+
+    Compose a command's config with :func:`loop_core.config.compose`, which also finds the
+    plugins' presets and the user's folders; this folder alone knows no detector preset.
+    """
+    if not (CORE_CONF_DIR / "config.yaml").is_file():  # pragma: no cover - a broken install
         raise FileNotFoundError(
-            f"LOOP's config folder {path} has no config.yaml. Install LOOP from its source tree "
-            f"(`make install`, editable) or point LOOP_CONF at a copy of its conf/ folder."
-        )
-    return path
+            f"LOOP's config folder {CORE_CONF_DIR} has no config.yaml: the installation is "
+            f"incomplete (reinstall loop-core; its configs are package data)")
+    return CORE_CONF_DIR

@@ -1,4 +1,6 @@
-"""The registry of detectors and baselines, filled by plugins through ``loop_register_plugins``."""
+"""The registry of what plugins contribute: detectors and baselines (``loop_register_plugins``),
+config folders and their presets (``loop_config_dirs``). The core's own config folder is
+registered the same way, first (``loop_core.builtin``)."""
 
 from __future__ import annotations
 
@@ -37,7 +39,7 @@ class PluginEntry:
     version: str
 
 
-def _distribution_of(module: str) -> tuple[str, str]:
+def distribution_of(module: str) -> tuple[str, str]:
     """``(distribution, version)`` that ships the top-level package of ``module``."""
     top = module.split(".")[0]
     dists = metadata.packages_distributions().get(top, [])
@@ -66,6 +68,34 @@ def config_dict(config: Any, resolve: bool = False) -> dict:
         raise TypeError(f"plugin config must be a dict or dataclass, got {type(config)}") from exc
 
 
+@dataclass(frozen=True)
+class PresetEntry:
+    """One option of a config group shipped in a plugin's (or the core's) config folder, e.g. the
+    detector preset ``yolov3_tiny`` of ``loop-yolov3`` (``detector/yolov3_tiny.yaml``)."""
+
+    name: str
+    group: str
+    extends: str | None        # the first entry of its defaults list (a preset's plugin)
+    path: str                  # the yaml file
+    config_dir: str            # the search-path entry it came from (pkg://... or file://...)
+    module: str
+    distribution: str
+    version: str
+
+
+def _extends(path) -> str | None:
+    import yaml
+
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except (OSError, yaml.YAMLError):
+        return None
+    for item in (data.get("defaults") or []) if isinstance(data, dict) else []:
+        if isinstance(item, str) and item != "_self_":
+            return item
+    return None
+
+
 class Registry:
     """Name -> :class:`PluginEntry`; also stores each config in Hydra's ConfigStore.
 
@@ -76,6 +106,8 @@ class Registry:
     def __init__(self, store_configs: bool = True):
         self._entries: dict[str, PluginEntry] = {}
         self._store_configs = store_configs
+        self._config_dirs: list[str] = []
+        self._presets: dict[tuple[str, str], PresetEntry] = {}
 
     def add(self, name: str, factory: Callable[..., Any], config: Any = None,
             kind: str = "detector") -> PluginEntry:
@@ -83,7 +115,7 @@ class Registry:
         if kind not in KINDS:
             raise ValueError(f"plugin {name!r}: kind must be one of {KINDS}, got {kind!r}")
         module = getattr(factory, "__module__", None) or "?"
-        dist, version = _distribution_of(module)
+        dist, version = distribution_of(module)
         if name in self._entries:
             old = self._entries[name]
             raise RegistryError(
@@ -100,6 +132,60 @@ class Registry:
             ConfigStore.instance().store(group=CONFIG_GROUP, name=name, node=node,
                                          provider=dist)
         return entry
+
+    def add_config_dir(self, path, module: str = "?") -> list[PresetEntry]:
+        """Take a plugin's config folder (``pkg://package.conf`` or a folder): it joins Hydra's
+        search path of every ``loop`` command, and each of its yaml files (``<group>/<name>.yaml``)
+        becomes a preset of that group.
+
+        :raises RegistryError: a preset whose group and name another folder already ships, or a
+            detector preset named like a registered plugin (naming both and the fix).
+        """
+        from loop_core.config import as_entry, resolve_dir
+
+        entry = as_entry(path)
+        folder = resolve_dir(entry)
+        if folder is None or not folder.is_dir():
+            raise RegistryError(f"config folder {entry} (from {module}) does not exist; a plugin's "
+                                f"loop_config_dirs must return folders that ship with it (package "
+                                f"data: pkg://<package>.conf)")
+        if entry in self._config_dirs:
+            return []
+        dist, version = distribution_of(module)
+        added = []
+        for group_dir in sorted(p for p in folder.iterdir() if p.is_dir()
+                                and not p.name.startswith(("_", "."))):
+            for file in sorted(group_dir.glob("*.yaml")):
+                key = (group_dir.name, file.stem)
+                if key in self._presets:
+                    old = self._presets[key]
+                    raise RegistryError(
+                        f"duplicate preset {key[0]}={key[1]}: shipped by {old.distribution} "
+                        f"({old.path}) and again by {dist} ({file}). Uninstall one of the two "
+                        f"distributions, or rename one of the presets.")
+                if key[0] == CONFIG_GROUP and key[1] in self._entries:
+                    raise RegistryError(
+                        f"detector preset {key[1]!r} ({file}, {dist}) has the name of the "
+                        f"registered plugin {key[1]!r} ({self._entries[key[1]].distribution}); "
+                        f"rename the preset")
+                preset = PresetEntry(key[1], key[0], _extends(file), str(file), entry, module,
+                                     dist, version)
+                self._presets[key] = preset
+                added.append(preset)
+        self._config_dirs.append(entry)
+        return added
+
+    def config_dirs(self) -> list[str]:
+        """The search-path entries of the registered config folders, in registration order
+        (the core's first)."""
+        return list(self._config_dirs)
+
+    def presets(self, group: str | None = CONFIG_GROUP) -> list[PresetEntry]:
+        """The presets of ``group`` (all groups for ``None``), sorted by group and name."""
+        return [p for k, p in sorted(self._presets.items()) if group is None or k[0] == group]
+
+    def preset_names(self, group: str = CONFIG_GROUP) -> list[str]:
+        return [p.name for p in self.presets(group)]
 
     def get(self, name: str) -> PluginEntry:
         """The entry called ``name``; an unknown name lists the available ones and how to install."""

@@ -36,6 +36,7 @@ from loop_core.augment import AugmentConfig, augment
 from loop_core.data.model import Dataset
 from loop_core.errors import CheckpointError, ConfigError
 from loop_core.io import atomic_save_torch, atomic_write_json, json_default, remove_stale_temps
+from loop_core import contracts
 from loop_core.wrapper import LoopWrapper
 
 CHECKPOINT_LAST = "last.ckpt"
@@ -49,7 +50,8 @@ class TrainConfig:
 
     :param epochs: epochs in all (the paper: 2 frozen + 50).
     :param freeze_backbone_epochs: epochs that train only the detection layers (for a model whose
-        ``backbone_is_pretrained`` is False, i.e. built from random weights, nothing is frozen).
+        ``backbone_is_pretrained`` is not True, i.e. built from random weights, nothing is frozen:
+        ``loop_core.contracts.Detector``).
     :param lr: learning rate (Adam). :param weight_decay: L2 weight decay.
     :param lr_schedule: ``constant`` or ``cosine`` (decays to ``lr * min_lr_factor``; with a
         time budget, the decay follows the elapsed fraction of the budget).
@@ -395,10 +397,7 @@ class TrainState:
 
 
 def _set_backbone_trainable(model: torch.nn.Module, trainable: bool) -> None:
-    params = getattr(model, "backbone_parameters", None)
-    if params is None:
-        return
-    for p in params():
+    for p in contracts.backbone_parameters(model):
         p.requires_grad_(trainable)
 
 
@@ -526,7 +525,7 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
     if rank == 0 and cfg.schedule_on == "steps":
         cap = f"; the clock ({cfg.time_budget_min} min) is only a safety cap" if cfg.time_budget_min else ""
         log(f"fixed amount of work: {cfg.epochs} epochs of {len(loader)} batches{cap}")
-    freeze = cfg.freeze_backbone_epochs if getattr(model, "backbone_is_pretrained", True) else 0
+    freeze = cfg.freeze_backbone_epochs if contracts.backbone_is_pretrained(model) else 0
     if freeze < cfg.freeze_backbone_epochs and rank == 0:
         log("backbone starts from random weights: not frozen (freeze_backbone_epochs applies to "
             "pretrained backbones)")
@@ -663,8 +662,8 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     wrapper = make_wrapper(dataset.classes, codec, wrapper_cfg)
     cfg = TrainConfig.from_mapping(to_plain(train_cfg))
     model = build_detector(detector_cfg, codec)
-    if hasattr(model, "prepare"):  # e.g. YOLOv3's anchors from k-means on the training AABBs
-        model.prepare(training_boxes_wh(dataset, wrapper, cfg.visibility_threshold))
+    if contracts.has_prepare(model):  # e.g. YOLOv3's anchors from k-means on the training AABBs
+        contracts.prepare(model, training_boxes_wh(dataset, wrapper, cfg.visibility_threshold))
     meta = make_meta(detector_cfg, codec, dataset.classes, wrapper)
     plugin = meta["detector"]["name"]
     meta["detector_preset"] = preset or plugin
@@ -719,9 +718,8 @@ def _store_score_threshold(meta: dict, record: dict, result: dict) -> None:
 
 def _drop_backbone_grads(model) -> None:
     """Freeze the backbone under DDP: its gradients are dropped, so Adam leaves it untouched."""
-    if hasattr(model, "backbone_parameters"):
-        for p in model.backbone_parameters():
-            p.grad = None
+    for p in contracts.backbone_parameters(model):
+        p.grad = None
 
 
 def plain(obj):

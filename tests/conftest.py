@@ -1,4 +1,4 @@
-"""Shared fixtures: Hydra compose against conf/, plugin registries built by hand."""
+"""Shared fixtures: Hydra compose on LOOP's search path, plugin registries built by hand."""
 
 from __future__ import annotations
 
@@ -15,16 +15,9 @@ os.environ.setdefault("LOOP_DEVICE", "cpu")
 @pytest.fixture
 def compose():
     """``compose(config_name, overrides)`` against LOOP's conf/ with the installed plugins."""
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-
-    from loop_core.paths import conf_dir
-    from loop_core.plugins import default_registry
-
-    default_registry()  # plugins' configs into Hydra's ConfigStore
+    from loop_core.config import compose as loop_compose
 
     def _compose(config_name: str = "config", overrides=()):
-        with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-            return hydra_compose(config_name=config_name, overrides=list(overrides))
+        return loop_compose(config_name, list(overrides))
 
     return _compose

@@ -112,19 +112,14 @@ def test_train_help_lists_its_groups_with_the_plugins_detectors():
 
 
 def test_every_command_has_the_common_options():
-    from hydra import compose, initialize_config_dir
-
     from loop_core.cli import COMMON_OPTIONS
-    from loop_core.paths import conf_dir
-    from loop_core.plugins import default_registry
+    from loop_core.config import compose
 
-    default_registry()
-    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        for name in commands.available():
-            cfg = compose(config_name=name, overrides=["progress=false"])
-            for option in COMMON_OPTIONS:
-                assert option in cfg, (name, option)
-            assert cfg.progress is False, name
+    for name in commands.available():
+        cfg = compose(name, ["progress=false"])
+        for option in COMMON_OPTIONS:
+            assert option in cfg, (name, option)
+        assert cfg.progress is False, name
 
 
 def test_progress_is_accepted_by_predict_and_plus_progress_is_refused():

@@ -174,14 +174,9 @@ def test_dataset_fingerprint_follows_labels_and_image_bytes(tmp_path):
 
 
 def _compare_cfg(*overrides):
-    from hydra import compose, initialize_config_dir
+    from loop_core.config import compose
 
-    from loop_core.paths import conf_dir
-    from loop_core.plugins import default_registry
-
-    default_registry()
-    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        return compose(config_name="compare", overrides=list(overrides))
+    return compose("compare", list(overrides))
 
 
 def test_training_cells_ignore_inference_options_and_evaluations_do_not():

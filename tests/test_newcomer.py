@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from loop_core.data.model import ClassInfo
+from loop_core.paths import conf_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
@@ -156,7 +157,7 @@ def test_predict_hints_when_most_scores_sit_under_the_threshold(tmp_path, compos
 def test_predict_default_threshold_is_auto():
     from omegaconf import OmegaConf
 
-    assert OmegaConf.load(ROOT / "conf" / "predict.yaml").score_threshold == "auto"
+    assert OmegaConf.load(conf_dir() / "predict.yaml").score_threshold == "auto"
 
 
 # -- 2. one CVAT export per video, matched by name -----------------------------------------------
@@ -277,13 +278,9 @@ def test_train_names_the_detector_preset(compose):
     cfg = compose("train", [])
     assert cfg.out is None and cfg.detector.name == "yolov3"
     assert detector_preset(cfg) == "yolov3"  # outside a Hydra run: the plugin's name
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
+    from loop_core.config import compose as loop_compose
 
-    from loop_core.paths import conf_dir
-
-    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        full = hydra_compose("train", ["codec.angle_step=20"], return_hydra_config=True)
+    full = loop_compose("train", ["codec.angle_step=20"], return_hydra_config=True)
     HydraConfig.instance().set_config(full)
     try:
         assert detector_preset(full) == "yolov3_tiny"

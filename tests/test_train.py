@@ -73,6 +73,7 @@ def test_frozen_backbone_does_not_move_in_the_first_epoch(toy, tmp_path):
     codec, wrapper, meta = _setup(toy)
     torch.manual_seed(0)
     model = build_fcos_tiny(codec.num_expanded, CONFIG)
+    model.backbone_is_pretrained = True  # only a declared pretrained backbone is frozen
     before = [p.detach().clone() for p in model.backbone_parameters()]
     head_before = [p.detach().clone() for p in model.head.parameters()]
     cfg = TrainConfig(epochs=1, freeze_backbone_epochs=1, batch_size=2, val_fraction=0)
@@ -81,6 +82,23 @@ def test_frozen_backbone_does_not_move_in_the_first_epoch(toy, tmp_path):
     conv = [p for p in model.backbone_parameters()]
     assert all(torch.equal(a, b) for a, b in zip(before, conv))
     assert any(not torch.equal(a, b) for a, b in zip(head_before, model.head.parameters()))
+
+
+def test_an_undeclared_backbone_is_random_and_not_frozen(toy, tmp_path):
+    """The contract's default (loop_core.contracts.Detector): a model that does not declare
+    ``backbone_is_pretrained`` trains its backbone from the first step."""
+    from loop_core import contracts
+
+    codec, wrapper, meta = _setup(toy)
+    torch.manual_seed(0)
+    model = build_fcos_tiny(codec.num_expanded, CONFIG)
+    assert not hasattr(model, "backbone_is_pretrained")
+    assert contracts.backbone_is_pretrained(model) is False
+    before = [p.detach().clone() for p in model.backbone_parameters()]
+    cfg = TrainConfig(epochs=1, freeze_backbone_epochs=1, batch_size=2, val_fraction=0)
+    fit(model, wrapper, toy.subset(["toy_00"]), cfg, tmp_path, meta, progress=False,
+        log=lambda *_: None)
+    assert any(not torch.equal(a, b) for a, b in zip(before, model.backbone_parameters()))
 
 
 def test_resume_continues_a_killed_run_exactly(toy, tmp_path):

@@ -89,7 +89,7 @@ def merge_exports(root: Path, exports: list[tuple[str, Path]], format: str | Non
     gives it the export's name; the class tables are merged by name, in order of appearance
     (``classes=``, or a ``loop.yaml`` in ``root``, is the table of every export when given)."""
     from loop_core.data.formats import load_labels
-    from loop_core.data.formats._common import SIDECAR_FILE
+    from loop_core.kit.formats import SIDECAR_FILE
     from loop_core.data.model import ClassInfo, Scene
 
     root = Path(root)
@@ -167,7 +167,7 @@ def textured_flags_known(path: str | Path, format: str | None = None, classes=No
     dataset, a class table with rows (``classes=loop.yaml``, a ``dataset.yaml``) or a ``loop.yaml``
     beside the export do; CVAT, YOLO, DOTA and the original LOOP format alone only name them."""
     from loop_core.data.formats import sniff_format
-    from loop_core.data.formats._common import SIDECAR_FILE, coerce_classes
+    from loop_core.kit.formats import SIDECAR_FILE, coerce_classes
     from loop_core.data.model import ClassInfo
 
     if classes is not None:

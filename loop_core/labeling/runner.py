@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from loop_core.data.formats import native
-from loop_core.data.formats._common import folder_name_problem
+from loop_core.kit.formats import folder_name_problem
 from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
 from loop_core.io import atomic_open, atomic_write_json, atomic_write_text, remove_stale_temps
 from loop_core.labeling import first_labels, quality, report
@@ -335,7 +335,7 @@ def check_class_table(out: Path, classes: list[ClassInfo]) -> None:
     """Refuse to add videos to ``out`` when its ``dataset.yaml`` has another class table: the
     scenes already there were labelled against it, and one table must describe them all."""
     from loop_core.data.errors import FormatError
-    from loop_core.data.formats._common import class_row, item_lines, load_yaml, parse_class_list
+    from loop_core.kit.formats import class_row, item_lines, load_yaml, parse_class_list
 
     path = Path(out) / native.META_FILE
     if not path.is_file():

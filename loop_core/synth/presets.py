@@ -127,10 +127,10 @@ def preset_params(name: str = "demo", **realism) -> SynthParams:
     first, as Hydra does), with ``realism`` keys overridden (benchmarks and tests)."""
     from omegaconf import OmegaConf
 
-    from loop_core.paths import conf_dir
+    from loop_core.config import find
 
     def node(preset: str):
-        cfg = OmegaConf.load(conf_dir() / "dataset" / f"{preset}.yaml")
+        cfg = OmegaConf.load(find(f"dataset/{preset}.yaml"))
         base = OmegaConf.create()
         for d in cfg.get("defaults", []) or []:
             if isinstance(d, str) and d != "_self_":

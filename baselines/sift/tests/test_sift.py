@@ -99,14 +99,11 @@ def test_sift_registers_as_a_baseline():
 
 
 def test_detector_override_composes_and_builds():
-    from hydra import compose, initialize_config_dir
-
-    from loop_core.paths import conf_dir
+    from loop_core.config import compose
     from loop_core.plugins import default_registry
 
     registry = default_registry()
-    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        cfg = compose(config_name="config", overrides=["+detector=sift", "detector.ratio=0.7"])
+    cfg = compose("config", ["+detector=sift", "detector.ratio=0.7"])
     assert cfg.detector.name == "sift" and cfg.detector.kind == "baseline"
     det = registry.get("sift").factory(12, cfg.detector)
     assert det.cfg["ratio"] == 0.7 and det.cfg["fit_splits"] == ["train"]

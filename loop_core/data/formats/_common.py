@@ -30,7 +30,8 @@ import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from types import ModuleType
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 import yaml
@@ -160,6 +161,38 @@ def check_unique_images(frames: Iterable[tuple[str, Path, int | None]], root: Pa
             raise FormatError(path, line, f"image {image!r} is listed twice (first at {where})",
                               "keep one entry per image; delete the duplicate")
         seen[key] = (path, line)
+
+
+# -- a format made of functions ------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Format:
+    """A dataset format (:class:`loop_core.contracts.DatasetFormat`) made of functions.
+
+    :param name: what users pass as ``format=`` / ``first_format=``.
+    :param read: ``read(path, classes=None[, check_images=True]) -> Dataset``.
+    :param write: ``write(dataset, path) -> None``.
+    :param description: one line for listings.
+    :param sniff: ``sniff(path) -> bool``, whether a folder or label file is in this format;
+        ``None``: never claims a path (the format is used only when named).
+    :param module: the module that implements it (for listings and tests).
+    """
+
+    name: str
+    read: Callable[..., Any]
+    write: Callable[..., None]
+    description: str = ""
+    sniff: Callable[[Path], bool] | None = field(default=None)
+    module: ModuleType | None = None
+
+    def __post_init__(self):
+        if self.sniff is None:  # the contract's default: a format without sniff never claims
+            object.__setattr__(self, "sniff", _never_sniffs)
+
+
+def _never_sniffs(path: Path) -> bool:
+    return False
+
 
 
 # -- raw records ------------------------------------------------------------------------------

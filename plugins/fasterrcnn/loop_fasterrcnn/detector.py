@@ -14,7 +14,7 @@ from typing import Iterator
 import torch
 from torch import nn
 
-from loop_core.torchvision_support import from_torchvision_outputs, to_torchvision_targets
+from loop_core.kit.torchvision import from_torchvision_outputs, to_torchvision_targets
 
 VARIANTS = ("fasterrcnn_resnet50_fpn", "fasterrcnn_mobilenet_v3_large_fpn",
             "fasterrcnn_mobilenet_v3_large_320_fpn")

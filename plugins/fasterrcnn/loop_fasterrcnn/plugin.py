@@ -24,7 +24,7 @@ def build_fasterrcnn(num_classes: int, cfg=None):
     """``factory(num_classes, cfg) -> FasterRCNNDetector`` (see ``loop_fasterrcnn.detector``)."""
     from loop_fasterrcnn.detector import FasterRCNNDetector
     from loop_core.registry import plugin_options
-    from loop_core.backbone_weights import load_backbone_weights_in_order
+    from loop_core.kit.backbone_weights import load_backbone_weights_in_order
 
     opts = plugin_options(cfg, CONFIG, "fasterrcnn")
     path = opts.pop("backbone_weights")
@@ -38,3 +38,9 @@ def build_fasterrcnn(num_classes: int, cfg=None):
 @hookimpl
 def loop_register_plugins(registry):
     registry.add("fasterrcnn", build_fasterrcnn, CONFIG, kind="detector")
+
+
+@hookimpl
+def loop_config_dirs():
+    """The plugin's presets: ``loop_fasterrcnn/conf/detector/*.yaml`` (package data)."""
+    return ["pkg://loop_fasterrcnn.conf"]

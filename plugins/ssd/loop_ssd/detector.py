@@ -13,7 +13,7 @@ from typing import Iterator
 import torch
 from torch import nn
 
-from loop_core.torchvision_support import from_torchvision_outputs, to_torchvision_targets
+from loop_core.kit.torchvision import from_torchvision_outputs, to_torchvision_targets
 
 VARIANTS = ("ssd300_vgg16", "ssdlite320_mobilenet_v3_large")
 NATIVE_SIZE = {"ssd300_vgg16": 300, "ssdlite320_mobilenet_v3_large": 320}

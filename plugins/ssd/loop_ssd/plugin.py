@@ -21,7 +21,7 @@ def build_ssd(num_classes: int, cfg=None):
     """``factory(num_classes, cfg) -> SSDDetector`` (see ``loop_ssd.detector``)."""
     from loop_ssd.detector import SSDDetector
     from loop_core.registry import plugin_options
-    from loop_core.backbone_weights import BackboneWeightsError, load_backbone_weights_in_order
+    from loop_core.kit.backbone_weights import BackboneWeightsError, load_backbone_weights_in_order
 
     opts = plugin_options(cfg, CONFIG, "ssd")
     path = opts.pop("backbone_weights")
@@ -44,3 +44,9 @@ def build_ssd(num_classes: int, cfg=None):
 @hookimpl
 def loop_register_plugins(registry):
     registry.add("ssd", build_ssd, CONFIG, kind="detector")
+
+
+@hookimpl
+def loop_config_dirs():
+    """The plugin's presets: ``loop_ssd/conf/detector/*.yaml`` (package data)."""
+    return ["pkg://loop_ssd.conf"]

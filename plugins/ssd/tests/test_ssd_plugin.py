@@ -5,10 +5,10 @@ import pytest
 import torch
 
 from loop_ssd.plugin import CONFIG
-from loop_core.backbone_weights import BackboneWeightsError
-from loop_core.testing import (check_backbone_freezes, check_detections, installed_entry,
+from loop_core.kit.backbone_weights import BackboneWeightsError
+from loop_core.kit.testing import (check_backbone_freezes, check_detections, installed_entry,
                                registry_entry, torch_threads)
-from loop_core.testing import rectangles as _rectangles
+from loop_core.kit.testing import rectangles as _rectangles
 
 LITE = "ssdlite320_mobilenet_v3_large"
 

@@ -32,7 +32,7 @@ CONFIG = {
 def build_yolov3(num_classes: int, cfg=None):
     """``factory(num_classes, cfg) -> YOLOv3Detector`` (see ``loop_yolov3.detector``)."""
     from loop_yolov3.detector import YOLOv3Detector
-    from loop_core.backbone_weights import load_backbone_weights
+    from loop_core.kit.backbone_weights import load_backbone_weights
     from loop_core.registry import plugin_options
 
     opts = plugin_options(cfg, CONFIG, "yolov3")
@@ -50,3 +50,9 @@ def build_yolov3(num_classes: int, cfg=None):
 @hookimpl
 def loop_register_plugins(registry):
     registry.add("yolov3", build_yolov3, CONFIG, kind="detector")
+
+
+@hookimpl
+def loop_config_dirs():
+    """The plugin's presets: ``loop_yolov3/conf/detector/*.yaml`` (package data)."""
+    return ["pkg://loop_yolov3.conf"]

@@ -6,6 +6,7 @@ from torchvision.models.detection import FCOS
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 
 from loop_core.hookspecs import hookimpl
+from loop_core.kit.formats import Format
 
 CONFIG = {"channels": 32, "image_size": 128}
 
@@ -27,7 +28,8 @@ class TinyBackbone(nn.Module):
 
 
 class FcosTiny(FCOS):
-    def backbone_parameters(self):  # frozen during LOOP's first epochs
+    # random weights: not frozen (set backbone_is_pretrained = True for a pretrained one)
+    def backbone_parameters(self):
         return self.backbone.parameters()
 
 
@@ -40,3 +42,17 @@ def build_fcos_tiny(num_classes, cfg):
 @hookimpl
 def loop_register_plugins(registry):
     registry.add("fcos_tiny", build_fcos_tiny, CONFIG, kind="detector")
+
+
+@hookimpl
+def loop_config_dirs():
+    return ["pkg://loop_fcos_tiny.conf"]  # conf/detector/fcos_small.yaml
+
+
+@hookimpl
+def loop_dataset_formats():
+    from loop_fcos_tiny import obb_csv
+
+    return {"obb_csv": Format("obb_csv", obb_csv.read, obb_csv.write,
+                              "one labels.csv: scene,image,width,height,class,cx,cy,w,h,theta",
+                              sniff=obb_csv.sniff)}

@@ -1,0 +1,1 @@
+"""Config folder (package data on Hydra's search path)."""
