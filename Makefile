@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip --disable-pip-version-check
-PLUGINS := plugins/yolov3 plugins/ssd plugins/fasterrcnn baselines/sift baselines/bold
+PLUGINS := plugins/yolov3 plugins/ssd plugins/fasterrcnn baselines/features baselines/sift baselines/bold
 PYTEST_ARGS ?=
 
 .PHONY: install demo test test-slow bench wheels clean-venv

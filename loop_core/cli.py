@@ -99,6 +99,39 @@ def sweep_keys(overrides: list[str]) -> tuple[list[str], list[str]]:
     return swept, sorted({o.key_or_group for o in parsed} - set(swept))
 
 
+def experiment_hosts(user_dirs=()) -> list[str]:
+    """The commands whose primary config composes the ``experiment`` group (``loop compare``)."""
+    import yaml
+
+    from loop_core.config import find
+
+    hosts = []
+    for name in commands.available():
+        try:
+            data = yaml.safe_load(find(f"{name}.yaml", user_dirs).read_text()) or {}
+        except Exception:  # a command without a config of its own
+            continue
+        for entry in data.get("defaults", []) or []:
+            if isinstance(entry, dict) and any(k.split(" ")[-1] == "experiment" for k in entry):
+                hosts.append(name)
+    return hosts
+
+
+def _check_experiment(name: str, args: list[str], user_dirs=()) -> str | None:
+    """``experiment=`` belongs to the commands that compose experiments (``loop compare``): on
+    another command it would patch in keys that command does not have."""
+    for arg in args:
+        key, sep, value = arg.partition("=")
+        if sep and key.lstrip("+~") == "experiment":
+            hosts = experiment_hosts(user_dirs)
+            if name in hosts:
+                return None
+            run = " or ".join(f"`loop {h} experiment={value}`" for h in hosts) or "(none)"
+            return (f"experiments configure {', '.join(f'loop {h}' for h in hosts)}, not "
+                    f"`loop {name}`: run {run}, or give `loop {name}` the overrides you need")
+    return None
+
+
 def _check_common_options(args: list[str]) -> str | None:
     """``+progress=false`` adds a key that exists already: Hydra would refuse it obscurely."""
     for arg in args:
@@ -208,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     try:
-        error = _check_detector_override(overrides, user_dirs) or _check_common_options(overrides)
+        error = (_check_detector_override(overrides, user_dirs) or _check_common_options(overrides)
+                 or _check_experiment(name, overrides, user_dirs))
     except UserError as exc:  # e.g. a plugin's preset that clashes with another's
         error = str(exc)
     if error:

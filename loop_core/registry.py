@@ -214,12 +214,20 @@ def plugin_options(cfg, defaults: dict, plugin: str) -> dict:
     """A plugin's options: ``{**defaults, **cfg}`` as a plain dict.
 
     ``cfg`` is what the factory receives (a dict or an OmegaConf node, with the registry's
-    ``name``/``kind`` keys, which are dropped); a key that ``defaults`` does not know is an error
-    listing the valid ones, so a misspelt override never passes silently.
+    ``name``/``kind`` keys, which are dropped); checked against a structured-config schema made
+    from ``defaults`` (``loop_core.schema``): a key that ``defaults`` does not know is an error
+    listing the valid ones, and a value of another type than its default's is an error naming
+    it, so a misspelt or mistyped override never passes silently.
     """
+    from loop_core.schema import check, schema_from_defaults
+
     opts = {k: v for k, v in config_dict(cfg, resolve=True).items() if k not in ("name", "kind")}
-    unknown = sorted(set(opts) - set(defaults))
-    if unknown:
-        raise ValueError(f"unknown detector option(s) {unknown} for {plugin}; valid: "
-                         f"{', '.join(defaults)}")
+    schema = schema_from_defaults(f"{plugin}_options", defaults)
+    opts = check(schema, opts, f"detector ({plugin})", PluginOptionError,
+                 unknown=lambda bad, valid, where: (f"unknown detector option(s) {bad} for "
+                                                    f"{plugin}; valid: {', '.join(valid)}"))
     return {**defaults, **opts}
+
+
+class PluginOptionError(UserError, ValueError):
+    """A plugin option the plugin does not have, or of the wrong type (one line, exit 2)."""

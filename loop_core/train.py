@@ -18,6 +18,7 @@ tensors and record the device in ``meta["trained_on"]``.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -99,11 +100,11 @@ class TrainConfig:
 
     @classmethod
     def from_mapping(cls, mapping) -> "TrainConfig":
-        data = dict(mapping or {})
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(f"unknown train option(s) {unknown}; valid: {sorted(known)}")
+        from loop_core.schema import check
+
+        data = check(train_schema(), mapping, "train", ConfigError,
+                     unknown=lambda bad, valid, where: (f"unknown train option(s) {bad}; "
+                                                        f"valid: {sorted(valid)}"))
         if data.get("augment") is not None:
             if not isinstance(data["augment"], dict):
                 raise ConfigError(f"train.augment={data['augment']!r}: expected a mapping of "
@@ -394,6 +395,16 @@ class TrainState:
     elapsed_s: float = 0.0
     best_map: float = -1.0
     history: list = field(default_factory=list)
+
+
+@functools.lru_cache(maxsize=1)
+def train_schema() -> type:
+    """The structured-config schema of :class:`TrainConfig` (``schema/train`` in the ConfigStore)."""
+    from loop_core.schema import schema_of, store
+
+    schema = schema_of("TrainSchema", TrainConfig)
+    store("train", schema)
+    return schema
 
 
 def _set_backbone_trainable(model: torch.nn.Module, trainable: bool) -> None:

@@ -6,7 +6,6 @@ defaults:
   - train: cpu
   - wrapper: default
   - _self_
-  - optional experiment: null
 
 out: null                 # checkpoints, history.json, meta.json (default: runs/models/<detector preset>_<angle step>, e.g. runs/models/yolov3_tiny_10)
 scenes: null              # scene names to train on (default: every scene whose split is train)

@@ -28,6 +28,7 @@ recomputed):
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, fields
 from typing import Iterable, Iterator
@@ -83,14 +84,26 @@ class Options:
     def from_kwargs(cls, **kwargs) -> tuple["Options", Rules]:
         """Split flat keyword options into :class:`Options` and :class:`Rules`; unknown keys are
         an error that lists the valid ones."""
+        from loop_core.schema import check
+
         own = {f.name for f in fields(cls)}
         rule_keys = {f.name for f in fields(Rules)}
-        unknown = sorted(set(kwargs) - own - rule_keys)
-        if unknown:
-            raise TypeError(f"unknown propagate option(s) {unknown}; valid: "
-                            f"{', '.join(sorted(own | rule_keys))}")
+        kwargs = check(propagate_schema(), kwargs, "propagate", TypeError,
+                       unknown=lambda bad, valid, where: (f"unknown propagate option(s) {bad}; "
+                                                          f"valid: {', '.join(sorted(valid))}"))
         return (cls(**{k: v for k, v in kwargs.items() if k in own}),
                 Rules(**{k: v for k, v in kwargs.items() if k in rule_keys}))
+
+
+@functools.lru_cache(maxsize=1)
+def propagate_schema() -> type:
+    """The structured-config schema of the labeller's options (:class:`Options` and
+    :class:`Rules`; ``schema/propagate`` in the ConfigStore)."""
+    from loop_core.schema import schema_of, store
+
+    schema = schema_of("PropagateSchema", Options, Rules)
+    store("propagate", schema)
+    return schema
 
 
 @dataclass

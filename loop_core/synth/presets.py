@@ -10,6 +10,7 @@ training.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 from dataclasses import dataclass, field
@@ -68,22 +69,21 @@ class SynthParams:
     def from_dict(cls, d: dict | None) -> "SynthParams":
         """Build from a plain dict (e.g. ``OmegaConf.to_container(cfg.dataset.synth)``); unknown
         keys are an error that lists the valid ones."""
-        d = dict(d or {})
+        from loop_core.schema import check
+
         sub = {"path": PathConfig, "nuisance": NuisanceConfig, "breaks": BreakConfig,
                "realism": RealismConfig}
+        d = check(synth_schema(cls), d, "synth", ValueError,
+                  unknown=lambda bad, valid, where: (f"unknown synth key {bad[0]!r}; valid keys: "
+                                                     f"{', '.join(valid)}"))
         kw = {}
         for name, value in d.items():
-            if name not in {f.name for f in dataclasses.fields(cls)}:
-                raise ValueError(f"unknown synth key {name!r}; valid keys: "
-                                 f"{', '.join(f.name for f in dataclasses.fields(cls))}")
             if name in sub:
-                valid = {f.name for f in dataclasses.fields(sub[name])}
-                bad = set(value or {}) - valid
-                if bad:
-                    raise ValueError(f"unknown synth.{name} keys {sorted(bad)}; valid: "
-                                     f"{', '.join(sorted(valid))}")
+                value = check(synth_schema(sub[name]), value or {}, f"synth.{name}", ValueError,
+                              unknown=lambda bad, valid, where: (
+                                  f"unknown {where} keys {bad}; valid: {', '.join(sorted(valid))}"))
                 value = sub[name](**{k: tuple(v) if isinstance(v, list) else v
-                                     for k, v in (value or {}).items()})
+                                     for k, v in value.items()})
             elif isinstance(value, list):
                 value = tuple(value)
             kw[name] = value
@@ -120,6 +120,18 @@ class SynthParams:
 
     def digest(self) -> str:
         return hashlib.sha1(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+@functools.lru_cache(maxsize=None)
+def synth_schema(cls) -> type:
+    """The structured-config schema of a recipe dataclass (``schema/synth`` for the whole
+    :class:`SynthParams`); ``parts`` (a list, or the word ``all``) is checked by ``validate``."""
+    from loop_core.schema import schema_of, store
+
+    schema = schema_of(f"{cls.__name__}Schema", cls)
+    if cls is SynthParams:
+        store("synth", schema)
+    return schema
 
 
 def preset_params(name: str = "demo", **realism) -> SynthParams:

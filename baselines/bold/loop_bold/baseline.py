@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from loop_bold.extractor import BoldExtractor
-from loop_core.feature_pipeline import DEFAULTS, FeatureDetector
+from loop_features.pipeline import DEFAULTS, FeatureDetector
 from loop_core.registry import plugin_options
 
 #: The ``detector=bold`` config (the pipeline's keys, then BOLD's own). Tuned on the demo

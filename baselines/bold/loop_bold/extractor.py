@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 
 from loop_bold.descriptor import bold_descriptors
-from loop_core.feature_pipeline import Features
+from loop_features.pipeline import Features
 
 
 def orient_segments(segments: np.ndarray, gray: np.ndarray, samples: int = 7,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from loop_core.feature_pipeline import DEFAULTS, FeatureDetector
+from loop_features.pipeline import DEFAULTS, FeatureDetector
 from loop_core.registry import plugin_options
 from loop_sift.extractor import SiftExtractor
 

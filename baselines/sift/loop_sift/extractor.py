@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from loop_core.feature_pipeline import Features
+from loop_features.pipeline import Features
 
 
 class SiftExtractor:

@@ -722,15 +722,28 @@ def _cfg_get(cfg, key):
     if cfg is None:
         return DEFAULTS[key]
     try:
-        value = cfg[key]
+        return cfg[key]
     except (KeyError, TypeError):
-        value = getattr(cfg, key, DEFAULTS[key])
-    return DEFAULTS[key] if value is None and DEFAULTS[key] is not None else value
+        return getattr(cfg, key, DEFAULTS[key])
 
 
 def resolve_config(cfg) -> dict:
-    """The pipeline keys of ``cfg`` (dict or OmegaConf node) completed with :data:`DEFAULTS`."""
-    out = {k: _cfg_get(cfg, k) for k in DEFAULTS}
+    """The pipeline keys of ``cfg`` (dict or OmegaConf node) completed with :data:`DEFAULTS`.
+
+    The keys present are checked against the pipeline's structured-config schema (typed by
+    :data:`DEFAULTS`, ``loop_core.schema``); ``None`` for a key whose default is not ``None``
+    is an error naming the key (it used to turn silently into the default). Keys that are not
+    the pipeline's (an extractor's own) are left to their owner.
+    """
+    from loop_core.schema import check, schema_from_defaults
+
+    given = {k: _cfg_get(cfg, k) for k in DEFAULTS}
+    for key, value in given.items():
+        if value is None and DEFAULTS[key] is not None:
+            raise ValueError(f"baseline option {key}=None: give a value (default "
+                             f"{DEFAULTS[key]!r}) or leave the key out")
+    out = check(schema_from_defaults("FeaturePipelineOptions", DEFAULTS), given, "baseline",
+                ValueError)
     out["fit_splits"] = list(out["fit_splits"])
     if not 0 < float(out["ratio"]) <= 1:
         raise ValueError(f"ratio must be in (0, 1], got {out['ratio']}")

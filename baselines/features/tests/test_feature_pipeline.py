@@ -1,4 +1,4 @@
-"""The shared handcrafted-baseline pipeline as pure functions (loop_core.feature_pipeline)."""
+"""The shared handcrafted-baseline pipeline as pure functions (loop_features.pipeline)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from loop_core import feature_pipeline as fp
+from loop_features import pipeline as fp
 from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
 from loop_core.geometry import angle_difference
 

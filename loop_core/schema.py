@@ -1,0 +1,131 @@
+"""Typed option checking through Hydra's structured configs (OmegaConf dataclass schemas).
+
+Every options object of LOOP (the training schedule, the generator's recipe, the labeller's
+options, a plugin's options, the baselines' pipeline) is checked the same way: its dataclass (or,
+for a plugin's dict of defaults, a dataclass made from it) is an OmegaConf *structured* config,
+the given options are merged into it, and OmegaConf refuses a key the schema does not have and a
+value that does not fit the field's type. :func:`check` turns those refusals into one error that
+names the option, the value and the valid keys; nothing is silently replaced.
+
+The schemas are also stored in Hydra's ConfigStore under the group ``schema``
+(``schema/train``, ``schema/synth``, ``schema/propagate``, ``schema/features``; a plugin's as
+``schema/detector_<name>``), so that a config file can extend one (``defaults:
+[/schema/train@_here_, _self_]``) and ``loop <cmd> --info`` lists them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from typing import Any, Callable, Iterable, Mapping
+
+from loop_core.errors import ConfigError
+
+SCHEMA_GROUP = "schema"
+_SUPPORTED = (int, float, bool, str)
+
+
+def _field_type(tp):
+    """The annotation OmegaConf can check for ``tp`` (``Any`` for what it cannot)."""
+    origin = typing.get_origin(tp)
+    if tp in _SUPPORTED or tp is Any:
+        return tp
+    if origin is typing.Union or (origin is not None and str(origin) == "<class 'types.UnionType'>"):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1 and args[0] in _SUPPORTED:
+            return typing.Optional[args[0]]
+        return Any
+    if tp in (dict,) or origin is dict:
+        return typing.Optional[typing.Dict[str, Any]]
+    if tp in (list, tuple) or origin in (list, tuple):
+        return Any  # lists and tuples are checked by their owners (tuples stay tuples)
+    return Any  # nested dataclasses are checked by their owners with their own schema
+
+
+def schema_of(name: str, *classes: type, skip: Iterable[str] = ()) -> type:
+    """A dataclass with the fields of ``classes`` (later ones after earlier ones), each typed as
+    OmegaConf can check it; fields in ``skip`` are left out."""
+    skip = set(skip)
+    fields = []
+    for cls in classes:
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if f.name in skip:
+                continue
+            tp = _field_type(hints.get(f.name, Any))
+            if tp in _SUPPORTED:  # None is for the owner's own range check to judge
+                tp = typing.Optional[tp]
+            fields.append((f.name, tp, dataclasses.field(default=None)))
+    return dataclasses.make_dataclass(name, fields)
+
+
+def schema_from_defaults(name: str, defaults: Mapping[str, Any]) -> type:
+    """A dataclass whose fields are the keys of ``defaults``, typed by their default values
+    (``None``, lists and dicts: any value; ``int`` defaults also take whole floats)."""
+    fields = []
+    for key, value in defaults.items():
+        if isinstance(value, bool):
+            tp = typing.Optional[bool]
+        elif isinstance(value, float):
+            tp = typing.Optional[float]
+        elif isinstance(value, int):
+            tp = typing.Optional[int]
+        elif isinstance(value, str):
+            tp = typing.Optional[str]
+        else:
+            tp = Any
+        fields.append((str(key), tp, dataclasses.field(default=None)))
+    return dataclasses.make_dataclass(name, fields)
+
+
+def check(schema: type, data: Mapping[str, Any] | None, where: str,
+          error: Callable[[str], Exception] = ConfigError,
+          unknown: Callable[[list[str], list[str], str], str] | None = None) -> dict:
+    """Merge ``data`` into the structured config ``schema``: a plain dict of the given keys.
+
+    :param where: the options' name in messages (``train``, ``synth``, ``detector``).
+    :param error: the exception type raised (one line: option, value, what was expected).
+    :param unknown: ``unknown(keys, valid, path)`` -> the message for keys the schema lacks
+        (default: ``unknown <where> option(s) [...]; valid: ...``).
+    :raises error: an unknown key or a value of the wrong type.
+    """
+    from omegaconf import OmegaConf
+    from omegaconf.errors import ConfigKeyError, ValidationError
+
+    data = {} if data is None else dict(data)
+    base = OmegaConf.structured(schema)
+    valid = [f.name for f in dataclasses.fields(schema)]
+    bad = sorted(set(data) - set(valid))
+    if bad:
+        message = (unknown(bad, valid, where) if unknown else
+                   f"unknown {where} option(s) {bad}; valid: {', '.join(valid)}")
+        raise error(message)
+    try:
+        merged = OmegaConf.merge(base, data)
+    except ConfigKeyError as exc:  # pragma: no cover - caught above for the top level
+        raise error(f"{where}: {exc.msg if hasattr(exc, 'msg') else exc}") from None
+    except ValidationError as exc:
+        key = str(getattr(exc, "full_key", "") or "?")
+        value = data.get(key.split(".")[0], "?")
+        want = str(getattr(exc, "msg", exc)).split("\n")[0]
+        raise error(f"{where}.{key}={value!r}: {want}") from None
+    return {k: _plain(merged, k) for k in data}
+
+
+def _plain(node, key):
+    from omegaconf import DictConfig, ListConfig, OmegaConf
+
+    value = node[key]
+    if isinstance(value, (DictConfig, ListConfig)):
+        return OmegaConf.to_container(value, resolve=True)
+    return value
+
+
+def store(name: str, schema: type) -> None:
+    """Put ``schema`` in Hydra's ConfigStore as ``schema/<name>``."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(group=SCHEMA_GROUP, name=name, node=schema, provider="loop-core")
+
+
+__all__ = ["SCHEMA_GROUP", "check", "schema_from_defaults", "schema_of", "store"]
