@@ -131,7 +131,13 @@ def is_loop_main(path: str) -> bool:
 
     if path.rstrip("/") == CORE_CONF:
         return True
-    return path.startswith("file://") and Path(path[len("file://"):]).resolve() == CORE_CONF_DIR
+    if "://" in path and not path.startswith("file://"):
+        return False
+    local = path[len("file://"):] if path.startswith("file://") else path
+    try:
+        return Path(local).resolve() == CORE_CONF_DIR
+    except OSError:  # pragma: no cover
+        return False
 
 
 def _manipulate(search_path) -> None:

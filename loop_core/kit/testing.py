@@ -1,4 +1,5 @@
-"""Helpers for testing detector plugins (ours and third parties'): tiny detection data.
+"""Helpers for testing plugins (ours and third parties'): tiny detection data, the detection
+contract, the typed contracts of ``loop_core.contracts``, a format's round trip.
 
 Importing this module has no side effects; it needs torch (a detector plugin's own dependency).
 """
@@ -114,3 +115,36 @@ def check_backbone_freezes(model, images, targets) -> None:
     named = dict(model.named_parameters())
     assert all(torch.equal(before[n], p) for n, p in named.items() if id(p) in ids)
     assert any(not torch.equal(before[n], p) for n, p in named.items() if id(p) not in ids)
+
+
+def check_contract(obj, kind: str = "detector") -> None:
+    """Assert that ``obj`` meets the typed contract of its kind (``loop_core.contracts``):
+    ``detector``, ``baseline`` or ``format``; the message lists what it lacks."""
+    from loop_core import contracts
+
+    checks = {"detector": contracts.check_detector, "baseline": contracts.check_baseline,
+              "format": contracts.check_format}
+    if kind not in checks:
+        raise ValueError(f"kind must be one of {sorted(checks)}, got {kind!r}")
+    problems = checks[kind](obj)
+    assert not problems, f"{type(obj).__name__} does not meet the {kind} contract: {problems}"
+
+
+def check_format_round_trip(fmt, dataset, folder) -> None:
+    """Assert that a dataset format writes ``dataset`` into ``folder``, claims that folder with
+    its ``sniff`` (when it has one), and reads back the same classes, frames and boxes."""
+    from pathlib import Path
+
+    from loop_core import contracts
+
+    check_contract(fmt, "format")
+    fmt.write(dataset, folder)
+    if callable(getattr(fmt, "sniff", None)):
+        assert contracts.format_sniffs(fmt, Path(folder)), f"{fmt.name} does not claim {folder}"
+    back = fmt.read(folder)
+    assert back.class_names == dataset.class_names
+    assert [s.name for s in back.scenes] == [s.name for s in dataset.scenes]
+    for a, b in zip(dataset.scenes, back.scenes):
+        assert len(a) == len(b), f"scene {a.name}: {len(a)} frames written, {len(b)} read"
+        for fa, fb in zip(a.frames, b.frames):
+            assert np.array_equal(fa.cls, fb.cls) and np.allclose(fa.obb, fb.obb, atol=1e-6)

@@ -273,3 +273,11 @@ def test_detect_on_the_training_image_finds_the_part(tmp_path):
     assert np.rad2deg(angle_difference(best[4], 0.0)) < 1.0
     pred = pred[0]
     assert 0 < pred["score"].max() <= 1 and pred["cls"].dtype == np.int64
+
+
+def test_baseline_pipeline_refuses_none_instead_of_replacing_it():
+    assert fp.resolve_config({"ratio": 0.7})["ratio"] == 0.7
+    with pytest.raises(ValueError, match="ratio=None"):
+        fp.resolve_config({**fp.DEFAULTS, "ratio": None})
+    with pytest.raises(ValueError, match="baseline.knn='eight'"):
+        fp.resolve_config({"knn": "eight"})
