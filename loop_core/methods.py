@@ -3,13 +3,16 @@
 A *predictor* maps a list of BGR uint8 images to one oriented prediction dict per image
 (``{"obb": (N,5), "cls": (N,), "score": (N,)}``; LOOP models add the detector's unoriented
 ``"aabb"``). :func:`evaluate_scenes` runs one over held-out scenes and scores it with the
-paper's protocol (``loop_core.evaluation``).
+paper's protocol (``loop_core.evaluation``): the one evaluation loop of ``loop eval`` and
+``loop compare``.
 """
 
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -92,6 +95,42 @@ def predict_frames(predictor: Predictor, dataset: Dataset, frames: Sequence[Fram
         out += predictor([read_image(dataset.image_path(f)) for f in chunk])
         bar.update(len(chunk))
     bar.close()
+    return out
+
+
+@dataclass
+class SceneResult:
+    """One group of held-out scenes evaluated: its frames, the predictions, the protocol's
+    result (``loop_core.evaluation.evaluate``) and the prediction time per frame."""
+
+    frames: list
+    preds: list
+    result: dict
+    seconds_per_frame: float
+
+
+def evaluate_scenes(predictor: Predictor, dataset: Dataset, groups: Mapping[str, Sequence[str]],
+                    visibility: float = 0.5, every: int = 1, iou_threshold: float = 0.5,
+                    score_threshold: float = 0.0, name: str = "method",
+                    progress: bool = False) -> dict[str, SceneResult]:
+    """Run ``predictor`` over each group of scenes (``{label: [scene, ...]}``) and score it.
+
+    :param every: every ``every``-th frame; :param visibility: ground truth less visible than
+        this is not counted; :param progress: a progress bar per group (``<name> on <label>``).
+    :return: ``{label: SceneResult}`` in the order of ``groups`` (empty groups left out).
+    """
+    out = {}
+    for label, names in groups.items():
+        if not names:
+            continue
+        frames = scene_frames(dataset, list(names), visibility, int(every))
+        start = time.perf_counter()
+        preds = predict_frames(predictor, dataset, frames,
+                               progress=f"{name} on {label}" if progress else None)
+        seconds = (time.perf_counter() - start) / max(1, len(frames))
+        result = score(dataset, frames, preds, iou_threshold=iou_threshold,
+                       score_threshold=score_threshold)
+        out[label] = SceneResult(frames, preds, result, seconds)
     return out
 
 

@@ -11,8 +11,8 @@ def main(cfg) -> int:
     from loop_core import report
     from loop_core.data.formats.native import read_dataset
     from loop_core.model_io import check_class_table
-    from loop_core.methods import (baseline_predictor, first_frames, loop_predictor,
-                                   predict_frames, scene_frames, score)
+    from loop_core.methods import (baseline_predictor, evaluate_scenes, first_frames,
+                                   loop_predictor)
 
     if (cfg.checkpoint is None) == (cfg.method is None):
         raise SystemExit("give exactly one of checkpoint=PATH (a LOOP model) or method=NAME "
@@ -36,11 +36,12 @@ def main(cfg) -> int:
         predictor = baseline_predictor(cfg.method, None, fit)
         name = cfg.method
     results = {}
-    for scene in scenes:
-        frames = scene_frames(dataset, [scene], cfg.visibility_threshold, int(cfg.every))
-        preds = predict_frames(predictor, dataset, frames, progress=f"{name} on {scene}" if cfg.progress else None)
-        results[scene] = score(dataset, frames, preds, iou_threshold=cfg.iou_threshold,
-                               score_threshold=cfg.score_threshold)
+    for scene in scenes:  # scene by scene, each table printed as soon as it is scored
+        run = evaluate_scenes(predictor, dataset, {scene: [scene]}, cfg.visibility_threshold,
+                              int(cfg.every), iou_threshold=cfg.iou_threshold,
+                              score_threshold=cfg.score_threshold, name=name,
+                              progress=bool(cfg.progress))[scene]
+        results[scene] = run.result
         print(f"\n## {name} on {scene} (mAP {results[scene]['mAP'] or 0:.3f})\n")
         print(report.to_markdown(report.metrics_table({name: results[scene]})))
     if cfg.out:

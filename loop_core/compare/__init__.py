@@ -25,6 +25,7 @@ from typing import Callable
 
 import numpy as np
 
+from loop_core.compare.method import Method
 from loop_core.data.formats import native
 from loop_core.data.model import Dataset
 from loop_core.io import atomic_write_json
@@ -76,33 +77,28 @@ class Plan:
 
     def methods(self) -> list[str]:
         names = []
+        return [m.id for m in self.typed()]
+
+    def typed(self) -> list[Method]:
+        """The methods as :class:`Method` objects, in the order of :meth:`methods`."""
+        out = []
         for det in self.detectors:
-            names += [loop_method(s, False, det) for s in self.steps]
+            out += [Method.loop(s, False, det) for s in self.steps]
             if self.synthetic:
-                names.append(loop_method(self.synthetic_step, True, det))
-        names += list(self.baselines)
-        return [m for m in names if not self.only or m in self.only]
+                out.append(Method.loop(self.synthetic_step, True, det))
+        out += [Method.baseline(b) for b in self.baselines]
+        return [m for m in out if not self.only or m.id in self.only]
 
 
 def method_label(name: str) -> str:
     """``loop_10`` -> ``LOOP_10``, ``loop_10_S`` -> ``LOOP_10^S``, ``sift`` -> ``SIFT``,
-    ``loop_10@ssdlite`` -> ``LOOP_10 ssdlite``."""
-    if name.startswith("loop_"):
-        base, _, det = name.partition("@")
-        rest = base[5:]
-        label = "LOOP_" + (rest[:-2] + "^S" if rest.endswith("_S") else rest)
-        return f"{label} {det}" if det else label
-    return name.upper()
+    ``loop_10@ssdlite`` -> ``LOOP_10 ssdlite`` (:attr:`Method.label`)."""
+    return Method.parse(name).label
 
 
 def latex_label(name: str) -> str:
-    if name.startswith("loop_"):
-        base, _, det = name.partition("@")
-        rest = base[5:]
-        sup = r"^S" if rest.endswith("_S") else ""
-        label = rf"$\mathrm{{LOOP}}_{{{rest.removesuffix('_S')}}}{sup}$"
-        return f"{label} " + det.replace("_", r"\_") if det else label
-    return name.upper()
+    """:attr:`Method.latex` of a method id."""
+    return Method.parse(name).latex
 
 
 # -- cells -----------------------------------------------------------------------------------
@@ -216,25 +212,21 @@ def train_cell(dataset_root: str, out: Path, step: float, cfg, log, detector=Non
 
 
 def eval_cell(predictor, dataset: Dataset, out: Path, name: str, cfg) -> dict:
-    """Predictions and scores of one method on each held-out scene (+ both together)."""
-    from loop_core.methods import predict_frames, predictions_to_json, scene_frames, score
+    """Predictions and scores of one method on each held-out scene (+ both together), through
+    the evaluation loop ``loop eval`` uses (:func:`loop_core.methods.evaluate_scenes`)."""
+    from loop_core.methods import evaluate_scenes, predictions_to_json, score
 
     split = dataset.split()
-    results, all_frames, all_preds = {}, [], []
-    timing = []
-    for label in SCENES:
-        names = split.get(SPLIT_OF[label], [])
-        if not names:
-            continue
-        frames = scene_frames(dataset, names, cfg.visibility_threshold, int(cfg.every))
-        start = time.perf_counter()
-        preds = predict_frames(predictor, dataset, frames,
-                               progress=f"{name} on {label}" if cfg.progress else None)
-        timing.append((time.perf_counter() - start) / max(1, len(frames)))
-        results[label] = score(dataset, frames, preds, iou_threshold=cfg.iou_threshold)
-        atomic_write_json(out / f"predictions_{label}.json", predictions_to_json(frames, preds))
-        all_frames += frames
-        all_preds += preds
+    groups = {label: split.get(SPLIT_OF[label], []) for label in SCENES}
+    runs = evaluate_scenes(predictor, dataset, groups, cfg.visibility_threshold, int(cfg.every),
+                           iou_threshold=cfg.iou_threshold, name=name, progress=bool(cfg.progress))
+    results, all_frames, all_preds, timing = {}, [], [], []
+    for label, run in runs.items():
+        results[label] = run.result
+        timing.append(run.seconds_per_frame)
+        atomic_write_json(out / f"predictions_{label}.json", predictions_to_json(run.frames, run.preds))
+        all_frames += run.frames
+        all_preds += run.preds
     results["Overall"] = score(dataset, all_frames, all_preds, iou_threshold=cfg.iou_threshold)
     atomic_write_json(out / "results.json", results)
     return {"results": str(out / "results.json"),
@@ -353,16 +345,16 @@ def compose_detector(name: str):
 
 
 def loop_method(step: float, synthetic: bool, detector: str | None) -> str:
-    """``loop_10``, ``loop_10_S``; with a detector name ``loop_10@ssdlite``."""
-    name = f"loop_{step:g}" + ("_S" if synthetic else "")
-    return name if detector is None else f"{name}@{detector}"
+    """``loop_10``, ``loop_10_S``; with a detector name ``loop_10@ssdlite`` (:attr:`Method.id`)."""
+    return Method.loop(step, synthetic, detector).id
 
 
 def parse_loop_method(name: str) -> tuple[float, bool, str | None]:
-    """``loop_10_S@ssdlite`` -> ``(10.0, True, "ssdlite")``."""
-    base, _, detector = name.partition("@")
-    rest = base[5:]
-    return float(rest.removesuffix("_S")), rest.endswith("_S"), detector or None
+    """``loop_10_S@ssdlite`` -> ``(10.0, True, "ssdlite")`` (:meth:`Method.parse`)."""
+    m = Method.parse(name)
+    if not m.is_loop:
+        raise ValueError(f"{name!r} is not a LOOP method")
+    return m.step, m.synthetic, m.detector
 
 
 def _forget_other_data(out: Path, root: Path, log) -> None:
@@ -424,10 +416,11 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
                        label_inputs(cfg, train_data), kind="labels",
                        outputs=[out / "labels", out / "first_frames", out / "videos"])
     evals = {}
-    for name in plan.methods():
+    for method in plan.typed():
+        name = method.id
         mdir = out / "methods" / name
-        if name.startswith("loop_"):
-            step, synthetic, det_name = parse_loop_method(name)
+        if method.is_loop:
+            step, synthetic, det_name = method.step, method.synthetic, method.detector
             detector = dict(detectors)[det_name]
             if synthetic:
                 stitched = cells.run("stitched", lambda: stitched_variant(dataset, out, cfg, log),
@@ -454,7 +447,7 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
         evals[name] = cells.run(f"eval_{name}", lambda: eval_cell(make(), dataset, mdir, name, cfg),
                                 eval_inputs(cfg, held_data, **what), kind="eval", outputs=outputs)
         evals[name] = {**evals[name], "dir": str(mdir)}
-        if name.startswith("loop_"):
+        if method.is_loop:
             evals[name] = {**evals[name], "train": {k: trained.get(k) for k in
                                                     ("train_minutes", "epochs", "checkpoint")},
                            "detector": det_name or _detector_label(detector)}
@@ -518,8 +511,9 @@ def gather(cfg, log: Callable[[str], None] = print) -> dict:
                                  + "\n  ".join(differences(seen, reference))
                                  + "\n(dataset= / dataset.root= and the protocol options must be "
                                    "those of the gathered runs)")
-            if name.startswith("loop_"):
-                key = name if "@" in name else f"{name}@{entry.get('detector') or src.name}"
+            method = Method.parse(name)
+            if method.is_loop:
+                key = name if method.detector else f"{name}@{entry.get('detector') or src.name}"
             else:
                 if name in baselines:
                     continue
