@@ -191,3 +191,18 @@ def test_synth_and_labeller_options_are_type_checked():
         SynthParams.from_dict({"frames": "many"})
     with pytest.raises(TypeError, match="propagate.nfeatures='x'"):
         Options.from_kwargs(nfeatures="x")
+
+
+def test_a_checkout_conf_folder_overrides_the_package(tmp_path, monkeypatch):
+    """In a source checkout, ``conf/`` beside ``loop_core/`` (when it exists) comes before the
+    core's packaged configs."""
+    import loop_core.config as config
+
+    (tmp_path / "codec").mkdir()
+    (tmp_path / "codec" / "default.yaml").write_text(
+        "angle_step: 15\nuse_symmetry: true\nu2o: lsq\n")
+    monkeypatch.setattr(config, "source_checkout_conf", lambda: tmp_path)
+    assert search_path().index(f"file://{tmp_path.resolve()}") < search_path().index(
+        "pkg://loop_core.conf")
+    cfg = compose("train", [])
+    assert cfg.codec.angle_step == 15
