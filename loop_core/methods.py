@@ -31,7 +31,7 @@ def loop_predictor(checkpoint: str | Path, batch_size: int = 8, wrapper_override
     import torch
 
     from loop_core.model_io import load_model
-    from loop_core.train import predict_oriented
+    from loop_core.inference import predict_oriented
 
     model, wrapper, meta = load_model(checkpoint, wrapper_overrides, device=device)
 
@@ -85,7 +85,7 @@ def predict_frames(predictor: Predictor, dataset: Dataset, frames: Sequence[Fram
     """Run ``predictor`` over frames (images read from ``dataset.root``), ``batch`` at a time."""
     from tqdm.auto import tqdm
 
-    from loop_core.train import read_image
+    from loop_core.inference import read_image
 
     out = []
     bar = tqdm(total=len(frames), desc=progress, disable=progress is None, leave=False,

@@ -26,7 +26,7 @@ import random
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -39,6 +39,7 @@ from loop_core.errors import CheckpointError, ConfigError
 from loop_core.io import atomic_save_torch, atomic_write_json, json_default, remove_stale_temps
 from loop_core import contracts
 from loop_core.wrapper import LoopWrapper
+from loop_core.inference import bgr_to_tensor, predict_oriented, read_image  # noqa: F401  (re-exported)
 
 CHECKPOINT_LAST = "last.ckpt"
 CHECKPOINT_BEST = "best.ckpt"
@@ -158,29 +159,6 @@ class TrainConfig:
 
 
 # -- data ------------------------------------------------------------------------------------
-
-def bgr_to_tensor(image: np.ndarray, device=None) -> torch.Tensor:
-    """HxWx3 uint8 BGR -> float32 (3,H,W) RGB in [0,1] (the detectors' input).
-
-    :param device: where the tensor goes (default: the CPU); the uint8 image is copied there
-        first (a quarter of the bytes) and converted on the device.
-    """
-    rgb = np.ascontiguousarray(image[:, :, ::-1])
-    tensor = torch.from_numpy(rgb)
-    if device is not None and torch.device(device).type != "cpu":
-        tensor = tensor.to(device)
-    return tensor.permute(2, 0, 1).float().div_(255.0)
-
-
-def read_image(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        from loop_core.data.errors import FormatError
-
-        raise FormatError(path, None, "cannot read image (missing, empty or not an image)",
-                          "restore the image, or remove its frame from the labels")
-    return image
-
 
 def split_frames(dataset: Dataset, val_fraction: float, val_max_frames: int):
     """Every ``round(1/val_fraction)``-th frame of each scene to validation, the rest to training.
@@ -422,32 +400,6 @@ def _lr_factor(cfg: TrainConfig, state: TrainState, total_steps: int) -> float:
     progress = min(1.0, progress)
     cosine = cfg.min_lr_factor + (1 - cfg.min_lr_factor) * 0.5 * (1 + math.cos(math.pi * progress))
     return warm * cosine
-
-
-@torch.no_grad()
-def predict_oriented(model: torch.nn.Module, wrapper: LoopWrapper, images: Iterable[np.ndarray],
-                     batch_size: int = 8, refine: bool = True) -> list[dict]:
-    """Oriented predictions of a detector for BGR uint8 images (one dict per image).
-
-    :param refine: run the wrapper's pose stage (when it has one) on each image.
-    """
-    model.eval()
-    device = devices.model_device(model)
-    out, batch = [], []
-
-    def flush():
-        for im, raw in zip(batch, model([bgr_to_tensor(im, device) for im in batch])):
-            out.append(wrapper.decode(raw["boxes"].cpu().numpy(), raw["labels"].cpu().numpy(),
-                                      raw["scores"].cpu().numpy(), image=im if refine else None))
-        batch.clear()
-
-    for image in images:
-        batch.append(image)
-        if len(batch) == batch_size:
-            flush()
-    if batch:
-        flush()
-    return out
 
 
 def validate(model, wrapper: LoopWrapper, dataset: Dataset, items, visibility_threshold: float,

@@ -21,7 +21,7 @@ def compare_with_onnxruntime(model, onnx_path, meta, height: int, width: int,
     if image_path is not None:
         import cv2
 
-        from loop_core.train import bgr_to_tensor, read_image
+        from loop_core.inference import bgr_to_tensor, read_image
 
         bgr = cv2.resize(read_image(image_path), (width, height))
         image = bgr_to_tensor(bgr)

@@ -292,7 +292,7 @@ def learn_refiner(dataset, items, config=None, log=print) -> PoseRefiner:
     """A :class:`PoseRefiner` learnt from frames ``items`` (``(scene_index, frame_index)``) of a
     LOOP dataset: the detector's training frames, with their (propagated) labels."""
     from loop_core.pose.templates import collect_views, learn_part_template
-    from loop_core.train import read_image
+    from loop_core.inference import read_image
 
     cfg = config if isinstance(config, PoseConfig) else PoseConfig.from_mapping(config)
     tcfg = TemplateConfig(**cfg.learn)

@@ -1,0 +1,67 @@
+"""Inference helpers: images in, oriented predictions out (``loop predict``, ``loop eval``,
+``loop compare``, ``loop export``, the pose stage). Prediction never imports the training module.
+
+``loop_core.train`` re-exports these names (``from loop_core.train import read_image`` still
+works).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable
+
+import cv2
+import numpy as np
+import torch
+
+from loop_core import device as devices
+from loop_core.wrapper import LoopWrapper
+
+
+def bgr_to_tensor(image: np.ndarray, device=None) -> torch.Tensor:
+    """HxWx3 uint8 BGR -> float32 (3,H,W) RGB in [0,1] (the detectors' input).
+
+    :param device: where the tensor goes (default: the CPU); the uint8 image is copied there
+        first (a quarter of the bytes) and converted on the device.
+    """
+    rgb = np.ascontiguousarray(image[:, :, ::-1])
+    tensor = torch.from_numpy(rgb)
+    if device is not None and torch.device(device).type != "cpu":
+        tensor = tensor.to(device)
+    return tensor.permute(2, 0, 1).float().div_(255.0)
+
+
+def read_image(path: Path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        from loop_core.data.errors import FormatError
+
+        raise FormatError(path, None, "cannot read image (missing, empty or not an image)",
+                          "restore the image, or remove its frame from the labels")
+    return image
+
+
+@torch.no_grad()
+def predict_oriented(model: torch.nn.Module, wrapper: LoopWrapper, images: Iterable[np.ndarray],
+                     batch_size: int = 8, refine: bool = True) -> list[dict]:
+    """Oriented predictions of a detector for BGR uint8 images (one dict per image).
+
+    :param refine: run the wrapper's pose stage (when it has one) on each image.
+    """
+    model.eval()
+    device = devices.model_device(model)
+    out, batch = [], []
+
+    def flush():
+        for im, raw in zip(batch, model([bgr_to_tensor(im, device) for im in batch])):
+            out.append(wrapper.decode(raw["boxes"].cpu().numpy(), raw["labels"].cpu().numpy(),
+                                      raw["scores"].cpu().numpy(), image=im if refine else None))
+        batch.clear()
+
+    for image in images:
+        batch.append(image)
+        if len(batch) == batch_size:
+            flush()
+    if batch:
+        flush()
+    return out
