@@ -33,7 +33,7 @@ def latency(checkpoint: Path, dataset_root: Path, device: str, frames: int = 50,
 
     from loop_core.data.formats.native import read_dataset
     from loop_core.methods import loop_predictor, scene_frames
-    from loop_core.train import bgr_to_tensor, read_image
+    from loop_core.inference import bgr_to_tensor, read_image
 
     dataset = read_dataset(dataset_root)
     split = dataset.split()

@@ -54,10 +54,10 @@ SITE=$(mktemp -d /tmp/loop_site.XXXXXX)
 "$PY" -m pip install -q --disable-pip-version-check --no-index --no-deps --no-build-isolation \
   --no-compile --no-cache-dir --target "$SITE" --find-links .wheels \
   hydra-core omegaconf antlr4-python3-runtime \
-  . plugins/yolov3 plugins/ssd plugins/fasterrcnn baselines/sift baselines/bold
+  . plugins/yolov3 plugins/ssd plugins/fasterrcnn baselines/features baselines/sift baselines/bold
 # setuptools' build folders of the non-editable installs (ignored; nothing else is in them)
 rm -rf build plugins/*/build baselines/*/build
-export PYTHONPATH="$SITE" LOOP_CONF="$ROOT/conf"
+export PYTHONPATH="$SITE"  # the configs are package data (loop_core/conf, the plugins' presets)
 LOOP=("$PY" -m loop_core.cli)
 "${LOOP[@]}" plugins
 
