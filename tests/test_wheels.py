@@ -52,8 +52,16 @@ def _sources(dst: Path) -> Path:
     """A copy of the checkout's sources (pip builds in the source folder: keep the tree clean)."""
     import shutil
 
-    skip = shutil.ignore_patterns(".git", ".venv", "runs", "data", "build", "outputs", "*.egg-info",
-                                  "__pycache__", ".pytest_cache", ".hypothesis", "docs", "bench")
+    top = {".git", ".venv", "runs", "data", "outputs", ".wheels", "docs", "bench"}  # the root's only
+    anywhere = shutil.ignore_patterns("build", "*.egg-info", "__pycache__", ".pytest_cache",
+                                      ".hypothesis")
+
+    def skip(folder, names):
+        ignored = set(anywhere(folder, names))
+        if Path(folder).resolve() == ROOT:
+            ignored |= top & set(names)
+        return ignored
+
     shutil.copytree(ROOT, dst, ignore=skip)
     return dst
 
@@ -66,6 +74,14 @@ def test_wheels_install_and_run_outside_the_checkout(tmp_path):
               "--no-build-isolation", "-w", wheels, project], cwd=tmp_path)
     built = sorted(p.name for p in wheels.glob("*.whl"))
     assert [n.split("-")[0] for n in built] == ["loop_core", "loop_yolov3"], built
+    import zipfile
+
+    core = zipfile.ZipFile(next(wheels.glob("loop_core-*.whl"))).namelist()
+    for member in ("loop_core/conf/train.yaml", "loop_core/conf/dataset/tiny.yaml",
+                   "loop_core/data/formats/native.py", "loop_core/kit/formats.py"):
+        assert member in core, member
+    plugin = zipfile.ZipFile(next(wheels.glob("loop_yolov3-*.whl"))).namelist()
+    assert "loop_yolov3/conf/detector/yolov3_tiny.yaml" in plugin
 
     venv = tmp_path / "venv"
     _run([PY, "-m", "venv", "--without-pip", venv], cwd=tmp_path)
