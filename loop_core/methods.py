@@ -3,16 +3,20 @@
 A *predictor* maps a list of BGR uint8 images to one oriented prediction dict per image
 (``{"obb": (N,5), "cls": (N,), "score": (N,)}``; LOOP models add the detector's unoriented
 ``"aabb"``). :func:`evaluate_scenes` runs one over held-out scenes and scores it with the
-paper's protocol (``loop_core.evaluation``).
+paper's protocol (``loop_core.evaluation``): the one evaluation loop of ``loop eval`` and
+``loop compare``.
 """
 
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from loop_core import contracts
 from loop_core.data.model import Dataset, Frame
 from loop_core.evaluation import evaluate
 
@@ -27,7 +31,7 @@ def loop_predictor(checkpoint: str | Path, batch_size: int = 8, wrapper_override
     import torch
 
     from loop_core.model_io import load_model
-    from loop_core.train import predict_oriented
+    from loop_core.inference import predict_oriented
 
     model, wrapper, meta = load_model(checkpoint, wrapper_overrides, device=device)
 
@@ -48,11 +52,12 @@ def baseline_predictor(name: str, cfg, fit_dataset: Dataset, cache: str | Path |
         raise ValueError(f"{name!r} is a {entry.kind}; train it with `loop train detector={name}`")
     config = {**entry.config, **to_plain(cfg or {})}
     baseline = entry.factory(fit_dataset.num_classes, config)
-    if cache is not None and Path(cache).is_file() and hasattr(baseline, "load"):
+    cached = cache is not None and contracts.can_cache(baseline)  # optional: save + load
+    if cached and Path(cache).is_file():
         baseline.load(cache)
     else:
         baseline.fit(fit_dataset, config)
-        if cache is not None and hasattr(baseline, "save"):
+        if cached:
             baseline.save(cache)
     return baseline.predict
 
@@ -80,7 +85,7 @@ def predict_frames(predictor: Predictor, dataset: Dataset, frames: Sequence[Fram
     """Run ``predictor`` over frames (images read from ``dataset.root``), ``batch`` at a time."""
     from tqdm.auto import tqdm
 
-    from loop_core.train import read_image
+    from loop_core.inference import read_image
 
     out = []
     bar = tqdm(total=len(frames), desc=progress, disable=progress is None, leave=False,
@@ -90,6 +95,42 @@ def predict_frames(predictor: Predictor, dataset: Dataset, frames: Sequence[Fram
         out += predictor([read_image(dataset.image_path(f)) for f in chunk])
         bar.update(len(chunk))
     bar.close()
+    return out
+
+
+@dataclass
+class SceneResult:
+    """One group of held-out scenes evaluated: its frames, the predictions, the protocol's
+    result (``loop_core.evaluation.evaluate``) and the prediction time per frame."""
+
+    frames: list
+    preds: list
+    result: dict
+    seconds_per_frame: float
+
+
+def evaluate_scenes(predictor: Predictor, dataset: Dataset, groups: Mapping[str, Sequence[str]],
+                    visibility: float = 0.5, every: int = 1, iou_threshold: float = 0.5,
+                    score_threshold: float = 0.0, name: str = "method",
+                    progress: bool = False) -> dict[str, SceneResult]:
+    """Run ``predictor`` over each group of scenes (``{label: [scene, ...]}``) and score it.
+
+    :param every: every ``every``-th frame; :param visibility: ground truth less visible than
+        this is not counted; :param progress: a progress bar per group (``<name> on <label>``).
+    :return: ``{label: SceneResult}`` in the order of ``groups`` (empty groups left out).
+    """
+    out = {}
+    for label, names in groups.items():
+        if not names:
+            continue
+        frames = scene_frames(dataset, list(names), visibility, int(every))
+        start = time.perf_counter()
+        preds = predict_frames(predictor, dataset, frames,
+                               progress=f"{name} on {label}" if progress else None)
+        seconds = (time.perf_counter() - start) / max(1, len(frames))
+        result = score(dataset, frames, preds, iou_threshold=iou_threshold,
+                       score_threshold=score_threshold)
+        out[label] = SceneResult(frames, preds, result, seconds)
     return out
 
 

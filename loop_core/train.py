@@ -18,6 +18,7 @@ tensors and record the device in ``meta["trained_on"]``.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -25,7 +26,7 @@ import random
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -36,7 +37,9 @@ from loop_core.augment import AugmentConfig, augment
 from loop_core.data.model import Dataset
 from loop_core.errors import CheckpointError, ConfigError
 from loop_core.io import atomic_save_torch, atomic_write_json, json_default, remove_stale_temps
+from loop_core import contracts
 from loop_core.wrapper import LoopWrapper
+from loop_core.inference import bgr_to_tensor, predict_oriented, read_image  # noqa: F401  (re-exported)
 
 CHECKPOINT_LAST = "last.ckpt"
 CHECKPOINT_BEST = "best.ckpt"
@@ -49,7 +52,8 @@ class TrainConfig:
 
     :param epochs: epochs in all (the paper: 2 frozen + 50).
     :param freeze_backbone_epochs: epochs that train only the detection layers (for a model whose
-        ``backbone_is_pretrained`` is False, i.e. built from random weights, nothing is frozen).
+        ``backbone_is_pretrained`` is not True, i.e. built from random weights, nothing is frozen:
+        ``loop_core.contracts.Detector``).
     :param lr: learning rate (Adam). :param weight_decay: L2 weight decay.
     :param lr_schedule: ``constant`` or ``cosine`` (decays to ``lr * min_lr_factor``; with a
         time budget, the decay follows the elapsed fraction of the budget).
@@ -97,11 +101,11 @@ class TrainConfig:
 
     @classmethod
     def from_mapping(cls, mapping) -> "TrainConfig":
-        data = dict(mapping or {})
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(f"unknown train option(s) {unknown}; valid: {sorted(known)}")
+        from loop_core.schema import check
+
+        data = check(train_schema(), mapping, "train", ConfigError,
+                     unknown=lambda bad, valid, where: (f"unknown train option(s) {bad}; "
+                                                        f"valid: {sorted(valid)}"))
         if data.get("augment") is not None:
             if not isinstance(data["augment"], dict):
                 raise ConfigError(f"train.augment={data['augment']!r}: expected a mapping of "
@@ -155,29 +159,6 @@ class TrainConfig:
 
 
 # -- data ------------------------------------------------------------------------------------
-
-def bgr_to_tensor(image: np.ndarray, device=None) -> torch.Tensor:
-    """HxWx3 uint8 BGR -> float32 (3,H,W) RGB in [0,1] (the detectors' input).
-
-    :param device: where the tensor goes (default: the CPU); the uint8 image is copied there
-        first (a quarter of the bytes) and converted on the device.
-    """
-    rgb = np.ascontiguousarray(image[:, :, ::-1])
-    tensor = torch.from_numpy(rgb)
-    if device is not None and torch.device(device).type != "cpu":
-        tensor = tensor.to(device)
-    return tensor.permute(2, 0, 1).float().div_(255.0)
-
-
-def read_image(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        from loop_core.data.errors import FormatError
-
-        raise FormatError(path, None, "cannot read image (missing, empty or not an image)",
-                          "restore the image, or remove its frame from the labels")
-    return image
-
 
 def split_frames(dataset: Dataset, val_fraction: float, val_max_frames: int):
     """Every ``round(1/val_fraction)``-th frame of each scene to validation, the rest to training.
@@ -394,11 +375,18 @@ class TrainState:
     history: list = field(default_factory=list)
 
 
+@functools.lru_cache(maxsize=1)
+def train_schema() -> type:
+    """The structured-config schema of :class:`TrainConfig` (``schema/train`` in the ConfigStore)."""
+    from loop_core.schema import schema_of, store
+
+    schema = schema_of("TrainSchema", TrainConfig)
+    store("train", schema)
+    return schema
+
+
 def _set_backbone_trainable(model: torch.nn.Module, trainable: bool) -> None:
-    params = getattr(model, "backbone_parameters", None)
-    if params is None:
-        return
-    for p in params():
+    for p in contracts.backbone_parameters(model):
         p.requires_grad_(trainable)
 
 
@@ -412,32 +400,6 @@ def _lr_factor(cfg: TrainConfig, state: TrainState, total_steps: int) -> float:
     progress = min(1.0, progress)
     cosine = cfg.min_lr_factor + (1 - cfg.min_lr_factor) * 0.5 * (1 + math.cos(math.pi * progress))
     return warm * cosine
-
-
-@torch.no_grad()
-def predict_oriented(model: torch.nn.Module, wrapper: LoopWrapper, images: Iterable[np.ndarray],
-                     batch_size: int = 8, refine: bool = True) -> list[dict]:
-    """Oriented predictions of a detector for BGR uint8 images (one dict per image).
-
-    :param refine: run the wrapper's pose stage (when it has one) on each image.
-    """
-    model.eval()
-    device = devices.model_device(model)
-    out, batch = [], []
-
-    def flush():
-        for im, raw in zip(batch, model([bgr_to_tensor(im, device) for im in batch])):
-            out.append(wrapper.decode(raw["boxes"].cpu().numpy(), raw["labels"].cpu().numpy(),
-                                      raw["scores"].cpu().numpy(), image=im if refine else None))
-        batch.clear()
-
-    for image in images:
-        batch.append(image)
-        if len(batch) == batch_size:
-            flush()
-    if batch:
-        flush()
-    return out
 
 
 def validate(model, wrapper: LoopWrapper, dataset: Dataset, items, visibility_threshold: float,
@@ -526,7 +488,7 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
     if rank == 0 and cfg.schedule_on == "steps":
         cap = f"; the clock ({cfg.time_budget_min} min) is only a safety cap" if cfg.time_budget_min else ""
         log(f"fixed amount of work: {cfg.epochs} epochs of {len(loader)} batches{cap}")
-    freeze = cfg.freeze_backbone_epochs if getattr(model, "backbone_is_pretrained", True) else 0
+    freeze = cfg.freeze_backbone_epochs if contracts.backbone_is_pretrained(model) else 0
     if freeze < cfg.freeze_backbone_epochs and rank == 0:
         log("backbone starts from random weights: not frozen (freeze_backbone_epochs applies to "
             "pretrained backbones)")
@@ -663,8 +625,8 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     wrapper = make_wrapper(dataset.classes, codec, wrapper_cfg)
     cfg = TrainConfig.from_mapping(to_plain(train_cfg))
     model = build_detector(detector_cfg, codec)
-    if hasattr(model, "prepare"):  # e.g. YOLOv3's anchors from k-means on the training AABBs
-        model.prepare(training_boxes_wh(dataset, wrapper, cfg.visibility_threshold))
+    if contracts.has_prepare(model):  # e.g. YOLOv3's anchors from k-means on the training AABBs
+        contracts.prepare(model, training_boxes_wh(dataset, wrapper, cfg.visibility_threshold))
     meta = make_meta(detector_cfg, codec, dataset.classes, wrapper)
     plugin = meta["detector"]["name"]
     meta["detector_preset"] = preset or plugin
@@ -719,9 +681,8 @@ def _store_score_threshold(meta: dict, record: dict, result: dict) -> None:
 
 def _drop_backbone_grads(model) -> None:
     """Freeze the backbone under DDP: its gradients are dropped, so Adam leaves it untouched."""
-    if hasattr(model, "backbone_parameters"):
-        for p in model.backbone_parameters():
-            p.grad = None
+    for p in contracts.backbone_parameters(model):
+        p.grad = None
 
 
 def plain(obj):

@@ -1,4 +1,4 @@
-"""The shared handcrafted-baseline pipeline as pure functions (loop_core.feature_pipeline)."""
+"""The shared handcrafted-baseline pipeline as pure functions (loop_features.pipeline)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from loop_core import feature_pipeline as fp
+from loop_features import pipeline as fp
 from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
 from loop_core.geometry import angle_difference
 
@@ -273,3 +273,11 @@ def test_detect_on_the_training_image_finds_the_part(tmp_path):
     assert np.rad2deg(angle_difference(best[4], 0.0)) < 1.0
     pred = pred[0]
     assert 0 < pred["score"].max() <= 1 and pred["cls"].dtype == np.int64
+
+
+def test_baseline_pipeline_refuses_none_instead_of_replacing_it():
+    assert fp.resolve_config({"ratio": 0.7})["ratio"] == 0.7
+    with pytest.raises(ValueError, match="ratio=None"):
+        fp.resolve_config({**fp.DEFAULTS, "ratio": None})
+    with pytest.raises(ValueError, match="baseline.knn='eight'"):
+        fp.resolve_config({"knn": "eight"})
