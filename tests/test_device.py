@@ -17,16 +17,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
-from toydata import make_toy_dataset, register_fcos_tiny  # noqa: E402
+from toydata import fcos_tiny_setup, make_toy_dataset, register_fcos_tiny  # noqa: E402
 
 from loop_core import device as devices  # noqa: E402
 from loop_core.augment import AugmentConfig  # noqa: E402
-from loop_core.codec import AngleCodec  # noqa: E402
 from loop_core.errors import ConfigError  # noqa: E402
 from loop_core.model_io import load_model, make_meta, read_checkpoint  # noqa: E402
 from loop_core.train import (DetectionSamples, EpochShuffle, TrainConfig, fit, make_loader,  # noqa: E402
                              predict_oriented, read_image, split_frames, training_device)
-from loop_core.wrapper import LoopWrapper  # noqa: E402
 
 NAME = "fcos_tiny_device"
 HAS_CUDA = torch.cuda.is_available()
@@ -52,10 +50,7 @@ def toy(tmp_path_factory):
 
 
 def _setup(toy, step=30.0):
-    codec = AngleCodec(toy.num_classes, step_deg=step, symmetry=toy.symmetry)
-    wrapper = LoopWrapper(codec, toy.ratios, {"score_threshold": 0.0})
-    meta = make_meta({**CONFIG, "name": NAME, "kind": "detector"}, codec, toy.classes, wrapper)
-    return codec, wrapper, meta
+    return fcos_tiny_setup(toy, NAME, step)
 
 
 def _train(toy, out, epochs, resume=False, device="cpu", **options):

@@ -13,13 +13,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
-from toydata import make_toy_dataset, register_fcos_tiny  # noqa: E402
+from toydata import fcos_tiny_setup, make_toy_dataset, register_fcos_tiny  # noqa: E402
 
-from loop_core.codec import AngleCodec  # noqa: E402
 from loop_core.data.formats.native import read_dataset  # noqa: E402
-from loop_core.model_io import load_model, make_meta  # noqa: E402
+from loop_core.model_io import load_model  # noqa: E402
 from loop_core.train import TrainConfig, fit, predict_oriented, read_image, split_frames  # noqa: E402
-from loop_core.wrapper import LoopWrapper  # noqa: E402
 
 NAME = "fcos_tiny_inprocess"
 
@@ -35,11 +33,7 @@ def toy(tmp_path_factory):
 
 
 def _setup(toy, step=30.0):
-    codec = AngleCodec(toy.num_classes, step_deg=step, symmetry=toy.symmetry)
-    wrapper = LoopWrapper(codec, toy.ratios, {"score_threshold": 0.0})
-    detector_cfg = {**CONFIG, "name": NAME, "kind": "detector"}
-    meta = make_meta(detector_cfg, codec, toy.classes, wrapper)
-    return codec, wrapper, meta
+    return fcos_tiny_setup(toy, NAME, step)
 
 
 def _train(toy, out, epochs, resume=False, seed=0):

@@ -58,3 +58,18 @@ def register_fcos_tiny(name: str) -> None:
     if name not in registry:
         registry.add(name, build_fcos_tiny, CONFIG)
     torch.set_num_threads(2)
+
+
+def fcos_tiny_setup(toy: Dataset, name: str, step: float = 30.0):
+    """``(codec, wrapper, meta)`` for the fixture FCOS detector registered as ``name`` on ``toy``
+    (angle step ``step`` degrees, every score kept): what the training tests build a model from."""
+    from loop_fcos_tiny.plugin import CONFIG
+
+    from loop_core.codec import AngleCodec
+    from loop_core.model_io import make_meta
+    from loop_core.wrapper import LoopWrapper
+
+    codec = AngleCodec(toy.num_classes, step_deg=step, symmetry=toy.symmetry)
+    wrapper = LoopWrapper(codec, toy.ratios, {"score_threshold": 0.0})
+    meta = make_meta({**CONFIG, "name": name, "kind": "detector"}, codec, toy.classes, wrapper)
+    return codec, wrapper, meta
