@@ -147,7 +147,29 @@ class Cells:
 
     def load(self, name: str) -> dict | None:
         path = self.path(name)
-        return json.loads(path.read_text()) if path.is_file() else None
+        if not path.is_file():
+            return None
+        mark = json.loads(path.read_text())
+        for key in mark.get("paths", ()):  # recorded relative to <out>: the folder may move
+            mark[key] = str(self.out / mark[key])
+        return mark
+
+    def _portable(self, result: dict) -> dict:
+        """``result`` with its top-level paths inside ``<out>`` (absolute, or relative to the
+        working folder) written relative to ``<out>``, their keys listed under ``"paths"``: a run
+        folder moved or copied elsewhere still resumes (``load`` joins them to its ``out``)."""
+        root, mark, keys = self.out.resolve(), dict(result), []
+        for key, value in result.items():
+            if key == "paths" or not isinstance(value, str) or not value or not Path(value).exists():
+                continue  # only the paths of what the cell wrote (they exist now)
+            try:
+                mark[key] = Path(value).resolve().relative_to(root).as_posix()
+            except ValueError:  # outside <out>: kept as it is
+                continue
+            keys.append(key)
+        if keys:
+            mark["paths"] = keys
+        return mark
 
     def id(self, name: str) -> str | None:
         """The id of a finished cell (changes whenever it is recomputed)."""
@@ -212,9 +234,9 @@ class Cells:
         result = {**result, "cell": name, "kind": kind, "id": uuid.uuid4().hex[:12],
                   "seconds": round(time.perf_counter() - start, 1), "inputs": inputs,
                   "code": code_version(), "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
-        atomic_write_json(self.path(name), result)
+        atomic_write_json(self.path(name), self._portable(result))
         started.unlink(missing_ok=True)
-        return result
+        return self.load(name)
 
 
 _CODE: dict | None = None

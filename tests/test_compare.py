@@ -23,7 +23,7 @@ def test_plan_names_and_labels():
 
 
 def test_cells_skip_finished_work(tmp_path):
-    from loop_core.compare import Cells
+    from loop_core.cells import Cells
 
     calls = []
     cells = Cells(tmp_path, log=lambda *_: None)
@@ -31,6 +31,33 @@ def test_cells_skip_finished_work(tmp_path):
     assert cells.run("a", lambda: calls.append(2) or {"x": 2})["x"] == 1
     assert Cells(tmp_path, rerun=["a"], log=lambda *_: None).run("a", lambda: {"x": 3})["x"] == 3
     assert calls == [1]
+
+
+def test_cells_resume_after_the_run_folder_moved(tmp_path):
+    """A cell records the files it wrote relative to ``out``: a moved run folder resumes (it
+    used to hold absolute paths, and the report of a moved folder failed on a missing file)."""
+    import shutil
+
+    from loop_core.cells import Cells
+
+    def evaluate(out):
+        (out / "methods").mkdir(parents=True, exist_ok=True)
+        (out / "methods" / "results.json").write_text('{"mAP": 0.5}')
+        return {"results": str((out / "methods" / "results.json").resolve()),
+                "relative": str(out / "methods"), "elsewhere": str(tmp_path), "name": "loop_10"}
+
+    first = tmp_path / "first"
+    mark = Cells(first, log=_quiet).run("eval", lambda: evaluate(first), {"a": 1})
+    assert Path(mark["results"]).read_text() == '{"mAP": 0.5}'
+    recorded = json.loads((first / "cells" / "eval.json").read_text())
+    assert recorded["results"] == "methods/results.json" and recorded["relative"] == "methods"
+    assert recorded["elsewhere"] == str(tmp_path) and recorded["name"] == "loop_10"
+    moved = tmp_path / "moved"
+    shutil.move(first, moved)
+    again = Cells(moved, log=_quiet).run("eval", lambda: pytest.fail("recomputed"), {"a": 1})
+    assert again["results"] == str(moved / "methods" / "results.json")
+    assert Path(again["results"]).read_text() == '{"mAP": 0.5}'
+    assert again["relative"] == str(moved / "methods") and again["name"] == "loop_10"
 
 
 @pytest.mark.slow

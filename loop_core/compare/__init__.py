@@ -35,35 +35,6 @@ SCENES = ("Simple", "Hard")
 SPLIT_OF = {"Simple": "simple", "Hard": "hard"}
 
 
-class Cells:
-    """Completion marks under ``<out>/cells/<name>.json``: a finished cell is not run again."""
-
-    def __init__(self, out: Path, rerun=(), log: Callable[[str], None] = print):
-        self.dir = Path(out) / "cells"
-        self.rerun = set(rerun or ())
-        self.log = log
-
-    def path(self, name: str) -> Path:
-        return self.dir / f"{name}.json"
-
-    def done(self, name: str) -> bool:
-        return self.path(name).is_file() and name not in self.rerun
-
-    def load(self, name: str) -> dict:
-        return json.loads(self.path(name).read_text())
-
-    def run(self, name: str, fn: Callable[[], dict]) -> dict:
-        if self.done(name):
-            self.log(f"[compare] {name}: done earlier, skipped (rerun=[{name}] to redo it)")
-            return self.load(name)
-        self.log(f"[compare] {name} ...")
-        start = time.perf_counter()
-        result = fn()
-        result = {**result, "cell": name, "seconds": round(time.perf_counter() - start, 1)}
-        atomic_write_json(self.path(name), result)
-        return result
-
-
 @dataclass
 class Plan:
     """What to compare (``conf/compare.yaml``)."""
