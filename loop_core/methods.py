@@ -39,6 +39,9 @@ def loop_predictor(checkpoint: str | Path, batch_size: int = 8, wrapper_override
         with torch.inference_mode():
             return predict_oriented(model, wrapper, images, batch_size)
 
+    # the model's pose stage (None without one, or when switched off), for a caller that has a
+    # predicted pose to check against the image (the servo's track, loop_core.servo.detectors)
+    predict.pose_refiner = wrapper.pose if wrapper.refines_poses else None
     return predict, meta
 
 

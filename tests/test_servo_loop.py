@@ -236,3 +236,102 @@ def test_run_cell_simulates_a_non_symmetric_part_once_for_both_laws():
     assert sym[1].symmetric and not plain[1].symmetric
     # that the symmetric law leaves glue's run unchanged is
     # test_symmetric_law_leaves_other_parts_on_the_plain_law
+
+
+def _glue_refiner(sim):
+    """The pose stage of a model that knows the glue only: its template learnt from 12 views of
+    the simulated cell (the labels of a propagated video: exact here), other parts without one."""
+    from loop_core.pose.stage import PoseConfig, PoseRefiner
+    from loop_core.pose.templates import TemplateConfig, crop_around, gray, learn_part_template
+    from loop_core.synth.parts import PART_NAMES
+
+    rng = np.random.default_rng(3)
+    x, y, psi = sim.layout.poses[0]
+    crops = []
+    for _ in range(12):
+        sim.reset(Pose(x + rng.uniform(-30, 30), y + rng.uniform(-20, 20), rng.uniform(0, 2 * np.pi)))
+        image, gt, _ = sim.view()
+        crops.append(crop_around(gray(image), gt[0]))
+    template, _ = learn_part_template(crops, TemplateConfig())
+    templates = [template if name == "glue" else None for name in PART_NAMES]
+    return PoseRefiner(templates, [1] * len(PART_NAMES), PoseConfig(min_score=0.0))
+
+
+def _shy_glue_detector(sim, refiner=None):
+    """A LOOP-like detector (PredictorDetector over the oracle) that never detects the glue
+    within 12 px of the image centre, as a model that misses a part in the views it meets once
+    the camera is close; ``refiner`` gives it ``verify``."""
+    from loop_core.synth.parts import PART_NAMES
+
+    oracle = OracleDetector(OracleNoise(position_px=0.5, angle_deg=0.5), np.random.default_rng(0))
+
+    def predictor(images):
+        h, w = images[0].shape[:2]
+        layout = sim.layout
+        det = oracle(images[0], (sim.table.render(sim.camera)[1], layout.parts,
+                                 np.ones(len(layout))))
+        off = np.hypot(det["obb"][:, 0] - w / 2, det["obb"][:, 1] - h / 2)
+        keep = ~((det["cls"] == GLUE) & (off < 12.0))
+        return [{k: v[keep] for k, v in det.items()}]
+
+    return PredictorDetector(predictor, list(PART_NAMES), 0.1, refiner=refiner)
+
+
+def test_predicted_pose_follows_the_camera(sim):
+    """The track's table pose seen through a moved camera is where the renderer draws the part."""
+    from loop_core.servo.episode import predicted_obb
+    from loop_core.servo.sim import obb_to_table
+
+    sim.reset(_start(sim, 0, 0.4))
+    _, gt, _ = sim.view()
+    track = np.r_[obb_to_table(sim.camera, gt[:1])[0], gt[0, 2:4]]
+    sim.move(np.array([12.0, -7.0]), 0.9)
+    _, moved, _ = sim.view()
+    guess = predicted_obb(sim.camera, track)
+    np.testing.assert_allclose(guess[:4], moved[0, :4], atol=1e-6)
+    assert abs(np.angle(np.exp(1j * (guess[4] - moved[0, 4])))) < 1e-9
+
+
+def test_verify_recovers_a_tracked_target_the_detector_misses(sim):
+    """The detector loses the glue once it is near the centre: the paper's loop (hold still) and
+    coasting alone stay lost; the pose stage fitted from the track's prediction finds it in the
+    image, and the run converges and grasps, each recovered view within a pixel of the truth."""
+    refiner = _glue_refiner(sim)
+    runs = {}
+    for name, verify, coast in (("hold", False, False), ("coast", False, True),
+                                ("verify", True, True)):
+        sim.reset(_start(sim, 0, 0.3))
+        det = _shy_glue_detector(sim, refiner)
+        cfg = ServoConfig(max_steps=30, verify=verify, coast=coast, search_deg=30.0)
+        runs[name] = run_episode(sim, det, cfg, GLUE, 0)
+    hold, coast, verify = runs["hold"], runs["coast"], runs["verify"]
+    assert not hold.converged and hold.verified == 0
+    assert not coast.converged and coast.verified == 0
+    # holding still keeps the part where the detector lost it; coasting brings it to the centre
+    assert np.ptp(hold.trace["true_e_t_px"][-10:]) < 1e-6
+    assert coast.trace["true_e_t_px"][-1] < hold.trace["true_e_t_px"][-1]
+    assert verify.success and verify.right_heading and verify.verified >= 2, verify.summary()
+    src = verify.trace["source"]
+    assert set(np.unique(src)) <= {1.0, 2.0} and src[-1] == 2.0
+    recovered = src == 2.0
+    assert np.all(verify.trace["true_e_t_px"][recovered] - verify.trace["e_t_px"][recovered]
+                  < 1.0)
+    # without a pose stage `verify` is ignored (the baselines' case), not an error
+    sim.reset(_start(sim, 0, 0.3))
+    bare = run_episode(sim, _shy_glue_detector(sim), ServoConfig(max_steps=10, verify=True),
+                       GLUE, 0)
+    assert not bare.converged and bare.verified == 0
+
+
+def test_verify_refuses_a_pose_where_the_part_is_not(sim):
+    """``verify`` is the pose stage's acceptance test: a predicted pose over empty table fails."""
+    refiner = _glue_refiner(sim)
+    det = _shy_glue_detector(sim, refiner)
+    sim.reset(_start(sim, 0, 0.3))
+    image, gt, _ = sim.view()
+    near = det.verify(image, gt[0] + np.r_[3.0, -2.0, 0, 0, np.radians(6)], GLUE)
+    assert near is not None and np.hypot(*(near[:2] - gt[0, :2])) < 1.0
+    empty = gt[0].copy()
+    empty[:2] = (20.0, 20.0)  # a corner of black table
+    assert det.verify(image, empty, GLUE) is None
+    assert det.verify(image, gt[0], CLIP) is None  # no template for that part

@@ -43,6 +43,11 @@ servo:
   search_deg: 30.0        # before the first pick, each missed view turns the camera by this much
                           # about its axis (the part stays in view, seen at another heading and
                           # light); 0: hold still and wait, the paper's loop
+  verify: true            # a tracked target the detector misses: fit the model's pose stage from its
+                          # predicted pose (its last table pose through the moved camera); an accepted
+                          # fit is the view's observation (LOOP models with templates; false: a miss)
+  coast: true             # after a miss of a tracked target, move on its predicted pose (or, once that
+                          # pose is aligned, turn by search_deg) instead of holding still
 
 gripper:
   jaw_tol_mm: 8.0         # the true centre must be this close to the gripper centre

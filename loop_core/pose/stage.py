@@ -31,6 +31,8 @@ from loop_core.pose.templates import TemplateConfig, antialias, gray, scale_buck
 from loop_core.pose.warp import obb_from_params, params_from_obb, sample
 
 ON_FAIL = ("keep", "lower", "drop")
+#: Correlation by which a fit may fall short of its start's and still count as not worse.
+NOT_WORSE = 1e-4
 STATE_VERSION = 1
 
 
@@ -165,12 +167,20 @@ class PoseRefiner:
         shift = float(np.hypot(*(refined[:2] - obb[:2])))
         ratio = float(refined[2] / max(obb[2], 1e-9))
         # never worse than the detection by the template's own measure: the fit must correlate
-        # better than the detector's pose does
+        # at least as well as the detector's pose does (to NOT_WORSE: a pose that is already
+        # exact, e.g. a tracker's prediction, is not refused for a rounding-level difference)
         before = correlation(template, sample(image, p0, template.size))[0]
-        ok = (result.ncc >= cfg.min_ncc and result.ncc >= before
+        ok = (result.ncc >= cfg.min_ncc and result.ncc >= before - NOT_WORSE
               and shift <= cfg.max_shift * max(obb[3], 1.0)
               and 1.0 / cfg.max_scale <= ratio <= cfg.max_scale)
         return Fit(refined, float(result.ncc), bool(ok), bool(flipped))
+
+    def fit_pose(self, image: np.ndarray, obb, cls: int) -> Fit | None:
+        """:meth:`fit_one` on a frame: the part ``cls`` aligned from the pose ``obb`` ``(5,)``
+        px (a detection's, or one predicted otherwise, e.g. by a tracker), ``None`` when the
+        part has no template. ``image``: ``(H, W, 3)`` uint8 BGR or ``(H, W)`` grey."""
+        return self.fit_one(_ScaledImages(gray(image)), np.asarray(obb, dtype=np.float64),
+                            int(cls))
 
     # -- one image ------------------------------------------------------------------------
 

@@ -19,13 +19,15 @@ class PredictorDetector:
     :mod:`loop_core.methods`) whose class ``i`` is called ``class_names[i]``.
 
     Predicted classes whose name is not a simulator part are dropped; predictions below
-    ``score_threshold`` too.
+    ``score_threshold`` too. With a ``refiner`` (the model's pose stage,
+    :class:`loop_core.pose.stage.PoseRefiner`) it can also :meth:`verify` a pose predicted by the
+    servo's track.
     """
 
     needs_truth = False
 
     def __init__(self, predictor: Callable, class_names: Sequence[str],
-                 score_threshold: float = 0.1):
+                 score_threshold: float = 0.1, refiner=None):
         self.predictor = predictor
         self.names = list(class_names)
         self.to_part = np.array([PART_NAMES.index(n) if n in PART_NAMES else -1
@@ -34,6 +36,28 @@ class PredictorDetector:
             raise ValueError(f"the detector's classes {self.names} share no name with the "
                              f"simulator's parts ({', '.join(PART_NAMES)})")
         self.score_threshold = float(score_threshold)
+        self.refiner = refiner
+
+    @property
+    def can_verify(self) -> bool:
+        return self.refiner is not None
+
+    def verify(self, image, obb, part: int) -> np.ndarray | None:
+        """Align the part ``part`` (a simulator class) to its template in ``image`` from the
+        predicted pose ``obb`` ``(5,)`` px: the fitted OBB ``(5,)`` when the pose stage accepts
+        the fit (the same tests as for a detection: correlation, shift, scale), else ``None``.
+
+        The servo calls it when the detector missed a part it was tracking: the part has not
+        moved on the table and the camera's motion is known, so its pose in the new view is
+        predicted well, and the template, not the prediction, decides whether it is there.
+        """
+        if self.refiner is None:
+            return None
+        where = np.flatnonzero(self.to_part == int(part))
+        if len(where) == 0:
+            return None
+        fit = self.refiner.fit_pose(image, obb, int(where[0]))
+        return None if fit is None or not fit.ok else np.asarray(fit.obb, dtype=np.float64)
 
     def __call__(self, image, truth=None) -> dict:
         p = self.predictor([image])[0]
@@ -56,7 +80,9 @@ def checkpoint_detector(checkpoint, score_threshold: float = 0.1) -> PredictorDe
         raise SystemExit(f"checkpoint={checkpoint}: no such file (train one with `loop train`, "
                          f"e.g. `make demo` writes runs/demo/methods/loop_10/best.ckpt)")
     predictor, meta = loop_predictor(checkpoint, batch_size=1)
-    return PredictorDetector(predictor, [c.name for c in classes_of(meta)], score_threshold)
+    refiner = getattr(predictor, "pose_refiner", None)
+    return PredictorDetector(predictor, [c.name for c in classes_of(meta)], score_threshold,
+                             refiner=refiner)
 
 
 def baseline_detector(method: str, dataset_root, visibility: float = 0.5,

@@ -8,8 +8,12 @@ Each control step renders the eye-in-hand view, runs the detector and picks the 
 * afterwards, the detection of the target's class whose centre, in table coordinates, is nearest
   to the target's last known table position, if within ``gate_mm`` (the camera moves, so image
   positions are not comparable across steps; table positions are), among those scoring at least
-  ``track_score``. A step without such a detection is a *miss*: the camera holds still and the
-  step counts against the budget.
+  ``track_score``. When the detector has none and ``verify`` is on, the target's pose predicted
+  in this view (its last observed table pose seen through the moved camera: the part has not
+  moved, the camera's motion is known) is handed to the model's pose stage, which aligns the
+  part's template from there (:meth:`loop_core.servo.detectors.PredictorDetector.verify`); an
+  accepted fit is the view's observation. A step with neither is a *miss*: the camera holds
+  still, or with ``coast`` moves on the predicted pose, and the step counts against the budget.
 
 Two thresholds, as ByteTrack associates its low-score detections with existing tracks: a part
 already tracked is known to be there, so a weak detection of its class at the place it was is
@@ -33,7 +37,7 @@ import numpy as np
 from loop_core.servo.control import LAWS, heading_misalignment, is_aligned, velocity_command
 from loop_core.servo.grasp import Gripper, GraspResult, judge_grasp
 from loop_core.servo.oracle import DEFAULT_SYMMETRIC
-from loop_core.servo.sim import EyeInHand, image_to_table, obb_to_table
+from loop_core.servo.sim import EyeInHand, image_to_table, obb_to_table, table_to_image
 from loop_core.synth.parts import PART_NAMES
 
 
@@ -59,6 +63,13 @@ class ServoConfig:
         its optical axis by this many degrees before the next view (a search that keeps an
         off-centre part in view and shows it at other headings, under another part of the
         lamp's light); 0: the camera holds still, as after a miss of a tracked target.
+    :param verify: when the detector misses a tracked target, fit the model's pose stage from
+        the target's predicted pose (needs a detector with ``verify``, a LOOP model with
+        templates; ignored otherwise).
+    :param coast: after a miss of a tracked target, move on its predicted pose (the law's
+        command for it, or, from the second miss in a row once that pose is aligned, a
+        ``search_deg`` turn) instead of holding still: the next view shows the part elsewhere in
+        the image and at another heading.
     """
 
     law: str = "plain"
@@ -73,6 +84,8 @@ class ServoConfig:
     acquire_score: float = 0.0
     track_score: float = 0.0
     search_deg: float = 0.0
+    verify: bool = False
+    coast: bool = False
 
     def __post_init__(self):
         if self.law not in LAWS:
@@ -102,7 +115,8 @@ class Episode:
     ``trace`` keys: ``e_t_px`` (observed ``|e_t|``), ``theta_obs`` (observed heading),
     ``e_theta`` (the law's error), ``true_e_t_px`` and ``true_heading_deg`` (the true target's
     offset from the image centre and its heading misalignment modulo the law's goal, degrees),
-    ``true_theta`` (its true image heading), ``pose`` ``(T, 3)``.
+    ``true_theta`` (its true image heading), ``pose`` ``(T, 3)``, ``source`` (0: missed, 1:
+    the detector's, 2: the pose stage's fit from the track's prediction).
     """
 
     part: int | None
@@ -115,6 +129,7 @@ class Episode:
     estimate: np.ndarray | None = None
     grasp: GraspResult | None = None
     frames: list = field(default_factory=list)
+    verified: int = 0
 
     @property
     def success(self) -> bool:
@@ -127,7 +142,8 @@ class Episode:
     def summary(self) -> dict:
         return {"part": None if self.part is None else PART_NAMES[self.part], "law": self.law,
                 "symmetric_law_used": self.symmetric, "converged": self.converged,
-                "steps": self.steps, "misses": self.misses, "success": self.success,
+                "steps": self.steps, "misses": self.misses, "verified": self.verified,
+                "success": self.success,
                 "right_heading": self.right_heading,
                 "estimate": None if self.estimate is None else [float(v) for v in self.estimate],
                 "grasp": None if self.grasp is None else self.grasp.as_dict()}
@@ -157,6 +173,18 @@ def select_target(det: dict, camera, target_class: int | None, track_xy, gate_mm
     return int(cand[j]) if d[j] <= gate_mm else None
 
 
+def predicted_obb(camera, track: np.ndarray) -> np.ndarray:
+    """The target's OBB ``(5,)`` px in ``camera``'s view from its table pose ``track``
+    ``(x_mm, y_mm, psi, w_px, h_px)`` (a camera at fixed height: the size in pixels holds)."""
+    xy = table_to_image(camera, np.asarray(track[:2], dtype=np.float64))
+    theta = float(np.mod(track[2] - camera.yaw, 2 * np.pi))
+    return np.array([xy[0], xy[1], track[3], track[4], theta], dtype=np.float64)
+
+
+def _in_view(sim: EyeInHand, obb: np.ndarray) -> bool:
+    return bool(0 <= obb[0] < sim.base.width and 0 <= obb[1] < sim.base.height)
+
+
 def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | None = None,
                 true_index: int | None = None, gripper: Gripper = Gripper(),
                 keep_frames: bool = False) -> Episode:
@@ -169,11 +197,12 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
     :param keep_frames: keep every view with its target OBB (for the image strip).
     """
     layout = sim.layout
-    track_xy, symmetric = None, False
-    misses = steps = settled = 0
+    track_xy, track, symmetric = None, None, False
+    misses = steps = settled = verified = streak = 0  # streak: consecutive misses
     converged, estimate = False, None
+    can_verify = cfg.verify and bool(getattr(detector, "can_verify", False))
     rows = {k: [] for k in ("e_t_px", "theta_obs", "e_theta", "true_e_t_px", "true_heading_deg",
-                            "true_theta", "pose")}
+                            "true_theta", "pose", "source")}
     frames = []
     while True:
         camera = sim.camera
@@ -201,8 +230,17 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
                 rows[k].append(np.nan)
         rows["pose"].append(sim.pose.as_array())
         obs = None if i is None else np.asarray(det["obb"][i], dtype=np.float64)
+        source = 0 if obs is None else 1
+        if obs is None and track is not None and can_verify:  # the track's prediction, checked
+            guess = predicted_obb(camera, track)
+            if _in_view(sim, guess):
+                obs = detector.verify(image, guess, target_class)
+                source = 0 if obs is None else 2
+                verified += source == 2
+        rows["source"].append(float(source))
         if keep_frames:
             frames.append((image, obs))
+        streak = streak + 1 if obs is None else 0
         if obs is None:
             misses += 1
             settled = 0
@@ -212,9 +250,18 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
                 break
             if track_xy is None and cfg.search_deg:  # nothing picked yet: look again, turned
                 sim.move(np.zeros(2), float(np.radians(cfg.search_deg)))
+            elif track is not None and cfg.coast:  # move on the predicted pose
+                guess = predicted_obb(camera, track)
+                v, omega = velocity_command(guess[:2], guess[4], sim.centre, sim.px_per_mm,
+                                            cfg.k_t, cfg.k_theta, symmetric)
+                if streak >= 2 and is_aligned(guess[:2] - sim.centre, guess[4], cfg.tol_px,
+                                              np.radians(cfg.tol_deg), symmetric):
+                    omega = np.radians(cfg.search_deg)  # there by the prediction: look turned
+                sim.move(v, float(omega))
             steps += 1  # a miss costs a step (the camera waits, or searches, for the next view)
             continue
         track_xy = image_to_table(camera, obs[:2])
+        track = np.array([*track_xy, np.mod(obs[4] + camera.yaw, 2 * np.pi), obs[2], obs[3]])
         e_t = obs[:2] - sim.centre
         v, omega = velocity_command(obs[:2], obs[4], sim.centre, sim.px_per_mm, cfg.k_t,
                                     cfg.k_theta, symmetric)
@@ -237,7 +284,7 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
                              gripper)
     trace = {k: np.asarray(v, dtype=np.float64) for k, v in rows.items()}
     return Episode(target_class, cfg.law, symmetric, converged, steps, misses, trace, estimate,
-                   result, frames)
+                   result, frames, verified)
 
 
-__all__ = ["ServoConfig", "Episode", "select_target", "run_episode"]
+__all__ = ["ServoConfig", "Episode", "select_target", "predicted_obb", "run_episode"]
