@@ -92,8 +92,13 @@ def _run(make_detector, quick: bool, detector_figures: dict, table_name: str) ->
                "camera": f"{cell.width}x{cell.height}, {cell.height_mm:g} mm, "
                          f"{cell.camera().scale():.3g} px/mm",
                "servo": f"k_t {servo.k_t}, k_theta {servo.k_theta}, tol {servo.tol_px} px / "
-                        f"{servo.tol_deg} deg, settle {servo.settle}, budget {servo.max_steps}",
+                        f"{servo.tol_deg} deg, settle {servo.settle}, budget {servo.max_steps}, "
+                        f"search {servo.search_deg:g} deg, verify {'on' if servo.verify else 'off'}"
+                        f", coast {'on' if servo.coast else 'off'}",
                **detector_figures, **_figures(summary)}
+    for law, eps in result.episodes.items():  # views whose observation was the pose stage's fit
+        figures[f"{law}.verified_views_per_run"] = round(
+            float(sum(e.verified for e in eps)) / max(1, len(eps)), 2)
     for law, table in failures.items():
         runs = max(1, sum(table["overall"].values()))
         figures.update({f"{law}.failures.{mode}": round(n / runs, 4)

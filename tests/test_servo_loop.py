@@ -335,3 +335,23 @@ def test_verify_refuses_a_pose_where_the_part_is_not(sim):
     empty[:2] = (20.0, 20.0)  # a corner of black table
     assert det.verify(image, empty, GLUE) is None
     assert det.verify(image, gt[0], CLIP) is None  # no template for that part
+
+
+def test_verify_keeps_the_prediction_when_the_fit_falls_short_of_it():
+    """A refused fit that correlates less than its start: the start (the track's prediction) is
+    the better pose, confirmed when it reaches min_ncc; below min_ncc nothing is returned."""
+    from types import SimpleNamespace
+
+    from loop_core.pose.stage import Fit, PoseConfig
+    from loop_core.synth.parts import PART_NAMES
+
+    guess = np.array([100.0, 80.0, 60.0, 20.0, 0.3])
+
+    def refiner(start_ncc):
+        fit = Fit(guess + 4.0, 0.5, False, False, start_ncc)
+        return SimpleNamespace(config=PoseConfig(min_ncc=0.35), fit_pose=lambda *a: fit)
+
+    det = PredictorDetector(lambda images: [], list(PART_NAMES), refiner=refiner(0.6))
+    np.testing.assert_array_equal(det.verify(np.zeros((10, 10, 3), np.uint8), guess, GLUE), guess)
+    det.refiner = refiner(0.3)
+    assert det.verify(np.zeros((10, 10, 3), np.uint8), guess, GLUE) is None

@@ -102,12 +102,14 @@ class PoseConfig:
 @dataclass
 class Fit:
     """One detection's refinement: ``obb`` (5,), ``ncc``, ``ok`` (accepted), ``flipped`` (the
-    opposite heading won)."""
+    opposite heading won), ``start_ncc`` (the template's correlation at the pose it started
+    from)."""
 
     obb: np.ndarray
     ncc: float
     ok: bool
     flipped: bool
+    start_ncc: float = float("nan")
 
 
 class PoseRefiner:
@@ -173,7 +175,7 @@ class PoseRefiner:
         ok = (result.ncc >= cfg.min_ncc and result.ncc >= before - NOT_WORSE
               and shift <= cfg.max_shift * max(obb[3], 1.0)
               and 1.0 / cfg.max_scale <= ratio <= cfg.max_scale)
-        return Fit(refined, float(result.ncc), bool(ok), bool(flipped))
+        return Fit(refined, float(result.ncc), bool(ok), bool(flipped), float(before))
 
     def fit_pose(self, image: np.ndarray, obb, cls: int) -> Fit | None:
         """:meth:`fit_one` on a frame: the part ``cls`` aligned from the pose ``obb`` ``(5,)``

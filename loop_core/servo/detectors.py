@@ -45,7 +45,10 @@ class PredictorDetector:
     def verify(self, image, obb, part: int) -> np.ndarray | None:
         """Align the part ``part`` (a simulator class) to its template in ``image`` from the
         predicted pose ``obb`` ``(5,)`` px: the fitted OBB ``(5,)`` when the pose stage accepts
-        the fit (the same tests as for a detection: correlation, shift, scale), else ``None``.
+        the fit (the same tests as for a detection: correlation, shift, scale); the prediction
+        itself when the fit was refused only for correlating less than it (the prediction is
+        then the better pose and the template confirms it, correlation >= ``min_ncc``); else
+        ``None``.
 
         The servo calls it when the detector missed a part it was tracking: the part has not
         moved on the table and the camera's motion is known, so its pose in the new view is
@@ -57,7 +60,13 @@ class PredictorDetector:
         if len(where) == 0:
             return None
         fit = self.refiner.fit_pose(image, obb, int(where[0]))
-        return None if fit is None or not fit.ok else np.asarray(fit.obb, dtype=np.float64)
+        if fit is None:
+            return None
+        if fit.ok:
+            return np.asarray(fit.obb, dtype=np.float64)
+        if fit.start_ncc >= max(self.refiner.config.min_ncc, fit.ncc):
+            return np.asarray(obb, dtype=np.float64)
+        return None
 
     def __call__(self, image, truth=None) -> dict:
         p = self.predictor([image])[0]

@@ -6,8 +6,9 @@ The modes partition the runs (the first that applies wins):
 * ``grasp_missed``: the loop converged, but the true part was not under the gripper (centre off by
   more than the jaw tolerance, heading off by more than the gripper's, or too wide).
 * ``never_detected``: the target was never picked in any view.
-* ``lost``: picked, then missed in the last ``lost_views`` views or more (the camera waits on a
-  miss, so a view the detector misses tends to stay missed until the budget runs out).
+* ``lost``: picked, then missed in the last ``lost_views`` views or more (neither the detector
+  nor, with ``servo.verify``, the pose stage from the track's prediction found it again before
+  the budget ran out).
 * ``off_centre``: tracked to the end, but in none of its last ``window`` observed views was the
   observed centre within ``tol_px`` of the image centre (a detector whose centres snap to a
   grid cannot pass the test however the camera moves).
