@@ -1,8 +1,12 @@
 # @package _global_
 # The paper's comparison on the paper-sized data (15 scenes x 477 frames): LOOP_5, 10, 20, 30, 45
-# and LOOP_10^S, SIFT and BOLD, on a CPU. Each model trains for train.time_budget_min minutes
-# (6 models: about 2 hours of training on a 2-core machine, plus labelling and the baselines).
-# Resumable: rerun the same command after an interruption. `loop compare experiment=paper`
+# and LOOP_10^S, SIFT and BOLD, on a CPU. Each model trains for a fixed amount of work, 2 epochs
+# (a little more than 15 minutes of an idle 2-core machine gave them until 2026-12-13; LOOP_5's larger
+# head makes its 2 epochs about twice as long), so the figures do not depend on how loaded the
+# machine is; the clock is only a safety cap. About 2 h 15 min on a 2-core machine with labelling
+# and the baselines. Resumable: rerun the same command after an interruption; `only=[loop_10,sift]`
+# runs part of it (the other cells follow in a later run with the same out).
+# `loop compare experiment=paper`
 # host: compare
 defaults:
   - override /dataset: paper
@@ -13,5 +17,7 @@ synthetic: true
 synthetic_step: 10
 out: runs/paper
 train:
-  time_budget_min: 15
+  epochs: 2
+  schedule_on: steps
+  time_budget_min: 60
 every: 2
