@@ -35,14 +35,17 @@ servo:
   max_steps: 60           # step budget (camera moves, misses included)
   gate_mm: 40.0           # the tracker's gate (nearest detection in table coordinates)
   symmetric_parts: [artifact_orange, box_brown]   # parts that get e_theta_sym under law=symmetric
-  acquire_score: 0.1      # least score of the first pick of the target; a LOOP model spreads a part's
+  acquire_score: 0.05     # least score of the first pick of the target; a LOOP model spreads a part's
                           # score over neighbouring bins and baselines score by inlier fraction, so
-                          # true detections often score 0.1-0.3 (0.3 lost most targets)
+                          # true detections often score 0.05-0.3 (0.3 lost most targets); a LOOP
+                          # model's detections have passed its pose stage's template fit (on_fail:
+                          # drop), so a weak one is still a confirmed one (0.1 until 2026-12-16)
   track_score: 0.03       # least score of a detection that continues the track (near its last place,
                           # same class): views of a tracked part that score 0.03-0.09 are not misses
-  search_deg: 30.0        # before the first pick, each missed view turns the camera by this much
+  search_deg: 35.0        # before the first pick, each missed view turns the camera by this much
                           # about its axis (the part stays in view, seen at another heading and
-                          # light); 0: hold still and wait, the paper's loop
+                          # light); not a divisor of 360, so that later turns show new headings
+                          # (30 repeated the same 12); 0: hold still and wait, the paper's loop
   verify: true            # a tracked target the detector misses: fit the model's pose stage from its
                           # predicted pose (its last table pose through the moved camera); an accepted
                           # fit is the view's observation (LOOP models with templates; false: a miss)
