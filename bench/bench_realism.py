@@ -16,12 +16,10 @@ missing, e.g. the LOOP rows after the baselines.
     LOOP_REALISM_LOOP=1 LOOP_REALISM_ONLY=off,all python -m bench realism_ablation
     python -m bench realism_ablation_loop                     # LOOP_10 rows, own results file
 
-``realism_ablation_loop`` is the same protocol with LOOP_10 in every row, over the rows that
-matter for a trained detector (off, all on, and the lamp, the relief and the per-instance
-variation alone: the three effects that change a part's appearance; defocus and vignetting
-alone moved the baselines by no more than this protocol's spread), into
-``bench/results/realism_ablation_loop.{json,md}``, so the baselines-only table keeps its twelve
-rows. LOOP_10 trains as in ``make demo``: 10 fixed epochs (``train.schedule_on=steps``), with
+``realism_ablation_loop`` is the same protocol with LOOP_10 in every row, over off, all on and
+each effect alone (seven rows, about 12 idle CPU minutes of training each; the "all but" rows
+are the baselines' only), into ``bench/results/realism_ablation_loop.{json,md}``, so the
+baselines-only table keeps its twelve rows. LOOP_10 trains as in ``make demo``: 10 fixed epochs (``train.schedule_on=steps``), with
 the demo's 20-minute safety cap raised to 90 minutes here so that a loaded machine gives the same
 model, only later.
 
@@ -197,11 +195,11 @@ def realism_ablation(quick: bool) -> dict:
     return _ablation(quick, loop, None, "realism_ablation")
 
 
-LOOP_ROWS = "off,all,only_lighting,only_relief,only_instance"
+LOOP_ROWS = "off,all," + ",".join(f"only_{e}" for e in EFFECTS)  # every effect alone
 
 
 @benchmark("realism_ablation_loop", "the realism ablation with LOOP_10 (10 fixed epochs) in every "
-                                    "row: off, all on, lamp / relief / instance alone; labels, "
+                                    "row: off, all on, each effect alone; labels, "
                                     "SIFT, BOLD in the same run")
 def realism_ablation_loop(quick: bool) -> dict:
     return _ablation(quick, True, LOOP_ROWS, "realism_ablation_loop")
