@@ -129,7 +129,11 @@ class Episode:
     estimate: np.ndarray | None = None
     grasp: GraspResult | None = None
     frames: list = field(default_factory=list)
-    verified: int = 0
+
+    @property
+    def verified(self) -> int:
+        """Views whose observation was the pose stage's fit from the track's prediction."""
+        return int(np.count_nonzero(np.asarray(self.trace.get("source", ())) == 2))
 
     @property
     def success(self) -> bool:
@@ -197,8 +201,8 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
     :param keep_frames: keep every view with its target OBB (for the image strip).
     """
     layout = sim.layout
-    track_xy, track, symmetric = None, None, False
-    misses = steps = settled = verified = streak = 0  # streak: consecutive misses
+    track, symmetric = None, False  # track: the target's last observed (x_mm, y_mm, psi, w, h)
+    misses = steps = settled = streak = 0  # streak: consecutive misses
     converged, estimate = False, None
     can_verify = cfg.verify and bool(getattr(detector, "can_verify", False))
     rows = {k: [] for k in ("e_t_px", "theta_obs", "e_theta", "true_e_t_px", "true_heading_deg",
@@ -208,9 +212,9 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
         camera = sim.camera
         image, gt, vis = sim.view()
         det = detector(image, (gt, layout.parts, vis))
-        i = select_target(det, camera, target_class, track_xy, cfg.gate_mm, cfg.acquire_score,
-                          cfg.track_score)
-        if i is not None and track_xy is None:
+        i = select_target(det, camera, target_class, None if track is None else track[:2],
+                          cfg.gate_mm, cfg.acquire_score, cfg.track_score)
+        if i is not None and track is None:
             target_class = int(det["cls"][i])
             symmetric = cfg.law == "symmetric" and PART_NAMES[target_class] in cfg.symmetric_parts
             if true_index is None:
@@ -231,12 +235,11 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
         rows["pose"].append(sim.pose.as_array())
         obs = None if i is None else np.asarray(det["obb"][i], dtype=np.float64)
         source = 0 if obs is None else 1
-        if obs is None and track is not None and can_verify:  # the track's prediction, checked
-            guess = predicted_obb(camera, track)
-            if _in_view(sim, guess):
-                obs = detector.verify(image, guess, target_class)
-                source = 0 if obs is None else 2
-                verified += source == 2
+        # where the track puts the target in this view (the part has not moved)
+        guess = None if obs is not None or track is None else predicted_obb(camera, track)
+        if guess is not None and can_verify and _in_view(sim, guess):  # the prediction, checked
+            obs = detector.verify(image, guess, target_class)
+            source = 0 if obs is None else 2
         rows["source"].append(float(source))
         if keep_frames:
             frames.append((image, obs))
@@ -248,10 +251,9 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
                 rows[k].append(np.nan)
             if steps >= cfg.max_steps:
                 break
-            if track_xy is None and cfg.search_deg:  # nothing picked yet: look again, turned
+            if track is None and cfg.search_deg:  # nothing picked yet: look again, turned
                 sim.move(np.zeros(2), float(np.radians(cfg.search_deg)))
             elif track is not None and cfg.coast:  # move on the predicted pose
-                guess = predicted_obb(camera, track)
                 v, omega = velocity_command(guess[:2], guess[4], sim.centre, sim.px_per_mm,
                                             cfg.k_t, cfg.k_theta, symmetric)
                 if streak >= 2 and is_aligned(guess[:2] - sim.centre, guess[4], cfg.tol_px,
@@ -260,8 +262,7 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
                 sim.move(v, float(omega))
             steps += 1  # a miss costs a step (the camera waits, or searches, for the next view)
             continue
-        track_xy = image_to_table(camera, obs[:2])
-        track = np.array([*track_xy, np.mod(obs[4] + camera.yaw, 2 * np.pi), obs[2], obs[3]])
+        track = np.r_[obb_to_table(camera, obs[None])[0], obs[2:4]]
         e_t = obs[:2] - sim.centre
         v, omega = velocity_command(obs[:2], obs[4], sim.centre, sim.px_per_mm, cfg.k_t,
                                     cfg.k_theta, symmetric)
@@ -272,7 +273,7 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
                                             symmetric) else 0
         if settled >= cfg.settle:
             converged = True
-            estimate = obb_to_table(camera, obs[None])[0]
+            estimate = track[:3].copy()
             break
         if steps >= cfg.max_steps:
             break
@@ -284,7 +285,7 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
                              gripper)
     trace = {k: np.asarray(v, dtype=np.float64) for k, v in rows.items()}
     return Episode(target_class, cfg.law, symmetric, converged, steps, misses, trace, estimate,
-                   result, frames, verified)
+                   result, frames)
 
 
 __all__ = ["ServoConfig", "Episode", "select_target", "predicted_obb", "run_episode"]
