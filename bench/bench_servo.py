@@ -225,3 +225,79 @@ if CHECKPOINT.is_file():
                 "offsets_px": f"{offsets[0]:g}..{offsets[-1]:g} ({len(offsets)} per axis)",
                 "tol_px": servo.tol_px,
                 **centre_figures(records, servo.tol_px)}
+
+
+def find_records(detector, cell, scenes, seed: int = 0, acquire_score: float = 0.05) -> list[dict]:
+    """The template's find (``PoseRefiner.find``, every place scored) in the start view of every
+    run of ``scenes`` servo scenes (the views the servo's first pick sees): per run, the best
+    correlation at the target (``-1`` when it is not among the places), the best elsewhere, and
+    whether the detector already has the target (its class >= ``acquire_score``)."""
+    import numpy as np
+
+    from loop_core.servo.run import make_scene, start_pose
+    from loop_core.servo.sim import EyeInHand
+    from loop_core.synth.parts import PART_NAMES, PARTS, part_index
+
+    camera = cell.camera()
+    px_per_mm = camera.scale(0.0)
+    records = []
+    for s in scenes:
+        layout, family, bseed = make_scene(seed, s, cell)
+        sim = EyeInHand(layout, camera, background=family, background_seed=bseed,
+                        shadow=cell.shadow, noise_sigma=cell.noise_sigma,
+                        rng=np.random.default_rng([seed, s, 99]), realism=cell.realism)
+        for name in cell.target_names():
+            cls = part_index(name)
+            k = int(np.nonzero(layout.parts == cls)[0][0])
+            sim.reset(start_pose(np.random.default_rng([seed, s, cls, 0]), layout.poses[k, :2],
+                                 camera, cell.start_offset),
+                      np.random.default_rng([seed, s, cls, 2]))
+            image, gt, _ = sim.view()
+            det = detector(image)
+            model_cls = int(np.flatnonzero(detector.to_part == cls)[0])
+            found = detector.refiner.find(image, model_cls, PARTS[cls].w_mm * px_per_mm, 0.0)
+            at = other = -1.0
+            near = 0.3 * PARTS[cls].h_mm * px_per_mm + 3.0
+            for f in found:
+                dist = np.hypot(*(gt[:, :2] - f["obb"][:2]).T)
+                if int(np.argmin(dist)) == k and dist[k] < near:
+                    at = max(at, f["ncc"])
+                else:
+                    other = max(other, f["ncc"])
+            records.append({"scene": s, "background": family, "part": PART_NAMES[cls],
+                            "detected": bool(np.any((det["cls"] == cls)
+                                                    & (det["score"] >= acquire_score))),
+                            "at_target": float(at), "elsewhere": float(other)})
+    return records
+
+
+if CHECKPOINT.is_file():
+    @benchmark("servo_find", "the template's whole-view find (servo.find_after) in the start "
+                             "views of the servo benchmark's runs, demo LOOP_10 model: "
+                             "correlation at the target vs the best wrong place, 20 scenes")
+    def bench_servo_find(quick: bool) -> dict:
+        import numpy as np
+
+        from loop_core.servo.detectors import checkpoint_detector
+
+        servo, cell, _, _, _ = _settings()
+        det = checkpoint_detector(CHECKPOINT, score_threshold=servo.score_floor)
+        scenes = range(1) if quick else range(20)
+        if quick:
+            from dataclasses import replace
+            cell = replace(cell, targets=("glue", "artifact_black"))
+        records = find_records(det, cell, scenes, acquire_score=servo.acquire_score)
+        at = np.array([r["at_target"] for r in records])
+        other = np.array([r["elsewhere"] for r in records])
+        missed = ~np.array([r["detected"] for r in records])
+        thr = servo.find_ncc
+        return {"checkpoint": _shown(CHECKPOINT), "runs": len(records), "find_ncc": thr,
+                "elsewhere_max": round(float(other.max()), 3),
+                "elsewhere_median": round(float(np.median(other)), 3),
+                "at_target_median": round(float(np.median(at[at > -1])), 3) if (at > -1).any()
+                else None,
+                "target_not_among_places": int((at == -1).sum()),
+                "found_at_target": round(float(np.mean(at >= thr)), 4),
+                "wrong_place_accepted": int(np.sum((other >= thr) & (other > at))),
+                "first_view_missed_by_detector": int(missed.sum()),
+                "of_those_found": int(np.sum(missed & (at >= thr)))}

@@ -163,6 +163,27 @@ def test_step_budget_and_bad_config(sim):
         ServoConfig(law="nope")
     with pytest.raises(ValueError, match="unknown parts"):
         ServoConfig(symmetric_parts=("nope",))
+    with pytest.raises(ValueError, match="unknown parts"):
+        ServoConfig(symmetric_parts="nope")
+
+
+def test_symmetric_law_for_all_parts(sim):
+    """``symmetric_parts="all"``: every part gets the symmetric law under law=symmetric (the
+    glue too), and it settles at either end of the part."""
+    from loop_core.synth.parts import PART_NAMES
+
+    cfg = ServoConfig(law="symmetric", symmetric_parts="all")
+    assert cfg.symmetric_parts == PART_NAMES
+    sim.reset(_start(sim, 0, 2.9))  # the glue seen nearly upside down
+    ep = run_episode(sim, OracleDetector(NOISE), cfg, GLUE, 0)
+    assert ep.symmetric and ep.success
+    # the camera settled at the part's far end (image heading near pi, no half turn made), and
+    # the grasp pose still has the part's full heading (the estimate is the detection's)
+    last = ep.trace["theta_obs"][np.isfinite(ep.trace["theta_obs"])][-1]
+    assert abs(last - np.pi) < np.radians(5.0) and ep.right_heading
+    sim.reset(_start(sim, 0, 2.9))
+    default = run_episode(sim, OracleDetector(NOISE), ServoConfig(law="symmetric"), GLUE, 0)
+    assert not default.symmetric  # the default list has the two symmetric-looking parts only
 
 
 def test_start_pose_sees_the_target_near_the_centre():
@@ -355,3 +376,52 @@ def test_verify_keeps_the_prediction_when_the_fit_falls_short_of_it():
     np.testing.assert_array_equal(det.verify(np.zeros((10, 10, 3), np.uint8), guess, GLUE), guess)
     det.refiner = refiner(0.3)
     assert det.verify(np.zeros((10, 10, 3), np.uint8), guess, GLUE) is None
+
+
+def _blind_glue_detector(sim, refiner):
+    """A LOOP-like detector that never detects the glue anywhere (the other parts it sees), with
+    the glue's template for ``verify`` and ``find``."""
+    from loop_core.synth.parts import PART_NAMES
+
+    oracle = OracleDetector(OracleNoise(position_px=0.5, angle_deg=0.5), np.random.default_rng(0))
+
+    def predictor(images):
+        layout = sim.layout
+        det = oracle(images[0], (sim.table.render(sim.camera)[1], layout.parts,
+                                 np.ones(len(layout))))
+        keep = det["cls"] != GLUE
+        return [{k: v[keep] for k, v in det.items()}]
+
+    return PredictorDetector(predictor, list(PART_NAMES), 0.1, refiner=refiner)
+
+
+def test_find_acquires_a_target_the_detector_never_sees(sim):
+    """The detector never returns the glue: without ``find_after`` the run never picks it; with
+    it, after ``find_after`` missed search views the template found over the whole view is the
+    first pick (source 3), then the track goes on with the pose stage, and the grasp succeeds."""
+    from loop_core.synth.parts import PARTS
+
+    refiner = _glue_refiner(sim)
+    sim.reset(_start(sim, 0, 1.2))
+    blind = run_episode(sim, _blind_glue_detector(sim, refiner),
+                        ServoConfig(max_steps=12, verify=True, coast=True, search_deg=35.0),
+                        GLUE, 0)
+    assert not blind.converged and not blind.found
+    assert np.all(blind.trace["source"] == 0)
+    sim.reset(_start(sim, 0, 1.2))
+    cfg = ServoConfig(max_steps=30, verify=True, coast=True, search_deg=35.0, find_after=3)
+    ep = run_episode(sim, _blind_glue_detector(sim, refiner), cfg, GLUE, 0)
+    src = ep.trace["source"]
+    assert list(src[:3]) == [0.0, 0.0, 0.0] and src[3] == 3.0  # found on the 4th view
+    assert ep.found and ep.success and ep.right_heading, ep.summary()
+    assert set(np.unique(src[4:])) <= {2.0}  # then tracked by the pose stage's fits
+    assert ep.summary()["found"] is True
+    # the find itself: within a pixel of the truth; no template, no find
+    det = _blind_glue_detector(sim, refiner)
+    image, gt, _ = sim.view()
+    length = PARTS[GLUE].w_mm * sim.px_per_mm
+    obb = det.find(image, GLUE, length, 0.6)
+    assert obb is not None and np.hypot(*(obb[:2] - gt[0, :2])) < 1.0
+    assert det.find(image, CLIP, length, 0.6) is None
+    with pytest.raises(ValueError, match="find_after"):
+        ServoConfig(find_after=-2)

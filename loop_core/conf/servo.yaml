@@ -34,7 +34,9 @@ servo:
   settle: 2               # consecutive aligned views before the grasp
   max_steps: 60           # step budget (camera moves, misses included)
   gate_mm: 40.0           # the tracker's gate (nearest detection in table coordinates)
-  symmetric_parts: [artifact_orange, box_brown]   # parts that get e_theta_sym under law=symmetric
+  symmetric_parts: all    # parts that get e_theta_sym under law=symmetric: all (the paper's corrected
+                          # model "treats objects as symmetric"; a parallel gripper grasps either end the
+                          # same), or a list, e.g. [artifact_orange, box_brown] (the default until 2026-12-19)
   acquire_score: 0.05     # least score of the first pick of the target; a LOOP model spreads a part's
                           # score over neighbouring bins and baselines score by inlier fraction, so
                           # true detections often score 0.05-0.3 (0.3 lost most targets); a LOOP
@@ -51,6 +53,11 @@ servo:
                           # fit is the view's observation (LOOP models with templates; false: a miss)
   coast: true             # after a miss of a tracked target, move on its predicted pose (or, once that
                           # pose is aligned, turn by search_deg) instead of holding still
+  find_after: 5           # before the first pick, after this many missed views, each further missed view
+                          # looks for the target with the model's template over the whole view (its
+                          # length from the part's dimensions and the camera's scale); -1: never
+  find_ncc: 0.72          # least template correlation of such a find (no detection behind it): above
+                          # the best wrong place of 240 servo start views (0.70; docs/servo.md)
 
 gripper:
   jaw_tol_mm: 8.0         # the true centre must be this close to the gripper centre

@@ -230,36 +230,54 @@ class SearchResult:
     index: int
 
 
-def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radius: float
-           ) -> list[SearchResult]:
-    """Exhaustive search for a start that :func:`align` converges from: for each candidate
-    heading (radians added to ``p0``'s), every translation within ``radius`` template pixels,
-    by normalised cross-correlation at half resolution (``cv2.matchTemplate``) of the edge
-    channel over the whole template and of the intensity over the top face.
+def score_map(image: np.ndarray, template: Template, p: np.ndarray, radius: float
+              ) -> tuple[np.ndarray, int]:
+    """The template's correlation at the pose ``p`` moved by every translation within
+    ``radius`` template pixels along its own axes, by normalised cross-correlation at half
+    resolution (``cv2.matchTemplate``) of the edge channel over the whole template and of the
+    intensity over the top face (their mean where the part has a face).
 
-    :param headings: heading offsets to try, e.g. ``[-0.17, 0, 0.17, pi - 0.17, pi, pi + 0.17]``.
-    :param radius: translation search radius, template pixels.
-    :return: the best translation of each heading, in the order of ``headings``.
+    :return: ``(scores, r)``: ``scores`` ``(2r+1, 2r+1)`` float32 in ``[-1, 1]``, entry
+        ``[y, x]`` the pose moved by ``(x - r, y - r)`` search pixels (2 template pixels each);
+        :func:`shifted` turns an entry into its pose.
     """
     edges_t, face_t, (fx, fy) = template.search_templates()
     th, tw = edges_t.shape
     r = max(1, int(round(radius / 2.0)))
     size = (tw + 2 * r, th + 2 * r)
-    sigma = LEVELS[SEARCH_LEVEL] / 2.0
+    half = np.asarray(p, dtype=np.float64).copy()
+    half[:2] *= 2.0  # two image pixels per search pixel along each template axis
+    patch = blur(sample(image, half, size), LEVELS[SEARCH_LEVEL] / 2.0)
+    gu, gv = gradients(patch)
+    score = cv2.matchTemplate(cv2.magnitude(gu, gv), edges_t, cv2.TM_CCOEFF_NORMED)
+    if face_t is not None:
+        inner = cv2.matchTemplate(patch, face_t, cv2.TM_CCOEFF_NORMED)
+        score = 0.5 * (score + inner[fy:fy + score.shape[0], fx:fx + score.shape[1]])
+    return score, r
+
+
+def shifted(p: np.ndarray, x: int, y: int, r: int) -> np.ndarray:
+    """The pose of entry ``[y, x]`` of a :func:`score_map` of ``p`` with radius ``r``."""
+    a, b, tx, ty = (float(v) for v in p)
+    # (x - r, y - r) search pixels = 2 template pixels each, along the template's axes
+    shift = 2.0 * np.array([[a, -b], [b, a]]) @ np.array([x - r, y - r], dtype=np.float64)
+    return np.array([a, b, tx + shift[0], ty + shift[1]])
+
+
+def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radius: float
+           ) -> list[SearchResult]:
+    """Exhaustive search for a start that :func:`align` converges from: for each candidate
+    heading (radians added to ``p0``'s), every translation within ``radius`` template pixels
+    (:func:`score_map`).
+
+    :param headings: heading offsets to try, e.g. ``[-0.17, 0, 0.17, pi - 0.17, pi, pi + 0.17]``.
+    :param radius: translation search radius, template pixels.
+    :return: the best translation of each heading, in the order of ``headings``.
+    """
     out = []
     for k, delta in enumerate(headings):
         p = with_heading(np.asarray(p0, dtype=np.float64), float(delta))
-        half = p.copy()
-        half[:2] *= 2.0  # two image pixels per search pixel along each template axis
-        patch = blur(sample(image, half, size), sigma)
-        gu, gv = gradients(patch)
-        score = cv2.matchTemplate(cv2.magnitude(gu, gv), edges_t, cv2.TM_CCOEFF_NORMED)
-        if face_t is not None:
-            inner = cv2.matchTemplate(patch, face_t, cv2.TM_CCOEFF_NORMED)
-            score = 0.5 * (score + inner[fy:fy + score.shape[0], fx:fx + score.shape[1]])
+        score, r = score_map(image, template, p, radius)
         _, value, _, (x, y) = cv2.minMaxLoc(score)
-        a, b, tx, ty = p
-        # (x - r, y - r) search pixels = 2 template pixels each, along the template's axes
-        shift = 2.0 * np.array([[a, -b], [b, a]]) @ np.array([x - r, y - r], dtype=np.float64)
-        out.append(SearchResult(np.array([a, b, tx + shift[0], ty + shift[1]]), float(value), k))
+        out.append(SearchResult(shifted(p, x, y, r), float(value), k))
     return out

@@ -184,6 +184,23 @@ class PoseRefiner:
         return self.fit_one(_ScaledImages(gray(image)), np.asarray(obb, dtype=np.float64),
                             int(cls))
 
+    def find(self, image: np.ndarray, cls: int, length_px: float, min_ncc: float | None = None
+             ) -> list[dict]:
+        """The part ``cls`` looked for over the whole ``image`` without a detection
+        (:func:`loop_core.pose.find.find_part`: its template at every heading and place, the
+        best places aligned), for a caller that knows its length in the image ``length_px``;
+        ``[]`` when the part has no template. Accepted fits correlate at least ``min_ncc``
+        (default: the stage's ``min_ncc``) and have the size of the part (``max_scale``)."""
+        from loop_core.pose.find import find_part
+
+        template = self.templates[int(cls)]
+        if template is None:
+            return []
+        cfg = self.config
+        return find_part(template, image, length_px, self.symmetry[int(cls)],
+                         min_ncc=cfg.min_ncc if min_ncc is None else float(min_ncc),
+                         max_scale=cfg.max_scale)
+
     # -- one image ------------------------------------------------------------------------
 
     def refine(self, image: np.ndarray, pred: dict) -> dict:

@@ -68,6 +68,21 @@ class PredictorDetector:
             return np.asarray(obb, dtype=np.float64)
         return None
 
+    def find(self, image, part: int, length_px: float, min_ncc: float) -> np.ndarray | None:
+        """The part ``part`` (a simulator class) looked for over the whole ``image`` with the
+        pose stage's template (:meth:`loop_core.pose.stage.PoseRefiner.find`), for when the
+        detector has not found it: the best fit's OBB ``(5,)`` px when it correlates at least
+        ``min_ncc`` and has the part's size (``length_px`` long), else ``None``."""
+        if self.refiner is None:
+            return None
+        where = np.flatnonzero(self.to_part == int(part))
+        if len(where) == 0:
+            return None
+        found = self.refiner.find(image, int(where[0]), length_px, min_ncc)
+        if not found or not found[0]["ok"]:
+            return None
+        return np.asarray(found[0]["obb"], dtype=np.float64)
+
     def __call__(self, image, truth=None) -> dict:
         p = self.predictor([image])[0]
         cls = np.asarray(p["cls"], dtype=np.int64).reshape(-1)

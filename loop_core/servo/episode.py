@@ -38,7 +38,7 @@ from loop_core.servo.control import LAWS, heading_misalignment, is_aligned, velo
 from loop_core.servo.grasp import Gripper, GraspResult, judge_grasp
 from loop_core.servo.oracle import DEFAULT_SYMMETRIC
 from loop_core.servo.sim import EyeInHand, image_to_table, obb_to_table, table_to_image
-from loop_core.synth.parts import PART_NAMES
+from loop_core.synth.parts import PART_NAMES, PARTS
 
 
 @dataclass(frozen=True)
@@ -47,6 +47,9 @@ class ServoConfig:
 
     :param law: ``plain`` (the paper's first law for every part) or ``symmetric`` (the symmetric
         law for the parts in ``symmetric_parts``, the plain law for the others).
+    :param symmetric_parts: part names, or ``"all"`` (every part: the paper's corrected model
+        "treats objects as symmetric", and a parallel gripper grasps a part the same at either
+        end); kept as the tuple of names.
     :param k_t: translational gain (1/step): ``v = k_t * e_t`` converted to mm.
     :param k_theta: rotational gain (rad/step per unit of error).
     :param tol_px, tol_deg: alignment tolerances on ``|e_t|`` and on the heading (modulo the law's
@@ -70,6 +73,13 @@ class ServoConfig:
         command for it, or, from the second miss in a row once that pose is aligned, a
         ``search_deg`` turn) instead of holding still: the next view shows the part elsewhere in
         the image and at another heading.
+    :param find_after: before the first pick, once this many views have missed the target
+        (a round of search turns), each further missed view looks for it with the model's
+        template over the whole view (:meth:`loop_core.servo.detectors.PredictorDetector.find`,
+        the part's length from its dimensions and the camera's scale); -1: never. Needs a
+        target class and a detector with templates.
+    :param find_ncc: the least template correlation of such a find (stricter than the pose
+        stage's ``min_ncc``: there is no detection behind it).
     """
 
     law: str = "plain"
@@ -86,10 +96,15 @@ class ServoConfig:
     search_deg: float = 0.0
     verify: bool = False
     coast: bool = False
+    find_after: int = -1
+    find_ncc: float = 0.6
 
     def __post_init__(self):
         if self.law not in LAWS:
             raise ValueError(f"servo law={self.law!r}; choose one of {', '.join(LAWS)}")
+        if isinstance(self.symmetric_parts, str):
+            names = PART_NAMES if self.symmetric_parts == "all" else (self.symmetric_parts,)
+            object.__setattr__(self, "symmetric_parts", tuple(names))
         unknown = [n for n in self.symmetric_parts if n not in PART_NAMES]
         if unknown:
             raise ValueError(f"symmetric_parts: unknown parts {unknown}; parts are: "
@@ -97,6 +112,9 @@ class ServoConfig:
         if self.max_steps < 0 or self.k_t <= 0 or self.k_theta <= 0 or self.settle < 1:
             raise ValueError(f"servo: max_steps must be >= 0, the gains > 0 and settle >= 1, "
                              f"got {self}")
+        if self.find_after < -1 or not -1 <= self.find_ncc <= 1:
+            raise ValueError(f"servo: find_after must be >= -1 (-1: off) and find_ncc in [-1, 1], "
+                             f"got {self.find_after} and {self.find_ncc}")
         if not (0 <= self.acquire_score <= 1 and 0 <= self.track_score <= 1):
             raise ValueError(f"servo: acquire_score and track_score must be in [0, 1], got "
                              f"{self.acquire_score} and {self.track_score}")
@@ -116,7 +134,8 @@ class Episode:
     ``e_theta`` (the law's error), ``true_e_t_px`` and ``true_heading_deg`` (the true target's
     offset from the image centre and its heading misalignment modulo the law's goal, degrees),
     ``true_theta`` (its true image heading), ``pose`` ``(T, 3)``, ``source`` (0: missed, 1:
-    the detector's, 2: the pose stage's fit from the track's prediction).
+    the detector's, 2: the pose stage's fit from the track's prediction, 3: the template found
+    over the whole view before the first pick, ``find_after``).
     """
 
     part: int | None
@@ -136,6 +155,11 @@ class Episode:
         return int(np.count_nonzero(np.asarray(self.trace.get("source", ())) == 2))
 
     @property
+    def found(self) -> bool:
+        """Whether the first pick was the template's find over the whole view (``find_after``)."""
+        return bool(np.any(np.asarray(self.trace.get("source", ())) == 3))
+
+    @property
     def success(self) -> bool:
         return bool(self.converged and self.grasp is not None and self.grasp.grasped)
 
@@ -147,6 +171,7 @@ class Episode:
         return {"part": None if self.part is None else PART_NAMES[self.part], "law": self.law,
                 "symmetric_law_used": self.symmetric, "converged": self.converged,
                 "steps": self.steps, "misses": self.misses, "verified": self.verified,
+                "found": self.found,
                 "success": self.success,
                 "right_heading": self.right_heading,
                 "estimate": None if self.estimate is None else [float(v) for v in self.estimate],
@@ -205,6 +230,7 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
     misses = steps = settled = streak = 0  # streak: consecutive misses
     converged, estimate = False, None
     can_verify = cfg.verify and bool(getattr(detector, "can_verify", False))
+    can_find = cfg.find_after >= 0 and bool(getattr(detector, "can_verify", False))
     rows = {k: [] for k in ("e_t_px", "theta_obs", "e_theta", "true_e_t_px", "true_heading_deg",
                             "true_theta", "pose", "source")}
     frames = []
@@ -214,11 +240,24 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
         det = detector(image, (gt, layout.parts, vis))
         i = select_target(det, camera, target_class, None if track is None else track[:2],
                           cfg.gate_mm, cfg.acquire_score, cfg.track_score)
+        obs = None if i is None else np.asarray(det["obb"][i], dtype=np.float64)
+        source = 0 if obs is None else 1
         if i is not None and track is None:
             target_class = int(det["cls"][i])
+        # where the track puts the target in this view (the part has not moved)
+        guess = None if obs is not None or track is None else predicted_obb(camera, track)
+        if guess is not None and can_verify and _in_view(sim, guess):  # the prediction, checked
+            obs = detector.verify(image, guess, target_class)
+            source = 0 if obs is None else 2
+        if (obs is None and track is None and can_find and target_class is not None
+                and misses >= cfg.find_after):  # not found yet: the template over the view
+            obs = detector.find(image, target_class,
+                                PARTS[target_class].w_mm * sim.px_per_mm, cfg.find_ncc)
+            source = 0 if obs is None else 3
+        if obs is not None and track is None:  # the first pick
             symmetric = cfg.law == "symmetric" and PART_NAMES[target_class] in cfg.symmetric_parts
             if true_index is None:
-                pick = image_to_table(camera, det["obb"][i, :2])
+                pick = image_to_table(camera, obs[None, :2])[0]
                 same = np.nonzero(layout.parts == target_class)[0]
                 pool = same if len(same) else np.arange(len(layout))
                 dist = np.linalg.norm(layout.poses[pool, :2] - pick, axis=1)
@@ -233,13 +272,6 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
             for k in ("true_e_t_px", "true_heading_deg", "true_theta"):
                 rows[k].append(np.nan)
         rows["pose"].append(sim.pose.as_array())
-        obs = None if i is None else np.asarray(det["obb"][i], dtype=np.float64)
-        source = 0 if obs is None else 1
-        # where the track puts the target in this view (the part has not moved)
-        guess = None if obs is not None or track is None else predicted_obb(camera, track)
-        if guess is not None and can_verify and _in_view(sim, guess):  # the prediction, checked
-            obs = detector.verify(image, guess, target_class)
-            source = 0 if obs is None else 2
         rows["source"].append(float(source))
         if keep_frames:
             frames.append((image, obs))
