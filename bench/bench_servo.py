@@ -103,7 +103,13 @@ def _run(make_detector, quick: bool, detector_figures: dict, table_name: str) ->
         runs = max(1, sum(table["overall"].values()))
         figures.update({f"{law}.failures.{mode}": round(n / runs, 4)
                         for mode, n in table["overall"].items()})
-    if not quick:
+    if not quick:  # every run with its trace, for the failure analysis (as `loop servo` writes)
+        from loop_core.servo.report import write_outputs
+
+        write_outputs(ROOT / "runs" / "bench" / table_name, result, summary,
+                      {"detector": detector_figures, "servo": raw["servo"], "cell": raw["cell"],
+                       "gripper": raw["gripper"], "scenes": scenes, "seed": 0,
+                       "laws": list(raw["laws"])})
         atomic_write_text(RESULTS_DIR / f"{table_name}.md",
                           f"# {table_name}\n\n{scenes} scenes per part, "
                           f"{figures['camera']}; {figures['servo']}\n\n" + markdown_table(summary)

@@ -425,3 +425,22 @@ def test_find_acquires_a_target_the_detector_never_sees(sim):
     assert det.find(image, CLIP, length, 0.6) is None
     with pytest.raises(ValueError, match="find_after"):
         ServoConfig(find_after=-2)
+
+
+def test_find_records_score_the_target_above_every_wrong_place(sim):
+    """bench servo_find's records: in the start views of two scenes the glue's template
+    correlates far more at the glue than anywhere else; a detector that returns nothing never
+    counts as having the target."""
+    from bench.bench_servo import find_records
+    from loop_core.synth.parts import PART_NAMES
+
+    det = PredictorDetector(lambda images: [{"obb": np.zeros((0, 5)), "cls": np.zeros(0, int),
+                                             "score": np.zeros(0)}], list(PART_NAMES), 0.1,
+                            refiner=_glue_refiner(sim))
+    cell = CellConfig(width=320, height=240, parts=("glue", "box_brown", "clip"),
+                      targets=("glue",), region_mm=(300.0, 220.0), backgrounds=("black",),
+                      noise_sigma=1.0)
+    records = find_records(det, cell, range(2))
+    assert [r["scene"] for r in records] == [0, 1] and not any(r["detected"] for r in records)
+    for r in records:
+        assert r["at_target"] > 0.8 and r["elsewhere"] < r["at_target"] - 0.2, r

@@ -11,9 +11,10 @@ synthetic: false
 out: runs/demo
 train:
   # A fixed amount of work, so the demo's figures do not depend on how loaded the machine is:
-  # 10 epochs (about 10.5 min on an idle 2-core Intel Xeon VM); the clock
-  # is only a safety cap.
+  # 10 epochs (about 10.5 min on an idle 2-core Intel Xeon VM, 24 min on a 2.2x slower one);
+  # the clock is only a safety cap, set well above both (20 min until 2026-12-19, which cut the
+  # slower VM's run after epoch 7: figures that are not the reproducible ones).
   epochs: 10
   schedule_on: steps
-  time_budget_min: 20
+  time_budget_min: 45
 every: 2
