@@ -260,8 +260,8 @@ def find_records(detector, cell, scenes, seed: int = 0, acquire_score: float = 0
                       np.random.default_rng([seed, s, cls, 2]))
             image, gt, _ = sim.view()
             det = detector(image)
-            model_cls = int(np.flatnonzero(detector.to_part == cls)[0])
-            found = detector.refiner.find(image, model_cls, PARTS[cls].w_mm * px_per_mm, 0.0)
+            found = detector.refiner.find(image, detector.model_class(cls),
+                                          PARTS[cls].w_mm * px_per_mm, 0.0)
             at = other = -1.0
             near = 0.3 * PARTS[cls].h_mm * px_per_mm + 3.0
             for f in found:

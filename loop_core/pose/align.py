@@ -256,12 +256,20 @@ def score_map(image: np.ndarray, template: Template, p: np.ndarray, radius: floa
     return score, r
 
 
-def shifted(p: np.ndarray, x: int, y: int, r: int) -> np.ndarray:
-    """The pose of entry ``[y, x]`` of a :func:`score_map` of ``p`` with radius ``r``."""
+def entry_centres(p: np.ndarray, x, y, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """The image centres ``(cx, cy)`` of the entries ``[y, x]`` (scalars or arrays) of a
+    :func:`score_map` of ``p`` with radius ``r``."""
     a, b, tx, ty = (float(v) for v in p)
     # (x - r, y - r) search pixels = 2 template pixels each, along the template's axes
-    shift = 2.0 * np.array([[a, -b], [b, a]]) @ np.array([x - r, y - r], dtype=np.float64)
-    return np.array([a, b, tx + shift[0], ty + shift[1]])
+    dx = np.asarray(x, dtype=np.float64) - r
+    dy = np.asarray(y, dtype=np.float64) - r
+    return tx + 2.0 * (a * dx - b * dy), ty + 2.0 * (b * dx + a * dy)
+
+
+def shifted(p: np.ndarray, x: int, y: int, r: int) -> np.ndarray:
+    """The pose of entry ``[y, x]`` of a :func:`score_map` of ``p`` with radius ``r``."""
+    cx, cy = entry_centres(p, x, y, r)
+    return np.array([float(p[0]), float(p[1]), float(cx), float(cy)])
 
 
 def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radius: float

@@ -24,7 +24,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from loop_core.pose.align import align, score_map, shifted
+from loop_core.pose.align import align, entry_centres, score_map, shifted
 from loop_core.pose.templates import antialias, gray, scale_bucket
 from loop_core.pose.warp import obb_from_params, params_from_obb, with_heading
 
@@ -46,10 +46,8 @@ def _peaks(scores: np.ndarray, count: int, spacing: int) -> list[tuple[float, in
 def _inside(p: np.ndarray, shape: tuple[int, int], r: int, width: int, height: int) -> np.ndarray:
     """Which entries of a :func:`score_map` of ``p`` (radius ``r``) put the part's centre
     inside a ``width x height`` frame: ``(rows, cols)`` bool."""
-    a, b, tx, ty = (float(v) for v in p)
-    dy, dx = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float64) - r
-    cx = tx + 2.0 * (a * dx - b * dy)
-    cy = ty + 2.0 * (b * dx + a * dy)
+    y, x = np.mgrid[0:shape[0], 0:shape[1]]
+    cx, cy = entry_centres(p, x, y, r)
     return (cx >= 0) & (cx < width) & (cy >= 0) & (cy < height)
 
 
@@ -77,10 +75,10 @@ def find_part(template, image: np.ndarray, length_px: float, symmetry: int = 1,
     frame = antialias(grey, scale_bucket(scale))
     order = int(symmetry)
     period = 2 * np.pi / order if order > 0 else 0.0
-    count = 1 if order == 0 else max(1, int(round(headings / max(order, 1))))
-    centre = np.array([width / 2.0, height / 2.0, length_px, length_px * template.top_h
-                       / template.top_w, 0.0])
-    p0 = params_from_obb(centre, template.top_w)
+    count = 1 if order == 0 else max(1, int(round(headings / order)))
+    width_px = length_px * template.top_h / template.top_w  # the part's expected width
+    p0 = params_from_obb(np.array([width / 2.0, height / 2.0, length_px, width_px, 0.0]),
+                         template.top_w)
     radius = float(np.hypot(width, height)) / 2.0 / scale  # every centre of the frame, template px
     spacing = max(1, int(round(template.top_h / 4.0)))  # half the part's width, search px
     places = []
@@ -92,7 +90,7 @@ def find_part(template, image: np.ndarray, length_px: float, symmetry: int = 1,
             places.append((value, shifted(p, x, y, r)))
     places.sort(key=lambda item: -item[0])
     chosen: list[np.ndarray] = []
-    merge = 0.5 * length_px * template.top_h / template.top_w
+    merge = 0.5 * width_px
     for _, params in places:
         if all(np.hypot(*(params[2:] - q[2:])) > merge for q in chosen):
             chosen.append(params)

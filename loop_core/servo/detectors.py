@@ -38,6 +38,11 @@ class PredictorDetector:
         self.score_threshold = float(score_threshold)
         self.refiner = refiner
 
+    def model_class(self, part: int) -> int | None:
+        """The model's class index of the simulator part ``part``, ``None`` when it has none."""
+        where = np.flatnonzero(self.to_part == int(part))
+        return int(where[0]) if len(where) else None
+
     @property
     def can_verify(self) -> bool:
         return self.refiner is not None
@@ -54,12 +59,10 @@ class PredictorDetector:
         moved on the table and the camera's motion is known, so its pose in the new view is
         predicted well, and the template, not the prediction, decides whether it is there.
         """
-        if self.refiner is None:
+        cls = self.model_class(part)
+        if self.refiner is None or cls is None:
             return None
-        where = np.flatnonzero(self.to_part == int(part))
-        if len(where) == 0:
-            return None
-        fit = self.refiner.fit_pose(image, obb, int(where[0]))
+        fit = self.refiner.fit_pose(image, obb, cls)
         if fit is None:
             return None
         if fit.ok:
@@ -73,12 +76,10 @@ class PredictorDetector:
         pose stage's template (:meth:`loop_core.pose.stage.PoseRefiner.find`), for when the
         detector has not found it: the best fit's OBB ``(5,)`` px when it correlates at least
         ``min_ncc`` and has the part's size (``length_px`` long), else ``None``."""
-        if self.refiner is None:
+        cls = self.model_class(part)
+        if self.refiner is None or cls is None:
             return None
-        where = np.flatnonzero(self.to_part == int(part))
-        if len(where) == 0:
-            return None
-        found = self.refiner.find(image, int(where[0]), length_px, min_ncc)
+        found = self.refiner.find(image, cls, length_px, min_ncc)
         if not found or not found[0]["ok"]:
             return None
         return np.asarray(found[0]["obb"], dtype=np.float64)
