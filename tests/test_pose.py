@@ -163,6 +163,49 @@ def test_symmetric_part_keeps_its_period(plain):
     assert abs(angle_difference(out["obb"][0][4], det[4])) < np.radians(10)
 
 
+def near_square():
+    """A 64x50 printed part (length / width 1.28, as artifact_white's 1.25) and its template."""
+    tex = np.full((50, 64, 3), (200, 200, 190), np.uint8)
+    cv2.rectangle(tex, (6, 8), (40, 20), (40, 40, 40), -1)
+    cv2.circle(tex, (50, 36), 7, (60, 60, 160), -1)
+    rng = np.random.default_rng(2)
+    data = []
+    for _ in range(16):
+        obb = np.array([rng.uniform(110, 210), rng.uniform(90, 150), 64.0, 50.0,
+                        rng.uniform(0, 2 * np.pi)])
+        data.append(crop_around(gray(render(tex, obb, rng, gain=rng.uniform(0.8, 1.2))), obb))
+    return tex, learn_part_template(data, TemplateConfig())[0]
+
+
+def test_end_turns():
+    from loop_core.pose.stage import end_turns
+
+    assert end_turns(1, True, False) == [0.0, np.pi]
+    assert end_turns(1, True, True) == [0.0, np.pi, np.pi / 2, 3 * np.pi / 2]
+    assert end_turns(2, True, True) == [0.0, np.pi / 2]
+    assert end_turns(4, True, True) == [0.0] and end_turns(0, True, True) == [0.0]
+
+
+@pytest.mark.parametrize("quarter", [1.5, 0.0])
+def test_near_square_part_a_quarter_turn_off(quarter):
+    """A detector can take a near-square part's width for its length: its bin a quarter turn
+    off. The quarter turns are searched for parts less elongated than ``quarter_ratio``; with
+    0 they are not, and the fit stays a quarter turn off (or fails)."""
+    tex, template = near_square()
+    true = np.array([160.0, 120.0, 64.0, 50.0, np.radians(21.0)])
+    det = true + np.array([2.0, -1.5, 0.0, 0.0, np.pi / 2 + np.radians(3.0)])
+    rng = np.random.default_rng(8)
+    img = render(tex, true, rng)
+    pred = {"obb": det[None], "cls": np.array([0]), "score": np.array([0.9])}
+    out = PoseRefiner([template], [1], PoseConfig(min_score=0.0, quarter_ratio=quarter,
+                                                   on_fail="keep")).refine(img, pred)
+    centre, heading, _ = errors(out["obb"][0], true)
+    if quarter:
+        assert out["pose_ok"][0] and centre < 0.6 and heading < 0.6, (centre, heading)
+    else:
+        assert heading > 45, heading
+
+
 def test_round_part_moves_centre_only(printed):
     """Symmetry order 0: the heading is the detector's (the codec's 0 for a round part), only
     centre and scale are fitted."""

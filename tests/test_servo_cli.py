@@ -86,12 +86,16 @@ def test_checkpoint_detector_and_command_in_process(tiny_checkpoint, tmp_path, c
     out = det(np.full((240, 320, 3), 128, np.uint8))
     assert out["obb"].shape[1] == 5 and len(out["obb"]) == len(out["cls"]) == len(out["score"])
     assert set(out["cls"].tolist()) <= {part_index("box_brown"), part_index("glue")}
+    # the model's wrapper options can be overridden, as in `loop eval` (a wrong one is named)
+    with pytest.raises(Exception, match="nope"):
+        checkpoint_detector(tiny_checkpoint, 0.0, {"nope": 1})
     cfg = compose("servo", [f"checkpoint={tiny_checkpoint}", f"out={tmp_path / 'o'}",
                             "servo.acquire_score=0.0", *SMALL[:-2], "servo.max_steps=2",
-                            "plot_parts=[]", "strip=null"])
+                            "plot_parts=[]", "strip=null", "+wrapper.nms_iou=0.3"])
     assert command.main(cfg) == 0
     data = json.loads((tmp_path / "o" / "servo.json").read_text())
     assert data["config"]["detector"]["kind"] == "checkpoint"
+    assert data["config"]["detector"]["wrapper"] == {"nms_iou": 0.3}
     assert all(r["steps"] <= 2 for r in data["runs"]["plain"])
     with pytest.raises(SystemExit, match="no such file"):
         checkpoint_detector(tmp_path / "missing.ckpt")

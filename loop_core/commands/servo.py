@@ -16,9 +16,10 @@ def make_detector_factory(cfg, score_floor: float):
         from loop_core.device import announce
 
         announce()
-        det = checkpoint_detector(cfg.checkpoint, score_floor)
+        wrapper = to_plain(cfg.get("wrapper") or {})
+        det = checkpoint_detector(cfg.checkpoint, score_floor, wrapper)
         return (lambda rng: det), {"kind": "checkpoint", "checkpoint": str(cfg.checkpoint),
-                                   "score_floor": score_floor}
+                                   "score_floor": score_floor, "wrapper": wrapper}
     if cfg.method == "oracle":
         o = to_plain(cfg.oracle)
         try:

@@ -10,6 +10,9 @@ method: oracle            # oracle (noisy ground truth, see `oracle` below), or 
                           # (`loop plugins`, fitted on the dataset's training scenes); ignored when
                           # checkpoint is set
 checkpoint: null          # a checkpoint written by `loop train`: drive the cell with that LOOP model
+wrapper: {}               # override that model's wrapper options, as `loop eval`'s wrapper (e.g.
+                          # +wrapper.pose.on_fail=lower: a detection whose template fit failed is kept
+                          # at half its score instead of dropped)
 scenes: 20                # scenes; every target part is servoed once per scene, with every law
 laws: [plain, symmetric]  # plain: the paper's first law for all parts; symmetric: e_theta_sym for
                           # servo.symmetric_parts, the plain law for the others

@@ -43,6 +43,10 @@ class PoseConfig:
     :param enabled: run the stage (when the model carries templates).
     :param min_score: detections scoring less are passed through unrefined (cost control).
     :param flip: also try the opposite heading for parts of symmetry order 1.
+    :param quarter_ratio: parts of symmetry order 1 or 2 whose template's top face is less
+        elongated than this (length / width) also try the quarter turns (a near-square part's
+        length and width look alike to a detector, whose bin can then be a quarter turn off);
+        0: never.
     :param search_deg: heading offsets (degrees) around the detector's that the exhaustive search
         tries (and around the opposite heading, with ``flip``).
     :param search_radius: translation search radius, in part widths.
@@ -65,6 +69,7 @@ class PoseConfig:
     enabled: bool = True
     min_score: float = 0.02
     flip: bool = True
+    quarter_ratio: float = 1.5
     search_deg: tuple = (-20.0, -15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0, 20.0)
     search_radius: float = 0.6
     end_margin: float = 0.2
@@ -112,6 +117,19 @@ class Fit:
     start_ncc: float = float("nan")
 
 
+def end_turns(order: int, flip: bool, quarter: bool) -> list[float]:
+    """The turns (radians) away from the detector's heading that the search starts from: 0;
+    a half turn for an order-1 part with ``flip``; the quarter turns for an order-1 (both) or
+    order-2 part (one: the other is the same modulo its period) when ``quarter``. Order 0 and 4
+    parts: 0 only (a quarter turn is no turn for them)."""
+    turns = [0.0]
+    if flip and order == 1:
+        turns.append(float(np.pi))
+    if quarter and order in (1, 2):
+        turns += [np.pi / 2, 3 * np.pi / 2] if order == 1 else [np.pi / 2]
+    return turns
+
+
 class PoseRefiner:
     """Refines oriented detections with per-part templates.
 
@@ -143,7 +161,8 @@ class PoseRefiner:
         # translations near its centre gives the best start at each end; Gauss-Newton from
         # each end that the search could not rule out, and the best full-resolution fit wins
         offsets = np.radians(np.asarray(cfg.search_deg, dtype=np.float64)) if order != 0 else np.zeros(1)
-        ends = [offsets] + ([offsets + np.pi] if cfg.flip and order == 1 else [])
+        turns = end_turns(order, cfg.flip, template.top_w / template.top_h < cfg.quarter_ratio)
+        ends = [offsets + t for t in turns]
         found = search(image, template, p0, np.concatenate(ends), cfg.search_radius * template.top_h)
         # a mild prior for the detector's own heading: an offset of the full search range costs
         # `heading_prior` of correlation (a clutter edge that lines up far away loses to the part)
@@ -161,7 +180,7 @@ class PoseRefiner:
                 continue
             result = align(image, template, start.params, rotation=order != 0)
             if best is None or result.ncc > best[0].ncc:
-                best = (result, end == 1)
+                best = (result, turns[end] == np.pi)
         result, flipped = best
         refined = obb_from_params(result.params, template.top_w, template.top_h)
         if order == 0:

@@ -94,8 +94,11 @@ class PredictorDetector:
         return {"obb": obb[keep], "cls": part[keep], "score": score[keep]}
 
 
-def checkpoint_detector(checkpoint, score_threshold: float = 0.1) -> PredictorDetector:
-    """A trained LOOP model (``loop train``'s checkpoint), classes mapped by name."""
+def checkpoint_detector(checkpoint, score_threshold: float = 0.1,
+                        wrapper_overrides=None) -> PredictorDetector:
+    """A trained LOOP model (``loop train``'s checkpoint), classes mapped by name; its wrapper
+    options overridden by ``wrapper_overrides`` (as ``loop eval``'s ``wrapper``, e.g.
+    ``{"pose": {"on_fail": "lower"}}``)."""
     from pathlib import Path
 
     from loop_core.methods import loop_predictor
@@ -104,7 +107,8 @@ def checkpoint_detector(checkpoint, score_threshold: float = 0.1) -> PredictorDe
     if not Path(checkpoint).is_file():
         raise SystemExit(f"checkpoint={checkpoint}: no such file (train one with `loop train`, "
                          f"e.g. `make demo` writes runs/demo/methods/loop_10/best.ckpt)")
-    predictor, meta = loop_predictor(checkpoint, batch_size=1)
+    predictor, meta = loop_predictor(checkpoint, batch_size=1,
+                                     wrapper_overrides=wrapper_overrides or None)
     refiner = getattr(predictor, "pose_refiner", None)
     return PredictorDetector(predictor, [c.name for c in classes_of(meta)], score_threshold,
                              refiner=refiner)
