@@ -199,15 +199,27 @@ class Cells:
             f" that differs).")
 
     def run(self, name: str, fn: Callable[[], dict], inputs: dict | None = None,
-            kind: str = "eval", outputs: Iterable[Path] = ()) -> dict:
+            kind: str = "eval", outputs: Iterable[Path] = (), ignore: Iterable[str] = ()) -> dict:
         """The result of cell ``name``: reused when finished with the same ``inputs``, else
-        computed by ``fn()`` (after removing ``outputs`` when they belong to other inputs)."""
+        computed by ``fn()`` (after removing ``outputs`` when they belong to other inputs).
+
+        :param ignore: dotted input keys (``train.time_budget_min``) that do not change the
+            result: a difference in them neither makes a finished cell stale (it is reused as
+            recorded) nor restarts a started one (it is continued, its marker rewritten).
+        """
         inputs = {} if inputs is None else json.loads(json.dumps(inputs, default=str))
+        ignored = set(ignore)
+
+        def same(old: dict | None) -> bool:
+            def kept(d):
+                return {k: v for k, v in flatten(d or {}).items() if k not in ignored}
+            return old == inputs or (bool(ignored) and old is not None and kept(old) == kept(inputs))
+
         mark = self.load(name)
         started = self.started_path(name)
         fresh = name in self.rerun
         if mark is not None and not fresh:
-            if mark.get("inputs") == inputs:
+            if same(mark.get("inputs")):
                 self.log(f"[compare] {name}: done earlier with the same inputs, skipped "
                          f"(rerun=[{name}] to redo it)")
                 return mark
@@ -215,7 +227,7 @@ class Cells:
             fresh = True
         elif started.is_file() and not fresh:
             old = json.loads(started.read_text()).get("inputs")
-            if old != inputs:
+            if not same(old):
                 self._stale(name, kind, old, inputs, started=True)
                 fresh = True
         if fresh:

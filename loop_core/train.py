@@ -373,6 +373,7 @@ class TrainState:
     elapsed_s: float = 0.0
     best_map: float = -1.0
     history: list = field(default_factory=list)
+    capped: bool = False           # a fixed amount of work (schedule_on: steps) cut by the safety cap
 
 
 @functools.lru_cache(maxsize=1)
@@ -554,6 +555,17 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
         bar.close()
         if device.type == "cuda":
             torch.cuda.synchronize(device)
+        if out_of_time and cfg.schedule_on == "steps":
+            # A fixed amount of work cut by its safety cap: the part of this epoch is not kept, so
+            # the checkpoints stay those of the last whole epoch and a resumed run (a larger cap,
+            # a free machine) does this epoch again in full, as the uninterrupted run does.
+            state.capped = True
+            if rank == 0:
+                log(f"WARNING: the safety cap of {cfg.time_budget_min} min stopped training during "
+                    f"epoch {epoch + 1} of {cfg.epochs}: the work is not done, and the checkpoints "
+                    f"are those of epoch {state.epoch}; run the same command again with a larger "
+                    f"train.time_budget_min (or on a free machine) and it resumes from there")
+            break
         epoch_s = time.perf_counter() - started
         state.elapsed_s += epoch_s
         state.epoch = epoch + 1
@@ -581,13 +593,7 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
                 + ")")
         if out_of_time:
             if rank == 0:
-                if cfg.schedule_on == "steps":
-                    log(f"WARNING: the safety cap of {cfg.time_budget_min} min stopped training after "
-                        f"epoch {state.epoch} of {cfg.epochs}: this run did less work than its "
-                        f"schedule, so its figures are not the reproducible ones (raise "
-                        f"train.time_budget_min or free the machine)")
-                else:
-                    log(f"time budget of {cfg.time_budget_min} min reached after epoch {state.epoch}")
+                log(f"time budget of {cfg.time_budget_min} min reached after epoch {state.epoch}")
             break
     if world > 1:
         import torch.distributed as dist
@@ -609,7 +615,9 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
         stored in the checkpoint's meta (``detector_preset``); default: the plugin's name.
 
     A finished run (``out_dir/done.json``) is not trained again when ``resume`` is set: its
-    state is returned as it is, so a rerun of a comparison skips finished models.
+    state is returned as it is, so a rerun of a comparison skips finished models. A fixed amount
+    of work cut by its safety cap (``state.capped``) is not finished: no ``done.json``, and a
+    rerun with ``resume`` continues it from its last whole epoch.
     """
     from loop_core.model_io import (build_detector, make_codec, make_meta, make_wrapper,
                                     to_plain, training_boxes_wh)
@@ -640,7 +648,7 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
         extras["pose"] = pose
     state = fit(model, wrapper, dataset, cfg, out_dir, meta, seed=seed, resume=resume,
                 progress=progress, log=log, extras=extras, device=device)
-    if int(os.environ.get("RANK", "0")) == 0:
+    if int(os.environ.get("RANK", "0")) == 0 and not state.capped:  # a capped run is not done
         atomic_write_json(done, asdict(state))
     return state
 

@@ -22,6 +22,39 @@ def test_plan_names_and_labels():
     assert latex_label("loop_10_S") == r"$\mathrm{LOOP}_{10}^S$"
 
 
+def test_cells_ignore_inputs_that_do_not_change_the_result(tmp_path):
+    """A fixed amount of work's safety cap: raising it keeps a finished or a started cell;
+    any other change still makes the cell stale."""
+    from loop_core.cells import Cells, StaleCell
+
+    quiet = lambda *_: None  # noqa: E731
+    ignore = ("train.time_budget_min",)
+    first = {"train": {"epochs": 2, "time_budget_min": 60}}
+    raised = {"train": {"epochs": 2, "time_budget_min": 180}}
+    cells = Cells(tmp_path / "a", log=quiet)
+    assert cells.run("m", lambda: {"x": 1}, first, kind="train", ignore=ignore)["x"] == 1
+    assert cells.run("m", lambda: pytest.fail("recomputed"), raised, kind="train",
+                     ignore=ignore)["x"] == 1
+    with pytest.raises(StaleCell, match="time_budget_min"):
+        cells.run("m", lambda: {"x": 2}, raised, kind="train")
+    with pytest.raises(StaleCell, match="epochs"):
+        cells.run("m", lambda: {"x": 2}, {"train": {"epochs": 3, "time_budget_min": 180}},
+                  kind="train", ignore=ignore)
+    # a started cell (killed, or stopped by its cap) is continued, its outputs kept
+    started = Cells(tmp_path / "b", log=quiet)
+    output = tmp_path / "b" / "model"
+    output.mkdir(parents=True)
+    (output / "last.ckpt").write_text("epoch 1")
+
+    def stopped():
+        raise SystemExit("capped")
+
+    with pytest.raises(SystemExit, match="capped"):
+        started.run("m", stopped, first, kind="train", outputs=[output], ignore=ignore)
+    assert started.run("m", lambda: {"resumed": (output / "last.ckpt").read_text()}, raised,
+                       kind="train", outputs=[output], ignore=ignore)["resumed"] == "epoch 1"
+
+
 def test_cells_skip_finished_work(tmp_path):
     from loop_core.cells import Cells
 

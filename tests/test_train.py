@@ -36,12 +36,12 @@ def _setup(toy, step=30.0):
     return fcos_tiny_setup(toy, NAME, step)
 
 
-def _train(toy, out, epochs, resume=False, seed=0):
+def _train(toy, out, epochs, resume=False, seed=0, **train):
     codec, wrapper, meta = _setup(toy)
     torch.manual_seed(seed)
     model = build_fcos_tiny(codec.num_expanded, CONFIG)
     cfg = TrainConfig(epochs=epochs, freeze_backbone_epochs=1, batch_size=2, val_fraction=0.5,
-                      val_max_frames=2)
+                      val_max_frames=2, **train)
     state = fit(model, wrapper, toy.subset(["toy_00"]), cfg, out, meta, seed=seed, resume=resume,
                 progress=False, log=lambda *_: None)
     return model, state
@@ -100,6 +100,23 @@ def test_resume_continues_a_killed_run_exactly(toy, tmp_path):
     _train(toy, tmp_path / "killed", epochs=1)            # "killed" after epoch 1
     resumed, state = _train(toy, tmp_path / "killed", epochs=2, resume=True)
     assert state.epoch == 2
+    for (k, a), b in zip(full.state_dict().items(), resumed.state_dict().values()):
+        assert torch.allclose(a.float(), b.float(), atol=1e-6), k
+
+
+def test_a_capped_fixed_amount_of_work_is_not_done_and_resumes_exactly(toy, tmp_path):
+    """schedule_on: steps makes the clock a safety cap: when it cuts an epoch, that epoch's part
+    is not kept (the checkpoint stays the last whole epoch's), the run is marked capped, and a
+    resumed run with a larger cap ends as the uninterrupted one."""
+    full, _ = _train(toy, tmp_path / "full", epochs=2, schedule_on="steps")
+    _train(toy, tmp_path / "cut", epochs=1, schedule_on="steps")  # epoch 1 done
+    _, state = _train(toy, tmp_path / "cut", epochs=2, resume=True, schedule_on="steps",
+                      time_budget_min=1e-9)                        # the cap cuts epoch 2
+    assert state.capped and state.epoch == 1
+    kept = torch.load(tmp_path / "cut" / "last.ckpt", weights_only=False)
+    assert kept["state"]["epoch"] == 1
+    resumed, state = _train(toy, tmp_path / "cut", epochs=2, resume=True, schedule_on="steps")
+    assert state.epoch == 2 and not state.capped
     for (k, a), b in zip(full.state_dict().items(), resumed.state_dict().values()):
         assert torch.allclose(a.float(), b.float(), atol=1e-6), k
 

@@ -178,6 +178,14 @@ def train_cell(dataset_root: str, out: Path, step: float, cfg, log, detector=Non
     detector = cfg.detector if detector is None else detector
     state = train_model(labelled.subset(names), detector, codec, cfg.wrapper, cfg.train, out,
                         seed=int(cfg.seed), resume=True, progress=bool(cfg.progress), log=log)
+    if state.capped:  # not done: the cell is not recorded, and a rerun resumes the training
+        raise SystemExit(
+            f"loop compare: the safety cap (train.time_budget_min={cfg.train.time_budget_min}) "
+            f"stopped the training of {out.name} after {state.epoch} of {cfg.train.epochs} "
+            f"epochs, so its figures would not be the fixed amount of work's. Its checkpoints "
+            f"are kept: run the same command again with a larger cap (e.g. "
+            f"train.time_budget_min={2 * float(cfg.train.time_budget_min):g}; with make: "
+            f"DEMO_ARGS=train.time_budget_min=...) or on a free machine, and it resumes.")
     return {"checkpoint": str(out / "best.ckpt"), "epochs": state.epoch,
             "train_minutes": round(state.elapsed_s / 60, 2), "history": state.history}
 
@@ -280,6 +288,13 @@ def train_inputs(cfg, detector, step: float, data: dict) -> dict:
             "codec": {**to_plain(cfg.codec), "angle_step": float(step)},
             "train": _without(cfg.train, NOT_INPUTS["train"]), "seed": int(cfg.seed),
             "wrapper": _pick(to_plain(cfg.wrapper), TRAIN_WRAPPER_KEYS), "core": core_version()}
+
+
+def train_ignored(cfg) -> tuple[str, ...]:
+    """Inputs of a training cell that do not change its result: with ``schedule_on: steps`` the
+    clock is only a safety cap (a run it cuts is not recorded, see :func:`train_cell`), so
+    raising it keeps a started or finished model."""
+    return ("train.time_budget_min",) if cfg.train.get("schedule_on") == "steps" else ()
 
 
 def eval_inputs(cfg, data: dict, **what) -> dict:
@@ -405,7 +420,7 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
             trained = cells.run(
                 name, lambda: train_cell(root, mdir, step, cfg, log, detector),
                 {"upstream": data.pop("upstream", {}), **train_inputs(cfg, detector, step, data)},
-                kind="train", outputs=[mdir])
+                kind="train", outputs=[mdir], ignore=train_ignored(cfg))
             make = lambda: loop_predictor(trained["checkpoint"], wrapper_overrides=cfg.wrapper)[0]  # noqa: E731
             what = {"upstream": {name: trained["id"]}, "wrapper": to_plain(cfg.wrapper)}
             outputs = [mdir / "results.json", *(mdir / f"predictions_{s}.json" for s in SCENES)]

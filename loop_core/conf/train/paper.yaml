@@ -8,7 +8,7 @@ min_lr_factor: 0.05
 warmup_steps: 0
 batch_size: 8
 time_budget_min: null     # minutes; training stops (with a checkpoint) when it runs out
-schedule_on: time         # what the cosine decay follows: time (the budget's elapsed fraction) or steps (epochs; the budget is then only a cap)
+schedule_on: time         # what the cosine decay follows: time (the budget's elapsed fraction) or steps (epochs; the budget is then only a safety cap: a run it cuts keeps its last whole epoch, is not done, and resumes when rerun)
 val_fraction: 0.2         # the paper's 80/20 split of the training scenes' frames
 val_max_frames: 200
 num_workers: auto         # DataLoader worker processes; auto: 0 on the CPU (the training process loads:
