@@ -50,6 +50,17 @@ def _settings():
             Gripper(**raw["gripper"]), OracleNoise(**tuples(raw["oracle"])), raw)
 
 
+def _demo_detector(score: str = "score_floor"):
+    """``(servo, cell, detector)``: conf/servo.yaml's settings and the demo checkpoint's model
+    as `loop servo` drives it (its ``wrapper`` overrides), returning detections down to the
+    ServoConfig threshold named by ``score`` (``score_floor`` or ``acquire_score``)."""
+    from loop_core.servo.detectors import checkpoint_detector
+
+    servo, cell, _, _, raw = _settings()
+    det = checkpoint_detector(CHECKPOINT, getattr(servo, score), raw.get("wrapper") or None)
+    return servo, cell, det
+
+
 def _shown(path: Path) -> str:
     """``path`` relative to the repository when it is inside it (as the figures record it)."""
     return str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path)
@@ -134,10 +145,7 @@ if CHECKPOINT.is_file():
                                "LOOP_10 model: grasp success per part, plain vs symmetric law, 20 "
                                "scenes per part")
     def bench_servo_loop10(quick: bool) -> dict:
-        from loop_core.servo.detectors import checkpoint_detector
-
-        servo = _settings()[0]  # conf/servo.yaml: acquire 0.1, track 0.03
-        det = checkpoint_detector(CHECKPOINT, score_threshold=servo.score_floor)
+        servo, _, det = _demo_detector()
         return _run(lambda rng: det, quick, {"checkpoint": _shown(CHECKPOINT),
                                              "acquire_score": servo.acquire_score,
                                              "track_score": servo.track_score}, "servo_loop10")
@@ -220,10 +228,7 @@ if CHECKPOINT.is_file():
     def bench_servo_centre(quick: bool) -> dict:
         import numpy as np
 
-        from loop_core.servo.detectors import checkpoint_detector
-
-        servo, cell, _, _, _ = _settings()
-        det = checkpoint_detector(CHECKPOINT, score_threshold=servo.acquire_score)
+        servo, cell, det = _demo_detector("acquire_score")
         offsets = np.linspace(-6.0, 6.0, 5 if quick else 9)
         records = centre_sweep(det, cell, 1 if quick else 2, offsets,
                                parts=("glue", "screwdriver") if quick else None)
@@ -284,10 +289,7 @@ if CHECKPOINT.is_file():
     def bench_servo_find(quick: bool) -> dict:
         import numpy as np
 
-        from loop_core.servo.detectors import checkpoint_detector
-
-        servo, cell, _, _, _ = _settings()
-        det = checkpoint_detector(CHECKPOINT, score_threshold=servo.score_floor)
+        servo, cell, det = _demo_detector()
         scenes = range(1) if quick else range(20)
         if quick:
             from dataclasses import replace
