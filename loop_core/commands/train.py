@@ -27,6 +27,11 @@ def main(cfg) -> int:
                         out, seed=int(cfg.seed), resume=bool(cfg.resume),
                         progress=bool(cfg.progress), preset=preset)
     best = max((h.get("val_mAP", -1) for h in state.history), default=-1)
-    print(f"done: {state.epoch} epochs, {state.elapsed_s / 60:.1f} min"
-          + (f", best val mAP {best:.3f}" if best >= 0 else "") + f"; checkpoints in {out}")
+    summary = (f"{state.epoch} epochs, {state.elapsed_s / 60:.1f} min"
+               + (f", best val mAP {best:.3f}" if best >= 0 else "") + f"; checkpoints in {out}")
+    if state.capped:  # a fixed amount of work cut by its safety cap (the warning above says how)
+        print(f"not done: the safety cap stopped it after {summary}; rerun with a larger "
+              f"train.time_budget_min and resume=true to finish it")
+        return 1
+    print(f"done: {summary}")
     return 0
