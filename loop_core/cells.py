@@ -138,6 +138,7 @@ class Cells:
         self.on_change = on_change
         self.out_hint = out_hint or str(out)
         self.recomputed: list[str] = []
+        code_version()  # the commit is read now, at the run's start: the code this process runs
 
     def path(self, name: str) -> Path:
         return self.dir / f"{name}.json"
