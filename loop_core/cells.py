@@ -15,7 +15,9 @@ its recorded inputs equal the new ones. Otherwise, by ``on_change``:
 A cell whose only changed inputs are the ids of upstream cells is recomputed whatever the policy:
 those cells were recomputed in this run (by ``rerun=`` or a policy), and their consumers follow.
 A cell that was started but not finished (``<name>.started.json``) is resumed only with the same
-inputs; with other inputs the same policy applies to its partial outputs.
+inputs; with other inputs the same policy applies to its partial outputs. "The same" is equal but
+for the keys a cell declares as not changing its result (``Cells.run(ignore=...)``: a fixed amount
+of training work's safety cap, ``train.time_budget_min``).
 
 Keys that appear in the inputs (a new option of a config node) count as changes, so a cell made
 before an option existed is not silently taken for one made with it (a code default is not always
@@ -95,6 +97,17 @@ def flatten(value, prefix: str = "") -> dict:
             out.update(flatten(v, f"{prefix}{k}."))
         return out
     return {prefix[:-1]: value}
+
+
+def same_inputs(old: dict | None, new: dict, ignored: frozenset = frozenset()) -> bool:
+    """Whether a cell recorded with ``old`` inputs holds for ``new`` ones: equal but for the
+    dotted keys in ``ignored`` (``None``, nothing recorded, never holds)."""
+    if old is None:
+        return False
+    if old == new:
+        return True
+    return bool(ignored) and ({k: v for k, v in flatten(old).items() if k not in ignored}
+                              == {k: v for k, v in flatten(new).items() if k not in ignored})
 
 
 def differences(old: dict | None, new: dict, limit: int = 8) -> list[str]:
@@ -209,18 +222,12 @@ class Cells:
             recorded) nor restarts a started one (it is continued, its marker rewritten).
         """
         inputs = {} if inputs is None else json.loads(json.dumps(inputs, default=str))
-        ignored = set(ignore)
-
-        def same(old: dict | None) -> bool:
-            def kept(d):
-                return {k: v for k, v in flatten(d or {}).items() if k not in ignored}
-            return old == inputs or (bool(ignored) and old is not None and kept(old) == kept(inputs))
-
+        ignored = frozenset(ignore)
         mark = self.load(name)
         started = self.started_path(name)
         fresh = name in self.rerun
         if mark is not None and not fresh:
-            if same(mark.get("inputs")):
+            if same_inputs(mark.get("inputs"), inputs, ignored):
                 self.log(f"[compare] {name}: done earlier with the same inputs, skipped "
                          f"(rerun=[{name}] to redo it)")
                 return mark
@@ -228,7 +235,7 @@ class Cells:
             fresh = True
         elif started.is_file() and not fresh:
             old = json.loads(started.read_text()).get("inputs")
-            if not same(old):
+            if not same_inputs(old, inputs, ignored):
                 self._stale(name, kind, old, inputs, started=True)
                 fresh = True
         if fresh:
