@@ -2,7 +2,8 @@
 
 Same checkpoint, same frames (the demo's held-out Simple and Hard scenes, every 2nd frame): the
 detector's coarse poses (``wrapper.pose.enabled=false``) against the pose stage with each way of
-handling a failed fit (``on_fail: keep | lower | drop``), and SIFT beside them. Per scene:
+handling a failed fit (``on_fail: keep | lower | drop``), ``drop`` without aligning from the
+detection's own pose (``search_only``: ``own_start: false``), and SIFT beside them. Per scene:
 heading flips, median heading and centre errors of the true positives, their mean IoU, global
 F-score and mAP, and the stage's cost per detection and per frame. The model is the demo's
 LOOP_10 (``runs/demo/methods/loop_10/best.ckpt``, written by ``make demo``; a checkpoint trained
@@ -28,6 +29,8 @@ VARIANTS = {
     "keep": {"pose": {"enabled": True, "on_fail": "keep"}},
     "lower": {"pose": {"enabled": True, "on_fail": "lower"}},
     "drop": {"pose": {"enabled": True, "on_fail": "drop"}},
+    # the ablation of ``own_start``: drop, aligned from the search's starts only (until 2026-12-20)
+    "search_only": {"pose": {"enabled": True, "on_fail": "drop", "own_start": False}},
 }
 POSE_FIGURES = ("flip_rate", "median_heading_deg", "median_centre_px", "mean_iou")
 
@@ -64,7 +67,8 @@ def ensure_pose_stage(checkpoint: Path, labels_root: Path) -> Path:
 
 
 if CHECKPOINT.is_file() and (DATASET / "dataset.yaml").is_file():
-    @benchmark("pose_stage", "pose stage off vs on (keep / lower / drop a failed fit) on the demo "
+    @benchmark("pose_stage", "pose stage off vs on (keep / lower / drop a failed fit; drop aligned "
+                             "from the search only) on the demo "
                              "LOOP_10 model: heading flips, median heading and centre errors and "
                              "mean IoU of the true positives, global F, mAP, cost; SIFT beside")
     def pose_stage(quick: bool) -> dict:

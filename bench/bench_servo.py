@@ -309,3 +309,96 @@ if CHECKPOINT.is_file():
                 "wrong_place_accepted": int(np.sum((other >= thr) & (other > at))),
                 "first_view_missed_by_detector": int(missed.sum()),
                 "of_those_found": int(np.sum(missed & (at >= thr)))}
+
+
+#: What ``miss_records`` changes in a missed run's views, one thing at a time:
+#: ``(background family or None: the scene's, background seed offset, realism fields set)``.
+MISS_VARIANTS = {
+    "as_run": (None, 0, {}),
+    "no_instance_variation": (None, 0, {"instance": 0.0}),
+    "no_lamp": (None, 0, {"lighting": 0.0}),
+    "homogeneous_background": ("homogeneous", 0, {}),
+    "other_background_seed": (None, 7, {}),
+}
+
+
+def miss_records(detector, cell, cases, views: int = 6, turn_deg: float = 60.0, seed: int = 0,
+                 acquire_score: float = 0.05, variants=None) -> list[dict]:
+    """Why the detector misses a part in servo views: for each ``(scene, part)`` of ``cases``,
+    its start view and ``views - 1`` more turned by ``turn_deg`` about the optical axis (the
+    search's views), rendered as the run saw them and with one thing changed
+    (:data:`MISS_VARIANTS`: no per-instance variation, no lamp, a homogeneous background,
+    another background seed; the last also draws other instances, whose seed is the
+    background's). Per case and variant: in how many views the detector has the target (its
+    class, centre within 20 px, score >= ``acquire_score``) and its best score there."""
+    import dataclasses
+
+    import numpy as np
+
+    from loop_core.servo.run import make_scene, start_pose
+    from loop_core.servo.sim import EyeInHand, Pose
+    from loop_core.synth.parts import part_index
+
+    camera = cell.camera()
+    records = []
+    for s, name in cases:
+        layout, family, bseed = make_scene(seed, s, cell)
+        cls = part_index(name)
+        k = int(np.nonzero(layout.parts == cls)[0][0])
+        start = start_pose(np.random.default_rng([seed, s, cls, 0]), layout.poses[k, :2],
+                           camera, cell.start_offset)
+        row = {"scene": int(s), "part": name, "background": family}
+        for vname, (fam, seed_offset, realism) in (variants or MISS_VARIANTS).items():
+            rz = (dataclasses.replace(cell.realism, **realism)
+                  if cell.realism is not None and realism else cell.realism)
+            sim = EyeInHand(layout, camera, background=fam or family,
+                            background_seed=bseed + seed_offset, shadow=cell.shadow,
+                            noise_sigma=cell.noise_sigma,
+                            rng=np.random.default_rng([seed, s, 99]), realism=rz)
+            best = []
+            for j in range(views):
+                sim.reset(Pose(start.x_mm, start.y_mm, start.yaw + j * np.radians(turn_deg)),
+                          np.random.default_rng([seed, s, cls, 2]))
+                image, gt, _ = sim.view()
+                det = detector(image)
+                near = (det["cls"] == cls) & (np.hypot(*(det["obb"][:, :2] - gt[k, :2]).T) < 20)
+                best.append(float(det["score"][near].max()) if near.any() else 0.0)
+            row[vname] = {"views_detected": int(sum(b >= acquire_score for b in best)),
+                          "best_score": round(max(best), 3)}
+        records.append(row)
+    return records
+
+
+def never_detected_runs(servo_json: Path, law: str = "symmetric") -> list[tuple[int, str]]:
+    """The ``(scene, part)`` runs of ``law`` that a servo run (``servo.json``) classed as never
+    detected."""
+    import json
+
+    from loop_core.servo.failures import failure_mode
+
+    data = json.loads(Path(servo_json).read_text())
+    tol = data["config"]["servo"]
+    return [(r["scene"], r["part"]) for r in data["runs"][law]
+            if failure_mode(r, tol["tol_px"], tol["tol_deg"]) == "never_detected"]
+
+
+SERVO_RUNS = Path(os.environ.get("LOOP_SERVO_RUNS", ROOT / "runs/servo_q_symmetric/servo.json"))
+
+if CHECKPOINT.is_file() and SERVO_RUNS.is_file():
+    @benchmark("servo_miss", "why the demo LOOP_10 model never detects some parts in the servo: "
+                             "each never-detected run of a servo.json re-rendered with one thing "
+                             "changed (instance variation, lamp, background family, background "
+                             "seed), detector hits in 6 turned views")
+    def bench_servo_miss(quick: bool) -> dict:
+        servo, cell, det = _demo_detector()
+        cases = never_detected_runs(SERVO_RUNS)[:2 if quick else None]
+        records = miss_records(det, cell, cases, views=2 if quick else 6,
+                               acquire_score=servo.acquire_score)
+        figures = {"checkpoint": _shown(CHECKPOINT), "runs": _shown(SERVO_RUNS),
+                   "cases": len(records)}
+        for v in MISS_VARIANTS:
+            figures[f"{v}.cases_detected"] = sum(r[v]["views_detected"] > 0 for r in records)
+        for r in records:
+            figures[f"s{r['scene']}.{r['part']}"] = " ".join(
+                f"{v} {r[v]['views_detected']}" for v in MISS_VARIANTS)
+        return figures

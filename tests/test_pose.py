@@ -321,3 +321,39 @@ def test_on_the_realistic_renderer_another_instance_another_light(tmp_path):
     assert np.median(centre) < 1.0 and np.median(heading) < 1.0, (np.median(centre),
                                                                   np.median(heading))
 
+
+
+@pytest.mark.parametrize("own_start", [True, False])
+def test_a_search_that_prefers_a_wrong_place_does_not_lose_a_good_detection(
+        own_start, printed, monkeypatch):
+    """The search scores places at half resolution by another measure than the fit's, and can
+    prefer a wrong place near the part (seen on a glossy part in the servo: the fit from the
+    search's start landed 7 px and 8 degrees off while the detection was right, and failed).
+    ``own_start`` also aligns from the detection itself, so a good detection stays good; without
+    it the fit is only as good as the search's start. The search is made to propose a place a
+    part-length away here."""
+    import loop_core.pose.stage as stage
+
+    tex, template, _ = printed
+    real_search = stage.search
+
+    def misled(image, tmpl, p0, headings, radius):
+        found = real_search(image, tmpl, p0, headings, radius)
+        for f in found:
+            f.params = f.params.copy()
+            f.params[2:] += (95.0, -60.0)  # far from the part, on the background
+        return found
+
+    monkeypatch.setattr(stage, "search", misled)
+    rng = np.random.default_rng(5)
+    img = render(tex, TRUE, rng)
+    detection = TRUE + np.array([1.0, -0.5, 0, 0, np.radians(1.5)])
+    pred = {"obb": detection[None], "cls": np.array([0]), "score": np.array([0.9])}
+    out = PoseRefiner([template], [1], PoseConfig(min_score=0.0, own_start=own_start)
+                      ).refine(img, pred)
+    if own_start:
+        assert out["pose_ok"][0], out["pose_ncc"]
+        centre, heading, _ = errors(out["obb"][0], TRUE)
+        assert centre < 0.6 and heading < 0.6, (centre, heading)
+    else:  # dropped (on_fail: drop): the search's start was all the fit had
+        assert len(out["score"]) == 0 or not out["pose_ok"][0]

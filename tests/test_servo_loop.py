@@ -444,3 +444,36 @@ def test_find_records_score_the_target_above_every_wrong_place(sim):
     assert [r["scene"] for r in records] == [0, 1] and not any(r["detected"] for r in records)
     for r in records:
         assert r["at_target"] > 0.8 and r["elsewhere"] < r["at_target"] - 0.2, r
+
+
+def test_miss_records_count_the_views_a_detector_has_the_target(tmp_path):
+    """bench servo_miss's records: per case and variant, the views (of ``views`` turned ones)
+    in which the detector has the target. A detector that fires everywhere has it in every
+    view of every variant, one that returns nothing in none; ``never_detected_runs`` reads the
+    never-detected runs of a servo.json."""
+    import json
+
+    from bench.bench_servo import MISS_VARIANTS, miss_records, never_detected_runs
+    from loop_core.synth.parts import PART_NAMES
+
+    ys, xs = np.mgrid[0:240:8, 0:320:8]
+    grid = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    everywhere = lambda image: {"obb": np.hstack([grid, np.tile([40.0, 10.0, 0.0], (len(grid), 1))]),
+                                "cls": np.full(len(grid), GLUE), "score": np.full(len(grid), 0.5)}
+    nothing = lambda image: {"obb": np.zeros((0, 5)), "cls": np.zeros(0, int), "score": np.zeros(0)}
+    cell = CellConfig(width=320, height=240, parts=("glue", "box_brown", "clip"),
+                      targets=("glue",), region_mm=(300.0, 220.0), backgrounds=("black",),
+                      noise_sigma=1.0)
+    for det, expected in ((everywhere, 3), (nothing, 0)):
+        records = miss_records(det, cell, [(0, "glue"), (1, "glue")], views=3)
+        assert [(r["scene"], r["part"]) for r in records] == [(0, "glue"), (1, "glue")]
+        for r in records:
+            assert {v: r[v]["views_detected"] for v in MISS_VARIANTS} == dict.fromkeys(
+                MISS_VARIANTS, expected), r
+    run = {"scene": 3, "part": "clip", "success": False, "converged": False,
+           "trace": {"e_t_px": [None, None], "theta_obs": [None, None]}}
+    seen = {**run, "scene": 4, "trace": {"e_t_px": [None, 30.0], "theta_obs": [None, 0.2]}}
+    path = tmp_path / "servo.json"
+    path.write_text(json.dumps({"config": {"servo": {"tol_px": 4.0, "tol_deg": 5.0}},
+                                "runs": {"symmetric": [run, seen]}}))
+    assert never_detected_runs(path) == [(3, "clip")] and "clip" in PART_NAMES

@@ -7,8 +7,9 @@ The detector finds a part and gives a coarse pose (its AABB, an angle bin, the c
    half resolution) over headings within ``search_deg`` of the detector's and, for a part whose
    heading is meaningful (symmetry order 1), of the opposite one, so a heading cannot stay
    flipped, and over translations within ``search_radius`` of its centre, picks a start;
-2. from it, :func:`loop_core.pose.align.align` fits centre, heading and scale to the template
-   (Gauss-Newton, sub-pixel, sub-degree);
+2. from it, and (``own_start``) from the detection's own centre and size turned to each end,
+   :func:`loop_core.pose.align.align` fits centre, heading and scale to the template
+   (Gauss-Newton, sub-pixel, sub-degree); the best-correlating fit wins;
 3. the fit is accepted when its correlation
    reaches ``min_ncc`` and beats the detector's own pose's, and it stayed near the detection
    (``max_shift``, ``max_scale``),
@@ -28,7 +29,7 @@ import numpy as np
 
 from loop_core.pose.align import Template, align, correlation, search
 from loop_core.pose.templates import TemplateConfig, antialias, gray, scale_bucket
-from loop_core.pose.warp import obb_from_params, params_from_obb, sample
+from loop_core.pose.warp import obb_from_params, params_from_obb, sample, with_heading
 
 ON_FAIL = ("keep", "lower", "drop")
 #: Correlation by which a fit may fall short of its start's and still count as not worse.
@@ -54,6 +55,10 @@ class PoseConfig:
         against one at the detector's heading (quadratic in between).
     :param end_margin: both ends are aligned unless the search scores one this much below the
         other (the final choice between them is made at full resolution).
+    :param own_start: also align each end from the detection's own centre and size (turned to
+        that end), and keep that fit when it correlates best (the search scores places at half
+        resolution by another measure, and can prefer a wrong place near a part to a pose that
+        is already right).
     :param min_ncc: a fit whose correlation is lower has failed.
     :param max_shift: a fit whose centre moved more than this fraction of the part's width has
         failed.
@@ -73,6 +78,7 @@ class PoseConfig:
     search_deg: tuple = (-20.0, -15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0, 20.0)
     search_radius: float = 0.6
     end_margin: float = 0.2
+    own_start: bool = True
     heading_prior: float = 0.1
     min_ncc: float = 0.35
     max_shift: float = 0.6
@@ -178,9 +184,14 @@ class PoseRefiner:
         for end, start in enumerate(starts):
             if start.score < top - cfg.end_margin:
                 continue
-            result = align(image, template, start.params, rotation=order != 0)
-            if best is None or result.ncc > best[0].ncc:
-                best = (result, turns[end] == np.pi)
+            # each end from the search's best place and (own_start) from the detection's own
+            # centre and size turned to that end: every end gets the same starts, so the extra
+            # one does not favour the detector's heading over the opposite one
+            froms = [start.params] + ([with_heading(p0, turns[end])] if cfg.own_start else [])
+            for params in froms:
+                result = align(image, template, params, rotation=order != 0)
+                if best is None or result.ncc > best[0].ncc:
+                    best = (result, turns[end] == np.pi)
         result, flipped = best
         refined = obb_from_params(result.params, template.top_w, template.top_h)
         if order == 0:

@@ -13,6 +13,7 @@ pose:                    # the pose stage (loop_core/pose, docs/pose.md): each d
   flip: true             # order-1 parts: also try the opposite heading (no heading stays flipped)
   quarter_ratio: 1.5     # order-1/2 parts less elongated than this (top face length / width) also try
                          # the quarter turns (a near-square part's bin can be a quarter turn off); 0: never
+  own_start: true        # also align from the detection's own pose (the search can prefer a wrong place nearby)
   min_ncc: 0.35          # a fit whose template correlation is lower has failed ...
   max_shift: 0.6         # ... or whose centre moved more than this fraction of the part's width
   max_scale: 1.35        # ... or whose size changed by more than this factor
