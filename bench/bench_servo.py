@@ -382,19 +382,23 @@ def never_detected_runs(servo_json: Path, law: str = "symmetric") -> list[tuple[
             if failure_mode(r, tol["tol_px"], tol["tol_deg"]) == "never_detected"]
 
 
-SERVO_RUNS = Path(os.environ.get("LOOP_SERVO_RUNS", ROOT / "runs/servo_q_symmetric/servo.json"))
+#: the servo runs whose never-detected runs ``servo_miss`` re-renders: the ``servo_loop10``
+#: benchmark's, or the ``servo.json`` files named by ``LOOP_SERVO_RUNS`` (``os.pathsep``-separated,
+#: e.g. the two halves of a run split by ``cell.targets``)
+SERVO_RUNS = [Path(p) for p in os.environ.get(
+    "LOOP_SERVO_RUNS", str(ROOT / "runs/bench/servo_loop10/servo.json")).split(os.pathsep) if p]
 
-if CHECKPOINT.is_file() and SERVO_RUNS.is_file():
+if CHECKPOINT.is_file() and SERVO_RUNS and all(p.is_file() for p in SERVO_RUNS):
     @benchmark("servo_miss", "why the demo LOOP_10 model never detects some parts in the servo: "
                              "each never-detected run of a servo.json re-rendered with one thing "
                              "changed (instance variation, lamp, background family, background "
                              "seed), detector hits in 6 turned views")
     def bench_servo_miss(quick: bool) -> dict:
         servo, cell, det = _demo_detector()
-        cases = never_detected_runs(SERVO_RUNS)[:2 if quick else None]
+        cases = [c for path in SERVO_RUNS for c in never_detected_runs(path)][:2 if quick else None]
         records = miss_records(det, cell, cases, views=2 if quick else 6,
                                acquire_score=servo.acquire_score)
-        figures = {"checkpoint": _shown(CHECKPOINT), "runs": _shown(SERVO_RUNS),
+        figures = {"checkpoint": _shown(CHECKPOINT), "runs": " ".join(_shown(p) for p in SERVO_RUNS),
                    "cases": len(records)}
         for v in MISS_VARIANTS:
             figures[f"{v}.cases_detected"] = sum(r[v]["views_detected"] > 0 for r in records)
