@@ -160,16 +160,15 @@ def centre_sweep(detector, cell, scenes: int, offsets_px, parts=None, seed: int 
     the part was not detected within 30 px)."""
     import numpy as np
 
-    from loop_core.servo.run import make_scene
-    from loop_core.servo.sim import EyeInHand, Pose, camera_to_table_velocity
+    from loop_core.servo.run import scene_simulator
+    from loop_core.servo.sim import Pose, camera_to_table_velocity
     from loop_core.synth.parts import PART_NAMES
 
     records = []
     for s in range(scenes):
-        layout, family, bseed = make_scene(seed, s, cell)
-        sim = EyeInHand(layout, cell.camera(), background=family, background_seed=bseed,
-                        shadow=cell.shadow, noise_sigma=cell.noise_sigma,
-                        rng=np.random.default_rng([seed, s, 7]))
+        sim, _, _ = scene_simulator(seed, s, cell, rng=np.random.default_rng([seed, s, 7]),
+                                    realism=None)  # the flat parts
+        layout = sim.layout
         for k, cls in enumerate(layout.parts):
             name = PART_NAMES[int(cls)]
             if parts is not None and name not in parts:
@@ -245,24 +244,18 @@ def find_records(detector, cell, scenes, seed: int = 0, acquire_score: float = 0
     whether the detector already has the target (its class >= ``acquire_score``)."""
     import numpy as np
 
-    from loop_core.servo.run import make_scene, start_pose
-    from loop_core.servo.sim import EyeInHand
+    from loop_core.servo.run import run_start, scene_simulator, sensor_rng
     from loop_core.synth.parts import PART_NAMES, PARTS, part_index
 
-    camera = cell.camera()
-    px_per_mm = camera.scale(0.0)
+    px_per_mm = cell.camera().scale(0.0)
     records = []
     for s in scenes:
-        layout, family, bseed = make_scene(seed, s, cell)
-        sim = EyeInHand(layout, camera, background=family, background_seed=bseed,
-                        shadow=cell.shadow, noise_sigma=cell.noise_sigma,
-                        rng=np.random.default_rng([seed, s, 99]), realism=cell.realism)
+        sim, family, _ = scene_simulator(seed, s, cell)
+        layout = sim.layout
         for name in cell.target_names():
             cls = part_index(name)
-            k = int(np.nonzero(layout.parts == cls)[0][0])
-            sim.reset(start_pose(np.random.default_rng([seed, s, cls, 0]), layout.poses[k, :2],
-                                 camera, cell.start_offset),
-                      np.random.default_rng([seed, s, cls, 2]))
+            k, start = run_start(seed, s, layout, name, cell)
+            sim.reset(start, sensor_rng(seed, s, name))
             image, gt, _ = sim.view()
             det = detector(image)
             found = detector.refiner.find(image, detector.model_class(cls),
@@ -335,30 +328,25 @@ def miss_records(detector, cell, cases, views: int = 6, turn_deg: float = 60.0, 
 
     import numpy as np
 
-    from loop_core.servo.run import make_scene, start_pose
-    from loop_core.servo.sim import EyeInHand, Pose
+    from loop_core.servo.run import make_scene, run_start, scene_simulator, sensor_rng
+    from loop_core.servo.sim import Pose
     from loop_core.synth.parts import part_index
 
-    camera = cell.camera()
     records = []
     for s, name in cases:
         layout, family, bseed = make_scene(seed, s, cell)
         cls = part_index(name)
-        k = int(np.nonzero(layout.parts == cls)[0][0])
-        start = start_pose(np.random.default_rng([seed, s, cls, 0]), layout.poses[k, :2],
-                           camera, cell.start_offset)
+        k, start = run_start(seed, s, layout, name, cell)
         row = {"scene": int(s), "part": name, "background": family}
         for vname, (fam, seed_offset, realism) in (variants or MISS_VARIANTS).items():
             rz = (dataclasses.replace(cell.realism, **realism)
                   if cell.realism is not None and realism else cell.realism)
-            sim = EyeInHand(layout, camera, background=fam or family,
-                            background_seed=bseed + seed_offset, shadow=cell.shadow,
-                            noise_sigma=cell.noise_sigma,
-                            rng=np.random.default_rng([seed, s, 99]), realism=rz)
+            sim, _, _ = scene_simulator(seed, s, cell, background=fam or family,
+                                        background_seed=bseed + seed_offset, realism=rz)
             best = []
             for j in range(views):
                 sim.reset(Pose(start.x_mm, start.y_mm, start.yaw + j * np.radians(turn_deg)),
-                          np.random.default_rng([seed, s, cls, 2]))
+                          sensor_rng(seed, s, name))
                 image, gt, _ = sim.view()
                 det = detector(image)
                 near = (det["cls"] == cls) & (np.hypot(*(det["obb"][:, :2] - gt[k, :2]).T) < 20)

@@ -197,6 +197,29 @@ def test_start_pose_sees_the_target_near_the_centre():
         assert abs(u[0]) <= 80.0 + 1e-9 and abs(u[1]) <= 60.0 + 1e-9
 
 
+def test_a_runs_start_is_one_place_for_the_cell_and_its_probes():
+    """``run_start`` and ``scene_simulator`` are what ``run_cell`` and the benchmarks' probes
+    start from: the same scene, target and start pose for the same (seed, scene, part); a probe
+    changes one simulator argument; a target that is not on the table is named with the parts."""
+    from loop_core.servo.run import run_start, scene_simulator, sensor_rng
+    from loop_core.synth.parts import part_index
+
+    cell = CellConfig(width=320, height=240, parts=("glue", "box_brown"), region_mm=(300.0, 220.0),
+                      backgrounds=("black",), noise_sigma=1.0)
+    sim, family, bseed = scene_simulator(0, 3, cell)
+    again, _, _ = scene_simulator(0, 3, cell)
+    k, start = run_start(0, 3, sim.layout, "box_brown", cell)
+    assert sim.layout.parts[k] == part_index("box_brown") and run_start(0, 3, again.layout, "box_brown", cell)[1] == start
+    sim.reset(start, sensor_rng(0, 3, "box_brown"))
+    again.reset(start, sensor_rng(0, 3, "box_brown"))
+    assert np.array_equal(sim.view()[0], again.view()[0])
+    homogeneous, _, _ = scene_simulator(0, 3, cell, background="homogeneous")
+    homogeneous.reset(start, sensor_rng(0, 3, "box_brown"))
+    assert family == "black" and not np.array_equal(homogeneous.view()[0], again.view()[0])
+    with pytest.raises(ValueError, match="clip is not among the cell's parts.*glue"):
+        run_start(0, 3, sim.layout, "clip", cell)
+
+
 def test_run_cell_summary_and_outputs(tmp_path):
     cell = CellConfig(width=320, height=240, parts=("glue", "box_brown", "clip"),
                       targets=("glue", "box_brown"), region_mm=(300.0, 220.0),
@@ -454,7 +477,6 @@ def test_miss_records_count_the_views_a_detector_has_the_target(tmp_path):
     import json
 
     from bench.bench_servo import MISS_VARIANTS, miss_records, never_detected_runs
-    from loop_core.synth.parts import PART_NAMES
 
     ys, xs = np.mgrid[0:240:8, 0:320:8]
     grid = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
@@ -476,4 +498,4 @@ def test_miss_records_count_the_views_a_detector_has_the_target(tmp_path):
     path = tmp_path / "servo.json"
     path.write_text(json.dumps({"config": {"servo": {"tol_px": 4.0, "tol_deg": 5.0}},
                                 "runs": {"symmetric": [run, seen]}}))
-    assert never_detected_runs(path) == [(3, "clip")] and "clip" in PART_NAMES
+    assert never_detected_runs(path) == [(3, "clip")]

@@ -102,6 +102,43 @@ def make_scene(seed: int, index: int, cell: CellConfig) -> tuple[Layout, str, in
     return layout, family, cell.background_seed + 1000 * seed + index
 
 
+def scene_simulator(seed: int, index: int, cell: CellConfig, **changes) -> tuple[EyeInHand, str, int]:
+    """The eye-in-hand simulator of scene ``index`` as the servo runs see it, and the scene's
+    background family and seed (:func:`make_scene`).
+
+    :param changes: :class:`~loop_core.servo.sim.EyeInHand` arguments that replace the cell's
+        (``background``, ``background_seed``, ``realism``, ``rng``, ...), for probes that change
+        one thing at a time."""
+    layout, family, bseed = make_scene(seed, index, cell)
+    kwargs = dict(background=family, background_seed=bseed, shadow=cell.shadow,
+                  noise_sigma=cell.noise_sigma, rng=np.random.default_rng([seed, index, 99]),
+                  realism=cell.realism)
+    kwargs.update(changes)
+    return EyeInHand(layout, cell.camera(), **kwargs), family, bseed
+
+
+def run_start(seed: int, index: int, layout: Layout, name: str, cell: CellConfig
+              ) -> tuple[int, Pose]:
+    """Where the run of part ``name`` in scene ``index`` starts: the target's index in
+    ``layout`` and the camera's start pose (:func:`start_pose`); pass the pose to
+    :meth:`EyeInHand.reset` with a fresh :func:`sensor_rng` for each run from it."""
+    cls = part_index(name)
+    where = np.nonzero(layout.parts == cls)[0]
+    if len(where) == 0:
+        raise ValueError(f"target {name} is not among the cell's parts "
+                         f"{[PART_NAMES[i] for i in layout.parts]}")
+    k = int(where[0])
+    start = start_pose(np.random.default_rng([seed, index, cls, 0]), layout.poses[k, :2],
+                       cell.camera(), cell.start_offset)
+    return k, start
+
+
+def sensor_rng(seed: int, index: int, name: str) -> np.random.Generator:
+    """The generator of the sensor noise of the views of part ``name``'s run in scene ``index``
+    (the same for every law, so that the laws' runs differ by the law alone)."""
+    return np.random.default_rng([seed, index, part_index(name), 2])
+
+
 @dataclass
 class CellResult:
     """Every episode of :func:`run_cell`: ``episodes[law]`` lists them in (scene, target) order;
@@ -129,26 +166,18 @@ def run_cell(make_detector: DetectorFactory, cell: CellConfig = CellConfig(),
     from tqdm.auto import tqdm
 
     targets = cell.target_names()
-    camera = cell.camera()
     out = CellResult({law: [] for law in laws})
     bar = tqdm(total=scenes, desc="servo scenes", unit="scene", disable=not progress,
                dynamic_ncols=True)
     for s in range(scenes):
-        layout, family, bseed = make_scene(seed, s, cell)
+        sim, family, bseed = scene_simulator(seed, s, cell)
+        layout = sim.layout
         out.scenes.append({"scene": s, "background": family, "background_seed": bseed,
                            "parts": [PART_NAMES[i] for i in layout.parts],
                            "poses": layout.poses.tolist()})
-        sim = EyeInHand(layout, camera, background=family, background_seed=bseed,
-                        shadow=cell.shadow, noise_sigma=cell.noise_sigma,
-                        rng=np.random.default_rng([seed, s, 99]), realism=cell.realism)
         for name in targets:
             cls = part_index(name)
-            where = np.nonzero(layout.parts == cls)[0]
-            if len(where) == 0:
-                raise ValueError(f"target {name} is not among the cell's parts {list(cell.parts)}")
-            k = int(where[0])
-            start = start_pose(np.random.default_rng([seed, s, cls, 0]), layout.poses[k, :2],
-                               camera, cell.start_offset)
+            k, start = run_start(seed, s, layout, name, cell)
             first: Episode | None = None
             for j, law in enumerate(laws):
                 keep = strip is not None and strip == (s, name) and j == len(laws) - 1
@@ -157,7 +186,7 @@ def run_cell(make_detector: DetectorFactory, cell: CellConfig = CellConfig(),
                     # same seeds: the run is the same, so it is not simulated twice.
                     out.episodes[law].append(replace(first, law=law))
                     continue
-                sim.reset(start, np.random.default_rng([seed, s, cls, 2]))
+                sim.reset(start, sensor_rng(seed, s, name))
                 detector = make_detector(np.random.default_rng([seed, s, cls, 1]))
                 ep = run_episode(sim, detector, replace(servo, law=law), cls, k, gripper, keep)
                 first = ep if first is None else first
@@ -198,4 +227,5 @@ def summarize(result: CellResult, symmetric_parts: Sequence[str] = ()) -> dict:
     return table
 
 
-__all__ = ["CellConfig", "CellResult", "start_pose", "make_scene", "run_cell", "summarize"]
+__all__ = ["CellConfig", "CellResult", "start_pose", "make_scene", "scene_simulator", "run_start",
+           "sensor_rng", "run_cell", "summarize"]
