@@ -100,6 +100,33 @@ def test_a_new_target_needs_acquire_score_a_tracked_one_track_score():
         ServoConfig(track_score=1.5)
 
 
+def test_a_weak_first_pick_needs_a_good_template_fit():
+    """servo.confirm_below / confirm_ncc: before the first pick, a detection scoring under
+    ``confirm_below`` counts only when its pose-stage fit correlates at least ``confirm_ncc``
+    (the servo's wrong-part picks: score 0.05-0.12, correlation 0.36-0.39); a confident one, a
+    tracked target's, and one without a fit (``nan``, a baseline's) are not held to it."""
+    cam = CAM.with_pose(x_mm=0.0, y_mm=0.0, yaw=0.0)
+    det = {"obb": np.array([[100.0, 100, 40, 20, 0], [160.0, 60, 40, 20, 0]]),
+           "cls": np.array([GLUE, GLUE]), "score": np.array([0.08, 0.12]),
+           "pose_ncc": np.array([0.6, 0.38])}
+    gate = dict(acquire_score=0.05, confirm_below=0.2, confirm_ncc=0.42)
+    assert select_target(det, cam, GLUE, None, 40.0, acquire_score=0.05) == 1  # no gate
+    assert select_target(det, cam, GLUE, None, 40.0, **gate) == 0  # the weaker, but a good fit
+    assert select_target({**det, "pose_ncc": np.array([0.3, 0.38])}, cam, GLUE, None, 40.0,
+                         **gate) is None
+    assert select_target({**det, "score": np.array([0.08, 0.25])}, cam, GLUE, None, 40.0,
+                         **gate) == 1  # confident: the fit is not asked
+    assert select_target({**det, "pose_ncc": np.array([0.3, np.nan])}, cam, GLUE, None, 40.0,
+                         **gate) == 1  # no fit ran: no evidence against it
+    no_fits = {k: v for k, v in det.items() if k != "pose_ncc"}
+    assert select_target(no_fits, cam, GLUE, None, 40.0, **gate) == 1
+    tracked = image_to_table(cam, [162.0, 58.0])
+    assert select_target({**det, "pose_ncc": np.array([0.3, 0.3])}, cam, GLUE, tracked, 40.0,
+                         track_score=0.03, confirm_below=0.2, confirm_ncc=0.42) == 1
+    with pytest.raises(ValueError, match="confirm_ncc"):
+        ServoConfig(confirm_ncc=1.5)
+
+
 def test_weak_views_of_a_tracked_target_are_not_misses(sim):
     """A detector whose score drops under the acquire threshold once the camera is close (as a
     LOOP model's does in some views): with one threshold the run is lost, with a lower track
@@ -259,8 +286,15 @@ def test_predictor_detector_maps_classes_by_name():
     out = det(np.zeros((4, 4, 3), np.uint8))
     np.testing.assert_array_equal(out["cls"], [BOX])
     np.testing.assert_allclose(out["obb"][0, :2], [10.0, 10.0])
+    assert "pose_ncc" not in out
     with pytest.raises(ValueError, match="share no name"):
         PredictorDetector(predictor, ["a", "b"])
+
+    def fitted(images):  # a LOOP model's predictions carry their template fits' correlations
+        return [{**p, "pose_ncc": np.array([0.7, 0.5, 0.4])} for p in predictor(images)]
+
+    out = PredictorDetector(fitted, ["box_brown", "not_a_part", "glue"], 0.05)(np.zeros((4, 4, 3)))
+    np.testing.assert_array_equal(out["pose_ncc"], [0.7, 0.4])
 
 
 def test_run_cell_simulates_a_non_symmetric_part_once_for_both_laws():

@@ -45,6 +45,10 @@ servo:
                           # true detections often score 0.05-0.3 (0.3 lost most targets); a LOOP
                           # model's detections have passed its pose stage's template fit (on_fail:
                           # drop), so a weak one is still a confirmed one (0.1 until 2026-12-16)
+  confirm_below: 0.2      # a first pick scoring under this ...
+  confirm_ncc: 0.42       # ... needs its pose-stage fit to correlate at least this (-1: off); the wrong
+                          # parts the servo picked scored 0.05-0.12 and correlated 0.36-0.39, every weak
+                          # first pick at the target of 240 start views 0.44 or more (docs/servo.md)
   track_score: 0.03       # least score of a detection that continues the track (near its last place,
                           # same class): views of a tracked part that score 0.03-0.09 are not misses
   search_deg: 35.0        # before the first pick, each missed view turns the camera by this much

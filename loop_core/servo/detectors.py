@@ -1,8 +1,9 @@
 """Detectors the servo loop can drive: a trained LOOP model, a baseline plugin, or the oracle.
 
 Every detector is a callable ``detector(image_bgr, truth) -> {"obb" (M,5), "cls" (M,),
-"score" (M,)}`` whose classes are indices into :data:`loop_core.synth.parts.PARTS` (the
-simulator's class table). Real detectors ignore ``truth``; the oracle reads only it.
+"score" (M,)}`` (a LOOP model's also ``"pose_ncc"`` (M,), its template fits' correlations)
+whose classes are indices into :data:`loop_core.synth.parts.PARTS` (the simulator's class
+table). Real detectors ignore ``truth``; the oracle reads only it.
 """
 
 from __future__ import annotations
@@ -91,7 +92,10 @@ class PredictorDetector:
         obb = np.asarray(p["obb"], dtype=np.float64).reshape(-1, 5)
         part = self.to_part[cls] if len(cls) else cls
         keep = (part >= 0) & (score >= self.score_threshold)
-        return {"obb": obb[keep], "cls": part[keep], "score": score[keep]}
+        out = {"obb": obb[keep], "cls": part[keep], "score": score[keep]}
+        if "pose_ncc" in p:  # the pose stage's fit correlation (nan where no fit ran)
+            out["pose_ncc"] = np.asarray(p["pose_ncc"], dtype=np.float64).reshape(-1)[keep]
+        return out
 
 
 def checkpoint_detector(checkpoint, score_threshold: float = 0.1,

@@ -15,6 +15,14 @@ Each control step renders the eye-in-hand view, runs the detector and picks the 
   accepted fit is the view's observation. A step with neither is a *miss*: the camera holds
   still, or with ``coast`` moves on the predicted pose, and the step counts against the budget.
 
+A weak first pick must also be a good fit: a LOOP model's detections carry the correlation of
+their pose stage's template fit (``pose_ncc``), and one scoring under ``confirm_below`` is picked
+only when that correlation is at least ``confirm_ncc``. Two weak signals together are how the
+servo picked another part as the target (box_brown in scene 4: score 0.12, correlation 0.39;
+screwdriver in scene 9: 0.05 and 0.36), while every weak first pick at the target of the
+benchmark's 240 start views correlated 0.44 or more (docs/servo.md). A detection with no fit
+(a baseline, an oracle, ``pose_ncc`` ``nan``) is not held to it.
+
 Two thresholds, as ByteTrack associates its low-score detections with existing tracks: a part
 already tracked is known to be there, so a weak detection of its class at the place it was is
 evidence enough, while a new target needs a confident one. A LOOP model spreads a part's score
@@ -80,6 +88,9 @@ class ServoConfig:
         target class and a detector with templates.
     :param find_ncc: the least template correlation of such a find (stricter than the pose
         stage's ``min_ncc``: there is no detection behind it).
+    :param confirm_below, confirm_ncc: a first pick scoring under ``confirm_below`` needs a pose
+        stage correlation (``pose_ncc``) of at least ``confirm_ncc`` (see the module docstring;
+        ``confirm_ncc`` -1: no such test).
     """
 
     law: str = "plain"
@@ -98,6 +109,8 @@ class ServoConfig:
     coast: bool = False
     find_after: int = -1
     find_ncc: float = 0.6
+    confirm_below: float = 0.2
+    confirm_ncc: float = -1.0
 
     def __post_init__(self):
         if self.law not in LAWS:
@@ -115,6 +128,9 @@ class ServoConfig:
         if self.find_after < -1 or not -1 <= self.find_ncc <= 1:
             raise ValueError(f"servo: find_after must be >= -1 (-1: off) and find_ncc in [-1, 1], "
                              f"got {self.find_after} and {self.find_ncc}")
+        if not (0 <= self.confirm_below <= 1 and -1 <= self.confirm_ncc <= 1):
+            raise ValueError(f"servo: confirm_below must be in [0, 1] and confirm_ncc in [-1, 1] "
+                             f"(-1: off), got {self.confirm_below} and {self.confirm_ncc}")
         if not (0 <= self.acquire_score <= 1 and 0 <= self.track_score <= 1):
             raise ValueError(f"servo: acquire_score and track_score must be in [0, 1], got "
                              f"{self.acquire_score} and {self.track_score}")
@@ -135,7 +151,9 @@ class Episode:
     offset from the image centre and its heading misalignment modulo the law's goal, degrees),
     ``true_theta`` (its true image heading), ``pose`` ``(T, 3)``, ``source`` (0: missed, 1:
     the detector's, 2: the pose stage's fit from the track's prediction, 3: the template found
-    over the whole view before the first pick, ``find_after``).
+    over the whole view before the first pick, ``find_after``); ``score`` and ``pose_ncc``: the
+    picked detection's score and template-fit correlation (``nan`` unless ``source`` is 1, and
+    ``pose_ncc`` for a detector without fits).
     """
 
     part: int | None
@@ -179,16 +197,23 @@ class Episode:
 
 
 def select_target(det: dict, camera, target_class: int | None, track_xy, gate_mm: float,
-                  acquire_score: float = 0.0, track_score: float = 0.0) -> int | None:
+                  acquire_score: float = 0.0, track_score: float = 0.0,
+                  confirm_below: float = 0.0, confirm_ncc: float = -1.0) -> int | None:
     """Index of the target among ``det``'s detections, or ``None`` (see the module docstring).
 
     :param track_xy: the target's last table position ``(2,)`` mm, or ``None`` before the first
         pick (then the most confident detection of ``target_class``, or of any class, scoring
         at least ``acquire_score`` wins; afterwards detections need ``track_score``).
+    :param confirm_below, confirm_ncc: before the first pick, a detection scoring under
+        ``confirm_below`` also needs ``det["pose_ncc"]`` >= ``confirm_ncc`` (where ``det`` has
+        that key and the value is finite).
     """
     cls = np.asarray(det["cls"]).reshape(-1)
     score = np.asarray(det["score"], dtype=np.float64).reshape(-1)
     ok = score >= (acquire_score if track_xy is None else track_score)
+    if track_xy is None and confirm_ncc > -1 and "pose_ncc" in det:
+        ncc = np.asarray(det["pose_ncc"], dtype=np.float64).reshape(-1)
+        ok &= (score >= confirm_below) | ~np.isfinite(ncc) | (ncc >= confirm_ncc)
     if target_class is not None:
         ok &= cls == target_class
     cand = np.flatnonzero(ok)
@@ -232,14 +257,15 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
     can_verify = cfg.verify and bool(getattr(detector, "can_verify", False))
     can_find = cfg.find_after >= 0 and bool(getattr(detector, "can_verify", False))
     rows = {k: [] for k in ("e_t_px", "theta_obs", "e_theta", "true_e_t_px", "true_heading_deg",
-                            "true_theta", "pose", "source")}
+                            "true_theta", "pose", "source", "score", "pose_ncc")}
     frames = []
     while True:
         camera = sim.camera
         image, gt, vis = sim.view()
         det = detector(image, (gt, layout.parts, vis))
         i = select_target(det, camera, target_class, None if track is None else track[:2],
-                          cfg.gate_mm, cfg.acquire_score, cfg.track_score)
+                          cfg.gate_mm, cfg.acquire_score, cfg.track_score, cfg.confirm_below,
+                          cfg.confirm_ncc)
         obs = None if i is None else np.asarray(det["obb"][i], dtype=np.float64)
         source = 0 if obs is None else 1
         if i is not None and track is None:
@@ -273,6 +299,9 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
                 rows[k].append(np.nan)
         rows["pose"].append(sim.pose.as_array())
         rows["source"].append(float(source))
+        rows["score"].append(float(det["score"][i]) if source == 1 else np.nan)
+        rows["pose_ncc"].append(float(det["pose_ncc"][i]) if source == 1 and "pose_ncc" in det
+                                else np.nan)
         if keep_frames:
             frames.append((image, obs))
         streak = streak + 1 if obs is None else 0
