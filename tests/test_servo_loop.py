@@ -149,6 +149,54 @@ def test_weak_views_of_a_tracked_target_are_not_misses(sim):
     assert eps[0.03].success and eps[0.03].misses == 0
 
 
+def test_grey_view_is_the_luma_in_three_channels():
+    from loop_core.servo.episode import grey_view
+
+    bgr = np.zeros((2, 3, 3), np.uint8)
+    bgr[0, 0] = (255, 0, 0)  # pure blue
+    bgr[1, 2] = (0, 0, 255)  # pure red
+    grey = grey_view(bgr)
+    assert grey.shape == bgr.shape and grey.dtype == np.uint8
+    assert (grey[..., 0] == grey[..., 1]).all() and (grey[..., 1] == grey[..., 2]).all()
+    assert grey[0, 0, 0] == 29 and grey[1, 2, 0] == 76 and grey[0, 1, 0] == 0  # 0.114, 0.299
+
+
+def test_a_view_missed_in_colour_is_looked_at_again_in_grey(sim):
+    """servo.grey_retry: a detector that has the part only in grey views (as the demo model a
+    tinted metal part on a coloured table) never finds it in colour; with the retry the run
+    converges on the grey looks (source 4). A detector that reads the truth is asked once."""
+    oracle = OracleDetector(OracleNoise(position_px=0.5, angle_deg=0.5), np.random.default_rng(0))
+    calls = []
+
+    def colour_blind(image, truth):
+        calls.append(1)
+        det = oracle(image, truth)
+        grey = bool((image[..., 0] == image[..., 1]).all() and (image[..., 1] == image[..., 2]).all())
+        return det if grey else {k: v[:0] for k, v in det.items()}
+
+    eps = {}
+    for retry in (False, True):
+        sim.reset(_start(sim, 0, 0.3))
+        eps[retry] = run_episode(sim, colour_blind, ServoConfig(max_steps=20, grey_retry=retry),
+                                 GLUE, 0)
+    assert not eps[False].converged and eps[False].misses == 21
+    assert eps[True].success and eps[True].misses == 0
+    assert set(eps[True].trace["source"]) == {4.0} and np.isfinite(eps[True].trace["score"]).all()
+
+    class CountedOracle(OracleDetector):
+        def __call__(self, image, truth):
+            calls.append(1)
+            return super().__call__(image, truth)
+
+    calls.clear()
+    sim.reset(_start(sim, 0, 0.3))
+    noisy = OracleNoise(position_px=1.0, angle_deg=1.0, miss_prob=0.3)
+    ep = run_episode(sim, CountedOracle(noisy, np.random.default_rng(1)),
+                     ServoConfig(max_steps=20, grey_retry=True), GLUE, 0)
+    assert ep.misses > 0 and len(calls) == len(ep.trace["source"])  # a miss is not asked twice
+    assert 4.0 not in set(ep.trace["source"])
+
+
 def test_search_turns_the_camera_until_the_target_is_found(sim):
     """A detector that sees the part only at some image headings (as a model that misses a part
     in some views): holding still never finds it, the yaw search does, then converges."""

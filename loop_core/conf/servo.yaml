@@ -49,6 +49,9 @@ servo:
   confirm_ncc: 0.42       # ... needs its pose-stage fit to correlate at least this (-1: off); the wrong
                           # parts the servo picked scored 0.05-0.12 and correlated 0.36-0.39, every weak
                           # first pick at the target of 240 start views 0.44 or more (docs/servo.md)
+  grey_retry: true        # a view with no target in it is given to the detector again in grey: the demo
+                          # model misses a tinted metal part on a coloured table in colour and finds it
+                          # in grey (3 of the 7 runs it never detected, docs/servo.md)
   track_score: 0.03       # least score of a detection that continues the track (near its last place,
                           # same class): views of a tracked part that score 0.03-0.09 are not misses
   search_deg: 35.0        # before the first pick, each missed view turns the camera by this much

@@ -88,6 +88,10 @@ class ServoConfig:
         target class and a detector with templates.
     :param find_ncc: the least template correlation of such a find (stricter than the pose
         stage's ``min_ncc``: there is no detection behind it).
+    :param grey_retry: a view whose detections have no target (none to pick, or none near the
+        track) is given to the detector again in grey (:func:`grey_view`) before the pose
+        stage's check of the prediction and the find; a detector reading the truth (the oracle)
+        is not asked twice.
     :param confirm_below, confirm_ncc: a first pick scoring under ``confirm_below`` needs a pose
         stage correlation (``pose_ncc``) of at least ``confirm_ncc`` (see the module docstring;
         ``confirm_ncc`` -1: no such test).
@@ -111,6 +115,7 @@ class ServoConfig:
     find_ncc: float = 0.6
     confirm_below: float = 0.2
     confirm_ncc: float = -1.0
+    grey_retry: bool = False
 
     def __post_init__(self):
         if self.law not in LAWS:
@@ -151,9 +156,10 @@ class Episode:
     offset from the image centre and its heading misalignment modulo the law's goal, degrees),
     ``true_theta`` (its true image heading), ``pose`` ``(T, 3)``, ``source`` (0: missed, 1:
     the detector's, 2: the pose stage's fit from the track's prediction, 3: the template found
-    over the whole view before the first pick, ``find_after``); ``score`` and ``pose_ncc``: the
-    picked detection's score and template-fit correlation (``nan`` unless ``source`` is 1, and
-    ``pose_ncc`` for a detector without fits).
+    over the whole view before the first pick, ``find_after``; 4: the detector's in the view
+    looked at again in grey, ``grey_retry``); ``score`` and ``pose_ncc``: the picked detection's
+    score and template-fit correlation (``nan`` unless ``source`` is 1 or 4, and ``pose_ncc``
+    for a detector without fits).
     """
 
     part: int | None
@@ -194,6 +200,16 @@ class Episode:
                 "right_heading": self.right_heading,
                 "estimate": None if self.estimate is None else [float(v) for v in self.estimate],
                 "grasp": None if self.grasp is None else self.grasp.as_dict()}
+
+
+def grey_view(image: np.ndarray) -> np.ndarray:
+    """``image`` ``(H, W, 3)`` uint8 BGR as grey in all three channels (ITU-R 601 luma, as
+    ``cv2.COLOR_BGR2GRAY``): the same view without its colours, for a detector whose colour cues
+    failed it (a tinted metal part on a coloured table, docs/servo.md)."""
+    import cv2
+
+    luma = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_BGR2GRAY)
+    return np.repeat(luma[..., None], 3, axis=2)
 
 
 def select_target(det: dict, camera, target_class: int | None, track_xy, gate_mm: float,
@@ -256,6 +272,7 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
     converged, estimate = False, None
     can_verify = cfg.verify and bool(getattr(detector, "can_verify", False))
     can_find = cfg.find_after >= 0 and bool(getattr(detector, "can_verify", False))
+    can_grey = cfg.grey_retry and not getattr(detector, "needs_truth", False)
     rows = {k: [] for k in ("e_t_px", "theta_obs", "e_theta", "true_e_t_px", "true_heading_deg",
                             "true_theta", "pose", "source", "score", "pose_ncc")}
     frames = []
@@ -263,11 +280,16 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
         camera = sim.camera
         image, gt, vis = sim.view()
         det = detector(image, (gt, layout.parts, vis))
-        i = select_target(det, camera, target_class, None if track is None else track[:2],
-                          cfg.gate_mm, cfg.acquire_score, cfg.track_score, cfg.confirm_below,
-                          cfg.confirm_ncc)
+        pick = (camera, target_class, None if track is None else track[:2], cfg.gate_mm,
+                cfg.acquire_score, cfg.track_score, cfg.confirm_below, cfg.confirm_ncc)
+        i = select_target(det, *pick)
+        source = 0 if i is None else 1
+        if i is None and can_grey:  # the second look: the same view without its colours
+            grey = grey_view(image)
+            det = detector(grey, (gt, layout.parts, vis))
+            i = select_target(det, *pick)
+            source = 0 if i is None else 4
         obs = None if i is None else np.asarray(det["obb"][i], dtype=np.float64)
-        source = 0 if obs is None else 1
         if i is not None and track is None:
             target_class = int(det["cls"][i])
         # where the track puts the target in this view (the part has not moved)
@@ -299,8 +321,9 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
                 rows[k].append(np.nan)
         rows["pose"].append(sim.pose.as_array())
         rows["source"].append(float(source))
-        rows["score"].append(float(det["score"][i]) if source == 1 else np.nan)
-        rows["pose_ncc"].append(float(det["pose_ncc"][i]) if source == 1 and "pose_ncc" in det
+        picked = source in (1, 4)
+        rows["score"].append(float(det["score"][i]) if picked else np.nan)
+        rows["pose_ncc"].append(float(det["pose_ncc"][i]) if picked and "pose_ncc" in det
                                 else np.nan)
         if keep_frames:
             frames.append((image, obs))
@@ -349,4 +372,4 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
                    result, frames)
 
 
-__all__ = ["ServoConfig", "Episode", "select_target", "predicted_obb", "run_episode"]
+__all__ = ["ServoConfig", "Episode", "grey_view", "select_target", "predicted_obb", "run_episode"]
