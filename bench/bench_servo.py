@@ -305,13 +305,15 @@ if CHECKPOINT.is_file():
 
 
 #: What ``miss_records`` changes in a missed run's views, one thing at a time:
-#: ``(background family or None: the scene's, background seed offset, realism fields set)``.
+#: ``(background family or None: the scene's, background seed offset, realism fields set,
+#: whether the detector gets the view in grey, as servo.grey_retry's second look)``.
 MISS_VARIANTS = {
-    "as_run": (None, 0, {}),
-    "no_instance_variation": (None, 0, {"instance": 0.0}),
-    "no_lamp": (None, 0, {"lighting": 0.0}),
-    "homogeneous_background": ("homogeneous", 0, {}),
-    "other_background_seed": (None, 7, {}),
+    "as_run": (None, 0, {}, False),
+    "no_instance_variation": (None, 0, {"instance": 0.0}, False),
+    "no_lamp": (None, 0, {"lighting": 0.0}, False),
+    "homogeneous_background": ("homogeneous", 0, {}, False),
+    "other_background_seed": (None, 7, {}, False),
+    "grey": (None, 0, {}, True),
 }
 
 
@@ -321,13 +323,14 @@ def miss_records(detector, cell, cases, views: int = 6, turn_deg: float = 60.0, 
     its start view and ``views - 1`` more turned by ``turn_deg`` about the optical axis (the
     search's views), rendered as the run saw them and with one thing changed
     (:data:`MISS_VARIANTS`: no per-instance variation, no lamp, a homogeneous background,
-    another background seed; the last also draws other instances, whose seed is the
-    background's). Per case and variant: in how many views the detector has the target (its
+    another background seed, the last also drawing other instances, whose seed is the
+    background's; or the view given to the detector in grey). Per case and variant: in how many views the detector has the target (its
     class, centre within 20 px, score >= ``acquire_score``) and its best score there."""
     import dataclasses
 
     import numpy as np
 
+    from loop_core.servo.episode import grey_view
     from loop_core.servo.run import make_scene, run_start, scene_simulator, sensor_rng
     from loop_core.servo.sim import Pose
     from loop_core.synth.parts import part_index
@@ -338,7 +341,7 @@ def miss_records(detector, cell, cases, views: int = 6, turn_deg: float = 60.0, 
         cls = part_index(name)
         k, start = run_start(seed, s, layout, name, cell)
         row = {"scene": int(s), "part": name, "background": family}
-        for vname, (fam, seed_offset, realism) in (variants or MISS_VARIANTS).items():
+        for vname, (fam, seed_offset, realism, grey) in (variants or MISS_VARIANTS).items():
             rz = (dataclasses.replace(cell.realism, **realism)
                   if cell.realism is not None and realism else cell.realism)
             sim, _, _ = scene_simulator(seed, s, cell, background=fam or family,
@@ -348,7 +351,7 @@ def miss_records(detector, cell, cases, views: int = 6, turn_deg: float = 60.0, 
                 sim.reset(Pose(start.x_mm, start.y_mm, start.yaw + j * np.radians(turn_deg)),
                           sensor_rng(seed, s, name))
                 image, gt, _ = sim.view()
-                det = detector(image)
+                det = detector(grey_view(image) if grey else image)
                 near = (det["cls"] == cls) & (np.hypot(*(det["obb"][:, :2] - gt[k, :2]).T) < 20)
                 best.append(float(det["score"][near].max()) if near.any() else 0.0)
             row[vname] = {"views_detected": int(sum(b >= acquire_score for b in best)),
@@ -380,7 +383,7 @@ if CHECKPOINT.is_file() and SERVO_RUNS and all(p.is_file() for p in SERVO_RUNS):
     @benchmark("servo_miss", "why the demo LOOP_10 model never detects some parts in the servo: "
                              "each never-detected run of a servo.json re-rendered with one thing "
                              "changed (instance variation, lamp, background family, background "
-                             "seed), detector hits in 6 turned views")
+                             "seed, the view in grey), detector hits in 6 turned views")
     def bench_servo_miss(quick: bool) -> dict:
         servo, cell, det = _demo_detector()
         cases = [c for path in SERVO_RUNS for c in never_detected_runs(path)][:2 if quick else None]

@@ -574,6 +574,11 @@ def test_miss_records_count_the_views_a_detector_has_the_target(tmp_path):
         for r in records:
             assert {v: r[v]["views_detected"] for v in MISS_VARIANTS} == dict.fromkeys(
                 MISS_VARIANTS, expected), r
+    in_grey_only = lambda image: everywhere(image) if (image[..., 0] == image[..., 2]).all() \
+        else nothing(image)
+    for r in miss_records(in_grey_only, cell, [(0, "glue")], views=2):
+        assert {v: r[v]["views_detected"] for v in MISS_VARIANTS} == {
+            **dict.fromkeys(MISS_VARIANTS, 0), "grey": 2}, r
     run = {"scene": 3, "part": "clip", "success": False, "converged": False,
            "trace": {"e_t_px": [None, None], "theta_obs": [None, None]}}
     seen = {**run, "scene": 4, "trace": {"e_t_px": [None, 30.0], "theta_obs": [None, 0.2]}}
