@@ -304,6 +304,73 @@ if CHECKPOINT.is_file():
                 "of_those_found": int(np.sum(missed & (at >= thr)))}
 
 
+def confirm_records(detector, cell, scenes, seed: int = 0, acquire_score: float = 0.05
+                    ) -> list[dict]:
+    """Every detection of the target's class scoring at least ``acquire_score`` in the start
+    view of every run of ``scenes`` servo scenes (the candidates of the first pick): its score,
+    its pose-stage correlation (``pose_ncc``) and whether it is at the target (centre within
+    0.3 part lengths + 3 px)."""
+    import numpy as np
+
+    from loop_core.servo.run import run_start, scene_simulator, sensor_rng
+    from loop_core.synth.parts import PARTS, part_index
+
+    px_per_mm = cell.camera().scale(0.0)
+    records = []
+    for s in scenes:
+        sim, family, _ = scene_simulator(seed, s, cell)
+        for name in cell.target_names():
+            cls = part_index(name)
+            k, start = run_start(seed, s, sim.layout, name, cell)
+            sim.reset(start, sensor_rng(seed, s, name))
+            image, gt, _ = sim.view()
+            det = detector(image)
+            near = 0.3 * PARTS[cls].h_mm * px_per_mm + 3.0
+            ncc = det.get("pose_ncc", np.full(len(det["score"]), np.nan))
+            for j in np.flatnonzero((det["cls"] == cls) & (det["score"] >= acquire_score)):
+                records.append({"scene": int(s), "part": name, "score": float(det["score"][j]),
+                                "ncc": float(ncc[j]),
+                                "at_target": bool(np.hypot(*(det["obb"][j, :2] - gt[k, :2]))
+                                                  < near)})
+    return records
+
+
+def confirm_figures(records: list[dict], confirm_below: float, confirm_ncc: float) -> dict:
+    """What servo.confirm_below / confirm_ncc do to ``confirm_records``: candidates at the
+    target and elsewhere, the weak ones (score < ``confirm_below``) and their least / greatest
+    correlation, and how many of each the test refuses."""
+    import numpy as np
+
+    fig = {}
+    for where, at in (("at_target", True), ("elsewhere", False)):
+        rows = [r for r in records if r["at_target"] == at]
+        weak = np.array([r["ncc"] for r in rows if r["score"] < confirm_below])
+        fig[f"{where}.candidates"] = len(rows)
+        fig[f"{where}.weak"] = len(weak)
+        if len(weak):
+            fig[f"{where}.weak_ncc_min"] = round(float(weak.min()), 3)
+            fig[f"{where}.weak_ncc_max"] = round(float(weak.max()), 3)
+        fig[f"{where}.refused"] = int(np.sum(weak < confirm_ncc))
+    return fig
+
+
+if CHECKPOINT.is_file():
+    @benchmark("servo_confirm", "the first pick's fit test (servo.confirm_below, confirm_ncc) "
+                                "on the target-class detections of the servo benchmark's 240 "
+                                "start views, demo LOOP_10 model: refused at the target vs "
+                                "elsewhere")
+    def bench_servo_confirm(quick: bool) -> dict:
+        servo, cell, det = _demo_detector("acquire_score")
+        if quick:
+            from dataclasses import replace
+            cell = replace(cell, targets=("glue", "artifact_black"))
+        records = confirm_records(det, cell, range(1 if quick else 20),
+                                  acquire_score=servo.acquire_score)
+        return {"checkpoint": _shown(CHECKPOINT), "confirm_below": servo.confirm_below,
+                "confirm_ncc": servo.confirm_ncc,
+                **confirm_figures(records, servo.confirm_below, servo.confirm_ncc)}
+
+
 #: What ``miss_records`` changes in a missed run's views, one thing at a time:
 #: ``(background family or None: the scene's, background seed offset, realism fields set,
 #: whether the detector gets the view in grey, as servo.grey_retry's second look)``.

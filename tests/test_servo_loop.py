@@ -551,6 +551,37 @@ def test_find_records_score_the_target_above_every_wrong_place(sim):
         assert r["at_target"] > 0.8 and r["elsewhere"] < r["at_target"] - 0.2, r
 
 
+def test_confirm_records_and_figures_split_weak_candidates_by_place():
+    """bench servo_confirm: the first pick's candidates of each start view, at the target or
+    elsewhere, with their scores and fit correlations; the figures count the weak ones the
+    fit test refuses, at the target and elsewhere."""
+    from bench.bench_servo import confirm_figures, confirm_records
+    from loop_core.servo.run import run_start, scene_simulator, sensor_rng
+
+    cell = CellConfig(width=320, height=240, parts=("glue", "box_brown", "clip"),
+                      targets=("glue",), region_mm=(300.0, 220.0), backgrounds=("black",),
+                      noise_sigma=1.0)
+    views = []
+
+    def two_glues(image):  # one at the glue (a good fit), a weak one 60 px off (a poor one)
+        sim, _, _ = scene_simulator(0, len(views), cell)
+        k, start = run_start(0, len(views), sim.layout, "glue", cell)
+        sim.reset(start, sensor_rng(0, len(views), "glue"))
+        g = sim.view()[1][k]
+        views.append(1)
+        return {"obb": np.array([g, g + [60.0, 0, 0, 0, 0]]), "cls": np.array([GLUE, GLUE]),
+                "score": np.array([0.1, 0.06]), "pose_ncc": np.array([0.6, 0.3])}
+
+    records = confirm_records(two_glues, cell, range(2))
+    assert [(r["scene"], r["at_target"]) for r in records] == [(0, True), (0, False), (1, True),
+                                                              (1, False)]
+    fig = confirm_figures(records, 0.2, 0.42)
+    assert fig["at_target.candidates"] == fig["at_target.weak"] == 2
+    assert fig["at_target.refused"] == 0 and fig["elsewhere.refused"] == 2
+    assert fig["elsewhere.weak_ncc_max"] == 0.3
+    assert confirm_figures(records, 0.05, 0.42)["elsewhere.refused"] == 0  # not weak then
+
+
 def test_miss_records_count_the_views_a_detector_has_the_target(tmp_path):
     """bench servo_miss's records: per case and variant, the views (of ``views`` turned ones)
     in which the detector has the target. A detector that fires everywhere has it in every
