@@ -105,7 +105,10 @@ def _run(make_detector, quick: bool, detector_figures: dict, table_name: str) ->
                "servo": f"k_t {servo.k_t}, k_theta {servo.k_theta}, tol {servo.tol_px} px / "
                         f"{servo.tol_deg} deg, settle {servo.settle}, budget {servo.max_steps}, "
                         f"search {servo.search_deg:g} deg, verify {'on' if servo.verify else 'off'}"
-                        f", coast {'on' if servo.coast else 'off'}",
+                        f", coast {'on' if servo.coast else 'off'}, find after {servo.find_after}"
+                        f" (ncc {servo.find_ncc:g}), a first pick under {servo.confirm_below:g} "
+                        f"needs ncc {servo.confirm_ncc:g}, grey retry "
+                        f"{'on' if servo.grey_retry else 'off'}",
                **detector_figures, **_figures(summary)}
     for law, eps in result.episodes.items():  # views whose observation was the pose stage's fit
         figures[f"{law}.verified_views_per_run"] = round(
