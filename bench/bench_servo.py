@@ -240,6 +240,25 @@ if CHECKPOINT.is_file():
                 **centre_figures(records, servo.tol_px)}
 
 
+def start_views(cell, scenes, seed: int = 0):
+    """The start view of every run of ``scenes`` servo scenes, as the servo's first pick sees
+    it: yields ``(scene, background family, part name, part index, the target's index in the
+    layout, image, ground-truth obb (N, 5), near)``, ``near`` the distance (px) within which a
+    place counts as the target's (0.3 part lengths + 3 px)."""
+    from loop_core.servo.run import run_start, scene_simulator, sensor_rng
+    from loop_core.synth.parts import PARTS, part_index
+
+    px_per_mm = cell.camera().scale(0.0)
+    for s in scenes:
+        sim, family, _ = scene_simulator(seed, s, cell)
+        for name in cell.target_names():
+            cls = part_index(name)
+            k, start = run_start(seed, s, sim.layout, name, cell)
+            sim.reset(start, sensor_rng(seed, s, name))
+            image, gt, _ = sim.view()
+            yield s, family, name, cls, k, image, gt, 0.3 * PARTS[cls].h_mm * px_per_mm + 3.0
+
+
 def find_records(detector, cell, scenes, seed: int = 0, acquire_score: float = 0.05) -> list[dict]:
     """The template's find (``PoseRefiner.find``, every place scored) in the start view of every
     run of ``scenes`` servo scenes (the views the servo's first pick sees): per run, the best
@@ -247,34 +266,25 @@ def find_records(detector, cell, scenes, seed: int = 0, acquire_score: float = 0
     whether the detector already has the target (its class >= ``acquire_score``)."""
     import numpy as np
 
-    from loop_core.servo.run import run_start, scene_simulator, sensor_rng
-    from loop_core.synth.parts import PART_NAMES, PARTS, part_index
+    from loop_core.synth.parts import PARTS
 
     px_per_mm = cell.camera().scale(0.0)
     records = []
-    for s in scenes:
-        sim, family, _ = scene_simulator(seed, s, cell)
-        layout = sim.layout
-        for name in cell.target_names():
-            cls = part_index(name)
-            k, start = run_start(seed, s, layout, name, cell)
-            sim.reset(start, sensor_rng(seed, s, name))
-            image, gt, _ = sim.view()
-            det = detector(image)
-            found = detector.refiner.find(image, detector.model_class(cls),
-                                          PARTS[cls].w_mm * px_per_mm, 0.0)
-            at = other = -1.0
-            near = 0.3 * PARTS[cls].h_mm * px_per_mm + 3.0
-            for f in found:
-                dist = np.hypot(*(gt[:, :2] - f["obb"][:2]).T)
-                if int(np.argmin(dist)) == k and dist[k] < near:
-                    at = max(at, f["ncc"])
-                else:
-                    other = max(other, f["ncc"])
-            records.append({"scene": s, "background": family, "part": PART_NAMES[cls],
-                            "detected": bool(np.any((det["cls"] == cls)
-                                                    & (det["score"] >= acquire_score))),
-                            "at_target": float(at), "elsewhere": float(other)})
+    for s, family, name, cls, k, image, gt, near in start_views(cell, scenes, seed):
+        det = detector(image)
+        found = detector.refiner.find(image, detector.model_class(cls),
+                                      PARTS[cls].w_mm * px_per_mm, 0.0)
+        at = other = -1.0
+        for f in found:
+            dist = np.hypot(*(gt[:, :2] - f["obb"][:2]).T)
+            if int(np.argmin(dist)) == k and dist[k] < near:
+                at = max(at, f["ncc"])
+            else:
+                other = max(other, f["ncc"])
+        records.append({"scene": s, "background": family, "part": name,
+                        "detected": bool(np.any((det["cls"] == cls)
+                                                & (det["score"] >= acquire_score))),
+                        "at_target": float(at), "elsewhere": float(other)})
     return records
 
 
@@ -311,30 +321,18 @@ def confirm_records(detector, cell, scenes, seed: int = 0, acquire_score: float 
                     ) -> list[dict]:
     """Every detection of the target's class scoring at least ``acquire_score`` in the start
     view of every run of ``scenes`` servo scenes (the candidates of the first pick): its score,
-    its pose-stage correlation (``pose_ncc``) and whether it is at the target (centre within
-    0.3 part lengths + 3 px)."""
+    its pose-stage correlation (``pose_ncc``) and whether it is at the target (within
+    :func:`start_views`' ``near``)."""
     import numpy as np
 
-    from loop_core.servo.run import run_start, scene_simulator, sensor_rng
-    from loop_core.synth.parts import PARTS, part_index
-
-    px_per_mm = cell.camera().scale(0.0)
     records = []
-    for s in scenes:
-        sim, family, _ = scene_simulator(seed, s, cell)
-        for name in cell.target_names():
-            cls = part_index(name)
-            k, start = run_start(seed, s, sim.layout, name, cell)
-            sim.reset(start, sensor_rng(seed, s, name))
-            image, gt, _ = sim.view()
-            det = detector(image)
-            near = 0.3 * PARTS[cls].h_mm * px_per_mm + 3.0
-            ncc = det.get("pose_ncc", np.full(len(det["score"]), np.nan))
-            for j in np.flatnonzero((det["cls"] == cls) & (det["score"] >= acquire_score)):
-                records.append({"scene": int(s), "part": name, "score": float(det["score"][j]),
-                                "ncc": float(ncc[j]),
-                                "at_target": bool(np.hypot(*(det["obb"][j, :2] - gt[k, :2]))
-                                                  < near)})
+    for s, _, name, cls, k, image, gt, near in start_views(cell, scenes, seed):
+        det = detector(image)
+        ncc = det.get("pose_ncc", np.full(len(det["score"]), np.nan))
+        for j in np.flatnonzero((det["cls"] == cls) & (det["score"] >= acquire_score)):
+            records.append({"scene": int(s), "part": name, "score": float(det["score"][j]),
+                            "ncc": float(ncc[j]),
+                            "at_target": bool(np.hypot(*(det["obb"][j, :2] - gt[k, :2])) < near)})
     return records
 
 

@@ -321,9 +321,8 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
                 rows[k].append(np.nan)
         rows["pose"].append(sim.pose.as_array())
         rows["source"].append(float(source))
-        picked = source in (1, 4)
-        rows["score"].append(float(det["score"][i]) if picked else np.nan)
-        rows["pose_ncc"].append(float(det["pose_ncc"][i]) if picked and "pose_ncc" in det
+        rows["score"].append(np.nan if i is None else float(det["score"][i]))
+        rows["pose_ncc"].append(float(det["pose_ncc"][i]) if i is not None and "pose_ncc" in det
                                 else np.nan)
         if keep_frames:
             frames.append((image, obs))
