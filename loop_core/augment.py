@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from loop_core.geometry import (as_obbs, iou_matrix, iou_pairs, obb_to_aabb, obb_to_corners,
+from loop_core.geometry import (as_obbs, iou_pairs, obb_to_aabb, obb_to_corners, overlap_matrix,
                                transform_obbs)
 
 
@@ -84,15 +84,23 @@ def warp_sample(image: np.ndarray, obb: np.ndarray, matrix: np.ndarray) -> tuple
 
 def photometric(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
     """Brightness, contrast, saturation and hue jitter of a BGR uint8 image."""
+    # in place, one float buffer: the same operations in the same order as the plain expression
+    # ((x - 128) * contrast + 128 + brightness), so the same bytes, without its temporaries
     out = image.astype(np.float32)
-    out = (out - 128.0) * (1.0 + rng.uniform(-cfg.contrast, cfg.contrast)) + 128.0
+    out -= 128.0
+    out *= 1.0 + rng.uniform(-cfg.contrast, cfg.contrast)
+    out += 128.0
     out += rng.uniform(-cfg.brightness, cfg.brightness)
-    out = np.clip(out, 0, 255).astype(np.uint8)
+    out = np.clip(out, 0, 255, out=out).astype(np.uint8)
     if cfg.saturation or cfg.hue:
-        hsv = cv2.cvtColor(out, cv2.COLOR_BGR2HSV).astype(np.float32)
-        hsv[..., 0] = np.mod(hsv[..., 0] + rng.uniform(-cfg.hue, cfg.hue), 180.0)
-        hsv[..., 1] *= 1.0 + rng.uniform(-cfg.saturation, cfg.saturation)
-        out = cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2BGR)
+        hsv = cv2.cvtColor(out, cv2.COLOR_BGR2HSV)
+        hue = hsv[..., 0].astype(np.float32)
+        hue += rng.uniform(-cfg.hue, cfg.hue)
+        hsv[..., 0] = np.clip(np.mod(hue, 180.0, out=hue), 0, 255)
+        sat = hsv[..., 1].astype(np.float32)
+        sat *= 1.0 + rng.uniform(-cfg.saturation, cfg.saturation)
+        hsv[..., 1] = np.clip(sat, 0, 255, out=sat)
+        out = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
     return out
 
 
@@ -131,7 +139,7 @@ def paste_instances(image: np.ndarray, obb: np.ndarray, cls: np.ndarray,
             matrix[:, 2] += (cx - turned[0], cy - turned[1])
             placed = transform_obbs(src[None], matrix)[0]
             others = np.concatenate([obb, np.asarray(added_obb).reshape(-1, 5)])
-            if len(others) and iou_matrix(placed[None], others).max() > 0:
+            if len(others) and overlap_matrix(placed[None], others).any():
                 continue
             mask = np.zeros(donor_image.shape[:2], np.uint8)
             cv2.fillPoly(mask, [np.round(obb_to_corners(src[None])[0] * 4).astype(np.int32)],
@@ -162,9 +170,12 @@ def augment(image: np.ndarray, obb: np.ndarray, cls: np.ndarray, rng: np.random.
     """One augmented sample: ``(HxWx3 uint8, (N,5), (N,))`` -> the same, instances filtered.
 
     :param donor: ``None`` or ``(image, obb, cls)`` of another frame whose parts are pasted first
-        (:func:`paste_instances`, when ``rng`` draws under ``cfg.paste_prob``).
+        (:func:`paste_instances`, when ``rng`` draws under ``cfg.paste_prob``), or a
+        zero-argument callable that returns that tuple: it is called only when a paste is drawn,
+        so the donor frame is read from disk only for the samples that use it.
     """
     if donor is not None and cfg.paste_prob > 0 and rng.random() < cfg.paste_prob:
+        donor = donor() if callable(donor) else donor
         image, obb, cls = paste_instances(image, obb, cls, *donor, rng, cfg.paste_max)
     h, w = image.shape[:2]
     matrix = random_similarity(rng, w, h, cfg)

@@ -145,6 +145,8 @@ _PAIR_CHUNK = 8192
 _MASK_CELLS = 1 << 20
 # Relative tolerance (in units of the pair's size) within which a vertex lies on a clipping line.
 _REL_TOL = 1e-10
+# Relative tolerance (of the pair's summed |coordinates| and sizes) within which two boxes touch.
+_TOUCH_TOL = 1e-9
 
 
 #: Largest centre coordinate or size (pixels) the metrics accept: beyond it, the products of
@@ -288,6 +290,43 @@ def iou_matrix(a, b) -> np.ndarray:
             _indexed_iou(ca, cb, area_a, area_b, ii, jj, vals)
             out[ii, jj] = vals
     return out
+
+
+def overlap_matrix(a, b) -> np.ndarray:
+    """Whether each OBB of ``a`` overlaps each OBB of ``b`` with positive area:
+    ``(N,5), (M,5) -> (N,M)`` bool, the same answer as ``iou_matrix(a, b) > 0`` at a fraction of
+    its cost (no clipping).
+
+    Separating axes: two rectangles have disjoint interiors exactly when their projections onto
+    one of the four edge directions are at least their half-extents apart, and the projection of
+    a rectangle with half-sizes ``(w/2, h/2)`` and axes ``(u, v)`` onto ``n`` is its centre's
+    ``+- (w/2 |u.n| + h/2 |v.n|)``. Touching boxes (a shared edge or corner, to within
+    ``1e-9`` of the pair's coordinates and sizes) and degenerate boxes (zero width or height) do
+    not overlap.
+
+    :raises ValueError: wrong shapes, non-finite values or negative sizes.
+    """
+    a = _checked_obbs(a, "overlap_matrix(a)")
+    b = _checked_obbs(b, "overlap_matrix(b)")
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)), dtype=bool)
+    ua = np.stack([np.cos(a[:, 4]), np.sin(a[:, 4])], axis=1)  # (N, 2) width direction
+    ub = np.stack([np.cos(b[:, 4]), np.sin(b[:, 4])], axis=1)  # (M, 2)
+    va, vb = np.stack([-ua[:, 1], ua[:, 0]], axis=1), np.stack([-ub[:, 1], ub[:, 0]], axis=1)
+    d = b[None, :, :2] - a[:, None, :2]  # (N, M, 2) centre to centre
+    # a contact within rounding of the coordinates is a touch, not an overlap (as in iou_matrix)
+    mag_a, mag_b = np.abs(a[:, :4]).sum(1), np.abs(b[:, :4]).sum(1)
+    tol = _TOUCH_TOL * (mag_a[:, None] + mag_b[None, :])
+    apart = np.zeros((len(a), len(b)), dtype=bool)
+    for n, on_a in ((ua, True), (va, True), (ub, False), (vb, False)):
+        n = n[:, None, :] if on_a else n[None, :, :]  # (N, 1, 2) or (1, M, 2)
+        reach_a = 0.5 * (a[:, None, 2] * np.abs((ua[:, None, :] * n).sum(-1))
+                         + a[:, None, 3] * np.abs((va[:, None, :] * n).sum(-1)))
+        reach_b = 0.5 * (b[None, :, 2] * np.abs((ub[None, :, :] * n).sum(-1))
+                         + b[None, :, 3] * np.abs((vb[None, :, :] * n).sum(-1)))
+        apart |= np.abs((d * n).sum(-1)) >= reach_a + reach_b - tol
+    live = (obb_area(a) > 0)[:, None] & (obb_area(b) > 0)[None, :]
+    return ~apart & live
 
 
 def iou_pairs(a, b) -> np.ndarray:

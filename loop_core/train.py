@@ -219,7 +219,9 @@ class DetectionSamples(torch.utils.data.Dataset):
                 other = self.frame(int(rng.integers(len(self))))
                 # only whole parts are cut out: an occluded one would carry its occluder along
                 other = other.visible(max(self.visibility_threshold, DONOR_VISIBILITY))
-                donor = (read_image(self.dataset.image_path(other)), other.obb, other.cls)
+
+                def donor(other=other):  # read only when the sample's paste is drawn
+                    return read_image(self.dataset.image_path(other)), other.obb, other.cls
             image, obb, cls = augment(image, obb, cls, rng, self.augment_cfg, donor)
         boxes, labels = self.wrapper.encode_targets(obb, cls)
         h, w = image.shape[:2]

@@ -109,3 +109,21 @@ def test_augment_pastes_only_when_drawn():
     on = augment(image, obb, np.array([0]), np.random.default_rng(0),
                  AugmentConfig(paste_prob=1.0, **still), donor)
     assert len(off[2]) == 1 and sorted(on[2].tolist()) == [0, 5]
+
+
+def test_a_donor_given_as_a_callable_is_read_only_when_a_paste_is_drawn():
+    obb = np.array([[80.0, 60.0, 20.0, 10.0, 0.0]])
+    image = painted(obb, [(255, 0, 0)])
+    donor = (painted(obb, [(0, 0, 255)]), obb, np.array([5]))
+    calls = []
+
+    def read():
+        calls.append(1)
+        return donor
+
+    for prob in (0.0, 1.0):
+        cfg = AugmentConfig(paste_prob=prob)
+        lazy = augment(image, obb, np.array([0]), np.random.default_rng(3), cfg, read)
+        eager = augment(image, obb, np.array([0]), np.random.default_rng(3), cfg, donor)
+        assert np.array_equal(lazy[0], eager[0]) and np.array_equal(lazy[1], eager[1])
+        assert lazy[2].tolist() == eager[2].tolist() and len(calls) == int(prob)

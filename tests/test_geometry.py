@@ -19,6 +19,7 @@ from loop_core.geometry import (
     obb_to_corners,
     oiou_matrix,
     oiou_pairs,
+    overlap_matrix,
 )
 
 TOL = 1e-7
@@ -153,6 +154,32 @@ def test_iou_strip_sharing_three_edges(a, frac, along_width):
     expected = b[2] * b[3] / (a[2] * a[3])
     assert iou_matrix(a, b)[0, 0] == pytest.approx(expected, abs=TOL)
     np.testing.assert_allclose(iou_matrix(a, b), shapely_iou(a[None], b[None]), atol=TOL)
+
+
+@given(obb_sets(), obb_sets())
+@SETTINGS
+def test_overlap_matrix_is_iou_above_zero(a, b):
+    got, iou = overlap_matrix(a, b), iou_matrix(a, b)
+    assert got.shape == iou.shape and got.dtype == bool
+    clear = (iou > 1e-9) | (iou == 0)  # away from a grazing contact, where rounding decides
+    assert np.array_equal(got[clear], iou[clear] > 0)
+    assert np.array_equal(overlap_matrix(b, a), got.T)
+
+
+@given(obb(), st.sampled_from([0, 1, 2, 3]), st.floats(-0.5, 0.5), st.floats(1e-6, 0.5))
+@SETTINGS
+def test_overlap_matrix_touching_apart_and_inside(a, side, slide, gap):
+    c, s = np.cos(a[4]), np.sin(a[4])
+    along, across = np.array([c, s]), np.array([-s, c])
+    step = (a[2] * along + slide * a[3] * across) if side < 2 else (a[3] * across + slide * a[2] * along)
+    sign = 1 if side % 2 == 0 else -1
+    touching = np.array([*(a[:2] + sign * step), *a[2:]])
+    apart = np.array([*(a[:2] + sign * step * (1 + gap)), *a[2:]])
+    inside = np.array([*a[:2], a[2] * 0.5, a[3] * 0.5, a[4] + 0.3])
+    assert overlap_matrix(a, np.stack([touching, apart, inside, a])).tolist() == [
+        [False, False, True, True]]
+    flat = np.array([*a[:2], 0.0, a[3], a[4]])  # no area: overlaps nothing, as its IoU is 0
+    assert not overlap_matrix(flat, a).any() and overlap_matrix(np.zeros((0, 5)), a).shape == (0, 1)
 
 
 @given(obb(), st.sampled_from([0, 1, 2, 3]), st.floats(-0.5, 0.5))

@@ -27,6 +27,8 @@ import torch
 from torch.nn import functional as F
 from torchvision.ops import box_iou, generalized_box_iou_loss
 
+from loop_yolov3.model import GroupedLogits
+
 MAX_EXP = 8.0  # clamp of tw, th before exp (a box at most e^8 times its anchor)
 DEFAULT_WEIGHTS = {"box": 2.0, "obj": 1.0, "cls": 1.0, "xy": 0.0}
 
@@ -142,7 +144,9 @@ def yolo_loss(preds: dict[int, tuple], targets: list[dict], anchors: torch.Tenso
               weights: dict | None = None) -> dict[str, torch.Tensor]:
     """The YOLOv3 loss of one batch.
 
-    :param preds: ``{stride: (box_obj (B, A, H, W, 5), cls (B, A_c, H, W, C))}`` raw outputs.
+    :param preds: ``{stride: (box_obj (B, A, H, W, 5), cls (B, A_c, H, W, C))}`` raw outputs;
+        ``cls`` may be a :class:`~loop_yolov3.model.GroupedLogits` (the head in training mode
+        with class groups), read at the assigned cells only.
     :param targets: per image ``boxes`` (N, 4) xyxy network pixels and ``labels`` (N,) in 0..C-1.
     :param anchors: ``(L * A, 2)`` anchors, finest stride first.
     :param box_loss: ``giou`` (1 - generalised IoU of the decoded box) or ``mse`` (YOLOv3's).
@@ -192,7 +196,8 @@ def yolo_loss(preds: dict[int, tuple], targets: list[dict], anchors: torch.Tenso
                 frac = centre_offsets(asg["boxes"], asg["index"], s)
                 l_xy = l_xy + offset_kl(pos[:, :2], frac).sum()
             onehot = F.one_hot(asg["labels"], num_classes).to(pos.dtype)
-            pos_cls = pc[b, a if pc.shape[1] > 1 else torch.zeros_like(a), gy, gx]
+            a_c = a if pc.shape[1] > 1 else torch.zeros_like(a)
+            pos_cls = pc.at(b, a_c, gy, gx) if isinstance(pc, GroupedLogits) else pc[b, a_c, gy, gx]
             l_cls = l_cls + F.binary_cross_entropy_with_logits(pos_cls, onehot, reduction="sum")
         l_obj = l_obj + F.binary_cross_entropy_with_logits(
             p[..., 4], obj_target, weight=obj_weight, reduction="sum")

@@ -155,6 +155,46 @@ def build_backbone(name: str, variant: str, width: float, depth: float, pretrain
     raise ValueError(f"detector.variant={variant!r}: choose one of full, tiny")
 
 
+class GroupedLogits:
+    """One level's class logits kept as their parts (:class:`YoloHead` with ``class_groups``).
+
+    ``own`` ``(B, A_c, C, H, W)`` and ``groups`` ``(B, A_c, G, H, W)`` are views of the prediction
+    conv's output; class ``k``'s logit is ``own[k] + sum_f groups[group_index[f][k]]``. The whole
+    map (:meth:`full`, ``(B, A_c, H, W, C)``) is what inference needs; the loss reads the logits
+    of a few cells (:meth:`at`), which costs a gather over ``C`` values per cell instead of
+    building, and differentiating through, ``B * A_c * H * W * C`` sums. Both give the same
+    values (the same additions in the same order).
+    """
+
+    def __init__(self, own: torch.Tensor, groups: torch.Tensor, group_index: tuple):
+        self.own, self.groups, self.group_index = own, groups, group_index
+
+    @property
+    def shape(self) -> tuple:
+        """The shape of :meth:`full`: ``(B, A_c, H, W, C)``."""
+        b, a, c, h, w = self.own.shape
+        return (b, a, h, w, c)
+
+    def float(self) -> "GroupedLogits":
+        return GroupedLogits(self.own.float(), self.groups.float(), self.group_index)
+
+    def sum(self) -> torch.Tensor:
+        """The sum of the parts (not of :meth:`full`): what keeps every logit in the graph."""
+        return self.own.sum() + self.groups.sum()
+
+    def at(self, b, a, gy, gx) -> torch.Tensor:
+        """``(P, C)``: the logits of the cells ``(b[i], a[i], gy[i], gx[i])``."""
+        own, groups = self.own[b, a, :, gy, gx], self.groups[b, a, :, gy, gx]
+        return own + sum(groups.index_select(1, g) for g in self.group_index)
+
+    def full(self) -> torch.Tensor:
+        """``(B, A_c, H, W, C)``: every class's logit at every cell."""
+        # gathered along the channels, where each logit is a contiguous (H, W) plane, then
+        # permuted (several times faster than on the permuted view)
+        return (self.own + sum(self.groups.index_select(2, g) for g in self.group_index)
+                ).permute(0, 1, 3, 4, 2)
+
+
 class YoloHead(nn.Module):
     """Top-down fusion of the backbone maps and one prediction conv per requested stride.
 
@@ -233,11 +273,15 @@ class YoloHead(nn.Module):
                 b, _, h, w = p.shape
                 na, nc = self.num_anchors, self.class_anchors
                 box_obj = p[:, :na * 5].reshape(b, na, 5, h, w).permute(0, 1, 3, 4, 2)
-                cls = p[:, na * 5:].reshape(b, nc, -1, h, w).permute(0, 1, 3, 4, 2)
+                cls = p[:, na * 5:].reshape(b, nc, -1, h, w)
                 if self.num_group_logits:
-                    own, groups = cls[..., :self.num_classes], cls[..., self.num_classes:]
-                    cls = own + sum(groups.index_select(-1, g) for g in self.group_index)
-                out[s] = (box_obj, cls)
+                    cls = GroupedLogits(cls[:, :, :self.num_classes], cls[:, :, self.num_classes:],
+                                        tuple(self.group_index))
+                    # training reads the classes at the assigned cells only (the loss): the map
+                    # of every class at every cell is made for inference alone
+                    out[s] = (box_obj, cls if self.training else cls.full())
+                else:
+                    out[s] = (box_obj, cls.permute(0, 1, 3, 4, 2))
             if str(s) in self.lateral:
                 x = self.lateral[str(s)](f)
         return out

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from loop_yolov3.model import GroupedLogits
 from loop_yolov3.plugin import CONFIG
 from loop_core.kit.backbone_weights import BackboneWeightsError
 from loop_core.kit.testing import (check_backbone_freezes, check_detections, installed_entry,
@@ -227,10 +228,22 @@ def test_class_groups_add_shared_logits(entry):
         conv.bias.zero_()
         conv.weight.zero_()
         conv.bias[-11:] = torch.tensor([0, 0, 0, 0, 0, 0, 10, 20, 1, 2, 3], dtype=torch.float32)
-    preds, _ = model.raw([torch.rand(3, 48, 64)])
+    image = torch.rand(3, 48, 64)
+    preds, _ = model.eval().raw([image])
     cls = preds[8][1]
     assert cls.shape[-1] == 6
     torch.testing.assert_close(cls[0, 0, 0, 0], torch.tensor([11., 12., 13., 21., 22., 23.]))
+    # training keeps the parts and reads the cells the loss asks for: the same logits
+    with torch.no_grad():
+        conv.weight.normal_()
+        parts = model.train().raw([image])[0][8][1]
+    full = parts.full()
+    assert isinstance(parts, GroupedLogits) and parts.shape == full.shape == cls.shape
+    b, a, gy, gx = (torch.tensor(v) for v in ([0, 0, 0], [0, 0, 0], [0, 3, 5], [1, 7, 2]))
+    assert torch.equal(parts.at(b, a, gy, gx), full[b, a, gy, gx])
+    own = parts.own[0, 0, :, 3, 7]
+    torch.testing.assert_close(full[0, 0, 3, 7], own + parts.groups[0, 0, [0, 0, 0, 1, 1, 1], 3, 7]
+                               + parts.groups[0, 0, [2, 3, 4, 2, 3, 4], 3, 7])
     images, targets = rectangles(4, num_classes=6)
     losses = model.train()(images, [{**t, "labels": t["labels"]} for t in targets])
     sum(losses.values()).backward()
