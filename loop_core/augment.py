@@ -34,6 +34,11 @@ class AugmentConfig:
         (copy-paste: each pasted part is cut along its OBB, turned by a random angle and put at a
         random free place; more part/background/neighbour combinations from the same frames).
     :param paste_max: at most this many parts pasted into one sample.
+    :param background_prob: probability that a sample's whole parts (visibility >= 0.95) are
+        moved onto a photograph instead of their own table (:func:`on_photo`): a random crop of
+        one of the packaged photos (:data:`loop_core.synth.textures.PHOTOS`), each part turned
+        and placed at random. A training video shows a handful of tables; this shows the parts
+        on busy surfaces they were never filmed on (0: off, the default).
     """
 
     rotate: bool = True
@@ -47,6 +52,7 @@ class AugmentConfig:
     min_visibility: float = 0.6
     paste_prob: float = 0.0
     paste_max: int = 4
+    background_prob: float = 0.0
 
 
 def random_similarity(rng: np.random.Generator, width: int, height: int,
@@ -163,6 +169,30 @@ def paste_instances(image: np.ndarray, obb: np.ndarray, cls: np.ndarray,
         return out, obb, cls
     return (out, np.concatenate([obb, np.asarray(added_obb)]),
             np.concatenate([cls, np.asarray(added_cls, dtype=np.int64)]))
+
+
+def photo_canvas(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    """A random crop of a random packaged photograph, ``(H, W, 3)`` BGR uint8 of ``shape``:
+    crop centre uniform, its side 30-100% of the photo's shorter side, brightness x0.6-1.2."""
+    from loop_core.synth.textures import PHOTOS, photo_patch
+
+    h, w = shape
+    name = PHOTOS[int(rng.integers(len(PHOTOS)))]
+    crop = (rng.uniform(0.2, 0.8), rng.uniform(0.2, 0.8), rng.uniform(0.3, 1.0))
+    canvas = photo_patch(name, (w, h), crop).astype(np.float32)
+    canvas *= rng.uniform(0.6, 1.2)
+    return np.clip(canvas, 0, 255, out=canvas).astype(np.uint8)
+
+
+def on_photo(image: np.ndarray, obb: np.ndarray, cls: np.ndarray, rng: np.random.Generator
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The parts ``obb`` ``(N, 5)`` / ``cls`` ``(N,)`` of ``image`` moved onto a photograph
+    (:func:`photo_canvas` of the same size), each cut along its OBB, turned and placed at random
+    where it overlaps no other (:func:`paste_instances`; a part that finds no place is left
+    out). Pass whole parts only: an occluded one would carry its occluder along."""
+    canvas = photo_canvas(rng, image.shape[:2])
+    return paste_instances(canvas, np.zeros((0, 5)), np.zeros(0, np.int64), image, obb, cls, rng,
+                           max_count=len(as_obbs(obb)))
 
 
 def augment(image: np.ndarray, obb: np.ndarray, cls: np.ndarray, rng: np.random.Generator,

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from loop_core import device as devices
-from loop_core.augment import AugmentConfig, augment
+from loop_core.augment import AugmentConfig, augment, on_photo
 from loop_core.data.model import Dataset
 from loop_core.errors import CheckpointError, ConfigError
 from loop_core.io import atomic_save_torch, atomic_write_json, json_default, remove_stale_temps
@@ -214,6 +214,11 @@ class DetectionSamples(torch.utils.data.Dataset):
         obb, cls = frame.obb, frame.cls
         if self.augment_cfg is not None:
             rng = np.random.default_rng([self.seed, epoch, index])
+            # drawn only when enabled: a run without it keeps the random stream (and samples) of
+            # the runs before the option existed
+            if self.augment_cfg.background_prob > 0 and rng.random() < self.augment_cfg.background_prob:
+                whole = self.frame(index).visible(max(self.visibility_threshold, DONOR_VISIBILITY))
+                image, obb, cls = on_photo(image, whole.obb, whole.cls, rng)
             donor = None
             if self.augment_cfg.paste_prob > 0 and len(self) > 1:
                 other = self.frame(int(rng.integers(len(self))))

@@ -127,3 +127,19 @@ def test_a_donor_given_as_a_callable_is_read_only_when_a_paste_is_drawn():
         eager = augment(image, obb, np.array([0]), np.random.default_rng(3), cfg, donor)
         assert np.array_equal(lazy[0], eager[0]) and np.array_equal(lazy[1], eager[1])
         assert lazy[2].tolist() == eager[2].tolist() and len(calls) == int(prob)
+
+
+def test_on_photo_moves_every_whole_part_onto_a_photograph():
+    from loop_core.augment import on_photo, photo_canvas
+
+    obb = np.array([[40.0, 40.0, 30.0, 14.0, 0.3], [110.0, 70.0, 24.0, 12.0, 2.0]])
+    image = painted(obb, [(0, 255, 0), (0, 0, 250)], background=60)
+    out, moved, cls = on_photo(image, obb, np.array([3, 8]), np.random.default_rng(4))
+    assert out.shape == image.shape and sorted(cls.tolist()) == [3, 8]
+    np.testing.assert_allclose(moved[:, 2:4], obb[:, 2:4])  # moved and turned, not resized
+    colours = {3: (0, 255, 0), 8: (0, 0, 250)}
+    for o, c in zip(moved, cls):
+        assert mean_inside(out, o) == pytest.approx(colours[int(c)], abs=3)
+    assert (out == image).all(-1).mean() < 0.1  # the old table is gone: a photograph instead
+    canvas = photo_canvas(np.random.default_rng(4), (H, W))
+    assert canvas.shape == (H, W, 3) and canvas.dtype == np.uint8 and canvas.std() > 5

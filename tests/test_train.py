@@ -176,3 +176,24 @@ def test_samples_with_copy_paste_gain_labelled_parts(toy):
     assert n_pasted > n_plain
     image, target = pasted[0]
     assert image.shape[0] == 3 and target["boxes"].shape == (len(target["labels"]), 4)
+
+
+def test_samples_on_photos_keep_their_whole_parts_and_leave_the_stream_alone_when_off(toy):
+    import torch
+
+    from loop_core.augment import AugmentConfig
+    from loop_core.train import DONOR_VISIBILITY, DetectionSamples
+
+    _, wrapper, _ = _setup(toy)
+    items = [(0, i) for i in range(4)]
+    still = dict(rotate=False, scale=(1, 1), translate=0.0, brightness=0.0, contrast=0.0,
+                 saturation=0.0, hue=0.0)
+    plain = DetectionSamples(toy, items, wrapper, AugmentConfig(**still), 0, 0.5)
+    photo = DetectionSamples(toy, items, wrapper, AugmentConfig(background_prob=1.0, **still), 0, 0.5)
+    off = DetectionSamples(toy, items, wrapper, AugmentConfig(background_prob=0.0, **still), 0, 0.5)
+    for i in range(4):
+        whole = photo.frame(i).visible(max(0.5, DONOR_VISIBILITY))
+        image, target = photo[i]
+        assert 1 <= len(target["labels"]) <= len(whole.cls)  # turned: the bins change
+        assert not torch.equal(image, plain[i][0])  # another table
+        assert torch.equal(off[i][0], plain[i][0])  # 0: not drawn at all, the same samples
