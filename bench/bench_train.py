@@ -8,7 +8,8 @@ benchmark times, in one process on ``THREADS`` torch threads:
   the mean over the first ``SAMPLES`` training frames of epoch 0, and ``plain_sample_ms``, the
   same without augmentation;
 - ``step_ms``: one training step of the demo's detector (forward, loss, backward, Adam) on a
-  batch of 8 of those samples, the median of ``STEPS`` steps after a warm-up;
+  batch of 8 of those samples, the median of ``STEPS`` steps (6, ``LOOP_TRAIN_STEPS``) after a
+  warm-up;
 - ``sample_cpu_ms``, ``step_cpu_ms``: the same in CPU time of the process (all its threads),
   which a second job on the machine changes less than the wall time;
 - ``images_per_s``: what the two give a training run that reads its samples in the training
@@ -31,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 LABELS = Path(os.environ.get("LOOP_TRAIN_LABELS", ROOT / "runs/demo/labels"))
 THREADS = int(os.environ.get("LOOP_TRAIN_THREADS", 2))  # 1 beside another job: 2 threads then wait
 SAMPLES = 48
-STEPS = 6
+STEPS = int(os.environ.get("LOOP_TRAIN_STEPS", 6))
 BATCH = 8
 
 
