@@ -205,6 +205,11 @@ class DetectionSamples(torch.utils.data.Dataset):
         si, fi = self.items[index]
         return self.dataset.scenes[si].frames[fi]
 
+    def whole_parts(self, index: int):
+        """Frame ``index`` with only its whole parts (visibility >= ``DONOR_VISIBILITY``): the
+        parts that may be cut out and moved (an occluded one would carry its occluder along)."""
+        return self.frame(index).visible(max(self.visibility_threshold, DONOR_VISIBILITY))
+
     def __getitem__(self, index):
         epoch = self.epoch
         if isinstance(index, tuple):
@@ -217,13 +222,11 @@ class DetectionSamples(torch.utils.data.Dataset):
             # drawn only when enabled: a run without it keeps the random stream (and samples) of
             # the runs before the option existed
             if self.augment_cfg.background_prob > 0 and rng.random() < self.augment_cfg.background_prob:
-                whole = self.frame(index).visible(max(self.visibility_threshold, DONOR_VISIBILITY))
+                whole = self.whole_parts(index)
                 image, obb, cls = on_photo(image, whole.obb, whole.cls, rng)
             donor = None
             if self.augment_cfg.paste_prob > 0 and len(self) > 1:
-                other = self.frame(int(rng.integers(len(self))))
-                # only whole parts are cut out: an occluded one would carry its occluder along
-                other = other.visible(max(self.visibility_threshold, DONOR_VISIBILITY))
+                other = self.whole_parts(int(rng.integers(len(self))))
 
                 def donor(other=other):  # read only when the sample's paste is drawn
                     return read_image(self.dataset.image_path(other)), other.obb, other.cls

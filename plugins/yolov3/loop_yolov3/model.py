@@ -182,17 +182,19 @@ class GroupedLogits:
         """The sum of the parts (not of :meth:`full`): what keeps every logit in the graph."""
         return self.own.sum() + self.groups.sum()
 
+    def _combine(self, own: torch.Tensor, groups: torch.Tensor, dim: int) -> torch.Tensor:
+        """``own + sum_f groups[group_index[f]]``, the classes along ``dim`` of both."""
+        return own + sum(groups.index_select(dim, g) for g in self.group_index)
+
     def at(self, b, a, gy, gx) -> torch.Tensor:
         """``(P, C)``: the logits of the cells ``(b[i], a[i], gy[i], gx[i])``."""
-        own, groups = self.own[b, a, :, gy, gx], self.groups[b, a, :, gy, gx]
-        return own + sum(groups.index_select(1, g) for g in self.group_index)
+        return self._combine(self.own[b, a, :, gy, gx], self.groups[b, a, :, gy, gx], 1)
 
     def full(self) -> torch.Tensor:
         """``(B, A_c, H, W, C)``: every class's logit at every cell."""
         # gathered along the channels, where each logit is a contiguous (H, W) plane, then
         # permuted (several times faster than on the permuted view)
-        return (self.own + sum(self.groups.index_select(2, g) for g in self.group_index)
-                ).permute(0, 1, 3, 4, 2)
+        return self._combine(self.own, self.groups, 2).permute(0, 1, 3, 4, 2)
 
 
 class YoloHead(nn.Module):
