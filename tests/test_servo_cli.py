@@ -35,7 +35,8 @@ def test_bad_settings_are_errors_that_name_the_file(tmp_path, compose):
 
     for override, word in (("+servo.law_gain=1", "law_gain"), ("laws=[sym]", "laws"),
                            ("cell.backgrounds=[marble]", "backgrounds"),
-                           ("servo.symmetric_parts=[marble]", "symmetric_parts")):
+                           ("servo.symmetric_parts=[marble]", "symmetric_parts"),
+                           ("scenes=[2,-1]", "scenes")):
         cfg = compose("servo", [f"out={tmp_path}", *SMALL, override])
         with pytest.raises(SystemExit, match=f"conf/servo.yaml.*{word}"):
             command.main(cfg)

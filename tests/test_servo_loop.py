@@ -11,7 +11,7 @@ from loop_core.servo.detectors import PredictorDetector
 from loop_core.servo.episode import ServoConfig, run_episode, select_target
 from loop_core.servo.oracle import OracleDetector, OracleNoise
 from loop_core.servo.report import image_strip, markdown_table, write_outputs
-from loop_core.servo.run import CellConfig, run_cell, start_pose, summarize
+from loop_core.servo.run import CellConfig, run_cell, scene_indices, start_pose, summarize
 from loop_core.servo.sim import EyeInHand, Pose, image_to_table
 from loop_core.synth.camera import Camera
 from loop_core.synth.parts import part_index
@@ -343,6 +343,30 @@ def test_predictor_detector_maps_classes_by_name():
 
     out = PredictorDetector(fitted, ["box_brown", "not_a_part", "glue"], 0.05)(np.zeros((4, 4, 3)))
     np.testing.assert_array_equal(out["pose_ncc"], [0.7, 0.4])
+
+
+def test_run_cell_on_chosen_scenes_repeats_those_scenes_run_for_run(tmp_path):
+    """``scenes=[1]`` is scene 1 of a two-scene cell, run for run, and the report keeps its
+    number (re-running the scenes of earlier failures alone)."""
+    cell = CellConfig(width=320, height=240, parts=("glue", "box_brown"), region_mm=(300.0, 220.0),
+                      backgrounds=("black", "homogeneous"), noise_sigma=1.0)
+    servo = ServoConfig(max_steps=12)
+    both = run_cell(lambda rng: OracleDetector(NOISE, rng), cell, servo, ("symmetric",), scenes=2,
+                    seed=3, progress=False)
+    alone = run_cell(lambda rng: OracleDetector(NOISE, rng), cell, servo, ("symmetric",),
+                     scenes=[1, 1], seed=3, progress=False)
+    assert [s["scene"] for s in alone.scenes] == [1]
+    assert alone.scenes[0] == both.scenes[1]
+    for a, b in zip(alone.episodes["symmetric"], both.episodes["symmetric"][2:]):
+        assert (a.part, a.steps, a.success, a.misses) == (b.part, b.steps, b.success, b.misses)
+        np.testing.assert_allclose(a.trace["pose"], b.trace["pose"])
+    write_outputs(tmp_path, alone, summarize(alone), {"scenes": [1]}, [])
+    data = json.loads((tmp_path / "servo.json").read_text())
+    assert {r["scene"] for r in data["runs"]["symmetric"]} == {1}
+    assert "(scenes [1] per part)" in (tmp_path / "servo.md").read_text()
+    with pytest.raises(ValueError, match="start at 0"):
+        scene_indices([2, -1])
+    assert scene_indices(3) == [0, 1, 2]
 
 
 def test_run_cell_simulates_a_non_symmetric_part_once_for_both_laws():

@@ -13,7 +13,9 @@ checkpoint: null          # a checkpoint written by `loop train`: drive the cell
 wrapper: {}               # override that model's wrapper options, as `loop eval`'s wrapper (e.g.
                           # +wrapper.pose.on_fail=lower: a detection whose template fit failed is kept
                           # at half its score instead of dropped)
-scenes: 20                # scenes; every target part is servoed once per scene, with every law
+scenes: 20                # scenes; every target part is servoed once per scene, with every law; or a
+                          # list of scene indices ('scenes=[4,9,13]'): those scenes alone, run for run
+                          # as in the 20-scene cell (each scene is seeded by its index)
 laws: [plain, symmetric]  # plain: the paper's first law for all parts; symmetric: e_theta_sym for
                           # servo.symmetric_parts, the plain law for the others
 out: runs/servo           # servo.json, servo.md, errors_<part>.png, strip.png

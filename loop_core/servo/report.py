@@ -136,7 +136,9 @@ def write_outputs(out, result, summary: dict, config: dict, plot_parts: Sequence
     runs = {}
     for law, eps in result.episodes.items():
         per_scene = n_targets[law] // max(len(result.scenes), 1)
-        runs[law] = [episode_record(ep, i // max(per_scene, 1)) for i, ep in enumerate(eps)]
+        # the scene's own index (a cell run on chosen scenes, e.g. [4, 9], keeps their numbers)
+        runs[law] = [episode_record(ep, int(result.scenes[i // max(per_scene, 1)]["scene"]))
+                     for i, ep in enumerate(eps)]
     servo = config.get("servo") or {}
     failures = failure_tables(result.episodes, float(servo.get("tol_px", ServoConfig.tol_px)),
                               float(servo.get("tol_deg", ServoConfig.tol_deg)))
@@ -145,7 +147,9 @@ def write_outputs(out, result, summary: dict, config: dict, plot_parts: Sequence
     atomic_write_json(out / "servo.json", {"config": config, "summary": summary,
                                            "failures": failures, "scenes": result.scenes,
                                            "runs": runs})
-    head = (f"# loop servo: grasp success ({config.get('scenes')} scenes per part)\n\n"
+    chosen = config.get("scenes")
+    scenes = (f"scenes {chosen}" if isinstance(chosen, list) else f"{len(result.scenes)} scenes")
+    head = (f"# loop servo: grasp success ({scenes} per part)\n\n"
             f"detector: `{config.get('detector')}`\n\n")
     atomic_write_text(out / "servo.md", head + table)
     for name in plot_parts:

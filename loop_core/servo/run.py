@@ -151,13 +151,16 @@ class CellResult:
 
 def run_cell(make_detector: DetectorFactory, cell: CellConfig = CellConfig(),
              servo: ServoConfig = ServoConfig(), laws: Sequence[str] = ("plain", "symmetric"),
-             scenes: int = 20, seed: int = 0, gripper: Gripper = Gripper(),
+             scenes: int | Sequence[int] = 20, seed: int = 0, gripper: Gripper = Gripper(),
              strip: tuple[int, str] | None = None, progress: bool = True) -> CellResult:
     """Servo every target of every scene with every law.
 
     :param make_detector: ``rng -> detector``; called once per run with a generator seeded by
         ``(seed, scene, target)`` (the same for both laws). Real detectors ignore the generator
         (build the model once, outside).
+    :param scenes: how many scenes (``0 .. scenes - 1``), or the indices of the scenes to run
+        (e.g. ``[4, 9]``: the scenes of earlier failures; each scene and run is seeded by its
+        index, so scene 4 alone is the scene 4 of a 20-scene cell, run for run).
     :param strip: ``(scene, part name)`` of the run whose frames to keep (with the last law of
         ``laws``), for the image strip.
     """
@@ -167,9 +170,10 @@ def run_cell(make_detector: DetectorFactory, cell: CellConfig = CellConfig(),
 
     targets = cell.target_names()
     out = CellResult({law: [] for law in laws})
-    bar = tqdm(total=scenes, desc="servo scenes", unit="scene", disable=not progress,
+    indices = scene_indices(scenes)
+    bar = tqdm(total=len(indices), desc="servo scenes", unit="scene", disable=not progress,
                dynamic_ncols=True)
-    for s in range(scenes):
+    for s in indices:
         sim, family, bseed = scene_simulator(seed, s, cell)
         layout = sim.layout
         out.scenes.append({"scene": s, "background": family, "background_seed": bseed,
@@ -196,6 +200,19 @@ def run_cell(make_detector: DetectorFactory, cell: CellConfig = CellConfig(),
         bar.update(1)
     bar.close()
     return out
+
+
+def scene_indices(scenes: int | Sequence[int]) -> list[int]:
+    """``scenes`` as :func:`run_cell` takes it (a count or a list of indices) -> the indices, in
+    order, each once; a negative index or count is an error."""
+    if isinstance(scenes, (int, np.integer)):
+        if scenes < 0:
+            raise ValueError(f"scenes={scenes}: a count must be 0 or more")
+        return list(range(int(scenes)))
+    indices = [int(s) for s in scenes]
+    if any(s < 0 for s in indices):
+        raise ValueError(f"scenes={indices}: scene indices start at 0")
+    return list(dict.fromkeys(indices))
 
 
 def summarize(result: CellResult, symmetric_parts: Sequence[str] = ()) -> dict:
@@ -228,4 +245,4 @@ def summarize(result: CellResult, symmetric_parts: Sequence[str] = ()) -> dict:
 
 
 __all__ = ["CellConfig", "CellResult", "start_pose", "make_scene", "scene_simulator", "run_start",
-           "sensor_rng", "run_cell", "summarize"]
+           "sensor_rng", "run_cell", "scene_indices", "summarize"]
