@@ -35,10 +35,16 @@ class AugmentConfig:
         random free place; more part/background/neighbour combinations from the same frames).
     :param paste_max: at most this many parts pasted into one sample.
     :param background_prob: probability that a sample's whole parts (visibility >= 0.95) are
-        moved onto a photograph instead of their own table (:func:`on_photo`): a random crop of
-        one of the packaged photos (:data:`loop_core.synth.textures.PHOTOS`), each part turned
-        and placed at random. A training video shows a handful of tables; this shows the parts
-        on busy surfaces they were never filmed on (0: off, the default).
+        moved onto another table instead of their own (:func:`on_table`), each part turned and
+        placed at random. A training video shows a handful of tables; this shows the parts on
+        surfaces they were never filmed on (0: off, the default).
+    :param background_tables: the kinds of table drawn from (uniformly) with
+        ``background_prob``: ``photo`` (a random crop of one of the packaged photographs,
+        :data:`loop_core.synth.textures.PHOTOS`) or one of the generator's background families
+        (:data:`loop_core.synth.backgrounds.FAMILIES`: ``homogeneous``, ``wood``, ``black``,
+        ``clutter``), each drawn with a seed of its own (a new table every sample).
+    :param background_px_per_mm: ``(low, high)`` uniform scale of a generated table (image
+        pixels per millimetre of its planks, prints and drips; the demo camera's is 1.25).
     """
 
     rotate: bool = True
@@ -53,6 +59,18 @@ class AugmentConfig:
     paste_prob: float = 0.0
     paste_max: int = 4
     background_prob: float = 0.0
+    background_tables: tuple = ("photo",)
+    background_px_per_mm: tuple[float, float] = (0.9, 1.6)
+
+    def __post_init__(self):
+        from loop_core.synth.backgrounds import FAMILIES
+
+        self.background_tables = tuple(str(t) for t in self.background_tables)
+        kinds = ("photo",) + FAMILIES
+        wrong = [t for t in self.background_tables if t not in kinds]
+        if wrong or not self.background_tables:
+            raise ValueError(f"train.augment.background_tables={list(self.background_tables)}: "
+                             f"choose one or more of {list(kinds)}")
 
 
 def random_similarity(rng: np.random.Generator, width: int, height: int,
@@ -184,13 +202,28 @@ def photo_canvas(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray
     return np.clip(canvas, 0, 255, out=canvas).astype(np.uint8)
 
 
-def on_photo(image: np.ndarray, obb: np.ndarray, cls: np.ndarray, rng: np.random.Generator
+def table_canvas(rng: np.random.Generator, shape: tuple[int, int], tables=("photo",),
+                 px_per_mm: tuple[float, float] = (0.9, 1.6)) -> np.ndarray:
+    """A new table ``(H, W, 3)`` BGR uint8 of ``shape``, of a kind drawn uniformly from
+    ``tables`` (no draw for a single kind): ``photo`` (:func:`photo_canvas`) or a background
+    family of the generator (:func:`loop_core.synth.backgrounds.make_background`) at a scale
+    drawn from ``px_per_mm``, seeded by ``rng``."""
+    kind = tables[0] if len(tables) == 1 else tables[int(rng.integers(len(tables)))]
+    if kind == "photo":
+        return photo_canvas(rng, shape)
+    from loop_core.synth.backgrounds import make_background
+
+    return make_background(kind, rng, shape, float(rng.uniform(*px_per_mm)))
+
+
+def on_table(image: np.ndarray, obb: np.ndarray, cls: np.ndarray, rng: np.random.Generator,
+             tables=("photo",), px_per_mm: tuple[float, float] = (0.9, 1.6)
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The parts ``obb`` ``(N, 5)`` / ``cls`` ``(N,)`` of ``image`` moved onto a photograph
-    (:func:`photo_canvas` of the same size), each cut along its OBB, turned and placed at random
+    """The parts ``obb`` ``(N, 5)`` / ``cls`` ``(N,)`` of ``image`` moved onto a new table
+    (:func:`table_canvas` of the same size), each cut along its OBB, turned and placed at random
     where it overlaps no other (:func:`paste_instances`; a part that finds no place is left
     out). Pass whole parts only: an occluded one would carry its occluder along."""
-    canvas = photo_canvas(rng, image.shape[:2])
+    canvas = table_canvas(rng, image.shape[:2], tables, px_per_mm)
     return paste_instances(canvas, np.zeros((0, 5)), np.zeros(0, np.int64), image, obb, cls, rng,
                            max_count=len(as_obbs(obb)))
 

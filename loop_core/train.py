@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from loop_core import device as devices
-from loop_core.augment import AugmentConfig, augment, on_photo
+from loop_core.augment import AugmentConfig, augment, on_table
 from loop_core.data.model import Dataset
 from loop_core.errors import CheckpointError, ConfigError
 from loop_core.io import atomic_save_torch, atomic_write_json, json_default, remove_stale_temps
@@ -223,7 +223,9 @@ class DetectionSamples(torch.utils.data.Dataset):
             # the runs before the option existed
             if self.augment_cfg.background_prob > 0 and rng.random() < self.augment_cfg.background_prob:
                 whole = self.whole_parts(index)
-                image, obb, cls = on_photo(image, whole.obb, whole.cls, rng)
+                image, obb, cls = on_table(image, whole.obb, whole.cls, rng,
+                                           self.augment_cfg.background_tables,
+                                           self.augment_cfg.background_px_per_mm)
             donor = None
             if self.augment_cfg.paste_prob > 0 and len(self) > 1:
                 other = self.whole_parts(int(rng.integers(len(self))))

@@ -129,17 +129,44 @@ def test_a_donor_given_as_a_callable_is_read_only_when_a_paste_is_drawn():
         assert lazy[2].tolist() == eager[2].tolist() and len(calls) == int(prob)
 
 
-def test_on_photo_moves_every_whole_part_onto_a_photograph():
-    from loop_core.augment import on_photo, photo_canvas
+@pytest.mark.parametrize("tables", [("photo",), ("clutter",), ("wood", "black")])
+def test_on_table_moves_every_whole_part_onto_a_new_table(tables):
+    from loop_core.augment import on_table, photo_canvas
 
     obb = np.array([[40.0, 40.0, 30.0, 14.0, 0.3], [110.0, 70.0, 24.0, 12.0, 2.0]])
     image = painted(obb, [(0, 255, 0), (0, 0, 250)], background=60)
-    out, moved, cls = on_photo(image, obb, np.array([3, 8]), np.random.default_rng(4))
+    out, moved, cls = on_table(image, obb, np.array([3, 8]), np.random.default_rng(4), tables)
     assert out.shape == image.shape and sorted(cls.tolist()) == [3, 8]
-    np.testing.assert_allclose(moved[:, 2:4], obb[:, 2:4])  # moved and turned, not resized
+    sizes = {3: obb[0, 2:4], 8: obb[1, 2:4]}
+    for o, c in zip(moved, cls):  # moved and turned, not resized
+        np.testing.assert_allclose(o[2:4], sizes[int(c)])
     colours = {3: (0, 255, 0), 8: (0, 0, 250)}
     for o, c in zip(moved, cls):
         assert mean_inside(out, o) == pytest.approx(colours[int(c)], abs=3)
-    assert (out == image).all(-1).mean() < 0.1  # the old table is gone: a photograph instead
+    assert (out == image).all(-1).mean() < 0.1  # the old table is gone: a new one instead
     canvas = photo_canvas(np.random.default_rng(4), (H, W))
     assert canvas.shape == (H, W, 3) and canvas.dtype == np.uint8 and canvas.std() > 5
+
+
+def test_table_canvas_draws_the_kind_and_a_new_table_each_time():
+    from loop_core.augment import photo_canvas, table_canvas
+    from loop_core.synth.backgrounds import make_background
+
+    # one kind: nothing drawn for the choice, so ("photo",) is the photograph of earlier runs
+    assert np.array_equal(table_canvas(np.random.default_rng(5), (H, W)),
+                          photo_canvas(np.random.default_rng(5), (H, W)))
+    rng = np.random.default_rng(6)
+    first, second = (table_canvas(rng, (H, W), ("clutter",), (1.2, 1.2)) for _ in range(2))
+    assert not np.array_equal(first, second)  # each sample its own seed
+    want = make_background("clutter", _after_scale(np.random.default_rng(6)), (H, W), 1.2)
+    assert np.array_equal(first, want)
+    kinds = {tuple(table_canvas(np.random.default_rng(k), (8, 8), ("black", "homogeneous"))
+                   .reshape(-1)[:3]) for k in range(12)}
+    assert len(kinds) > 1
+    with pytest.raises(ValueError, match="background_tables"):
+        AugmentConfig(background_tables=("granite",))
+
+
+def _after_scale(rng):
+    rng.uniform(1.2, 1.2)  # the scale's draw comes first
+    return rng
