@@ -357,3 +357,35 @@ def test_a_search_that_prefers_a_wrong_place_does_not_lose_a_good_detection(
         assert centre < 0.6 and heading < 0.6, (centre, heading)
     else:  # dropped (on_fail: drop): the search's start was all the fit had
         assert len(out["score"]) == 0 or not out["pose_ok"][0]
+
+
+def test_distinct_poses_keeps_the_best_of_starts_that_met():
+    """Starts that the coarse level brought to one pose are finished once (the best one); a
+    pose half a degree, half a pixel or 1% of scale away from it is another."""
+    from loop_core.pose.align import AlignResult
+    from loop_core.pose.stage import distinct_poses
+
+    def result(theta_deg, tx, ty, ncc, s=2.0):
+        t = np.radians(theta_deg)
+        return AlignResult(np.array([s * np.cos(t), s * np.sin(t), tx, ty]), ncc, ncc, ncc, 8)
+
+    near = [(result(30.0, 100.0, 50.0, 0.6), False), (result(30.2, 100.3, 50.1, 0.7), True),
+            (result(210.0, 100.0, 50.0, 0.5), False)]  # the third: the other end
+    kept = distinct_poses(near)
+    assert [(round(r.ncc, 2), flag) for r, flag in kept] == [(0.7, True), (0.5, False)]
+    apart = [(result(30.0, 100.0, 50.0, 0.6), False), (result(31.0, 100.0, 50.0, 0.7), False),
+             (result(30.0, 101.0, 50.0, 0.5), False), (result(30.0, 100.0, 50.0, 0.4, s=2.1), False)]
+    assert len(distinct_poses(apart)) == 4
+
+
+def test_channels_and_gradients_are_those_of_the_channels():
+    from loop_core.pose.align import channels, channels_and_gradients, gradients
+
+    patch = np.random.default_rng(0).uniform(0, 255, (24, 40)).astype(np.float32)
+    for sigma in (0.0, 1.5):
+        p, gu, gv, e = channels_and_gradients(patch, sigma)
+        i2, e2 = channels(patch, sigma)
+        # cv2.magnitude's last bit depends on the arrays' memory alignment (its SIMD path), so
+        # two calls on equal inputs may differ by one ulp: equal to float32 precision
+        assert np.array_equal(p, i2) and np.allclose(e, e2, rtol=1e-6, atol=0)
+        assert all(np.array_equal(a, b) for a, b in zip((gu, gv), gradients(p)))

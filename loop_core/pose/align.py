@@ -45,9 +45,17 @@ def gradients(patch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def channels(patch: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
     """The two channels of a sampled patch at blur level ``sigma``: ``(intensity, edges)``."""
+    p, _, _, e = channels_and_gradients(patch, sigma)
+    return p, e
+
+
+def channels_and_gradients(patch: np.ndarray, sigma: float):
+    """``(intensity, d/du, d/dv of the intensity, edges)`` of a sampled patch at blur level
+    ``sigma``: the edge channel is the magnitude of the intensity's gradients, which
+    :func:`align` needs too (computed once)."""
     p = blur(patch, sigma)
     gu, gv = gradients(p)
-    return p, cv2.magnitude(gu, gv)
+    return p, gu, gv, cv2.magnitude(gu, gv)
 
 
 def normalise(x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, float]:
@@ -77,6 +85,7 @@ class Template:
     top_w: float
     top_h: float
     _search: tuple | None = field(default=None, repr=False, compare=False)
+    _coordinates: tuple | None = field(default=None, repr=False, compare=False)
 
     def search_templates(self) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
         """``(edges, face intensity, face offset)`` at half resolution for :func:`search` (made
@@ -105,13 +114,15 @@ class Template:
 
     def coordinates(self) -> tuple[np.ndarray, np.ndarray, float]:
         """``(X, Y, L)``: template coordinates relative to the centre, divided by ``L`` (half
-        the template's length), for a well-conditioned Jacobian."""
-        wt, ht = self.size
-        L = wt / 2.0
-        u = (np.arange(wt, dtype=np.float32) + 0.5 - wt / 2.0) / L
-        v = (np.arange(ht, dtype=np.float32) + 0.5 - ht / 2.0) / L
-        X, Y = np.meshgrid(u, v)
-        return X, Y, L
+        the template's length), for a well-conditioned Jacobian (made once)."""
+        if self._coordinates is None:
+            wt, ht = self.size
+            L = wt / 2.0
+            u = (np.arange(wt, dtype=np.float32) + 0.5 - wt / 2.0) / L
+            v = (np.arange(ht, dtype=np.float32) + 0.5 - ht / 2.0) / L
+            X, Y = np.meshgrid(u, v)
+            self._coordinates = (X, Y, L)
+        return self._coordinates
 
 
 @dataclass
@@ -128,8 +139,9 @@ class AlignResult:
 
 
 def _huber(r: np.ndarray, c: float) -> np.ndarray:
-    a = np.abs(r)
-    return np.where(a <= c, 1.0, c / np.maximum(a, 1e-12)).astype(np.float32)
+    """Huber weights ``min(1, c / |r|)`` (float32, as ``r``)."""
+    return np.minimum(np.float32(1.0), c / np.maximum(np.abs(r), np.float32(1e-12))
+                      ).astype(np.float32, copy=False)
 
 
 def correlation(template: Template, patch: np.ndarray, level: int = -1) -> tuple[float, float, float]:
@@ -173,6 +185,7 @@ def align(image: np.ndarray, template: Template, p0: np.ndarray, rotation: bool 
         active.remove(1)
     if not scale:
         active.remove(0)
+    active = np.asarray(active)
     p = np.asarray(p0, dtype=np.float64).copy()
     steps = 0
     run = list(range(len(LEVELS)))[levels]
@@ -184,13 +197,14 @@ def align(image: np.ndarray, template: Template, p0: np.ndarray, rotation: bool 
             H = np.zeros((4, 4))
             g = np.zeros(4)
             used = False
-            for (tmpl, w), x in zip(channels_of, channels(patch, sigma)):
+            inten, iu, iv, edges = channels_and_gradients(patch, sigma)
+            for (tmpl, w), x in zip(channels_of, (inten, edges)):
                 if float(w.sum()) <= 0:
                     continue
                 xn, sd = normalise(x, w)
                 if sd < 1e-5:
                     continue
-                gu, gv = gradients(x)
+                gu, gv = (iu, iv) if x is inten else gradients(x)
                 r = tmpl[level] - xn
                 wr = w * _huber(r, huber) / (sd * sd)
                 cols = np.stack([(gu * X + gv * Y).ravel(), (gv * X - gu * Y).ravel(),
@@ -201,8 +215,8 @@ def align(image: np.ndarray, template: Template, p0: np.ndarray, rotation: bool 
                 used = True
             if not used:
                 break
-            Ha = H[np.ix_(active, active)]
-            Ha[np.diag_indices_from(Ha)] *= 1.0 + 1e-3
+            Ha = H[active][:, active]
+            Ha.flat[::len(active) + 1] *= 1.0 + 1e-3  # the diagonal
             try:
                 d = np.linalg.solve(Ha, g[active])
             except np.linalg.LinAlgError:

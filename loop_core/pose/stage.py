@@ -32,6 +32,11 @@ from loop_core.pose.templates import TemplateConfig, antialias, gray, scale_buck
 from loop_core.pose.warp import obb_from_params, params_from_obb, sample, with_heading
 
 ON_FAIL = ("keep", "lower", "drop")
+#: :func:`loop_core.pose.align.align`'s coarse level, which every start runs, and the rest.
+COARSE, FINISH = slice(0, 1), slice(1, None)
+#: Poses closer than this after the coarse level are one start: centre (px), heading
+#: (radians), relative scale.
+SAME_POSE = (0.5, np.radians(0.5), 0.01)
 #: Correlation by which a fit may fall short of its start's and still count as not worse.
 NOT_WORSE = 1e-4
 STATE_VERSION = 1
@@ -136,6 +141,21 @@ def end_turns(order: int, flip: bool, quarter: bool) -> list[float]:
     return turns
 
 
+def distinct_poses(results: list, tol: tuple = SAME_POSE) -> list:
+    """``(AlignResult, flag)`` pairs, best correlation first, less the ones whose pose is within
+    ``tol`` (centre px, heading radians, relative scale) of a better one: the coarse level took
+    them to the same place, and the finer levels would take them to the same fit."""
+    kept = []
+    for result, flag in sorted(results, key=lambda rf: -rf[0].ncc):
+        a, b, tx, ty = result.params
+        if not any(np.hypot(tx - k[0].params[2], ty - k[0].params[3]) <= tol[0]
+                   and abs(np.angle(complex(a, b) / complex(*k[0].params[:2]))) <= tol[1]
+                   and abs(np.hypot(a, b) / np.hypot(*k[0].params[:2]) - 1.0) <= tol[2]
+                   for k in kept):
+            kept.append((result, flag))
+    return kept
+
+
 class PoseRefiner:
     """Refines oriented detections with per-part templates.
 
@@ -180,7 +200,7 @@ class PoseRefiner:
             j = int(np.argmax([f.score - prior[k] for k, f in enumerate(block)]))
             starts.append(block[j])
         top = max(f.score for f in starts)
-        best = None
+        coarse = []
         for end, start in enumerate(starts):
             if start.score < top - cfg.end_margin:
                 continue
@@ -189,9 +209,14 @@ class PoseRefiner:
             # one does not favour the detector's heading over the opposite one
             froms = [start.params] + ([with_heading(p0, turns[end])] if cfg.own_start else [])
             for params in froms:
-                result = align(image, template, params, rotation=order != 0)
-                if best is None or result.ncc > best[0].ncc:
-                    best = (result, turns[end] == np.pi)
+                coarse.append((align(image, template, params, rotation=order != 0,
+                                     levels=COARSE), turns[end] == np.pi))
+        # starts that the coarse level brought to one pose are finished once (the best of them)
+        best = None
+        for first, flipped in distinct_poses(coarse):
+            result = align(image, template, first.params, rotation=order != 0, levels=FINISH)
+            if best is None or result.ncc > best[0].ncc:
+                best = (result, flipped)
         result, flipped = best
         refined = obb_from_params(result.params, template.top_w, template.top_h)
         if order == 0:
