@@ -39,21 +39,19 @@ BATCH = 8
 def measure(quick: bool = False) -> dict:
     import numpy as np
     import torch
-    from omegaconf import OmegaConf
 
-    from loop_core import contracts
     from loop_core.augment import AugmentConfig
     from loop_core.config import compose
     from loop_core.data.formats.native import read_dataset
-    from loop_core.model_io import build_detector, make_codec, make_wrapper, training_boxes_wh
-    from loop_core.train import DetectionSamples, TrainConfig, collate, seed_everything, split_frames
+    from loop_core.train import (DetectionSamples, build_training, collate, seed_everything,
+                                 split_frames)
 
     torch.set_num_threads(1 if quick else THREADS)
     cfg = compose("compare", ["experiment=demo"])
-    train = TrainConfig.from_mapping(OmegaConf.to_container(cfg.train, resolve=True))
     dataset = read_dataset(LABELS)
-    codec = make_codec(dataset.classes, OmegaConf.to_container(cfg.codec, resolve=True))
-    wrapper = make_wrapper(dataset.classes, codec, OmegaConf.to_container(cfg.wrapper, resolve=True))
+    seed_everything(0)
+    codec, wrapper, train, model = build_training(dataset, cfg.detector, cfg.codec, cfg.wrapper,
+                                                  cfg.train)
     items, _ = split_frames(dataset, train.val_fraction, train.val_max_frames)
     n = 8 if quick else SAMPLES
     timings = {}
@@ -65,10 +63,6 @@ def measure(quick: bool = False) -> dict:
         timings[name.replace("_ms", "_cpu_ms")] = 1000 * (time.process_time() - start_cpu) / n
         if aug is not None:
             augmented = batch
-    seed_everything(0)
-    model = build_detector(OmegaConf.to_container(cfg.detector, resolve=True), codec)
-    if contracts.has_prepare(model):  # as train_model does (YOLOv3's anchors by k-means)
-        contracts.prepare(model, training_boxes_wh(dataset, wrapper, train.visibility_threshold))
     model.train()
     optimizer = torch.optim.Adam(model.parameters(), lr=train.lr)
     images, targets = collate(augmented[:BATCH])

@@ -614,6 +614,24 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
     return state
 
 
+def build_training(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cfg):
+    """``(codec, wrapper, TrainConfig, model)`` of a training run from its configs, as
+    :func:`train_model` trains them (and ``bench/bench_train.py`` times them): the detector
+    prepared on the dataset (YOLOv3's anchors by k-means on the training AABBs). Seed first
+    (:func:`seed_everything`) for the run's initial weights."""
+    from loop_core.model_io import (build_detector, make_codec, make_wrapper, to_plain,
+                                    training_boxes_wh)
+
+    codec = make_codec(dataset.classes, codec_cfg)
+    wrapper = make_wrapper(dataset.classes, codec, wrapper_cfg)
+    cfg = train_cfg if isinstance(train_cfg, TrainConfig) else TrainConfig.from_mapping(
+        to_plain(train_cfg))
+    model = build_detector(detector_cfg, codec)
+    if contracts.has_prepare(model):
+        contracts.prepare(model, training_boxes_wh(dataset, wrapper, cfg.visibility_threshold))
+    return codec, wrapper, cfg, model
+
+
 def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cfg, out_dir,
                 seed: int = 0, resume: bool = False, progress: bool = True,
                 log: Callable[[str], None] = print, preset: str | None = None,
@@ -631,8 +649,7 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     of work cut by its safety cap (``state.capped``) is not finished: no ``done.json``, and a
     rerun with ``resume`` continues it from its last whole epoch.
     """
-    from loop_core.model_io import (build_detector, make_codec, make_meta, make_wrapper,
-                                    to_plain, training_boxes_wh)
+    from loop_core.model_io import make_meta
 
     out_dir = Path(out_dir)
     done = out_dir / "done.json"
@@ -641,12 +658,8 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
         log(f"{out_dir}: already trained ({state.epoch} epochs); skipped")
         return state
     seed_everything(seed)
-    codec = make_codec(dataset.classes, codec_cfg)
-    wrapper = make_wrapper(dataset.classes, codec, wrapper_cfg)
-    cfg = TrainConfig.from_mapping(to_plain(train_cfg))
-    model = build_detector(detector_cfg, codec)
-    if contracts.has_prepare(model):  # e.g. YOLOv3's anchors from k-means on the training AABBs
-        contracts.prepare(model, training_boxes_wh(dataset, wrapper, cfg.visibility_threshold))
+    codec, wrapper, cfg, model = build_training(dataset, detector_cfg, codec_cfg, wrapper_cfg,
+                                                train_cfg)
     meta = make_meta(detector_cfg, codec, dataset.classes, wrapper)
     plugin = meta["detector"]["name"]
     meta["detector_preset"] = preset or plugin
