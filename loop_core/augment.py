@@ -42,7 +42,8 @@ class AugmentConfig:
         ``background_prob``: ``photo`` (a random crop of one of the packaged photographs,
         :data:`loop_core.synth.textures.PHOTOS`) or one of the generator's background families
         (:data:`loop_core.synth.backgrounds.FAMILIES`: ``homogeneous``, ``wood``, ``black``,
-        ``clutter``), each drawn with a seed of its own (a new table every sample).
+        ``clutter``), each drawn with a seed of its own (a new table every sample); a kind
+        listed twice is drawn twice as often.
     :param background_px_per_mm: ``(low, high)`` uniform scale of a generated table (image
         pixels per millimetre of its planks, prints and drips; the demo camera's is 1.25).
     """
