@@ -17,6 +17,11 @@ from loop_core.geometry import (as_obbs, iou_pairs, obb_to_aabb, obb_to_corners,
                                transform_obbs)
 
 
+#: Default scale of a generated table, image pixels per millimetre (uniform; the demo camera's
+#: is 1.25).
+TABLE_PX_PER_MM = (0.9, 1.6)
+
+
 @dataclass
 class AugmentConfig:
     """Options (``train.augment`` in ``conf/train/*.yaml``).
@@ -61,7 +66,7 @@ class AugmentConfig:
     paste_max: int = 4
     background_prob: float = 0.0
     background_tables: tuple = ("photo",)
-    background_px_per_mm: tuple[float, float] = (0.9, 1.6)
+    background_px_per_mm: tuple[float, float] = TABLE_PX_PER_MM
 
     def __post_init__(self):
         from loop_core.synth.backgrounds import FAMILIES
@@ -204,7 +209,7 @@ def photo_canvas(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray
 
 
 def table_canvas(rng: np.random.Generator, shape: tuple[int, int], tables=("photo",),
-                 px_per_mm: tuple[float, float] = (0.9, 1.6)) -> np.ndarray:
+                 px_per_mm: tuple[float, float] = TABLE_PX_PER_MM) -> np.ndarray:
     """A new table ``(H, W, 3)`` BGR uint8 of ``shape``, of a kind drawn uniformly from
     ``tables`` (no draw for a single kind): ``photo`` (:func:`photo_canvas`) or a background
     family of the generator (:func:`loop_core.synth.backgrounds.make_background`) at a scale
@@ -218,7 +223,7 @@ def table_canvas(rng: np.random.Generator, shape: tuple[int, int], tables=("phot
 
 
 def on_table(image: np.ndarray, obb: np.ndarray, cls: np.ndarray, rng: np.random.Generator,
-             tables=("photo",), px_per_mm: tuple[float, float] = (0.9, 1.6)
+             tables=("photo",), px_per_mm: tuple[float, float] = TABLE_PX_PER_MM
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The parts ``obb`` ``(N, 5)`` / ``cls`` ``(N,)`` of ``image`` moved onto a new table
     (:func:`table_canvas` of the same size), each cut along its OBB, turned and placed at random

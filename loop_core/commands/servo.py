@@ -58,18 +58,18 @@ def main(cfg) -> int:
         raise SystemExit(f"conf/servo.yaml: laws={laws}; choose among {', '.join(LAWS)}")
     factory, detector_info = make_detector_factory(cfg, servo.score_floor)
     strip = (int(cfg.strip.scene), str(cfg.strip.part)) if cfg.get("strip") else None
-    raw_scenes = cfg.scenes if isinstance(cfg.scenes, (int, str)) else list(to_plain(cfg.scenes))
+    chosen = not isinstance(cfg.scenes, (int, str))  # a list of scene indices, not a count
     try:
-        scenes = scene_indices(raw_scenes if isinstance(raw_scenes, list) else int(raw_scenes))
+        scenes = scene_indices([int(s) for s in cfg.scenes] if chosen else int(cfg.scenes))
     except (TypeError, ValueError) as err:
-        raise SystemExit(f"conf/servo.yaml: scenes={raw_scenes!r}: give a count (scenes=20) or a "
+        raise SystemExit(f"conf/servo.yaml: scenes={cfg.scenes}: give a count (scenes=20) or a "
                          f"list of scene indices ('scenes=[4,9]') ({err})") from None
     result = run_cell(factory, cell, servo, laws, scenes, int(cfg.seed), gripper, strip,
                       progress=bool(cfg.progress))
     summary = summarize(result, servo.symmetric_parts)
     config = {"detector": detector_info, "servo": to_plain(cfg.servo), "cell": to_plain(cfg.cell),
-              "gripper": to_plain(cfg.gripper), "scenes": raw_scenes if isinstance(raw_scenes, list)
-              else len(scenes), "seed": int(cfg.seed),
+              "gripper": to_plain(cfg.gripper), "scenes": scenes if chosen else len(scenes),
+              "seed": int(cfg.seed),
               "laws": laws}
     table = write_outputs(Path(cfg.out), result, summary, config, list(cfg.plot_parts or []))
     print(table)
