@@ -34,6 +34,10 @@ class AugmentConfig:
     :param contrast: maximal relative contrast change.
     :param saturation: maximal relative saturation change.
     :param hue: maximal hue shift in OpenCV hue units (0..180).
+    :param channel_gain: sd of a per-channel colour gain (white balance, an instance's tint; 0:
+        off), drawn per sample and clipped to ``[0.7, 1.3]``.
+    :param grey_prob: probability that a sample is turned grey (its three channels the same);
+        the detector then cannot rest on a part's colour alone (0: off).
     :param min_visibility: instances less visible than this after the warp are dropped.
     :param paste_prob: probability that a sample gets parts pasted from another training frame
         (copy-paste: each pasted part is cut along its OBB, turned by a random angle and put at a
@@ -61,6 +65,8 @@ class AugmentConfig:
     contrast: float = 0.2
     saturation: float = 0.3
     hue: float = 4.0
+    channel_gain: float = 0.0
+    grey_prob: float = 0.0
     min_visibility: float = 0.6
     paste_prob: float = 0.0
     paste_max: int = 4
@@ -113,7 +119,9 @@ def warp_sample(image: np.ndarray, obb: np.ndarray, matrix: np.ndarray) -> tuple
 
 
 def photometric(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
-    """Brightness, contrast, saturation and hue jitter of a BGR uint8 image."""
+    """Brightness, contrast, saturation and hue jitter of a BGR uint8 image; then, when
+    configured, a per-channel gain and (with ``grey_prob``) grey. The random draws of an option
+    that is off are not made, so the other options' samples stay the same."""
     # in place, one float buffer: the same operations in the same order as the plain expression
     # ((x - 128) * contrast + 128 + brightness), so the same bytes, without its temporaries
     out = image.astype(np.float32)
@@ -131,6 +139,11 @@ def photometric(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig)
         sat *= 1.0 + rng.uniform(-cfg.saturation, cfg.saturation)
         hsv[..., 1] = np.clip(sat, 0, 255, out=sat)
         out = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
+    if cfg.channel_gain:
+        gain = np.clip(1.0 + rng.normal(0.0, cfg.channel_gain, 3), 0.7, 1.3).astype(np.float32)
+        out = np.clip(out * gain, 0, 255).astype(np.uint8)
+    if cfg.grey_prob and rng.random() < cfg.grey_prob:
+        out = cv2.cvtColor(cv2.cvtColor(out, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
     return out
 
 

@@ -295,6 +295,10 @@ class EpochIndices(torch.utils.data.Sampler):
             yield epoch, index
 
 
+#: How DataLoader workers start (see :func:`make_loader`).
+WORKER_START = "spawn"
+
+
 def _worker_init(_worker_id: int) -> None:
     """A DataLoader worker: one OpenCV thread (the workers are the parallelism)."""
     cv2.setNumThreads(1)
@@ -318,7 +322,12 @@ def make_loader(samples: DetectionSamples, cfg: TrainConfig, seed: int, device: 
     pin = devices.resolve_pin_memory(cfg.pin_memory, device)
     extra = {}
     if workers:
-        extra = {"persistent_workers": bool(cfg.persistent_workers), "worker_init_fn": _worker_init}
+        # workers are started fresh, not forked: a forked child inherits OpenCV's thread pool
+        # without its threads, and its first OpenCV call (cv2.setNumThreads included) then waits
+        # for them for ever once this process has run a parallel OpenCV function (the pose
+        # templates are learnt with them before the loader starts)
+        extra = {"persistent_workers": bool(cfg.persistent_workers), "worker_init_fn": _worker_init,
+                 "multiprocessing_context": WORKER_START}
     loader = torch.utils.data.DataLoader(
         samples, batch_size=cfg.batch_size, sampler=EpochIndices(base), num_workers=workers,
         collate_fn=collate, generator=torch.Generator().manual_seed(seed), drop_last=False,

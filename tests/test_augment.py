@@ -66,6 +66,24 @@ def test_photometric_keeps_the_shape_and_changes_the_values():
     assert out.shape == image.shape and out.dtype == np.uint8 and not np.array_equal(out, image)
 
 
+def test_grey_and_channel_gain_only_when_configured():
+    image = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
+    still = dict(brightness=0, contrast=0, saturation=0, hue=0)
+    greyed = photometric(image, np.random.default_rng(2), AugmentConfig(grey_prob=1.0, **still))
+    assert np.array_equal(greyed[..., 0], greyed[..., 1]) and np.array_equal(greyed[..., 1],
+                                                                          greyed[..., 2])
+    assert np.array_equal(greyed[..., 0], cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
+    flat = np.full((H, W, 3), 100, np.uint8)
+    tinted = photometric(flat, np.random.default_rng(3), AugmentConfig(channel_gain=0.1, **still))
+    gains = tinted.reshape(-1, 3).mean(0) / 100.0
+    assert np.ptp(gains) > 0.01 and np.all((gains >= 0.69) & (gains <= 1.31)), gains
+    share = np.mean([np.array_equal(*np.split(photometric(image, np.random.default_rng(s),
+                                                          AugmentConfig(grey_prob=0.3))[..., :2],
+                                              2, axis=-1))
+                     for s in range(200)])
+    assert 0.2 < share < 0.4, share
+
+
 def test_paste_copies_the_part_turned_to_a_free_place_with_its_label():
     target_obb = np.array([[40.0, 40.0, 30.0, 14.0, 0.0]])
     target = painted(target_obb, [(0, 255, 0)], background=60)

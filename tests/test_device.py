@@ -243,6 +243,44 @@ def test_same_seed_same_batches_with_0_and_2_workers(toy):
     assert not all(torch.equal(x, y) for x, y in zip(zero[0][0][0], zero[1][0][0]))
 
 
+WORKER_AFTER_OPENCV = """
+import cv2, numpy as np, torch
+from loop_core.augment import AugmentConfig
+from loop_core.data.formats.native import read_dataset
+from loop_core.codec import AngleCodec
+from loop_core.train import DetectionSamples, TrainConfig, make_loader, split_frames
+from loop_core.wrapper import LoopWrapper
+
+if __name__ == "__main__":
+    cv2.setNumThreads(2)  # this process runs parallel OpenCV first, as loop train does
+    cv2.GaussianBlur(np.zeros((1500, 1500), np.float32), (0, 0), 3.0)
+    toy = read_dataset({root!r})
+    wrapper = LoopWrapper(AngleCodec(toy.num_classes, step_deg=30.0, symmetry=toy.symmetry),
+                          toy.ratios, {{"score_threshold": 0.0}})
+    items, _ = split_frames(toy, 0.25, 4)
+    samples = DetectionSamples(toy, items, wrapper, AugmentConfig(), 5, 0.5)
+    loader, n, _ = make_loader(samples, TrainConfig(batch_size=2, num_workers=1), 5,
+                               torch.device("cpu"))
+    loader.sampler.set_epoch(0)
+    print("batches", n, sum(1 for _ in loader))
+"""
+
+
+def test_a_worker_starts_after_this_process_ran_parallel_opencv(toy, tmp_path):
+    """A forked worker inherits OpenCV's thread pool without its threads and waits for them for
+    ever at its first OpenCV call (``loop train`` hung so with ``train.num_workers=1``, the pose
+    templates having been learnt with parallel OpenCV before): workers are spawned."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "worker_after_opencv.py"
+    script.write_text(WORKER_AFTER_OPENCV.format(root=str(toy.root)))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=180)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split()[:2] == ["batches", "1"] and int(done.stdout.split()[2]) > 0
+
+
 def test_resume_with_workers_continues_exactly_as_without(toy, tmp_path):
     """Killed after epoch 1 and resumed, with 2 workers: the weights of one uninterrupted run
     with none (workers change neither the batches nor a resume)."""

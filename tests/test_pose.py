@@ -259,6 +259,10 @@ def test_state_round_trip_is_weights_only_loadable(printed, tmp_path):
     assert back[1] is None
     assert np.array_equal(back[0].edges[-1], template.edges[-1])
     assert back[0].top_w == template.top_w
+    assert back[0].length_px == template.length_px
+    old = {**state, "templates": [{k: v for k, v in state["templates"][0].items()
+                                   if k != "length_px"}, None]}
+    assert templates_from_state(old)[0].length_px is None  # a model saved before 2026-12-21
     with pytest.raises(ValueError, match="pose-template state"):
         templates_from_state({"version": 99})
 
@@ -389,3 +393,71 @@ def test_channels_and_gradients_are_those_of_the_channels():
         # two calls on equal inputs may differ by one ulp: equal to float32 precision
         assert np.array_equal(p, i2) and np.allclose(e, e2, rtol=1e-6, atol=0)
         assert all(np.array_equal(a, b) for a, b in zip((gu, gv), gradients(p)))
+
+
+def shaft_part() -> np.ndarray:
+    """A 160x20 BGR screwdriver: a printed handle at one end, then a long uniform shaft."""
+    tex = np.full((20, 160, 3), (150, 150, 160), np.uint8)
+    tex[:, :50] = (30, 60, 200)
+    cv2.putText(tex, "S", (15, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (250, 250, 250), 2)
+    tex[8:12, 50:] = (180, 180, 190)
+    return tex
+
+
+@pytest.fixture(scope="module")
+def shaft():
+    rng = np.random.default_rng(0)
+    tex = shaft_part()
+    views, lengths = [], []
+    for _ in range(16):
+        length = rng.uniform(155.0, 165.0)
+        obb = np.array([rng.uniform(140, 180), rng.uniform(100, 140), length, length / 8.0,
+                        rng.uniform(0, 2 * np.pi)])
+        img = render(tex, obb, rng, gain=rng.uniform(0.8, 1.2))
+        views.append(crop_around(gray(img), obb + np.r_[rng.normal(0, 0.7, 2), 0, 0, 0]))
+        lengths.append(length)
+    template, _ = learn_part_template(views, TemplateConfig())
+    return tex, template, lengths
+
+
+def test_template_knows_the_labelled_length(shaft):
+    _, template, lengths = shaft
+    assert template.top_w == 64.0  # downsampled: the template alone does not say 160 px
+    assert template.length_px == pytest.approx(float(np.median(lengths)))
+
+
+@pytest.mark.parametrize("length_start", [0.0, 0.05])
+def test_a_short_box_on_a_long_part_is_fitted_at_its_labelled_length(length_start, shaft):
+    """A detector's box 20% short and 8 px along a uniform shaft (the servo's screwdriver in
+    scene 18 had one 14% short): scale is the weak direction of a long, self-similar part, and
+    from the box the fit slides along the shaft or fails. ``length_start`` also aligns from the
+    box's centre at the part's labelled length, which converges."""
+    tex, template, _ = shaft
+    true = np.array([160.0, 120.0, 160.0, 20.0, np.radians(25.0)])
+    box = true * np.array([1, 1, 0.8, 0.8, 1])
+    box[:2] += 8.0 * np.array([np.cos(true[4]), np.sin(true[4])])
+    img = render(tex, true, np.random.default_rng(5))
+    pred = {"obb": box[None], "cls": np.array([0]), "score": np.array([0.9])}
+    out = PoseRefiner([template], [1], PoseConfig(min_score=0.0, length_start=length_start)
+                      ).refine(img, pred)
+    good = len(out["score"]) == 1 and out["pose_ok"][0]
+    centre = errors(out["obb"][0], true)[0] if good else np.inf
+    if length_start:
+        assert good and centre < 0.7, (out["pose_ncc"], centre)
+    else:  # the fit from the box alone: dropped or off along the shaft
+        assert centre > 2.0, centre
+
+
+def test_length_start_only_where_the_box_is_off():
+    from loop_core.pose.align import Template
+    from loop_core.pose.stage import _at_length
+
+    t = Template([], [], np.ones((4, 4)), np.ones((4, 4)), 64.0, 8.0, length_px=160.0)
+    p0 = params_from_obb(np.array([10.0, 20.0, 128.0, 16.0, 0.3]), 64.0)
+    at = _at_length(p0, t, 0.05)
+    assert obb_from_params(at, 64.0, 8.0) == pytest.approx([10.0, 20.0, 160.0, 20.0, 0.3])
+    near = params_from_obb(np.array([10.0, 20.0, 155.0, 19.4, 0.3]), 64.0)
+    assert _at_length(near, t, 0.05) is None
+    assert _at_length(p0, t, 0.0) is None
+    t.length_px = None
+    assert _at_length(p0, t, 0.05) is None

@@ -157,6 +157,18 @@ def test_export_onnx_matches_pytorch(toy, tmp_path):
     assert count > 0 and diff < 1e-3
 
 
+def test_set_difference_pairs_detections_whatever_their_order():
+    from loop_core.commands.export import set_difference
+
+    a = np.array([[10.0, 20.0, 8.0, 4.0, 0.5], [50.0, 60.0, 8.0, 4.0, 1.0]])
+    # two detections whose scores tie can come out of two runtimes in either order
+    assert set_difference(a, [0, 1], a[::-1], [1, 0]) == 0.0
+    assert set_difference(a, [0, 1], a[::-1] + 0.25, [1, 0]) == pytest.approx(0.25)
+    assert set_difference(a, [0, 1], a, [2, 2]) == np.inf  # no partner of the same class
+    assert set_difference(a[:0], [], a[:0], []) == 0.0
+    assert set_difference(a, [0, 1], a[:0], []) == np.inf
+
+
 def test_dataset_round_trip_of_toy(toy):
     again = read_dataset(toy.root)
     assert [s.name for s in again.scenes] == ["toy_00", "toy_01"]

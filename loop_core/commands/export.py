@@ -40,7 +40,30 @@ def compare_with_onnxruntime(model, onnx_path, meta, height: int, width: int,
                     image=bgr)
     if len(a["obb"]) != len(b["obb"]):
         return float("inf"), len(b["obb"])
-    return (float(np.abs(a["obb"] - b["obb"]).max()) if len(a["obb"]) else 0.0), len(b["obb"])
+    return set_difference(a["obb"], a["cls"], b["obb"], b["cls"]), len(b["obb"])
+
+
+def set_difference(obb_a, cls_a, obb_b, cls_b) -> float:
+    """The largest difference between two sets of oriented detections, in whatever order each
+    lists them: every detection of one set is paired with the closest of the same class in the
+    other (the largest ``|obb difference|``, px and radians), and the worst pair counts (0 for
+    two empty sets, infinite when a detection has no partner). Two detections whose scores tie
+    to 1e-7 can come out of the two runtimes in either order, so an element-wise comparison
+    would see the order, not the outputs.
+
+    :param obb_a: / :param obb_b: ``(N, 5)``; :param cls_a: / :param cls_b: ``(N,)``.
+    """
+    import numpy as np
+
+    obb_a, obb_b = np.asarray(obb_a, float).reshape(-1, 5), np.asarray(obb_b, float).reshape(-1, 5)
+    cls_a, cls_b = np.asarray(cls_a).ravel(), np.asarray(cls_b).ravel()
+    if len(obb_a) == 0 and len(obb_b) == 0:
+        return 0.0
+    gap = np.abs(obb_a[:, None, :] - obb_b[None, :, :]).max(axis=2)
+    gap[cls_a[:, None] != cls_b[None, :]] = np.inf
+    if gap.size == 0:
+        return float("inf")
+    return float(max(gap.min(axis=1).max(), gap.min(axis=0).max()))
 
 
 def main(cfg) -> int:

@@ -76,6 +76,9 @@ class Template:
     :param w_edges: ``(Ht, Wt)`` float32 weights of the edge channel.
     :param top_w: top-face length along the heading, template pixels.
     :param top_h: top-face width, template pixels.
+    :param length_px: the part's median top-face length in its training views, image pixels
+        (``None``: not known, e.g. a model saved before 2026-12-21); a camera that keeps its
+        height sees the part at this length.
     """
 
     intensity: list
@@ -84,6 +87,7 @@ class Template:
     w_edges: np.ndarray
     top_w: float
     top_h: float
+    length_px: float | None = None
     _search: tuple | None = field(default=None, repr=False, compare=False)
     _coordinates: tuple | None = field(default=None, repr=False, compare=False)
 

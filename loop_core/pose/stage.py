@@ -64,6 +64,11 @@ class PoseConfig:
         that end), and keep that fit when it correlates best (the search scores places at half
         resolution by another measure, and can prefer a wrong place near a part to a pose that
         is already right).
+    :param length_start: also align each end from the detection's own centre at the part's
+        labelled length (its training views' median, ``Template.length_px``) when the
+        detection's length differs from it by more than this fraction (0: never). The scale is
+        the weak direction of a long, self-similar part: from a box 14% short, the fit can
+        slide along a screwdriver's shaft to a wrong place that still correlates well.
     :param min_ncc: a fit whose correlation is lower has failed.
     :param max_shift: a fit whose centre moved more than this fraction of the part's width has
         failed.
@@ -84,6 +89,7 @@ class PoseConfig:
     search_radius: float = 0.6
     end_margin: float = 0.2
     own_start: bool = True
+    length_start: float = 0.05
     heading_prior: float = 0.1
     min_ncc: float = 0.35
     max_shift: float = 0.6
@@ -200,6 +206,7 @@ class PoseRefiner:
             j = int(np.argmax([f.score - prior[k] for k, f in enumerate(block)]))
             starts.append(block[j])
         top = max(f.score for f in starts)
+        at_length = _at_length(p0, template, cfg.length_start)
         coarse = []
         for end, start in enumerate(starts):
             if start.score < top - cfg.end_margin:
@@ -208,6 +215,8 @@ class PoseRefiner:
             # centre and size turned to that end: every end gets the same starts, so the extra
             # one does not favour the detector's heading over the opposite one
             froms = [start.params] + ([with_heading(p0, turns[end])] if cfg.own_start else [])
+            if at_length is not None:
+                froms.append(with_heading(at_length, turns[end]))
             for params in froms:
                 coarse.append((align(image, template, params, rotation=order != 0,
                                      levels=COARSE), turns[end] == np.pi))
@@ -306,6 +315,17 @@ class PoseRefiner:
         return cls(templates_from_state(state), symmetry, config)
 
 
+def _at_length(p0: np.ndarray, template: Template, tolerance: float) -> np.ndarray | None:
+    """``p0`` ``(4,)`` rescaled about its centre to the part's labelled length, or ``None`` when
+    the template does not know it, ``tolerance`` is 0 or ``p0`` is already within it."""
+    if not tolerance or not template.length_px:
+        return None
+    ratio = template.length_px / (float(np.hypot(p0[0], p0[1])) * template.top_w)
+    if abs(ratio - 1.0) <= tolerance:
+        return None
+    return np.array([p0[0] * ratio, p0[1] * ratio, p0[2], p0[3]])
+
+
 class _ScaledImages:
     """A grey frame and its anti-aliased copies, one per scale bucket, made on first use."""
 
@@ -352,7 +372,8 @@ def templates_state(templates: list) -> dict:
                       "edges": torch.from_numpy(np.stack(t.edges)),
                       "w_intensity": torch.from_numpy(t.w_intensity),
                       "w_edges": torch.from_numpy(t.w_edges),
-                      "top_w": float(t.top_w), "top_h": float(t.top_h)})
+                      "top_w": float(t.top_w), "top_h": float(t.top_h),
+                      **({} if t.length_px is None else {"length_px": float(t.length_px)})})
     return {"version": STATE_VERSION, "templates": parts}
 
 
@@ -367,8 +388,10 @@ def templates_from_state(state: dict) -> list:
             continue
         arr = {k: np.asarray(p[k], dtype=np.float32) for k in
                ("intensity", "edges", "w_intensity", "w_edges")}
+        length = p.get("length_px")
         out.append(Template(list(arr["intensity"]), list(arr["edges"]), arr["w_intensity"],
-                            arr["w_edges"], float(p["top_w"]), float(p["top_h"])))
+                            arr["w_edges"], float(p["top_w"]), float(p["top_h"]),
+                            None if length is None else float(length)))
     return out
 
 

@@ -135,6 +135,7 @@ def learn_part_template(views: list[tuple[np.ndarray, np.ndarray]], cfg: Templat
         template = _views_mean([sample(ready[i], m, size) for i, m in zip(good, moved)],
                                face, whole, top_w, top_h, cfg.edge_weight)
         used = len(good)
+    template.length_px = float(np.median(obbs[:, 2]))
     return template, used
 
 

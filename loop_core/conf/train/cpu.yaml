@@ -8,8 +8,12 @@ lr_schedule: cosine
 warmup_steps: 50
 time_budget_min: 12
 val_max_frames: 100
+num_workers: 1            # one data-loading worker beside the step's two threads: the same batches,
+                          # an epoch of the demo 107 -> 87 s on a 2-core VM (BENCHMARKS.md)
 augment:
   paste_prob: 0.5         # copy-paste: +0.13 Hard mAP in 20 min (docs/detectors.md)
   background_prob: 0.3    # a sample's whole parts moved onto a new table (since 2026-12-20) ...
   background_tables: [clutter]   # ... a clutter table of its own seed: on the demo's unseen clutter
                           # scene +0.065 mAP, servo on clutter 69 of 72 against 64 (docs/detectors.md)
+  channel_gain: 0.05      # per-channel colour gain, sd (white balance, an instance's tint; since 2026-12-21)
+  grey_prob: 0.1          # a sample in grey: the servo missed tinted metal parts in colour and found them in grey

@@ -14,6 +14,7 @@ pose:                    # the pose stage (loop_core/pose, docs/pose.md): each d
   quarter_ratio: 1.5     # order-1/2 parts less elongated than this (top face length / width) also try
                          # the quarter turns (a near-square part's bin can be a quarter turn off); 0: never
   own_start: true        # also align from the detection's own pose (the search can prefer a wrong place nearby)
+  length_start: 0.05     # ... and from its centre at the part's labelled length when its box is off by more than this; 0: never
   min_ncc: 0.35          # a fit whose template correlation is lower has failed ...
   max_shift: 0.6         # ... or whose centre moved more than this fraction of the part's width
   max_scale: 1.35        # ... or whose size changed by more than this factor
