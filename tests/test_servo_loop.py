@@ -641,3 +641,46 @@ def test_miss_records_count_the_views_a_detector_has_the_target(tmp_path):
     path.write_text(json.dumps({"config": {"servo": {"tol_px": 4.0, "tol_deg": 5.0}},
                                 "runs": {"symmetric": [run, seen]}}))
     assert never_detected_runs(path) == [(3, "clip")]
+
+
+def _misfit_glue_detector(sim, refiner):
+    """A LOOP-like detector whose glue pose is 8 degrees off in every other view, with the low
+    template correlation of a fit stuck in a wrong optimum (the servo's glue in scene 7), and
+    right in the others."""
+    from loop_core.synth.parts import PART_NAMES
+
+    oracle = OracleDetector(OracleNoise(position_px=0.3, angle_deg=0.3), np.random.default_rng(0))
+    views = [0]
+
+    def predictor(images):
+        det = oracle(images[0], (sim.table.render(sim.camera)[1], sim.layout.parts,
+                                 np.ones(len(sim.layout))))
+        glue = det["cls"] == GLUE
+        wrong = views[0] % 2 == 1
+        views[0] += 1
+        det["obb"][glue, 4] += np.radians(8.0) if wrong else 0.0
+        det["pose_ncc"] = np.where(glue, 0.40 if wrong else 0.95, np.nan)
+        return [det]
+
+    return PredictorDetector(predictor, list(PART_NAMES), 0.1, refiner=refiner)
+
+
+def test_a_better_fit_from_the_track_replaces_a_detection_stuck_off(sim):
+    """Every other view's detection is 8 degrees off (beyond the 5-degree test): the camera
+    turns back and forth and never settles. With ``track_fit`` the pose stage's fit from the
+    last view's pose correlates better than those detections and replaces them: it converges."""
+    refiner = _glue_refiner(sim)
+    runs = {}
+    for track_fit in (False, True):
+        sim.reset(_start(sim, 0, 0.3))
+        cfg = ServoConfig(max_steps=30, verify=True, track_fit=track_fit)
+        runs[track_fit] = run_episode(sim, _misfit_glue_detector(sim, refiner), cfg, GLUE, 0)
+    assert not runs[False].converged and 5.0 not in runs[False].trace["source"]
+    fitted = runs[True]
+    assert fitted.success and fitted.right_heading, fitted.summary()
+    assert 5.0 in fitted.trace["source"]
+    # a detector without correlations (the baselines, the oracle) keeps its detections
+    sim.reset(_start(sim, 0, 0.3))
+    plain = run_episode(sim, _shy_glue_detector(sim, refiner),
+                        ServoConfig(max_steps=30, verify=True, track_fit=True), GLUE, 0)
+    assert 5.0 not in plain.trace["source"]

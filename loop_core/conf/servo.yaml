@@ -63,6 +63,9 @@ servo:
   verify: true            # a tracked target the detector misses: fit the model's pose stage from its
                           # predicted pose (its last table pose through the moved camera); an accepted
                           # fit is the view's observation (LOOP models with templates; false: a miss)
+  track_fit: true         # a tracked target the detector has: also fit the pose stage from its predicted
+                          # pose, and keep that fit when it correlates better than the detection's (a
+                          # detection's fit stuck in a wrong optimum made the camera turn back and forth)
   coast: true             # after a miss of a tracked target, move on its predicted pose (or, once that
                           # pose is aligned, turn by search_deg) instead of holding still
   find_after: 5           # before the first pick, after this many missed views, each further missed view

@@ -72,6 +72,14 @@ class PredictorDetector:
             return np.asarray(obb, dtype=np.float64)
         return None
 
+    def fit(self, image, obb, part: int):
+        """The pose stage's :class:`loop_core.pose.stage.Fit` of the part ``part`` (a simulator
+        class) from the pose ``obb`` ``(5,)`` px, or ``None`` (no template, no such class)."""
+        cls = self.model_class(part)
+        if self.refiner is None or cls is None:
+            return None
+        return self.refiner.fit_pose(image, obb, cls)
+
     def find(self, image, part: int, length_px: float, min_ncc: float) -> np.ndarray | None:
         """The part ``part`` (a simulator class) looked for over the whole ``image`` with the
         pose stage's template (:meth:`loop_core.pose.stage.PoseRefiner.find`), for when the

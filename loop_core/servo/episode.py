@@ -77,6 +77,12 @@ class ServoConfig:
     :param verify: when the detector misses a tracked target, fit the model's pose stage from
         the target's predicted pose (needs a detector with ``verify``, a LOOP model with
         templates; ignored otherwise).
+    :param track_fit: when the detector does have a tracked target, also fit the model's pose
+        stage from the target's predicted pose, and take that fit instead of the detection's
+        when it correlates better (needs a detector with ``verify``). The fit from a
+        detection can stop in a wrong optimum that the last view's pose does not: a glue stick
+        was fitted 7 degrees off in every other view (correlation 0.68 against 0.77), and the
+        camera turned back and forth between two headings until the step budget ran out.
     :param coast: after a miss of a tracked target, move on its predicted pose (the law's
         command for it, or, from the second miss in a row once that pose is aligned, a
         ``search_deg`` turn) instead of holding still: the next view shows the part elsewhere in
@@ -110,6 +116,7 @@ class ServoConfig:
     track_score: float = 0.0
     search_deg: float = 0.0
     verify: bool = False
+    track_fit: bool = False
     coast: bool = False
     find_after: int = -1
     find_ncc: float = 0.6
@@ -157,9 +164,10 @@ class Episode:
     ``true_theta`` (its true image heading), ``pose`` ``(T, 3)``, ``source`` (0: missed, 1:
     the detector's, 2: the pose stage's fit from the track's prediction, 3: the template found
     over the whole view before the first pick, ``find_after``; 4: the detector's in the view
-    looked at again in grey, ``grey_retry``); ``score`` and ``pose_ncc``: the picked detection's
-    score and template-fit correlation (``nan`` unless ``source`` is 1 or 4, and ``pose_ncc``
-    for a detector without fits).
+    looked at again in grey, ``grey_retry``; 5: the pose stage's fit from the track's prediction
+    that correlated better than the detection's own, ``track_fit``); ``score`` and
+    ``pose_ncc``: the picked detection's score and template-fit correlation (``nan`` unless
+    ``source`` is 1, 4 or 5, and ``pose_ncc`` for a detector without fits).
     """
 
     part: int | None
@@ -251,6 +259,22 @@ def predicted_obb(camera, track: np.ndarray) -> np.ndarray:
     return np.array([xy[0], xy[1], track[3], track[4], theta], dtype=np.float64)
 
 
+def _track_fit(detector, image, guess: np.ndarray, target_class: int, det: dict, i: int,
+               sim: EyeInHand) -> np.ndarray | None:
+    """The pose stage's fit from the track's prediction ``guess`` ``(5,)`` px, when it is in
+    view, accepted, and correlates better than the fit behind detection ``i`` of ``det`` (a
+    detection without a correlation, ``pose_ncc`` missing or ``nan``, is kept); else ``None``."""
+    if not _in_view(sim, guess):
+        return None
+    fit = detector.fit(image, guess, target_class)
+    if fit is None or not fit.ok:
+        return None
+    own = float(det["pose_ncc"][i]) if "pose_ncc" in det else float("nan")
+    if not np.isfinite(own) or fit.ncc <= own:
+        return None
+    return np.asarray(fit.obb, dtype=np.float64)
+
+
 def _in_view(sim: EyeInHand, obb: np.ndarray) -> bool:
     return bool(0 <= obb[0] < sim.base.width and 0 <= obb[1] < sim.base.height)
 
@@ -272,6 +296,7 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
     converged, estimate = False, None
     can_verify = cfg.verify and bool(getattr(detector, "can_verify", False))
     can_find = cfg.find_after >= 0 and bool(getattr(detector, "can_verify", False))
+    can_track_fit = cfg.track_fit and bool(getattr(detector, "can_verify", False))
     can_grey = cfg.grey_retry and not getattr(detector, "needs_truth", False)
     rows = {k: [] for k in ("e_t_px", "theta_obs", "e_theta", "true_e_t_px", "true_heading_deg",
                             "true_theta", "pose", "source", "score", "pose_ncc")}
@@ -292,6 +317,11 @@ def run_episode(sim: EyeInHand, detector, cfg: ServoConfig, target_class: int | 
         obs = None if i is None else np.asarray(det["obb"][i], dtype=np.float64)
         if i is not None and track is None:
             target_class = int(det["cls"][i])
+        if obs is not None and track is not None and can_track_fit:  # the track's own fit
+            better = _track_fit(detector, image, predicted_obb(camera, track), target_class,
+                                det, i, sim)
+            if better is not None:
+                obs, source = better, 5
         # where the track puts the target in this view (the part has not moved)
         guess = None if obs is not None or track is None else predicted_obb(camera, track)
         if guess is not None and can_verify and _in_view(sim, guess):  # the prediction, checked

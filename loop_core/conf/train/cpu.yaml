@@ -8,8 +8,6 @@ lr_schedule: cosine
 warmup_steps: 50
 time_budget_min: 12
 val_max_frames: 100
-num_workers: 1            # one data-loading worker beside the step's two threads: the same batches,
-                          # an epoch of the demo 107 -> 87 s on a 2-core VM (BENCHMARKS.md)
 augment:
   paste_prob: 0.5         # copy-paste: +0.13 Hard mAP in 20 min (docs/detectors.md)
   background_prob: 0.3    # a sample's whole parts moved onto a new table (since 2026-12-20) ...
