@@ -31,6 +31,9 @@ VARIANTS = {
     "drop": {"pose": {"enabled": True, "on_fail": "drop"}},
     # the ablation of ``own_start``: drop, aligned from the search's starts only (until 2026-12-20)
     "search_only": {"pose": {"enabled": True, "on_fail": "drop", "own_start": False}},
+    # the ablation of ``length_start``: drop, no start at the part's labelled length (until
+    # 2026-12-21)
+    "no_length_start": {"pose": {"enabled": True, "on_fail": "drop", "length_start": 0.0}},
 }
 POSE_FIGURES = ("flip_rate", "median_heading_deg", "median_centre_px", "mean_iou")
 
