@@ -60,10 +60,7 @@ class PredictorDetector:
         moved on the table and the camera's motion is known, so its pose in the new view is
         predicted well, and the template, not the prediction, decides whether it is there.
         """
-        cls = self.model_class(part)
-        if self.refiner is None or cls is None:
-            return None
-        fit = self.refiner.fit_pose(image, obb, cls)
+        fit = self.fit(image, obb, part)
         if fit is None:
             return None
         if fit.ok:

@@ -264,13 +264,11 @@ def _track_fit(detector, image, guess: np.ndarray, target_class: int, det: dict,
     """The pose stage's fit from the track's prediction ``guess`` ``(5,)`` px, when it is in
     view, accepted, and correlates better than the fit behind detection ``i`` of ``det`` (a
     detection without a correlation, ``pose_ncc`` missing or ``nan``, is kept); else ``None``."""
-    if not _in_view(sim, guess):
+    own = float(det["pose_ncc"][i]) if "pose_ncc" in det else float("nan")
+    if not np.isfinite(own) or not _in_view(sim, guess):
         return None
     fit = detector.fit(image, guess, target_class)
-    if fit is None or not fit.ok:
-        return None
-    own = float(det["pose_ncc"][i]) if "pose_ncc" in det else float("nan")
-    if not np.isfinite(own) or fit.ncc <= own:
+    if fit is None or not fit.ok or fit.ncc <= own:
         return None
     return np.asarray(fit.obb, dtype=np.float64)
 
