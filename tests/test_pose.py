@@ -461,3 +461,65 @@ def test_length_start_only_where_the_box_is_off():
     assert _at_length(p0, t, 0.0) is None
     t.length_px = None
     assert _at_length(p0, t, 0.05) is None
+
+
+def test_an_end_the_search_rules_out_is_still_aligned(monkeypatch, printed):
+    """A flipped detection whose right end the half-resolution search scores far below the
+    wrong one (the demo's battery at score 0.79: its right end correlated 0.83 at full
+    resolution against the flipped end's 0.58): that end is aligned from its search start all
+    the same, so the full-resolution fit decides and the heading comes back."""
+    from loop_core.pose import stage
+
+    tex, template, _ = printed
+    real_search = stage.search
+
+    def misled(image, tmpl, p0, headings, radius):
+        found = real_search(image, tmpl, p0, headings, radius)
+        block = len(found) // 2  # the second half of the headings: the opposite end (the right one)
+        for f in found[block:]:
+            f.score -= 0.5
+        return found
+
+    monkeypatch.setattr(stage, "search", misled)
+    true = np.array([160.0, 120.0, 90.0, 36.0, np.radians(40.0)])
+    img = render(tex, true, np.random.default_rng(5))
+    detection = true + np.array([1.0, -1.0, 0, 0, np.pi + np.radians(3.0)])
+    pred = {"obb": detection[None], "cls": np.array([0]), "score": np.array([0.9])}
+    out = PoseRefiner([template], [1], PoseConfig(quarter_ratio=0.0)).refine(img, pred)
+    assert len(out["score"]) == 1 and out["pose_ok"][0], out["pose_ncc"]
+    centre, heading, _ = errors(out["obb"][0], true)
+    assert heading < 1.0 and centre < 1.0, (centre, heading)
+
+
+def test_a_box_found_too_narrow_may_move_by_the_parts_own_width(printed):
+    """``max_shift`` is a fraction of the part's width, the larger of the detection's and the
+    fit's (the demo's battery box, 0.8 of its width and 21 px off, was refused with the
+    detection's width). Here a box at 0.8 of the part's size, 0.25 of its own width off: with
+    ``max_shift`` 0.22 the right fit moved more than 0.22 of the box's width (refused until
+    2026-12-21) and less than 0.22 of the part's."""
+    tex, template, _ = printed
+    true = np.array([160.0, 120.0, 90.0, 36.0, np.radians(-20.0)])
+    img = render(tex, true, np.random.default_rng(7))
+    box = true * np.array([1, 1, 0.8, 0.8, 1])
+    box[:2] += 0.25 * box[3] * np.array([-np.sin(true[4]), np.cos(true[4])])  # 7.2 px across
+    pred = {"obb": box[None], "cls": np.array([0]), "score": np.array([0.9])}
+    out = PoseRefiner([template], [1], PoseConfig(quarter_ratio=0.0, max_shift=0.22)
+                      ).refine(img, pred)
+    assert len(out["score"]) == 1 and out["pose_ok"][0], out["pose_ncc"]
+    centre, heading, _ = errors(out["obb"][0], true)
+    assert heading < 1.0 and centre < 1.0, (centre, heading)
+
+
+def test_every_detection_the_wrapper_keeps_is_refined_by_default(printed):
+    """The default ``min_score`` is 0: a detection at score 0.015 (over the wrapper's 0.01) with
+    the detector's flipped heading comes back refined, not with that heading (on the demo's
+    Hard scene such detections were half of the flips while ``min_score`` was 0.02)."""
+    assert PoseConfig().min_score == 0.0
+    tex, template, _ = printed
+    true = np.array([150.0, 115.0, 90.0, 36.0, np.radians(70.0)])
+    img = render(tex, true, np.random.default_rng(9))
+    detection = true + np.array([0.5, 1.0, 0, 0, np.pi])
+    pred = {"obb": detection[None], "cls": np.array([0]), "score": np.array([0.015])}
+    out = PoseRefiner([template], [1]).refine(img, pred)
+    assert out["pose_ok"][0]
+    assert errors(out["obb"][0], true)[1] < 1.0

@@ -58,8 +58,9 @@ class PoseConfig:
     :param search_radius: translation search radius, in part widths.
     :param heading_prior: correlation that a start at the edge of ``search_deg`` gives up
         against one at the detector's heading (quadratic in between).
-    :param end_margin: both ends are aligned unless the search scores one this much below the
-        other (the final choice between them is made at full resolution).
+    :param end_margin: every end is aligned from the search's start; an end that the search
+        scores this much below the best one gets that start only (not the own and length
+        starts). The final choice between the ends is made at full resolution.
     :param own_start: also align each end from the detection's own centre and size (turned to
         that end), and keep that fit when it correlates best (the search scores places at half
         resolution by another measure, and can prefer a wrong place near a part to a pose that
@@ -70,8 +71,8 @@ class PoseConfig:
         the weak direction of a long, self-similar part: from a box 14% short, the fit can
         slide along a screwdriver's shaft to a wrong place that still correlates well.
     :param min_ncc: a fit whose correlation is lower has failed.
-    :param max_shift: a fit whose centre moved more than this fraction of the part's width has
-        failed.
+    :param max_shift: a fit whose centre moved more than this fraction of the part's width (the
+        larger of the detection's and the fit's) has failed.
     :param max_scale: a fit whose size changed by more than this factor (either way) has failed.
     :param on_fail: ``keep`` (the detector's pose), ``lower`` (score times ``fail_score``) or
         ``drop`` the detection.
@@ -82,7 +83,7 @@ class PoseConfig:
     """
 
     enabled: bool = True
-    min_score: float = 0.02
+    min_score: float = 0.0
     flip: bool = True
     quarter_ratio: float = 1.5
     search_deg: tuple = (-20.0, -15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0, 20.0)
@@ -209,14 +210,19 @@ class PoseRefiner:
         at_length = _at_length(p0, template, cfg.length_start)
         coarse = []
         for end, start in enumerate(starts):
-            if start.score < top - cfg.end_margin:
-                continue
-            # each end from the search's best place and (own_start) from the detection's own
-            # centre and size turned to that end: every end gets the same starts, so the extra
-            # one does not favour the detector's heading over the opposite one
-            froms = [start.params] + ([with_heading(p0, turns[end])] if cfg.own_start else [])
-            if at_length is not None:
-                froms.append(with_heading(at_length, turns[end]))
+            # every end from the search's best place, and (own_start, length_start) from the
+            # detection's own centre and size turned to that end: every end gets the same
+            # starts, so the extra ones do not favour the detector's heading over the opposite
+            # one. An end that the search scores end_margin below the best gets its search
+            # start only (until 2026-12-21 none: the half-resolution search once ruled out the
+            # right end of a battery found at score 0.79, which correlated 0.25 better at full
+            # resolution, and the flipped pose was kept)
+            froms = [start.params]
+            if start.score >= top - cfg.end_margin:
+                if cfg.own_start:
+                    froms.append(with_heading(p0, turns[end]))
+                if at_length is not None:
+                    froms.append(with_heading(at_length, turns[end]))
             for params in froms:
                 coarse.append((align(image, template, params, rotation=order != 0,
                                      levels=COARSE), turns[end] == np.pi))
@@ -236,8 +242,11 @@ class PoseRefiner:
         # at least as well as the detector's pose does (to NOT_WORSE: a pose that is already
         # exact, e.g. a tracker's prediction, is not refused for a rounding-level difference)
         before = correlation(template, sample(image, p0, template.size))[0]
+        # the part's width is the larger of the detection's and the fit's: a box found too small
+        # (a battery at 0.8 of its width, 21 px off) must not refuse the right pose for that
+        width = max(float(obb[3]), float(refined[3]), 1.0)
         ok = (result.ncc >= cfg.min_ncc and result.ncc >= before - NOT_WORSE
-              and shift <= cfg.max_shift * max(obb[3], 1.0)
+              and shift <= cfg.max_shift * width
               and 1.0 / cfg.max_scale <= ratio <= cfg.max_scale)
         return Fit(refined, float(result.ncc), bool(ok), bool(flipped), float(before))
 

@@ -9,7 +9,7 @@ u2o: ${codec.u2o}        # lsq (both AABB extents) or paper (leftmost vertex)
 score: max               # max: the kept detection's score; noisy_or: 1 - prod(1 - s) over it and its neighbours
 pose:                    # the pose stage (loop_core/pose, docs/pose.md): each detection aligned to its part's template
   enabled: true          # templates are learnt by `loop train` from the training labels and saved with the model
-  min_score: 0.02        # detections scoring less are passed through unrefined
+  min_score: 0.0         # detections scoring less are passed through unrefined (0: all that the wrapper keeps)
   flip: true             # order-1 parts: also try the opposite heading (no heading stays flipped)
   quarter_ratio: 1.5     # order-1/2 parts less elongated than this (top face length / width) also try
                          # the quarter turns (a near-square part's bin can be a quarter turn off); 0: never
