@@ -523,3 +523,30 @@ def test_every_detection_the_wrapper_keeps_is_refined_by_default(printed):
     out = PoseRefiner([template], [1]).refine(img, pred)
     assert out["pose_ok"][0]
     assert errors(out["obb"][0], true)[1] < 1.0
+
+
+def test_a_ruled_out_end_must_win_by_the_lead(monkeypatch, printed):
+    """``ruled_out_lead``: the fit of an end the search ruled out wins only by that lead. With
+    the right end ruled out as above, the default lead (0.05) lets its far better fit win; a lead
+    no fit can reach keeps the end the search kept (the detector's flipped one)."""
+    from loop_core.pose import stage
+
+    tex, template, _ = printed
+    real_search = stage.search
+
+    def misled(image, tmpl, p0, headings, radius):
+        found = real_search(image, tmpl, p0, headings, radius)
+        for f in found[len(found) // 2:]:  # the opposite end, the right one here
+            f.score -= 0.5
+        return found
+
+    monkeypatch.setattr(stage, "search", misled)
+    true = np.array([160.0, 120.0, 90.0, 36.0, np.radians(40.0)])
+    img = render(tex, true, np.random.default_rng(5))
+    detection = true + np.array([1.0, -1.0, 0, 0, np.pi + np.radians(3.0)])
+    assert PoseConfig().ruled_out_lead == 0.05
+    for lead, right in ((0.05, True), (2.0, False)):
+        refiner = PoseRefiner([template], [1], PoseConfig(quarter_ratio=0.0, ruled_out_lead=lead,
+                                                          on_fail="keep"))
+        fit = refiner.fit_pose(img, detection, 0)
+        assert (errors(fit.obb, true)[1] < 1.0) is right, (lead, fit)

@@ -61,6 +61,11 @@ class PoseConfig:
     :param end_margin: every end is aligned from the search's start; an end that the search
         scores this much below the best one gets that start only (not the own and length
         starts). The final choice between the ends is made at full resolution.
+    :param ruled_out_lead: the fit of an end that the search ruled out (``end_margin``) wins
+        only when it correlates this much better than the best fit of the other ends (0: the
+        best correlation wins, whichever end it is). The search's verdict is evidence too: a
+        near-symmetric, untextured part can correlate as well at its other end in one view
+        (the servo's artifact_black in scene 1, 0.39 against 0.39-0.43).
     :param own_start: also align each end from the detection's own centre and size (turned to
         that end), and keep that fit when it correlates best (the search scores places at half
         resolution by another measure, and can prefer a wrong place near a part to a pose that
@@ -89,6 +94,7 @@ class PoseConfig:
     search_deg: tuple = (-20.0, -15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0, 20.0)
     search_radius: float = 0.6
     end_margin: float = 0.2
+    ruled_out_lead: float = 0.05
     own_start: bool = True
     length_start: float = 0.05
     heading_prior: float = 0.1
@@ -218,21 +224,25 @@ class PoseRefiner:
             # right end of a battery found at score 0.79, which correlated 0.25 better at full
             # resolution, and the flipped pose was kept)
             froms = [start.params]
-            if start.score >= top - cfg.end_margin:
+            ruled_out = start.score < top - cfg.end_margin
+            if not ruled_out:
                 if cfg.own_start:
                     froms.append(with_heading(p0, turns[end]))
                 if at_length is not None:
                     froms.append(with_heading(at_length, turns[end]))
             for params in froms:
                 coarse.append((align(image, template, params, rotation=order != 0,
-                                     levels=COARSE), turns[end] == np.pi))
-        # starts that the coarse level brought to one pose are finished once (the best of them)
-        best = None
-        for first, flipped in distinct_poses(coarse):
+                                     levels=COARSE), (turns[end] == np.pi, ruled_out)))
+        # starts that the coarse level brought to one pose are finished once (the best of them);
+        # the best fit of the ends the search kept and of those it ruled out, kept apart
+        best = {False: None, True: None}
+        for first, (flipped, ruled_out) in distinct_poses(coarse):
             result = align(image, template, first.params, rotation=order != 0, levels=FINISH)
-            if best is None or result.ncc > best[0].ncc:
-                best = (result, flipped)
-        result, flipped = best
+            if best[ruled_out] is None or result.ncc > best[ruled_out][0].ncc:
+                best[ruled_out] = (result, flipped)
+        kept, ruled = best[False], best[True]  # the search's best end is never ruled out
+        wins = ruled is not None and ruled[0].ncc > kept[0].ncc + cfg.ruled_out_lead
+        result, flipped = ruled if wins else kept
         refined = obb_from_params(result.params, template.top_w, template.top_h)
         if order == 0:
             refined[4] = obb[4]

@@ -15,6 +15,8 @@ pose:                    # the pose stage (loop_core/pose, docs/pose.md): each d
                          # the quarter turns (a near-square part's bin can be a quarter turn off); 0: never
   own_start: true        # also align from the detection's own pose (the search can prefer a wrong place nearby)
   length_start: 0.05     # ... and from its centre at the part's labelled length when its box is off by more than this; 0: never
+  end_margin: 0.2        # an end the search scores this much below the best gets its search start only ...
+  ruled_out_lead: 0.05   # ... and its fit wins only when it correlates this much better than the others
   min_ncc: 0.35          # a fit whose template correlation is lower has failed ...
   max_shift: 0.6         # ... or whose centre moved more than this fraction of the part's width
   max_scale: 1.35        # ... or whose size changed by more than this factor
