@@ -463,27 +463,33 @@ def test_length_start_only_where_the_box_is_off():
     assert _at_length(p0, t, 0.05) is None
 
 
-def test_an_end_the_search_rules_out_is_still_aligned(monkeypatch, printed):
-    """A flipped detection whose right end the half-resolution search scores far below the
-    wrong one (the demo's battery at score 0.79: its right end correlated 0.83 at full
-    resolution against the flipped end's 0.58): that end is aligned from its search start all
-    the same, so the full-resolution fit decides and the heading comes back."""
+def flipped_with_right_end_ruled_out(monkeypatch, tex):
+    """``(true obb, image, detection)``: a flipped detection of ``tex`` whose right end (the
+    opposite of the detector's, the second half of the searched headings) the search scores
+    0.5 lower than it is, so ``end_margin`` rules it out."""
     from loop_core.pose import stage
 
-    tex, template, _ = printed
     real_search = stage.search
 
     def misled(image, tmpl, p0, headings, radius):
         found = real_search(image, tmpl, p0, headings, radius)
-        block = len(found) // 2  # the second half of the headings: the opposite end (the right one)
-        for f in found[block:]:
+        for f in found[len(found) // 2:]:
             f.score -= 0.5
         return found
 
     monkeypatch.setattr(stage, "search", misled)
     true = np.array([160.0, 120.0, 90.0, 36.0, np.radians(40.0)])
     img = render(tex, true, np.random.default_rng(5))
-    detection = true + np.array([1.0, -1.0, 0, 0, np.pi + np.radians(3.0)])
+    return true, img, true + np.array([1.0, -1.0, 0, 0, np.pi + np.radians(3.0)])
+
+
+def test_an_end_the_search_rules_out_is_still_aligned(monkeypatch, printed):
+    """A flipped detection whose right end the half-resolution search scores far below the
+    wrong one (the demo's battery at score 0.79: its right end correlated 0.83 at full
+    resolution against the flipped end's 0.58): that end is aligned from its search start all
+    the same, so the full-resolution fit decides and the heading comes back."""
+    tex, template, _ = printed
+    true, img, detection = flipped_with_right_end_ruled_out(monkeypatch, tex)
     pred = {"obb": detection[None], "cls": np.array([0]), "score": np.array([0.9])}
     out = PoseRefiner([template], [1], PoseConfig(quarter_ratio=0.0)).refine(img, pred)
     assert len(out["score"]) == 1 and out["pose_ok"][0], out["pose_ncc"]
@@ -529,21 +535,8 @@ def test_a_ruled_out_end_must_win_by_the_lead(monkeypatch, printed):
     """``ruled_out_lead``: the fit of an end the search ruled out wins only by that lead. With
     the right end ruled out as above, the default lead (0.05) lets its far better fit win; a lead
     no fit can reach keeps the end the search kept (the detector's flipped one)."""
-    from loop_core.pose import stage
-
     tex, template, _ = printed
-    real_search = stage.search
-
-    def misled(image, tmpl, p0, headings, radius):
-        found = real_search(image, tmpl, p0, headings, radius)
-        for f in found[len(found) // 2:]:  # the opposite end, the right one here
-            f.score -= 0.5
-        return found
-
-    monkeypatch.setattr(stage, "search", misled)
-    true = np.array([160.0, 120.0, 90.0, 36.0, np.radians(40.0)])
-    img = render(tex, true, np.random.default_rng(5))
-    detection = true + np.array([1.0, -1.0, 0, 0, np.pi + np.radians(3.0)])
+    true, img, detection = flipped_with_right_end_ruled_out(monkeypatch, tex)
     assert PoseConfig().ruled_out_lead == 0.05
     for lead, right in ((0.05, True), (2.0, False)):
         refiner = PoseRefiner([template], [1], PoseConfig(quarter_ratio=0.0, ruled_out_lead=lead,
