@@ -18,6 +18,7 @@ tensors and record the device in ``meta["trained_on"]``.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
@@ -58,7 +59,16 @@ class TrainConfig:
     :param lr_schedule: ``constant`` or ``cosine`` (decays to ``lr * min_lr_factor``; with a
         time budget, the decay follows the elapsed fraction of the budget).
     :param warmup_steps: linear warm-up steps at the start.
-    :param batch_size: images per step (per process when distributed).
+    :param batch_size: images per step: per process under ``torchrun``; in all with
+        ``processes`` (split over them).
+    :param processes: CPU data parallelism without ``torchrun``: this many training processes on
+        one machine (``torch.distributed``, gloo), each loading its own share of every batch
+        (``batch_size / processes`` images) on ``CPUs / processes`` threads. On a 2-core CPU
+        two processes of one thread train about 1.25x faster than one of two threads, which
+        spends a core idle while it loads its samples (BENCHMARKS.md). The batches' images are
+        those of a one-process run split over the processes in another order
+        (``DistributedSampler``), and the batch norm sees each process's share: another model of
+        the same recipe, reproducible for a given number of processes. 1: one process.
     :param time_budget_min: stop after this many minutes of training (None: no limit).
     :param schedule_on: what the cosine decay follows: ``time`` (the elapsed fraction of
         ``time_budget_min`` when it is set, else the steps) or ``steps`` (the step fraction of
@@ -87,6 +97,7 @@ class TrainConfig:
     min_lr_factor: float = 0.05
     warmup_steps: int = 0
     batch_size: int = 8
+    processes: int = 1
     time_budget_min: float | None = None
     schedule_on: str = "time"
     val_fraction: float = 0.2
@@ -126,7 +137,8 @@ class TrainConfig:
         def is_num(v):
             return is_int(v) or (isinstance(v, (float, np.floating)) and math.isfinite(v))
 
-        for key, low in (("epochs", 1), ("batch_size", 1), ("freeze_backbone_epochs", 0),
+        for key, low in (("epochs", 1), ("batch_size", 1), ("processes", 1),
+                         ("freeze_backbone_epochs", 0),
                          ("warmup_steps", 0), ("val_max_frames", 1)):
             if not is_int(getattr(self, key)) or getattr(self, key) < low:
                 bad(key, f"a whole number >= {low}")
@@ -136,6 +148,9 @@ class TrainConfig:
                 bad(key, "a finite number >= 0")
         if not self.lr > 0:
             bad("lr", "a positive number, e.g. 1e-3")
+        if self.batch_size % self.processes:
+            bad("batch_size", f"a multiple of train.processes={self.processes} (each process "
+                              f"loads an equal share of a batch)")
         if not self.val_fraction < 1:
             bad("val_fraction", "a fraction in [0, 1), e.g. 0.2 (0: no validation)")
         if not 0 <= self.visibility_threshold <= 1 or not self.min_lr_factor <= 1:
@@ -455,6 +470,9 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
     """
     from tqdm.auto import tqdm
 
+    if cfg.processes > 1 and int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return _fit_processes(model, wrapper, dataset, cfg, out_dir, meta, seed, resume, progress,
+                              log, extras, device)
     device = training_device(device)
     rank, world = distributed_setup(device)
     amp = devices.resolve_amp(cfg.amp, device)
@@ -570,7 +588,10 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
                 sums[k] = sums.get(k, 0.0) + v
             bar.update(1)
             bar.set_postfix(loss=f"{values[0]:.3f}", lr=f"{cfg.lr * factor:.1e}")
-            if state.elapsed_s + time.perf_counter() - started > budget_s:
+            over = state.elapsed_s + time.perf_counter() - started > budget_s
+            if world > 1:  # the ranks stop together, or one would wait for the other for ever
+                over = _any_rank(over, device)
+            if over:
                 out_of_time = True
                 break
         bar.close()
@@ -592,13 +613,14 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
         state.epoch = epoch + 1
         batches = max(1, -(-seen // cfg.batch_size))
         record = {"epoch": state.epoch, "steps": state.step, "elapsed_s": round(state.elapsed_s, 1),
-                  "images_per_s": round(seen / max(epoch_s, 1e-9), 2),
+                  "images_per_s": round(seen * world / max(epoch_s, 1e-9), 2),  # all ranks'
                   "losses": {k: v / batches for k, v in sums.items()}}
         if device.type == "cuda":
             record["gpu_mem_mib"] = devices.peak_memory_mib(device)
         if rank == 0:
             if val_items:
-                result = validate(model, wrapper, dataset, val_items, cfg.visibility_threshold)
+                with _validation_threads(device, world):
+                    result = validate(model, wrapper, dataset, val_items, cfg.visibility_threshold)
                 if result["mAP"] is not None:  # None when no validation frame has a part
                     record["val_mAP"] = float(result["mAP"])
                     _store_score_threshold(meta, record, result)
@@ -621,6 +643,90 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
 
         dist.barrier()
     return state
+
+
+@contextlib.contextmanager
+def _validation_threads(device: torch.device, world: int):
+    """Rank 0 validates on the threads of every rank of this node: the others wait for it."""
+    local = int(os.environ.get("LOCAL_WORLD_SIZE", world))
+    threads = torch.get_num_threads()
+    if device.type == "cpu" and local > 1:
+        torch.set_num_threads(threads * local)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _any_rank(flag: bool, device: torch.device) -> bool:
+    """Whether ``flag`` is set on any rank (one tiny all-reduce)."""
+    import torch.distributed as dist
+
+    value = torch.tensor([1.0 if flag else 0.0], device=device)
+    dist.all_reduce(value, op=dist.ReduceOp.MAX)
+    return bool(value.item() > 0)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _fit_processes(model, wrapper, dataset, cfg: TrainConfig, out_dir, meta, seed, resume,
+                   progress, log, extras, device) -> TrainState:
+    """:func:`fit` in ``cfg.processes`` processes on this machine's CPU (``train.processes``).
+
+    Each process is a rank of a gloo group, as under ``torchrun``, started fresh (``spawn``:
+    OpenCV's thread pool does not survive a fork), on ``CPUs / processes`` torch and OpenCV
+    threads, with ``batch_size / processes`` images per step; rank 0 validates, writes the
+    checkpoints and reports. This process waits for them and returns rank 0's final state.
+    """
+    import pickle
+
+    import torch.multiprocessing as mp
+
+    spec = devices.parse(device) if device is not None else devices.default_spec()
+    if spec != "cpu" and (spec != "auto" or torch.cuda.is_available()):
+        raise ConfigError(f"train.processes={cfg.processes} trains on the CPU (device={spec}); "
+                          f"for several GPUs use torchrun --nproc-per-node N (docs/gpu.md)")
+    n = cfg.processes
+    share = TrainConfig(**{**asdict(cfg), "processes": 1, "batch_size": cfg.batch_size // n})
+    threads = max(1, (os.cpu_count() or n) // n)
+    try:
+        pickle.dumps(log)
+    except Exception:  # a closure: the ranks print instead
+        log = print
+    context = mp.get_context("spawn")
+    queue = context.SimpleQueue()
+    log(f"training in {n} processes of {threads} thread(s), {share.batch_size} images per "
+        f"process and step (train.processes)")
+    mp.start_processes(_rank_main, nprocs=n, join=True, start_method="spawn",
+                       args=(n, _free_port(), threads, queue, model, wrapper, dataset, share,
+                             str(out_dir), meta, seed, resume, progress, log, extras))
+    return TrainState(**queue.get())
+
+
+def _rank_main(rank: int, world: int, port: int, threads: int, queue, model, wrapper, dataset,
+               cfg, out_dir, meta, seed, resume, progress, log, extras) -> None:
+    """One process of :func:`_fit_processes`."""
+    import torch.distributed as dist
+
+    os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "RANK": str(rank),
+                       "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank),
+                       "LOCAL_WORLD_SIZE": str(world)})
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
+    try:
+        state = fit(model, wrapper, dataset, cfg, out_dir, meta, seed=seed, resume=resume,
+                    progress=progress, log=log, extras=extras, device="cpu")
+        if rank == 0:
+            queue.put(asdict(state))
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
 
 
 def build_training(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cfg):

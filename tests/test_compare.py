@@ -100,6 +100,8 @@ def test_reduced_compare_end_to_end(tmp_path):
             f"dataset.root={tmp_path / 'data'}", "progress=false"]
     run = subprocess.run(args, capture_output=True, text=True, timeout=1800)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    # on this 2-core machine the baselines are evaluated beside the LOOP models (baselines_beside)
+    assert "in a second process beside the LOOP models' evaluation" in run.stdout
     report = out / "report"
     for name in ("table1_simple.md", "table1_simple.tex", "table1_simple.csv", "table2_hard.md",
                  "table3_map.md", "pr_steps_simple.png", "pr_parts_hard.png", "labels.md",
@@ -125,6 +127,22 @@ def test_reduced_compare_end_to_end(tmp_path):
 
 def _quiet(*_):
     pass
+
+
+def test_baselines_beside_is_on_with_a_second_core_and_checked(monkeypatch):
+    from omegaconf import OmegaConf
+
+    from loop_core.compare import _beside
+    from loop_core.errors import ConfigError
+
+    monkeypatch.setattr("os.cpu_count", lambda: 1)
+    assert not _beside(OmegaConf.create({"baselines_beside": "auto"}))
+    assert _beside(OmegaConf.create({"baselines_beside": True}))
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    assert _beside(OmegaConf.create({"baselines_beside": "auto"}))
+    assert not _beside(OmegaConf.create({"baselines_beside": False}))
+    with pytest.raises(ConfigError, match="baselines_beside='yes'"):
+        _beside(OmegaConf.create({"baselines_beside": "yes"}))
 
 
 def test_a_cell_is_reused_only_with_the_same_inputs(tmp_path):

@@ -17,6 +17,7 @@ finished and ``rerun=[cell]`` redoes one cell alone:
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -28,6 +29,7 @@ import numpy as np
 from loop_core.compare.method import Method
 from loop_core.data.formats import native
 from loop_core.data.model import Dataset
+from loop_core.errors import ConfigError
 from loop_core.io import atomic_write_json
 from loop_core.model_io import to_plain
 
@@ -371,7 +373,7 @@ def _forget_other_data(out: Path, root: Path, log) -> None:
 def run(cfg, log: Callable[[str], None] = print) -> dict:
     """Run (or resume) the comparison described by ``cfg`` (``conf/compare.yaml``)."""
     from loop_core.cells import Cells, dataset_fingerprint
-    from loop_core.methods import baseline_predictor, first_frames, loop_predictor
+    from loop_core.methods import loop_predictor
 
     if cfg.get("gather"):
         return gather(cfg, log)
@@ -401,45 +403,128 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
     labels = cells.run("labels", lambda: label_training_scenes(dataset, out, cfg, log),
                        label_inputs(cfg, train_data), kind="labels",
                        outputs=[out / "labels", out / "first_frames", out / "videos"])
-    evals = {}
+    # The LOOP models first, then their evaluations with the baselines' beside them on the free
+    # cores (``baselines_beside``): a model's evaluation holds about one core (its pose stage).
+    trained_models, evals = [], {}
     for method in plan.typed():
+        if not method.is_loop:
+            continue
         name = method.id
         mdir = out / "methods" / name
-        if method.is_loop:
-            step, synthetic, det_name = method.step, method.synthetic, method.detector
-            detector = dict(detectors)[det_name]
-            if synthetic:
-                stitched = cells.run("stitched", lambda: stitched_variant(dataset, out, cfg, log),
-                                     stitched_inputs(cfg, train_data), kind="stitched",
-                                     outputs=[out / "stitched"])
-                root, data = stitched["dataset"], {"upstream": {"stitched": stitched["id"]}}
-            elif cfg.train_on == "auto_labels":
-                root, data = labels["dataset"], {"upstream": {"labels": labels["id"]}}
-            else:
-                root, data = str(dataset.root), {"ground_truth": train_data}
-            trained = cells.run(
-                name, lambda: train_cell(root, mdir, step, cfg, log, detector),
-                {"upstream": data.pop("upstream", {}), **train_inputs(cfg, detector, step, data)},
-                kind="train", outputs=[mdir], ignore=train_ignored(cfg))
+        step, synthetic, det_name = method.step, method.synthetic, method.detector
+        detector = dict(detectors)[det_name]
+        if synthetic:
+            stitched = cells.run("stitched", lambda: stitched_variant(dataset, out, cfg, log),
+                                 stitched_inputs(cfg, train_data), kind="stitched",
+                                 outputs=[out / "stitched"])
+            root, data = stitched["dataset"], {"upstream": {"stitched": stitched["id"]}}
+        elif cfg.train_on == "auto_labels":
+            root, data = labels["dataset"], {"upstream": {"labels": labels["id"]}}
+        else:
+            root, data = str(dataset.root), {"ground_truth": train_data}
+        trained = cells.run(
+            name, lambda: train_cell(root, mdir, step, cfg, log, detector),
+            {"upstream": data.pop("upstream", {}), **train_inputs(cfg, detector, step, data)},
+            kind="train", outputs=[mdir], ignore=train_ignored(cfg))
+        trained_models.append((method, trained, detector))
+    baselines = [m.id for m in plan.typed() if not m.is_loop]
+    beside = None
+    if baselines and trained_models and _beside(cfg):
+        beside = start_beside(cfg, baselines, dataset, train_scenes, train_data, held_data, log)
+    try:
+        for method, trained, detector in trained_models:
+            name, mdir = method.id, out / "methods" / method.id
             make = lambda: loop_predictor(trained["checkpoint"], wrapper_overrides=cfg.wrapper)[0]  # noqa: E731
             what = {"upstream": {name: trained["id"]}, "wrapper": to_plain(cfg.wrapper)}
             outputs = [mdir / "results.json", *(mdir / f"predictions_{s}.json" for s in SCENES)]
-        else:
-            fit = first_frames(dataset, train_scenes, cfg.visibility_threshold)
-            make = lambda: baseline_predictor(name, None, fit, cache=mdir / "templates.pkl")  # noqa: E731
-            what = {"method": name, "plugin": plugin_version(name), "fit": train_data,
-                    "seed": int(cfg.seed)}
-            outputs = [mdir]
-        evals[name] = cells.run(f"eval_{name}", lambda: eval_cell(make(), dataset, mdir, name, cfg),
-                                eval_inputs(cfg, held_data, **what), kind="eval", outputs=outputs)
-        evals[name] = {**evals[name], "dir": str(mdir)}
-        if method.is_loop:
-            evals[name] = {**evals[name], "train": {k: trained.get(k) for k in
-                                                    ("train_minutes", "epochs", "checkpoint")},
-                           "detector": det_name or _detector_label(detector)}
+            evals[name] = cells.run(f"eval_{name}", lambda: eval_cell(make(), dataset, mdir, name, cfg),
+                                    eval_inputs(cfg, held_data, **what), kind="eval", outputs=outputs)
+            evals[name] = {**evals[name], "dir": str(mdir),
+                           "train": {k: trained.get(k) for k in
+                                     ("train_minutes", "epochs", "checkpoint")},
+                           "detector": method.detector or _detector_label(detector)}
+        if beside is not None:
+            evals.update(beside.result())
+    finally:
+        if beside is not None:
+            beside.shutdown(wait=True, cancel_futures=True)
+    for name in baselines:
+        if name not in evals:
+            evals[name] = baseline_cell(cells, cfg, dataset, name, train_scenes, train_data,
+                                        held_data)
+    evals = {m.id: evals[m.id] for m in plan.typed()}
     from loop_core.compare_report import write_compare_report
 
     return write_compare_report(out, dataset, plan, labels, evals, cfg, log)
+
+
+def baseline_cell(cells, cfg, dataset: Dataset, name: str, train_scenes, train_data: dict,
+                  held_data: dict) -> dict:
+    """The evaluation cell of baseline ``name`` (fitted on the training scenes' first frames)."""
+    from loop_core.methods import baseline_predictor, first_frames
+
+    mdir = Path(cfg.out) / "methods" / name
+    fit = first_frames(dataset, train_scenes, cfg.visibility_threshold)
+    make = lambda: baseline_predictor(name, None, fit, cache=mdir / "templates.pkl")  # noqa: E731
+    what = {"method": name, "plugin": plugin_version(name), "fit": train_data,
+            "seed": int(cfg.seed)}
+    record = cells.run(f"eval_{name}", lambda: eval_cell(make(), dataset, mdir, name, cfg),
+                       eval_inputs(cfg, held_data, **what), kind="eval", outputs=[mdir])
+    return {**record, "dir": str(mdir)}
+
+
+def _beside(cfg) -> bool:
+    """``baselines_beside``: ``auto`` is on where the machine has a second core."""
+    value = cfg.get("baselines_beside", "auto")
+    if value == "auto":
+        return (os.cpu_count() or 1) >= 2
+    if not isinstance(value, bool):
+        raise ConfigError(f"baselines_beside={value!r}: expected auto, true or false")
+    return value
+
+
+def start_beside(cfg, names, dataset, train_scenes, train_data, held_data, log):
+    """The baselines' evaluation cells in one more process (started fresh, one thread), while
+    this one evaluates the LOOP models; ``.result()`` gives their records by name."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    log(f"evaluating {', '.join(names)} in a second process beside the LOOP models' evaluation "
+        f"(baselines_beside; one thread: its ms/frame are those of one core)")
+    from omegaconf import OmegaConf
+
+    plain_cfg = OmegaConf.to_container(cfg, resolve=True)  # the worker has no Hydra resolvers
+    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+    future = pool.submit(_beside_worker, plain_cfg, list(names), dataset, list(train_scenes),
+                         train_data, held_data)
+
+    class Beside:
+        def result(self):
+            return future.result()
+
+        def shutdown(self, **kwargs):
+            pool.shutdown(**kwargs)
+
+    return Beside()
+
+
+def _beside_worker(plain_cfg: dict, names, dataset, train_scenes, train_data, held_data) -> dict:
+    import cv2
+    import torch
+    from omegaconf import OmegaConf
+
+    from loop_core.cells import Cells
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+    # one progress bar on the terminal: the LOOP models'
+    cfg = OmegaConf.create({**plain_cfg, "progress": False})
+    rerun = [str(n) for n in cfg.rerun or []]
+    rerun += [f"eval_{n}" for n in rerun if not n.startswith("eval_") and n not in ("labels", "stitched")]
+    cells = Cells(Path(cfg.out), rerun, print, on_change=str(cfg.get("on_change", "auto")),
+                  out_hint=str(cfg.out))
+    return {name: baseline_cell(cells, cfg, dataset, name, train_scenes, train_data, held_data)
+            for name in names}
 
 
 def _detector_label(detector) -> str:

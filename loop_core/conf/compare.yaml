@@ -26,6 +26,9 @@ baselines: [sift, bold]
 train_on: auto_labels           # auto_labels: labels propagated from each scene's first frame (the
                                 # paper); ground_truth: the generator's exact labels (an upper bound)
 only: null                      # run only these cells/methods, e.g. [loop_10, sift]
+baselines_beside: auto          # evaluate the baselines in a second process while the LOOP models
+                                # are evaluated (they hold about one core each); auto: where the
+                                # machine has two cores or more. Their ms/frame are then one core's
 rerun: null                     # redo these cells, e.g. [loop_10] (its evaluation follows)
 gather: null                    # DIR or [DIR, ...]: no new cells; one report in `out` from finished
                                 # comparisons, or folders of them (the jobs of `-m detector=a,b
