@@ -18,7 +18,6 @@ tensors and record the device in ``meta["trained_on"]``.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import json
 import math
@@ -440,13 +439,30 @@ def _lr_factor(cfg: TrainConfig, state: TrainState, total_steps: int) -> float:
 
 
 def validate(model, wrapper: LoopWrapper, dataset: Dataset, items, visibility_threshold: float,
-             batch_size: int = 8) -> dict:
-    """mAP (and the full result) of the model on frames ``items`` of ``dataset``."""
+             batch_size: int = 8, rank: int = 0, world: int = 1) -> dict | None:
+    """mAP (and the full result) of the model on frames ``items`` of ``dataset``.
+
+    With ``world`` > 1 (a rank of a process group, every rank calling), each rank predicts every
+    ``world``-th frame with rank 0's batch-norm statistics and weights (DDP keeps the weights
+    equal), and rank 0 scores them all: the result is rank 0's, ``None`` on the other ranks.
+    """
     from loop_core.evaluation import evaluate
 
     frames = [dataset.scenes[si].frames[fi].visible(visibility_threshold) for si, fi in items]
-    preds = predict_oriented(model, wrapper, (read_image(dataset.image_path(f)) for f in frames),
+    mine = frames[rank::world]
+    if world > 1:
+        import torch.distributed as dist
+
+        for buffer in model.buffers():  # each rank's last step updated its own running stats
+            dist.broadcast(buffer, 0)
+    preds = predict_oriented(model, wrapper, (read_image(dataset.image_path(f)) for f in mine),
                              batch_size, refine=False)
+    if world > 1:
+        shares = [None] * world
+        dist.all_gather_object(shares, preds)
+        if rank != 0:
+            return None
+        preds = [shares[i % world][i // world] for i in range(len(frames))]
     gts = [{"obb": f.obb, "cls": f.cls} for f in frames]
     return evaluate(gts, preds, dataset.num_classes, symmetry=wrapper.codec.symmetry,
                     class_names=dataset.class_names, textured=dataset.textured)
@@ -617,10 +633,12 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
                   "losses": {k: v / batches for k, v in sums.items()}}
         if device.type == "cuda":
             record["gpu_mem_mib"] = devices.peak_memory_mib(device)
+        result = None
+        if val_items:  # every rank predicts its share of the frames, rank 0 scores them
+            result = validate(model, wrapper, dataset, val_items, cfg.visibility_threshold,
+                              rank=rank, world=world)
         if rank == 0:
-            if val_items:
-                with _validation_threads(device, world):
-                    result = validate(model, wrapper, dataset, val_items, cfg.visibility_threshold)
+            if result is not None:
                 if result["mAP"] is not None:  # None when no validation frame has a part
                     record["val_mAP"] = float(result["mAP"])
                     _store_score_threshold(meta, record, result)
@@ -643,19 +661,6 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
 
         dist.barrier()
     return state
-
-
-@contextlib.contextmanager
-def _validation_threads(device: torch.device, world: int):
-    """Rank 0 validates on the threads of every rank of this node: the others wait for it."""
-    local = int(os.environ.get("LOCAL_WORLD_SIZE", world))
-    threads = torch.get_num_threads()
-    if device.type == "cpu" and local > 1:
-        torch.set_num_threads(threads * local)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _any_rank(flag: bool, device: torch.device) -> bool:

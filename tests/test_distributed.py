@@ -62,6 +62,7 @@ def test_train_processes_split_each_batch_over_cpu_processes(tmp_path):
     # 8 training frames at batch 2: 4 steps per epoch, as one process takes (torchrun's ranks,
     # each at the whole batch size, would take 2)
     assert history[0]["steps"] == 4 and history[1]["steps"] == 8
+    assert all("val_mAP" in h for h in history)  # both ranks validated, rank 0 scored
     assert (out / "done.json").is_file()
     ckpt = torch.load(out / "last.ckpt", map_location="cpu", weights_only=False)
     assert ckpt["meta"]["trained_on"]["processes"] == 2
@@ -79,3 +80,95 @@ def test_train_processes_must_divide_the_batch():
     with pytest.raises(ConfigError, match="processes"):
         TrainConfig.from_mapping({"processes": 0})
     assert TrainConfig.from_mapping({"batch_size": 8, "processes": 2}).processes == 2
+
+
+class _Oracle:
+    """A detector that knows each frame's parts (by the image's bytes), moves one of them off
+    its part (the first in every third frame, else the second) and scores each detection by the
+    frame's order plus its ``offset`` buffer: its mAP depends on the frames' order and on that
+    buffer."""
+
+    def __new__(cls, table):
+        import torch
+
+        class Oracle(torch.nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.register_buffer("offset", torch.zeros(1))
+                self.table = table
+
+            def forward(self, images):
+                out = []
+                for image in images:
+                    key = _image_key(image)
+                    boxes, labels, order = self.table[key]
+                    boxes = torch.as_tensor(boxes, dtype=torch.float32).clone()
+                    boxes[int(order % 3 != 0)] += 60.0  # one part missed: a false positive
+                    scores = 0.2 + 0.7 * ((order * 7919 % 97) / 97.0) + self.offset
+                    out.append({"boxes": boxes, "labels": torch.as_tensor(labels),
+                                "scores": scores.expand(len(boxes)).clone()})
+                return out
+
+        return Oracle()
+
+
+def _image_key(image) -> str:
+    import hashlib
+
+    return hashlib.blake2b((image * 255).round().byte().numpy().tobytes(), digest_size=8).hexdigest()
+
+
+def _oracle_setup(root):
+    from loop_core.data.formats.native import read_dataset
+    from loop_core.inference import bgr_to_tensor, read_image
+    from loop_core.model_io import make_codec, make_wrapper
+    from loop_core.train import split_frames
+
+    dataset = read_dataset(root)
+    codec = make_codec(dataset.classes, {"angle_step": 30})
+    wrapper = make_wrapper(dataset.classes, codec, {})
+    _, val = split_frames(dataset, 0.5, 100)
+    table = {}
+    for order, (si, fi) in enumerate(val):
+        frame = dataset.scenes[si].frames[fi].visible(0.5)
+        boxes, labels = wrapper.encode_targets(frame.obb, frame.cls)
+        table[_image_key(bgr_to_tensor(read_image(dataset.image_path(frame))))] = (boxes, labels, order)
+    return dataset, wrapper, val, _Oracle(table)
+
+
+def _validate_rank(rank, world, port, root, out):
+    import torch
+    import torch.distributed as dist
+
+    from loop_core.train import validate
+
+    os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    torch.set_num_threads(1)
+    dataset, wrapper, val, model = _oracle_setup(root)
+    if rank == 1:  # this rank's own running statistics: rank 0's must be used
+        model.offset.fill_(5.0)
+    result = validate(model, wrapper, dataset, val, 0.5, batch_size=3, rank=rank, world=world)
+    if rank == 0:
+        Path(out).write_text(json.dumps({"mAP": result["mAP"], "tp": result.get("tp")}))
+    else:
+        assert result is None
+    dist.destroy_process_group()
+
+
+def test_validation_split_over_ranks_scores_as_one_process(tmp_path):
+    """Each rank predicts every other validation frame with rank 0's buffers, and rank 0 puts
+    them back in order: the same mAP as one process predicting them all."""
+    import torch.multiprocessing as mp
+
+    from loop_core.train import _free_port, validate
+
+    make_toy_dataset(tmp_path / "toy", scenes=3, frames=8)
+    dataset, wrapper, val, model = _oracle_setup(tmp_path / "toy")
+    assert len(val) >= 4
+    alone = validate(model, wrapper, dataset, val, 0.5, batch_size=3)
+    assert 0.0 < alone["mAP"] < 1.0  # the false positives and the scores' order matter
+    out = tmp_path / "rank0.json"
+    mp.start_processes(_validate_rank, args=(2, _free_port(), str(tmp_path / "toy"), str(out)),
+                       nprocs=2, join=True, start_method="spawn")
+    assert json.loads(out.read_text())["mAP"] == pytest.approx(alone["mAP"], abs=1e-12)

@@ -115,8 +115,10 @@ def clutter(rng: np.random.Generator, shape: tuple[int, int], px_per_mm: float) 
         k = int(rng.integers(10, 60))
         pts = c + rng.normal(0, rng.uniform(5, 30) * px_per_mm, (k, 2))
         radii = np.maximum(1, rng.exponential(0.8, k) * px_per_mm).astype(int)
-        for (px, py), r in zip(pts, radii):
-            cv2.circle(out, (int(px), int(py)), int(r), color, -1, cv2.LINE_AA)
+        # whole pixels as int() makes them (towards zero), as Python ints: the loop is then not
+        # spent converting numpy scalars (a third of a table's time)
+        for (px, py), r in zip(pts.astype(np.int64).tolist(), radii.tolist()):
+            cv2.circle(out, (px, py), r, color, -1, cv2.LINE_AA)
     return out
 
 
