@@ -63,8 +63,8 @@ class TrainConfig:
     :param processes: CPU data parallelism without ``torchrun``: this many training processes on
         one machine (``torch.distributed``, gloo), each loading its own share of every batch
         (``batch_size / processes`` images) on ``CPUs / processes`` threads. On a 2-core CPU
-        two processes of one thread train about 1.25x faster than one of two threads, which
-        spends a core idle while it loads its samples (BENCHMARKS.md). The batches' images are
+        two processes of one thread train about 1.5x faster than one of two threads, which
+        leaves a core idle while it makes its samples (BENCHMARKS.md). The batches' images are
         those of a one-process run split over the processes in another order
         (``DistributedSampler``), and the batch norm sees each process's share: another model of
         the same recipe, reproducible for a given number of processes. 1: one process.
@@ -686,8 +686,9 @@ def _fit_processes(model, wrapper, dataset, cfg: TrainConfig, out_dir, meta, see
 
     Each process is a rank of a gloo group, as under ``torchrun``, started fresh (``spawn``:
     OpenCV's thread pool does not survive a fork), on ``CPUs / processes`` torch and OpenCV
-    threads, with ``batch_size / processes`` images per step; rank 0 validates, writes the
-    checkpoints and reports. This process waits for them and returns rank 0's final state.
+    threads, with ``batch_size / processes`` images per step; the ranks share the validation
+    frames (:func:`validate`), rank 0 scores them, writes the checkpoints and reports. This
+    process waits for them and returns rank 0's final state.
     """
     import pickle
 

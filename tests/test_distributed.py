@@ -69,6 +69,13 @@ def test_train_processes_split_each_batch_over_cpu_processes(tmp_path):
     # the parent writes the final state of rank 0
     done = json.loads((out / "done.json").read_text())
     assert done["epoch"] == 2 and done["step"] == 8
+    # a longer schedule resumes from the last checkpoint in two processes again
+    (out / "done.json").unlink()
+    again, _ = _toy_train(tmp_path, "train.processes=2", "train.epochs=3", "resume=true")
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert "resumed from" in again.stdout and "after epoch 2" in again.stdout
+    history = json.loads((out / "history.json").read_text())
+    assert [h["epoch"] for h in history] == [1, 2, 3] and history[2]["steps"] == 12
 
 
 def test_train_processes_must_divide_the_batch():
