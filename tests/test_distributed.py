@@ -69,6 +69,12 @@ def test_train_processes_split_each_batch_over_cpu_processes(tmp_path):
     # the parent writes the final state of rank 0
     done = json.loads((out / "done.json").read_text())
     assert done["epoch"] == 2 and done["step"] == 8
+
+
+@pytest.mark.slow
+def test_train_processes_resume_a_longer_schedule(tmp_path):
+    run, out = _toy_train(tmp_path, "train.processes=2")
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     # a longer schedule resumes from the last checkpoint in two processes again
     (out / "done.json").unlink()
     again, _ = _toy_train(tmp_path, "train.processes=2", "train.epochs=3", "resume=true")
