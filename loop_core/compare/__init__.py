@@ -372,16 +372,13 @@ def _forget_other_data(out: Path, root: Path, log) -> None:
 
 def run(cfg, log: Callable[[str], None] = print) -> dict:
     """Run (or resume) the comparison described by ``cfg`` (``conf/compare.yaml``)."""
-    from loop_core.cells import Cells, dataset_fingerprint
+    from loop_core.cells import dataset_fingerprint
     from loop_core.methods import loop_predictor
 
     if cfg.get("gather"):
         return gather(cfg, log)
     out = Path(cfg.out)
-    rerun = [str(n) for n in cfg.rerun or []]
-    rerun += [f"eval_{n}" for n in rerun if not n.startswith("eval_") and n not in ("labels", "stitched")]
-    cells = Cells(out, rerun, log, on_change=str(cfg.get("on_change", "auto")),
-                  out_hint=str(cfg.out))
+    cells = comparison_cells(cfg, log)
     detectors = detector_choices(cfg)
     plan = Plan(list(cfg.steps), bool(cfg.synthetic), float(cfg.synthetic_step),
                 list(cfg.baselines), list(cfg.only) if cfg.only else None,
@@ -428,9 +425,10 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
             kind="train", outputs=[mdir], ignore=train_ignored(cfg))
         trained_models.append((method, trained, detector))
     baselines = [m.id for m in plan.typed() if not m.is_loop]
-    beside = None
+    pool = beside = None
     if baselines and trained_models and _beside(cfg):
-        beside = start_beside(cfg, baselines, dataset, train_scenes, train_data, held_data, log)
+        pool, beside = start_beside(cfg, baselines, dataset, train_scenes, train_data, held_data,
+                                    log)
     try:
         for method, trained, detector in trained_models:
             name, mdir = method.id, out / "methods" / method.id
@@ -446,8 +444,8 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
         if beside is not None:
             evals.update(beside.result())
     finally:
-        if beside is not None:
-            beside.shutdown(wait=True, cancel_futures=True)
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
     for name in baselines:
         if name not in evals:
             evals[name] = baseline_cell(cells, cfg, dataset, name, train_scenes, train_data,
@@ -483,29 +481,32 @@ def _beside(cfg) -> bool:
     return value
 
 
+def comparison_cells(cfg, log) -> "Cells":
+    """The cells of the comparison in ``cfg.out``, with its ``rerun`` (a model's evaluation
+    follows it) and ``on_change`` policy."""
+    from loop_core.cells import Cells
+
+    rerun = [str(n) for n in cfg.rerun or []]
+    rerun += [f"eval_{n}" for n in rerun if not n.startswith("eval_") and n not in ("labels", "stitched")]
+    return Cells(Path(cfg.out), rerun, log, on_change=str(cfg.get("on_change", "auto")),
+                 out_hint=str(cfg.out))
+
+
 def start_beside(cfg, names, dataset, train_scenes, train_data, held_data, log):
     """The baselines' evaluation cells in one more process (started fresh, one thread), while
-    this one evaluates the LOOP models; ``.result()`` gives their records by name."""
+    this one evaluates the LOOP models: ``(pool, future)``, the future's result their records by
+    name; shut the pool down when done."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    log(f"evaluating {', '.join(names)} in a second process beside the LOOP models' evaluation "
-        f"(baselines_beside; one thread: its ms/frame are those of one core)")
     from omegaconf import OmegaConf
 
+    log(f"evaluating {', '.join(names)} in a second process beside the LOOP models' evaluation "
+        f"(baselines_beside; one thread: its ms/frame are those of one core)")
     plain_cfg = OmegaConf.to_container(cfg, resolve=True)  # the worker has no Hydra resolvers
     pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
-    future = pool.submit(_beside_worker, plain_cfg, list(names), dataset, list(train_scenes),
-                         train_data, held_data)
-
-    class Beside:
-        def result(self):
-            return future.result()
-
-        def shutdown(self, **kwargs):
-            pool.shutdown(**kwargs)
-
-    return Beside()
+    return pool, pool.submit(_beside_worker, plain_cfg, list(names), dataset, list(train_scenes),
+                             train_data, held_data)
 
 
 def _beside_worker(plain_cfg: dict, names, dataset, train_scenes, train_data, held_data) -> dict:
@@ -513,16 +514,11 @@ def _beside_worker(plain_cfg: dict, names, dataset, train_scenes, train_data, he
     import torch
     from omegaconf import OmegaConf
 
-    from loop_core.cells import Cells
-
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
     # one progress bar on the terminal: the LOOP models'
     cfg = OmegaConf.create({**plain_cfg, "progress": False})
-    rerun = [str(n) for n in cfg.rerun or []]
-    rerun += [f"eval_{n}" for n in rerun if not n.startswith("eval_") and n not in ("labels", "stitched")]
-    cells = Cells(Path(cfg.out), rerun, print, on_change=str(cfg.get("on_change", "auto")),
-                  out_hint=str(cfg.out))
+    cells = comparison_cells(cfg, print)
     return {name: baseline_cell(cells, cfg, dataset, name, train_scenes, train_data, held_data)
             for name in names}
 

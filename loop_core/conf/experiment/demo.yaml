@@ -18,10 +18,9 @@ train:
   # reaches; 8 epochs took 15 min 36 s and grasped 98.8%, its plain law not yet measured
   # (docs/gpu.md, BENCHMARKS.md). The clock is only a safety cap, set well above both (20 min
   # until 2026-12-19, which cut the slower VM's run after epoch 7: figures that are not the
-  # reproducible ones). A run the cap cuts is not done:
-  # `loop compare` stops and says so, and the same command with a larger cap
-  # (DEMO_ARGS=train.time_budget_min=90) resumes it from its last whole epoch (the cap is not an
-  # input of the cell: raising it keeps the model).
+  # reproducible ones). A run the cap cuts is not done: `loop compare` stops and says so, and
+  # the same command with a larger cap (DEMO_ARGS=train.time_budget_min=90) resumes it from its
+  # last whole epoch (the cap is not an input of the cell: raising it keeps the model).
   epochs: 10
   processes: 1
   schedule_on: steps
