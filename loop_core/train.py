@@ -18,6 +18,7 @@ tensors and record the device in ``meta["trained_on"]``.
 
 from __future__ import annotations
 
+import copy
 import functools
 import json
 import math
@@ -483,6 +484,8 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
     :param device: ``auto``, ``cpu``, ``cuda`` or ``cuda:N`` (default: the process's device,
         see :mod:`loop_core.device`); the model is moved there.
     :return: the final :class:`TrainState` (history of losses and validation mAP per epoch).
+        ``model`` holds the trained weights in one process; with ``cfg.processes`` > 1 the
+        ranks train copies of it, and the weights are those of ``out_dir``'s checkpoints.
     """
     from tqdm.auto import tqdm
 
@@ -725,6 +728,7 @@ def _rank_main(rank: int, world: int, port: int, threads: int, queue, model, wra
                        "LOCAL_WORLD_SIZE": str(world)})
     torch.set_num_threads(threads)
     cv2.setNumThreads(threads)
+    model = own_copy(model)
     try:
         state = fit(model, wrapper, dataset, cfg, out_dir, meta, seed=seed, resume=resume,
                     progress=progress, log=log, extras=extras, device="cpu")
@@ -733,6 +737,21 @@ def _rank_main(rank: int, world: int, port: int, threads: int, queue, model, wra
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
+
+
+def own_copy(model: torch.nn.Module) -> torch.nn.Module:
+    """``model`` with weights and buffers of this process's own.
+
+    A rank of :func:`_fit_processes` gets its arguments through ``torch.multiprocessing``, which
+    moves every tensor into shared memory: all the ranks' models are then one copy of the
+    weights, and every rank's optimizer applies its update to it, racing with the others (each
+    step applied up to ``processes`` times, differently from run to run). Until 2026-12-21
+    (20:55) the ranks trained that way."""
+    own = copy.deepcopy(model)
+    shared = [name for name, t in [*own.named_parameters(), *own.named_buffers()] if t.is_shared()]
+    if shared:
+        raise RuntimeError(f"a rank's copy of the model still shares {shared[:3]} with the others")
+    return own
 
 
 def build_training(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cfg):

@@ -71,6 +71,41 @@ def test_train_processes_split_each_batch_over_cpu_processes(tmp_path):
     assert done["epoch"] == 2 and done["step"] == 8
 
 
+def test_train_processes_reproducible(tmp_path):
+    """A fixed amount of work in two processes gives the same weights twice. Until 2026-12-21 it
+    did not: the ranks' models came through ``torch.multiprocessing`` in one shared copy, and
+    both optimizers updated it, racing (:func:`loop_core.train.own_copy`)."""
+    import torch
+
+    weights = []
+    for name in ("a", "b"):
+        run, out = _toy_train(tmp_path / name, "train=cpu", "train.epochs=2",
+                              "train.schedule_on=steps", "train.processes=2")
+        assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+        weights.append(torch.load(out / "last.ckpt", map_location="cpu", weights_only=False)["model"])
+    a, b = weights
+    assert a.keys() == b.keys()
+    assert [k for k in a if not torch.equal(a[k], b[k])] == []
+
+
+def test_own_copy_shares_no_tensor():
+    """A rank trains weights of its own: a model in shared memory (as ``torch.multiprocessing``
+    hands it to a spawned rank) is copied out, and the copy's update leaves the original alone."""
+    import torch
+
+    from loop_core.train import own_copy
+
+    model = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4)).share_memory()
+    assert all(p.is_shared() for p in model.parameters())
+    own = own_copy(model)
+    assert not any(t.is_shared() for t in [*own.parameters(), *own.buffers()])
+    with torch.no_grad():
+        own[0].weight.add_(1.0)
+        own[1].running_mean.add_(1.0)
+    assert not torch.equal(own[0].weight, model[0].weight)
+    assert float(model[1].running_mean.abs().max()) == 0.0
+
+
 @pytest.mark.slow
 def test_train_processes_resume_a_longer_schedule(tmp_path):
     run, out = _toy_train(tmp_path, "train.processes=2")
