@@ -64,8 +64,9 @@ class TrainConfig:
     :param processes: CPU data parallelism without ``torchrun``: this many training processes on
         one machine (``torch.distributed``, gloo), each loading its own share of every batch
         (``batch_size / processes`` images) on ``CPUs / processes`` threads. On a 2-core CPU
-        two processes of one thread train about 1.5x faster than one of two threads, which
-        leaves a core idle while it makes its samples (BENCHMARKS.md). The batches' images are
+        two processes of one thread trained 1.48x faster than one of two threads in one hour
+        of the 2-core VM, and no faster in another (BENCHMARKS.md): one process leaves a core
+        idle while it makes its samples, when its two threads step slowly. The batches' images are
         those of a one-process run split over the processes in another order
         (``DistributedSampler``), and the batch norm sees each process's share: another model of
         the same recipe, reproducible for a given number of processes. 1: one process.

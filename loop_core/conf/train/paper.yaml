@@ -8,7 +8,7 @@ min_lr_factor: 0.05
 warmup_steps: 0
 batch_size: 8
 processes: 1              # training processes on this machine's CPU, each loading its share of a batch
-                          # (train.processes; 2 on a 2-core CPU: about 1.5x faster than 1; docs/gpu.md)
+                          # (train.processes; 2 on a 2-core CPU: 1.0-1.5x as fast as 1, by the VM's hour; docs/gpu.md)
 time_budget_min: null     # minutes; training stops (with a checkpoint) when it runs out
 schedule_on: time         # what the cosine decay follows: time (the budget's elapsed fraction) or steps (epochs; the budget is then only a safety cap: a run it cuts keeps its last whole epoch, is not done, and resumes when rerun)
 val_fraction: 0.2         # the paper's 80/20 split of the training scenes' frames
