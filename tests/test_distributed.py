@@ -130,34 +130,30 @@ def test_train_processes_must_divide_the_batch():
     assert TrainConfig.from_mapping({"batch_size": 8, "processes": 2}).processes == 2
 
 
-class _Oracle:
+def _oracle(table):
     """A detector that knows each frame's parts (by the image's bytes), moves one of them off
     its part (the first in every third frame, else the second) and scores each detection by the
     frame's order plus its ``offset`` buffer: its mAP depends on the frames' order and on that
     buffer."""
+    import torch
 
-    def __new__(cls, table):
-        import torch
+    class Oracle(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.register_buffer("offset", torch.zeros(1))
 
-        class Oracle(torch.nn.Module):
-            def __init__(self):
-                super().__init__()
-                self.register_buffer("offset", torch.zeros(1))
-                self.table = table
+        def forward(self, images):
+            out = []
+            for image in images:
+                boxes, labels, order = table[_image_key(image)]
+                boxes = torch.as_tensor(boxes, dtype=torch.float32).clone()
+                boxes[int(order % 3 != 0)] += 60.0  # one part missed: a false positive
+                scores = 0.2 + 0.7 * ((order * 7919 % 97) / 97.0) + self.offset
+                out.append({"boxes": boxes, "labels": torch.as_tensor(labels),
+                            "scores": scores.expand(len(boxes)).clone()})
+            return out
 
-            def forward(self, images):
-                out = []
-                for image in images:
-                    key = _image_key(image)
-                    boxes, labels, order = self.table[key]
-                    boxes = torch.as_tensor(boxes, dtype=torch.float32).clone()
-                    boxes[int(order % 3 != 0)] += 60.0  # one part missed: a false positive
-                    scores = 0.2 + 0.7 * ((order * 7919 % 97) / 97.0) + self.offset
-                    out.append({"boxes": boxes, "labels": torch.as_tensor(labels),
-                                "scores": scores.expand(len(boxes)).clone()})
-                return out
-
-        return Oracle()
+    return Oracle()
 
 
 def _image_key(image) -> str:
@@ -181,7 +177,7 @@ def _oracle_setup(root):
         frame = dataset.scenes[si].frames[fi].visible(0.5)
         boxes, labels = wrapper.encode_targets(frame.obb, frame.cls)
         table[_image_key(bgr_to_tensor(read_image(dataset.image_path(frame))))] = (boxes, labels, order)
-    return dataset, wrapper, val, _Oracle(table)
+    return dataset, wrapper, val, _oracle(table)
 
 
 def _validate_rank(rank, world, port, root, out):
