@@ -543,3 +543,114 @@ def test_a_ruled_out_end_must_win_by_the_lead(monkeypatch, printed):
                                                           on_fail="keep"))
         fit = refiner.fit_pose(img, detection, 0)
         assert (errors(fit.obb, true)[1] < 1.0) is right, (lead, fit)
+
+
+# -- the batched path (align_many, one stack for all the starts) against the reference ---------
+
+def test_stacked_filters_are_the_per_patch_filters():
+    """:func:`blur_many`, :func:`gradients_many` and :func:`sample_many` give each patch of a
+    stack what the one-patch filter gives it (the stack is padded apart with OpenCV's borders);
+    :func:`score_maps` gives :func:`score_map`'s maps."""
+    from loop_core.pose.align import (blur, blur_many, gradients, gradients_many, sample_many,
+                                      score_map, score_maps)
+
+    rng = np.random.default_rng(3)
+    for h, w in ((41, 79), (5, 30), (2, 9)):
+        stack = rng.uniform(0, 255, (4, h, w)).astype(np.float32)
+        for sigma in (3.0, 1.5, 0.75):
+            many = blur_many(stack, sigma)
+            assert all(np.allclose(m, blur(p, sigma), rtol=0, atol=1e-3) for m, p in zip(many, stack))
+        gu, gv = gradients_many(stack)
+        for k, p in enumerate(stack):
+            eu, ev = gradients(p)
+            assert np.allclose(gu[k], eu, rtol=0, atol=1e-4) and np.allclose(gv[k], ev, rtol=0, atol=1e-4)
+    image = rng.uniform(0, 255, (120, 160)).astype(np.float32)
+    poses = np.array([[1.2, 0.3, 80.0, 60.0], [-0.9, 0.8, 10.0, 115.0], [0.5, -0.5, 150.5, 3.2]])
+    assert np.array_equal(sample_many(image, poses, (33, 17))[1], sample(image, poses[1], (33, 17)))
+    _, template, _ = learnt("print", views=4)
+    maps, r = score_maps(image, template, poses, 12.0)
+    for m, p in zip(maps, poses):
+        ref, r_ref = score_map(image, template, p, 12.0)
+        assert r == r_ref and np.allclose(m, ref, rtol=0, atol=1e-5)
+
+
+def _pose_gap(a, b, period=2 * np.pi):
+    """Centre (px), heading (deg) and relative size between two OBBs."""
+    return (float(np.hypot(*(a[:2] - b[:2]))),
+            float(np.degrees(np.abs(angle_difference(a[4], b[4], period)))),
+            abs(float(a[2] / b[2]) - 1.0))
+
+
+#: How far the batched path's fit may be from the reference path's: the two sum the same
+#: float32 products in another order, so a fit moves by rounding (seen: <= 0.004 px, 0.0015 deg,
+#: 4e-4 of correlation); the decisions (accepted, flipped) are the same.
+SAME_FIT = {"centre_px": 0.02, "heading_deg": 0.02, "size": 1e-4, "ncc": 2e-3}
+
+
+def _views():
+    """(label, texture, template fixture name, symmetry, true obb, detection, seed): the
+    stage's synthetic views, with flipped, quarter-turned, offset and scaled detections."""
+    out = []
+    for kind in ("print", "plain"):
+        for sym in (1, 2, 0):
+            for case in ("exact", "flipped", "scaled", "all at once"):
+                out.append((f"{kind}-order{sym}-{case}", kind, sym, TRUE, TRUE + CASES[case], 5))
+    sq = np.array([160.0, 120.0, 64.0, 50.0, np.radians(21.0)])
+    for sym in (1, 2, 4):
+        out.append((f"square-order{sym}-quarter", "square", sym, sq,
+                    sq + np.array([2.0, -1.5, 0.0, 0.0, np.pi / 2 + np.radians(3.0)]), 8))
+    out.append(("square-order1-flipped-scaled", "square", 1, sq,
+                sq + np.array([-1.0, 2.0, 6.0, 4.7, np.pi + np.radians(4.0)]), 8))
+    shaft_true = np.array([160.0, 120.0, 160.0, 20.0, np.radians(25.0)])
+    box = shaft_true * np.array([1, 1, 0.8, 0.8, 1])
+    box[:2] += 8.0 * np.array([np.cos(shaft_true[4]), np.sin(shaft_true[4])])
+    out.append(("shaft-order1-short-box", "shaft", 1, shaft_true, box, 5))
+    return out
+
+
+@pytest.fixture(scope="module")
+def square():
+    return near_square()
+
+
+@pytest.mark.parametrize("view", _views(), ids=lambda v: v[0])
+def test_the_batched_path_gives_the_reference_fits(view, printed, plain, square, shaft):
+    """``PoseRefiner(reference=False)`` (every start of a detection aligned in one stack,
+    :func:`loop_core.pose.align.align_many`) gives the fits of ``reference=True`` (one
+    :func:`align` after the other) to :data:`SAME_FIT`, on round (order 0), symmetric (2, 4)
+    and plain parts, from flipped, quarter-turned and scaled detections."""
+    _, kind, sym, true, det, seed = view
+    tex, template = {"print": printed[:2], "plain": plain[:2], "square": square,
+                     "shaft": shaft[:2]}[kind]
+    img = render(tex, true, np.random.default_rng(seed))
+    fits = [PoseRefiner([template], [sym], PoseConfig(), reference=ref).fit_pose(img, det, 0)
+            for ref in (True, False)]
+    ref, fast = fits
+    centre, heading, size = _pose_gap(fast.obb, ref.obb)
+    assert (fast.ok, fast.flipped) == (ref.ok, ref.flipped)
+    assert centre <= SAME_FIT["centre_px"] and heading <= SAME_FIT["heading_deg"], (centre, heading)
+    assert size <= SAME_FIT["size"] and abs(fast.ncc - ref.ncc) <= SAME_FIT["ncc"], (size, fast, ref)
+    assert fast.start_ncc == ref.start_ncc
+
+
+def test_align_many_is_align_from_each_start(printed):
+    """From starts that converge and starts that do not (far, turned, the other end), each of
+    :func:`align_many`'s results is :func:`align`'s from that start: the same steps, the pose
+    within rounding."""
+    from loop_core.pose.align import align_many
+    from loop_core.pose.warp import with_heading
+
+    tex, template, _ = printed
+    img = gray(render(tex, TRUE, np.random.default_rng(5))).astype(np.float32)
+    p0 = params_from_obb(TRUE + CASES["all at once"], template.top_w)
+    starts = [p0, with_heading(p0, np.pi), with_heading(p0, 0.2), with_heading(p0, np.pi / 2),
+              params_from_obb(TRUE, template.top_w)]
+    for rotation in (True, False):
+        for levels in (slice(0, 1), slice(1, None), slice(None)):
+            many = align_many(img, template, starts, rotation=rotation, levels=levels)
+            for start, got in zip(starts, many):
+                want = align(img, template, start, rotation=rotation, levels=levels)
+                assert abs(got.iterations - want.iterations) <= 1
+                assert np.abs(got.params[2:] - want.params[2:]).max() < 0.02, (got, want)
+                assert np.abs(got.params[:2] - want.params[:2]).max() < 1e-3 * np.hypot(*want.params[:2]) + 1e-4
+                assert abs(got.ncc - want.ncc) < 2e-3

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from loop_core.pose.warp import compose, sample, with_heading
+from loop_core.pose.warp import compose, sample, sampling_matrix, with_heading
 
 #: Gaussian blur (template pixels) of the coarse-to-fine levels, coarse first.
 LEVELS = (3.0, 1.5, 0.0)
@@ -290,20 +290,278 @@ def shifted(p: np.ndarray, x: int, y: int, r: int) -> np.ndarray:
     return np.array([float(p[0]), float(p[1]), float(cx), float(cy)])
 
 
-def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radius: float
-           ) -> list[SearchResult]:
+def score_maps(image: np.ndarray, template: Template, poses, radius: float
+               ) -> tuple[list[np.ndarray], int]:
+    """:func:`score_map` of each pose of ``poses`` ``(K, 4)``, their patches sampled and
+    filtered as one stack (:func:`blur_many`, :func:`gradients_many`); the same maps."""
+    edges_t, face_t, (fx, fy) = template.search_templates()
+    th, tw = edges_t.shape
+    r = max(1, int(round(radius / 2.0)))
+    size = (tw + 2 * r, th + 2 * r)
+    half = np.array(poses, dtype=np.float64).reshape(-1, 4)
+    half[:, :2] *= 2.0  # two image pixels per search pixel along each template axis
+    patches = blur_many(sample_many(image, half, size), LEVELS[SEARCH_LEVEL] / 2.0)
+    gu, gv = gradients_many(patches)
+    magnitude = cv2.magnitude(gu, gv)
+    out = []
+    for k in range(len(half)):
+        score = cv2.matchTemplate(magnitude[k], edges_t, cv2.TM_CCOEFF_NORMED)
+        if face_t is not None:
+            inner = cv2.matchTemplate(patches[k], face_t, cv2.TM_CCOEFF_NORMED)
+            score = 0.5 * (score + inner[fy:fy + score.shape[0], fx:fx + score.shape[1]])
+        out.append(score)
+    return out, r
+
+
+def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radius: float,
+           batched: bool = True) -> list[SearchResult]:
     """Exhaustive search for a start that :func:`align` converges from: for each candidate
     heading (radians added to ``p0``'s), every translation within ``radius`` template pixels
-    (:func:`score_map`).
+    (:func:`score_map`, all headings at once: :func:`score_maps`).
 
     :param headings: heading offsets to try, e.g. ``[-0.17, 0, 0.17, pi - 0.17, pi, pi + 0.17]``.
     :param radius: translation search radius, template pixels.
+    :param batched: one stack for all headings (:func:`score_maps`); ``False``: one
+        :func:`score_map` after the other (the same maps, slower).
     :return: the best translation of each heading, in the order of ``headings``.
     """
+    poses = [with_heading(np.asarray(p0, dtype=np.float64), float(delta)) for delta in headings]
+    if not poses:
+        return []
+    if batched:
+        maps, r = score_maps(image, template, np.array(poses), radius)
+    else:
+        pairs = [score_map(image, template, p, radius) for p in poses]
+        maps, r = [m for m, _ in pairs], pairs[0][1]
     out = []
-    for k, delta in enumerate(headings):
-        p = with_heading(np.asarray(p0, dtype=np.float64), float(delta))
-        score, r = score_map(image, template, p, radius)
+    for k, (p, score) in enumerate(zip(poses, maps)):
         _, value, _, (x, y) = cv2.minMaxLoc(score)
         out.append(SearchResult(shifted(p, x, y, r), float(value), k))
     return out
+
+
+# -- many starts at once ---------------------------------------------------------------------
+#
+# :func:`align_many` is :func:`align` run from several starts of one template together: the
+# same Gauss-Newton steps, each start frozen where :func:`align` would stop it, with every
+# per-pixel operation done once on the stack of the starts' patches (one OpenCV call or one
+# NumPy expression per step instead of one per start). The patches are padded apart before each
+# filter, the way OpenCV pads one patch (reflect-101 for the blur, replicate for the
+# derivatives), so a stacked filter gives each patch what the filter gives it alone.
+
+
+def _border_index(n: int, pad: int, mode: str) -> np.ndarray:
+    """Indices ``-pad .. n + pad - 1`` folded into ``[0, n)`` like OpenCV's border: ``reflect``
+    (BORDER_REFLECT_101) or ``replicate``."""
+    i = np.arange(-pad, n + pad)
+    if mode == "replicate":
+        return np.clip(i, 0, n - 1)
+    if n == 1:
+        return np.zeros_like(i)
+    period = 2 * (n - 1)
+    i = np.mod(i, period)
+    return np.where(i >= n, period - i, i)
+
+
+def _padded(stack: np.ndarray, pad: int, mode: str) -> np.ndarray:
+    """``(S, H, W)`` -> ``(S * (H + 2 pad), W)`` float32: each patch given ``pad`` more rows
+    above and below with OpenCV's border ``mode``, the patches one under the other. The columns
+    are not padded: a filter of the stack pads them itself, as it pads one patch."""
+    s, h, w = stack.shape
+    out = np.empty((s, h + 2 * pad, w), np.float32)
+    out[:, pad:pad + h] = stack
+    if mode == "replicate":
+        out[:, :pad] = stack[:, :1]
+        out[:, pad + h:] = stack[:, h - 1:h]
+    elif pad < h:  # reflect-101: row -k is row k, row h - 1 + k is row h - 1 - k
+        out[:, :pad] = stack[:, pad:0:-1]
+        out[:, pad + h:] = stack[:, h - 2:h - 2 - pad:-1] if h - 2 - pad >= 0 else stack[:, h - 2::-1]
+    else:
+        out[:] = stack[:, _border_index(h, pad, mode)]
+    return out.reshape(s * (h + 2 * pad), w)
+
+
+def _cropped(flat: np.ndarray, s: int, h: int, pad: int) -> np.ndarray:
+    return flat.reshape(s, h + 2 * pad, -1)[:, pad:pad + h]
+
+
+def blur_many(stack: np.ndarray, sigma: float) -> np.ndarray:
+    """:func:`blur` of every patch of ``(S, H, W)``."""
+    if sigma <= 0:
+        return stack
+    s, h, w = stack.shape
+    pad = int(np.ceil(4.0 * sigma)) + 1  # past OpenCV's kernel radius for float images
+    flat = cv2.GaussianBlur(_padded(stack, pad, "reflect"), (0, 0), sigma)
+    return np.ascontiguousarray(_cropped(flat, s, h, pad))
+
+
+def gradients_many(stack: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`gradients` of every patch of ``(S, H, W)``."""
+    s, h, w = stack.shape
+    flat = _padded(stack, 1, "replicate")
+    gu = cv2.Sobel(flat, cv2.CV_32F, 1, 0, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
+    gv = cv2.Sobel(flat, cv2.CV_32F, 0, 1, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
+    return (np.ascontiguousarray(_cropped(gu, s, h, 1)),
+            np.ascontiguousarray(_cropped(gv, s, h, 1)))
+
+
+def channels_and_gradients_many(stack: np.ndarray, sigma: float):
+    """:func:`channels_and_gradients` of every patch of ``(S, H, W)``."""
+    p = blur_many(stack, sigma)
+    gu, gv = gradients_many(p)
+    return p, gu, gv, cv2.magnitude(gu, gv)
+
+
+def sample_many(image: np.ndarray, params: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """:func:`loop_core.pose.warp.sample` at each pose of ``(S, 4)``: ``(S, Ht, Wt)``."""
+    wt, ht = size
+    P = np.asarray(params, dtype=np.float64).reshape(-1, 4)
+    a, b, tx, ty = P[:, 0], P[:, 1], P[:, 2], P[:, 3]
+    u0, v0 = 0.5 - wt / 2.0, 0.5 - ht / 2.0  # loop_core.pose.warp.sampling_matrix, vectorised
+    M = np.empty((len(P), 2, 3))
+    M[:, 0, 0], M[:, 0, 1], M[:, 0, 2] = a, -b, a * u0 - b * v0 + tx - 0.5
+    M[:, 1, 0], M[:, 1, 1], M[:, 1, 2] = b, a, b * u0 + a * v0 + ty - 0.5
+    out = np.empty((len(P), ht, wt), np.float32)
+    for k in range(len(P)):
+        cv2.warpAffine(image, M[k], size, dst=out[k],
+                       flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                       borderMode=cv2.BORDER_REPLICATE)
+    return out
+
+
+def _normalise_many(x: np.ndarray, w: np.ndarray, sw: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`normalise` of each row of ``(S, N)`` under the weights ``(N,)`` (sum ``sw``)."""
+    mu = (x @ w) / sw
+    d = x - mu[:, None]
+    var = ((d * d) @ w) / sw
+    sd = np.sqrt(np.maximum(var.astype(np.float64), 1e-12))
+    return d / sd[:, None].astype(np.float32), sd
+
+
+def correlation_many(template: Template, patches: np.ndarray, level: int = -1) -> np.ndarray:
+    """:func:`correlation` (the combined ``ncc``) of each patch of ``(S, Ht, Wt)``: ``(S,)``;
+    ``(S, 3)`` with the two channels' in columns 1 and 2."""
+    s = len(patches)
+    i, _, _, e = channels_and_gradients_many(patches, LEVELS[level])
+    out = np.zeros((s, 3))
+    total = 0.0
+    for col, (tmpl, w, x) in enumerate(((template.intensity[level], template.w_intensity, i),
+                                        (template.edges[level], template.w_edges, e)), start=1):
+        wf = w.ravel()
+        sw = float(wf.sum())
+        if sw <= 0:
+            continue
+        xn, sd = _normalise_many(x.reshape(s, -1), wf, sw)
+        ncc = (xn @ (wf * tmpl.ravel())).astype(np.float64) / sw
+        out[:, col] = np.where(sd < 1e-5, 0.0, ncc)
+        out[:, 0] += sw * out[:, col]
+        total += sw
+    out[:, 0] /= max(total, 1e-12)
+    return out
+
+
+def align_many(image: np.ndarray, template: Template, starts, rotation: bool = True,
+               scale: bool = True, huber: float = 1.5, max_step_px: float = 2.0,
+               levels: slice = slice(None)) -> list[AlignResult]:
+    """:func:`align` from each of ``starts`` (``(S, 4)`` similarities), all at once: the same
+    iterations (each start stops where :func:`align` would stop it), computed on the stack of
+    their patches. Returns one :class:`AlignResult` per start, in order."""
+    P = np.array(starts, dtype=np.float64).reshape(-1, 4)
+    s_all = len(P)
+    if s_all == 0:
+        return []
+    X, Y, L = template.coordinates()
+    Xf, Yf = X.ravel(), Y.ravel()
+    moments = np.stack([np.ones_like(Xf), Xf, Yf, Xf * Xf, Xf * Yf, Yf * Yf], axis=1)  # (N, 6)
+    size = template.size
+    active = np.array([k for k in range(4) if (k != 1 or rotation) and (k != 0 or scale)])
+    steps = np.zeros(s_all, dtype=np.int64)
+    run = list(range(len(LEVELS)))[levels]
+    chans = []
+    for tmpl, w in ((template.intensity, template.w_intensity), (template.edges, template.w_edges)):
+        wf = w.ravel()
+        chans.append((tmpl, wf, float(wf.sum())))
+    huber32 = np.float32(huber)
+    for level in run:
+        sigma, iters = LEVELS[level], ITERATIONS[level]
+        live = np.arange(s_all)  # starts still iterating at this level
+        for _ in range(iters):
+            if len(live) == 0:
+                break
+            s = len(live)
+            patches = sample_many(image, P[live], size)
+            inten, iu, iv, edges = channels_and_gradients_many(patches, sigma)
+            H = np.zeros((s, 4, 4))
+            g = np.zeros((s, 4))
+            used = np.zeros(s, dtype=bool)
+            for (tmpl, wf, sw), x in zip(chans, (inten, edges)):
+                if sw <= 0:
+                    continue
+                xn, sd = _normalise_many(x.reshape(s, -1), wf, sw)
+                ok = sd >= 1e-5
+                if not ok.any():
+                    continue
+                gu, gv = (iu, iv) if x is inten else gradients_many(x)
+                gu, gv = gu.reshape(s, -1), gv.reshape(s, -1)
+                r = tmpl[level].ravel()[None, :] - xn
+                # Huber weights min(1, c / |r|), times the channel's weights over sd^2
+                wr = huber32 / np.maximum(np.abs(r), huber32)
+                wr *= wf[None, :]
+                wr *= (np.where(ok, 1.0, 0.0) / (sd * sd))[:, None].astype(np.float32)
+                # the Jacobian's columns are (gu X + gv Y, gv X - gu Y, gu, gv): H and g are
+                # sums of wr gu^2, wr gu gv, wr gv^2 and wr r gu, wr r gv against the moments
+                # 1, X, Y, X^2, XY, Y^2 of the template's coordinates
+                wgu, wgv = wr * gu, wr * gv
+                rs = r * sd[:, None].astype(np.float32)
+                sums = np.stack([wgu * gu, wgu * gv, wgv * gv, wgu * rs, wgv * rs], axis=1) @ moments
+                sums = sums.astype(np.float64)  # (s, 5 products, 6 moments)
+                A_, B_, C_, EU, EV = (sums[:, k] for k in range(5))
+                one, x_, y_, xx, xy, yy = range(6)
+                H[:, 0, 0] += A_[:, xx] + 2 * B_[:, xy] + C_[:, yy]
+                H[:, 0, 1] += -A_[:, xy] + B_[:, xx] - B_[:, yy] + C_[:, xy]
+                H[:, 0, 2] += A_[:, x_] + B_[:, y_]
+                H[:, 0, 3] += B_[:, x_] + C_[:, y_]
+                H[:, 1, 1] += C_[:, xx] - 2 * B_[:, xy] + A_[:, yy]
+                H[:, 1, 2] += B_[:, x_] - A_[:, y_]
+                H[:, 1, 3] += C_[:, x_] - B_[:, y_]
+                H[:, 2, 2] += A_[:, one]
+                H[:, 2, 3] += B_[:, one]
+                H[:, 3, 3] += C_[:, one]
+                g[:, 0] += EU[:, x_] + EV[:, y_]
+                g[:, 1] += EV[:, x_] - EU[:, y_]
+                g[:, 2] += EU[:, one]
+                g[:, 3] += EV[:, one]
+                used |= ok
+            iu_ = np.triu_indices(4, 1)
+            H[:, iu_[1], iu_[0]] = H[:, iu_[0], iu_[1]]
+            Ha = H[:, active][:, :, active]
+            idx = np.arange(len(active))
+            Ha[:, idx, idx] *= 1.0 + 1e-3
+            d = np.zeros((s, len(active)))
+            solved = used.copy()
+            if solved.any():
+                try:
+                    d[solved] = np.linalg.solve(Ha[solved], g[solved][:, active][:, :, None])[:, :, 0]
+                except np.linalg.LinAlgError:  # one singular start: solve them one by one
+                    for k in np.flatnonzero(solved):
+                        try:
+                            d[k] = np.linalg.solve(Ha[k], g[k, active])
+                        except np.linalg.LinAlgError:
+                            solved[k] = False
+            delta = np.zeros((s, 4))
+            delta[:, active] = d
+            delta[:, :2] = np.clip(delta[:, :2] / L, -0.15, 0.15)
+            lim = max_step_px * (1 + sigma)
+            delta[:, 2:] = np.clip(delta[:, 2:], -lim, lim)
+            # compose (loop_core.pose.warp.compose) for the starts that took a step
+            a, b, tx, ty = (P[live, k] for k in range(4))
+            da, db, dtx, dty = (delta[:, k] for k in range(4))
+            new = np.stack([a * (1.0 + da) - b * db, b * (1.0 + da) + a * db,
+                            tx + a * dtx - b * dty, ty + b * dtx + a * dty], axis=1)
+            P[live[solved]] = new[solved]
+            steps[live[solved]] += 1
+            done = np.all(np.abs(delta[:, 2:]) < 0.01, axis=1) & np.all(np.abs(delta[:, :2]) * L < 0.01, axis=1)
+            live = live[solved & ~done]
+    final = correlation_many(template, sample_many(image, P, size), run[-1] if run else -1)
+    return [AlignResult(P[k].copy(), float(final[k, 0]), float(final[k, 1]), float(final[k, 2]),
+                        int(steps[k])) for k in range(s_all)]

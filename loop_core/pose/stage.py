@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from loop_core.pose.align import Template, align, correlation, search
+from loop_core.pose.align import Template, align, align_many, correlation, search
 from loop_core.pose.templates import TemplateConfig, antialias, gray, scale_bucket
 from loop_core.pose.warp import obb_from_params, params_from_obb, sample, with_heading
 
@@ -176,9 +176,15 @@ class PoseRefiner:
         whole labelled views) per class.
     :param symmetry: symmetry order per class (1, 2, 4 or 0).
     :param config: :class:`PoseConfig` or a mapping of its fields.
+    :param reference: align every start on its own (:func:`loop_core.pose.align.align`, one
+        start after the other) instead of all the starts of a detection at once
+        (:func:`loop_core.pose.align.align_many`, the default): the same fits, slower; kept
+        for the tests and the latency benchmark that compare the two.
     """
 
-    def __init__(self, templates: list, symmetry, config: PoseConfig | dict | None = None):
+    def __init__(self, templates: list, symmetry, config: PoseConfig | dict | None = None,
+                 reference: bool = False):
+        self.reference = bool(reference)
         self.templates = list(templates)
         self.symmetry = [int(s) for s in symmetry]
         if len(self.symmetry) != len(self.templates):
@@ -186,6 +192,13 @@ class PoseRefiner:
         self.config = config if isinstance(config, PoseConfig) else PoseConfig.from_mapping(config)
 
     # -- one detection -------------------------------------------------------------------
+
+    def _align(self, image, template, starts, rotation: bool, levels: slice) -> list:
+        """:func:`align` from each start: all at once (:func:`align_many`), or one by one with
+        ``reference``."""
+        if self.reference:
+            return [align(image, template, p, rotation=rotation, levels=levels) for p in starts]
+        return align_many(image, template, starts, rotation=rotation, levels=levels)
 
     def fit_one(self, images: "_ScaledImages", obb: np.ndarray, cls: int) -> Fit | None:
         """Refine one detection; ``None`` when the part has no template."""
@@ -202,7 +215,8 @@ class PoseRefiner:
         offsets = np.radians(np.asarray(cfg.search_deg, dtype=np.float64)) if order != 0 else np.zeros(1)
         turns = end_turns(order, cfg.flip, template.top_w / template.top_h < cfg.quarter_ratio)
         ends = [offsets + t for t in turns]
-        found = search(image, template, p0, np.concatenate(ends), cfg.search_radius * template.top_h)
+        found = search(image, template, p0, np.concatenate(ends), cfg.search_radius * template.top_h,
+                       **({"batched": False} if self.reference else {}))
         # a mild prior for the detector's own heading: an offset of the full search range costs
         # `heading_prior` of correlation (a clutter edge that lines up far away loses to the part)
         span = max(float(np.abs(offsets).max()), 1e-9)
@@ -214,7 +228,7 @@ class PoseRefiner:
             starts.append(block[j])
         top = max(f.score for f in starts)
         at_length = _at_length(p0, template, cfg.length_start)
-        coarse = []
+        froms_all, flags = [], []
         for end, start in enumerate(starts):
             # every end from the search's best place, and (own_start, length_start) from the
             # detection's own centre and size turned to that end: every end gets the same
@@ -231,13 +245,16 @@ class PoseRefiner:
                 if at_length is not None:
                     froms.append(with_heading(at_length, turns[end]))
             for params in froms:
-                coarse.append((align(image, template, params, rotation=order != 0,
-                                     levels=COARSE), (turns[end] == np.pi, ruled_out)))
+                froms_all.append(params)
+                flags.append((turns[end] == np.pi, ruled_out))
+        coarse = list(zip(self._align(image, template, froms_all, order != 0, COARSE), flags))
         # starts that the coarse level brought to one pose are finished once (the best of them);
         # the best fit of the ends the search kept and of those it ruled out, kept apart
+        distinct = distinct_poses(coarse)
+        finished = self._align(image, template, [first.params for first, _ in distinct],
+                               order != 0, FINISH)
         best = {False: None, True: None}
-        for first, (flipped, ruled_out) in distinct_poses(coarse):
-            result = align(image, template, first.params, rotation=order != 0, levels=FINISH)
+        for result, (_, (flipped, ruled_out)) in zip(finished, distinct):
             if best[ruled_out] is None or result.ncc > best[ruled_out][0].ncc:
                 best[ruled_out] = (result, flipped)
         kept, ruled = best[False], best[True]  # the search's best end is never ruled out
