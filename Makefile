@@ -8,7 +8,7 @@ PIP := $(PY) -m pip --disable-pip-version-check
 PLUGINS := plugins/yolov3 plugins/ssd plugins/fasterrcnn baselines/features baselines/sift baselines/bold
 PYTEST_ARGS ?=
 
-.PHONY: install demo test test-slow bench wheels clean-venv
+.PHONY: install demo test test-slow bench ultralytics-venv wheels clean-venv
 
 install: $(VENV)/.loop-installed
 
@@ -41,6 +41,15 @@ test-slow: install
 
 bench: install
 	$(PY) -m bench $(BENCH_ARGS)
+
+# The bench-only venv of the transfer benchmark's peer, Ultralytics YOLO11n-OBB
+# (bench/bench_transfer.py): never a dependency of LOOP, never imported by it.
+ULTRA_VENV := .venv-ultralytics
+ultralytics-venv: $(ULTRA_VENV)/.installed
+$(ULTRA_VENV)/.installed:
+	$(PYTHON) -m venv $(ULTRA_VENV)
+	$(ULTRA_VENV)/bin/python -m pip --disable-pip-version-check install -q torch==2.14.1 torchvision==0.29.1 ultralytics
+	touch $@
 
 # The wheels a GPU machine without a package registry lacks (its image has PyTorch but no Hydra):
 # pure-Python wheels into .wheels/ (ignored), which bench/device_check.sh installs with --no-index

@@ -1,0 +1,220 @@
+"""Parts LOOP was never shown, on data its generator did not draw (issue 36).
+
+**Real photographs** (:mod:`bench.rokey`): the Roboflow "Tools segmentation 2" photographs of
+``congtongc/Rokey`` (CC BY 4.0), trained on the shoots of 2023-08-14 and 2023-11-02, tested on
+the shoot of 2023-08-17 (one version per photograph, symmetry order 2: the polygons carry no
+head/tail). The steps, each resumable (a rerun skips what is on disk under ``runs/transfer``):
+
+1. ``loop train dataset.root=data/rokey`` as a user runs it, with the schedule given by
+   ``LOOP_TRANSFER_TRAIN`` (default ``train.epochs=auto train.schedule_on=steps``);
+2. the model on the test shoot with the pose stage and without it (``wrapper.pose.enabled=false``):
+   mAP at IoU 0.5 over every prediction; P, R, F, mean IoU and median centre error of the true
+   positives at the checkpoint's own threshold (what ``loop predict`` keeps); ms per image;
+3. Ultralytics YOLO11n-OBB from scratch on the same training frames (the same validation frames
+   held out) for the same CPU time as LOOP's training, in the bench-only venv
+   ``.venv-ultralytics`` (``make ultralytics-venv``), scored by LOOP's evaluator at its own
+   F-maximising threshold on the validation frames.
+
+The benchmark exists when ``data/rokey`` does (``python -m bench.rokey CHECKOUT data/rokey``);
+the Ultralytics rows when ``.venv-ultralytics`` does.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.harness import benchmark
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(os.environ.get("LOOP_TRANSFER_DATA", ROOT / "data" / "rokey"))
+WORK = Path(os.environ.get("LOOP_TRANSFER_OUT", ROOT / "runs" / "transfer"))
+TRAIN_ARGS = shlex.split(os.environ.get("LOOP_TRANSFER_TRAIN",
+                                        "train.epochs=auto train.schedule_on=steps "
+                                        "train.time_budget_min=240"))
+ULTRA_PY = ROOT / ".venv-ultralytics" / "bin" / "python"
+ULTRA_SCRIPT = Path(__file__).resolve().parent / "ultralytics_obb.py"
+TEST_SPLIT = "test"
+
+
+def _children_cpu_s() -> float:
+    use = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return use.ru_utime + use.ru_stime
+
+
+def run_logged(cmd: list[str], log: Path) -> dict:
+    """Run ``cmd``, its output into ``log``; ``{"wall_s", "cpu_s"}`` of the child (raises on
+    failure, naming the log)."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    cpu0, wall0 = _children_cpu_s(), time.perf_counter()
+    with log.open("w") as fh:
+        code = subprocess.call(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT)
+    if code:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({code}); see {log}")
+    return {"wall_s": round(time.perf_counter() - wall0, 1),
+            "cpu_s": round(_children_cpu_s() - cpu0, 1)}
+
+
+def cached_json(path: Path, make) -> dict:
+    """``path``'s JSON, or ``make()`` written there first (atomically)."""
+    from loop_core.io import atomic_write_json
+
+    if path.is_file():
+        return json.loads(path.read_text())
+    value = make()
+    atomic_write_json(path, value)
+    return value
+
+
+def train_loop(out: Path) -> dict:
+    """``loop train`` on the training shoots, as a user runs it (resumable)."""
+    def make():
+        cmd = [str(ROOT / ".venv" / "bin" / "loop"), "train", f"dataset.root={DATA}",
+               f"out={out}", "resume=true", "progress=false", *TRAIN_ARGS]
+        cost = run_logged(cmd, out.with_suffix(".log"))
+        history = json.loads((out / "history.json").read_text())
+        return {**cost, "args": TRAIN_ARGS, "epochs": len(history),
+                "best_val_mAP": max((h.get("val_mAP", 0.0) for h in history), default=0.0)}
+    return cached_json(out.with_suffix(".train.json"), make)
+
+
+def figures_of(result: dict, prefix: str) -> dict:
+    """mAP, F, P, R, mean IoU, median centre error of the true positives."""
+    g, pose = result["groups"]["global"], result["pose"]["global"]
+    out = {"mAP": result["mAP"], "F": g["fscore"], "precision": g["precision"],
+           "recall": g["recall"], "mean_iou_tp": pose["mean_iou"],
+           "median_centre_px": pose["median_centre_px"], "tp": pose["tp"]}
+    return {f"{prefix}.{k}": (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}
+
+
+def score_at(dataset, frames, preds, threshold: float) -> dict:
+    from loop_core.methods import score
+
+    return score(dataset, frames, preds, score_threshold=threshold)
+
+
+def eval_loop(dataset, frames, checkpoint: Path, pose: bool) -> tuple[dict, list]:
+    from loop_core.methods import loop_predictor, predict_frames
+
+    over = None if pose else {"pose": {"enabled": False}}
+    predictor, meta = loop_predictor(checkpoint, wrapper_overrides=over)
+    started = time.perf_counter()
+    preds = predict_frames(predictor, dataset, frames)
+    ms = 1000 * (time.perf_counter() - started) / max(1, len(frames))
+    threshold = float((meta.get("score_threshold") or {}).get("value", 0.0))
+    return {"threshold": threshold, "ms_per_image": round(ms, 1)}, preds
+
+
+def _split_for_ultralytics(dataset):
+    """The training shoots as ``<scene>_train`` / ``<scene>_val`` scenes: the validation frames
+    are LOOP's own (:func:`loop_core.train.split_frames`)."""
+    from loop_core.data.model import Dataset, Scene
+    from loop_core.train import TrainConfig, split_frames
+
+    cfg = TrainConfig()
+    train_items, val_items = split_frames(dataset, cfg.val_fraction, 10 ** 9)
+    scenes = []
+    for part, items in (("train", train_items), ("val", val_items)):
+        for si, scene in enumerate(dataset.scenes):
+            frames = [scene.frames[fi] for s, fi in items if s == si]
+            if frames:
+                scenes.append(Scene(f"{scene.name}_{part}", frames, {"split": part}))
+    return Dataset(dataset.classes, scenes, dataset.root, dataset.name)
+
+
+def ultra_preds(rows: list[dict], frames) -> list[dict]:
+    """Ultralytics' ``xywhr`` as LOOP OBBs (``w`` the long side: the ground truth's convention
+    for these symmetric parts), in the order of ``frames``."""
+    out = []
+    for row in rows:
+        b = np.asarray(row["xywhr"], float).reshape(-1, 5)
+        swap = b[:, 2] < b[:, 3]
+        b[swap, 2], b[swap, 3] = b[swap, 3].copy(), b[swap, 2].copy()
+        b[swap, 4] += np.pi / 2
+        b[:, 4] %= 2 * np.pi
+        out.append({"obb": b, "cls": np.asarray(row["cls"], np.int64),
+                    "score": np.asarray(row["score"], float)})
+    assert len(out) == len(frames)
+    return out
+
+
+def run_ultralytics(dataset, train_ds, frames, cpu_s: float, out: Path) -> dict:
+    """YOLO11n-OBB trained for about ``cpu_s`` seconds of CPU, its predictions scored."""
+    from loop_core.data.formats.yolo_obb import write as write_yolo
+    from loop_core.evaluation import best_score_threshold
+    from loop_core.methods import score
+
+    data = out / "data"
+    if not (data / "data.yaml").is_file():
+        write_yolo(_split_for_ultralytics(train_ds), data)
+    cost = cached_json(out / "train.json", lambda: run_logged(
+        [str(ULTRA_PY), str(ULTRA_SCRIPT), "train", str(data / "data.yaml"), str(out / "yolo"),
+         "--epochs", "300", "--hours", f"{cpu_s / 2 / 3600:.4f}"], out / "train.log"))
+    lists = {}
+    for name, fr, ds in (("test", frames, dataset), ("val", None, None)):
+        if name == "val":
+            split = _split_for_ultralytics(train_ds)
+            fr = [f for s in split.scenes if s.meta["split"] == "val" for f in s.frames]
+            ds = split
+        path = out / f"{name}_images.txt"
+        path.write_text("".join(str(ds.image_path(f)) + "\n" for f in fr))
+        pred = out / f"{name}_pred.jsonl"
+        if not pred.is_file():
+            run_logged([str(ULTRA_PY), str(ULTRA_SCRIPT), "predict",
+                        str(out / "yolo" / "weights" / "best.pt"), str(path), str(pred)],
+                       out / f"{name}_predict.log")
+        rows = [json.loads(x) for x in pred.read_text().splitlines()]
+        lists[name] = (ds, fr, ultra_preds(rows, fr))
+    vds, vfr, vpred = lists["val"]
+    best = best_score_threshold(score(vds, vfr, vpred)) or {"score_threshold": 0.0}
+    ds, fr, pred = lists["test"]
+    ms = json.loads((out / "test_pred.cost.json").read_text())["ms_per_image"]
+    figures = figures_of(score_at(ds, fr, pred, best["score_threshold"]), "yolo11n_obb")
+    figures.update({"yolo11n_obb.threshold": best["score_threshold"],
+                    "yolo11n_obb.train_cpu_s": cost["cpu_s"],
+                    "yolo11n_obb.train_wall_s": cost["wall_s"],
+                    "yolo11n_obb.ms_per_image": ms})
+    return figures
+
+
+if (DATA / "dataset.yaml").is_file():
+    @benchmark("transfer", "real photographs LOOP's generator did not draw (congtongc/Rokey, "
+                           "CC BY 4.0): train on two shoots, test on a third; LOOP with and "
+                           "without the pose stage, Ultralytics YOLO11n-OBB from scratch for "
+                           "the same CPU time")
+    def transfer(quick: bool) -> dict:
+        from loop_core.data.formats.native import read_dataset
+        from loop_core.methods import scene_frames
+
+        dataset = read_dataset(DATA)
+        split = dataset.split()
+        frames = scene_frames(dataset, split[TEST_SPLIT], 0.5, 4 if quick else 1)
+        train_ds = dataset.subset(split["train"])
+        figures = {"test_scenes": ",".join(split[TEST_SPLIT]), "test_images": len(frames),
+                   "test_parts": int(sum(len(f) for f in frames)),
+                   "train_frames": int(sum(len(s) for s in train_ds.scenes)),
+                   "train_photographs": int(sum(s.meta.get("photographs", len(s))
+                                                for s in train_ds.scenes))}
+        loop_out = WORK / "loop_10"
+        cost = train_loop(loop_out)
+        figures.update({"loop.train_args": " ".join(cost["args"]), "loop.epochs": cost["epochs"],
+                        "loop.train_cpu_s": cost["cpu_s"], "loop.train_wall_s": cost["wall_s"],
+                        "loop.best_val_mAP": round(cost["best_val_mAP"], 4)})
+        for pose in (True, False):
+            name = "loop" if pose else "loop_no_pose"
+            info, preds = eval_loop(dataset, frames, loop_out / "best.ckpt", pose)
+            figures.update(figures_of(score_at(dataset, frames, preds, info["threshold"]), name))
+            figures[f"{name}.threshold"] = info["threshold"]
+            figures[f"{name}.ms_per_image"] = info["ms_per_image"]
+        if ULTRA_PY.is_file() and not quick:
+            figures.update(run_ultralytics(dataset, train_ds, frames, cost["cpu_s"],
+                                           WORK / "yolo11n_obb"))
+        return figures
