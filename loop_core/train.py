@@ -25,7 +25,7 @@ import math
 import os
 import random
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Callable
 
@@ -51,7 +51,11 @@ SCHEDULE_ON = ("time", "steps")
 class TrainConfig:
     """The schedule (``conf/train/*.yaml``); defaults are the paper's (section 4.B).
 
-    :param epochs: epochs in all (the paper: 2 frozen + 50).
+    :param epochs: epochs in all (the paper: 2 frozen + 50), or ``auto``: as many as make
+        ``auto_images`` training samples, so that a few labelled frames get many epochs and
+        many frames few (:func:`resolve_epochs`; within ``auto_epochs``).
+    :param auto_images: with ``epochs: auto``, the training samples (augmented views) a run
+        makes in all. :param auto_epochs: ``(min, max)`` epochs of ``epochs: auto``.
     :param freeze_backbone_epochs: epochs that train only the detection layers (for a model whose
         ``backbone_is_pretrained`` is not True, i.e. built from random weights, nothing is frozen:
         ``loop_core.contracts.Detector``).
@@ -90,7 +94,9 @@ class TrainConfig:
     :param augment: :class:`loop_core.augment.AugmentConfig` fields, or ``None`` for none.
     """
 
-    epochs: int = 52
+    epochs: int | str = 52
+    auto_images: int = 12000
+    auto_epochs: tuple[int, int] = (8, 200)
     freeze_backbone_epochs: int = 2
     lr: float = 1e-3
     weight_decay: float = 0.0
@@ -138,7 +144,13 @@ class TrainConfig:
         def is_num(v):
             return is_int(v) or (isinstance(v, (float, np.floating)) and math.isfinite(v))
 
-        for key, low in (("epochs", 1), ("batch_size", 1), ("processes", 1),
+        if self.epochs != "auto" and not (is_int(self.epochs) and self.epochs >= 1):
+            bad("epochs", "a whole number >= 1, or auto (as many as make train.auto_images samples)")
+        lo_hi = self.auto_epochs
+        if not (len(lo_hi) == 2 and all(is_int(v) for v in lo_hi) and 1 <= lo_hi[0] <= lo_hi[1]):
+            bad("auto_epochs", "[min, max], whole numbers with 1 <= min <= max")
+        self.auto_epochs = (int(lo_hi[0]), int(lo_hi[1]))
+        for key, low in (("auto_images", 1), ("batch_size", 1), ("processes", 1),
                          ("freeze_backbone_epochs", 0),
                          ("warmup_steps", 0), ("val_max_frames", 1)):
             if not is_int(getattr(self, key)) or getattr(self, key) < low:
@@ -172,6 +184,15 @@ class TrainConfig:
         if self.time_budget_min is not None and not (is_num(self.time_budget_min)
                                                      and self.time_budget_min > 0):
             bad("time_budget_min", "a positive number of minutes or null")
+
+
+def resolve_epochs(cfg: TrainConfig, train_frames: int) -> int:
+    """``cfg.epochs``, or for ``auto`` ``ceil(auto_images / train_frames)`` within
+    ``auto_epochs``: e.g. 12000 samples are 20 epochs of 600 frames and 200 (the cap) of 40."""
+    if cfg.epochs != "auto":
+        return int(cfg.epochs)
+    low, high = cfg.auto_epochs
+    return int(min(high, max(low, math.ceil(cfg.auto_images / max(1, train_frames)))))
 
 
 # -- data ------------------------------------------------------------------------------------
@@ -520,10 +541,17 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
             scaler.load_state_dict(ckpt["scaler"])
         if rank == 0:
             log(f"resumed from {last} after epoch {state.epoch} (step {state.step})")
+    train_items, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
+    if cfg.epochs == "auto":
+        cfg = replace(cfg, epochs=resolve_epochs(cfg, len(train_items)))
+        if rank == 0 and state.epoch < cfg.epochs:
+            log(f"epochs auto: {cfg.epochs} epochs of {len(train_items)} training frames "
+                f"(train.auto_images={cfg.auto_images} samples, within {list(cfg.auto_epochs)})")
     if state.epoch >= cfg.epochs:
         return state
-
-    train_items, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
+    # what a weak model's warning needs to advise (loop_core.model_health)
+    meta["schedule"] = {"epochs": cfg.epochs, "train_frames": len(train_items),
+                        "val_frames": len(val_items)}
     aug = AugmentConfig(**cfg.augment) if cfg.augment is not None else None
     samples = DetectionSamples(dataset, train_items, wrapper, aug, seed, cfg.visibility_threshold)
     loader, workers, pinned = make_loader(samples, cfg, seed, device, rank, world)

@@ -209,3 +209,31 @@ def test_samples_on_photos_keep_their_whole_parts_and_leave_the_stream_alone_whe
         assert 1 <= len(target["labels"]) <= len(whole.cls)  # turned: the bins change
         assert not torch.equal(image, plain[i][0])  # another table
         assert torch.equal(off[i][0], plain[i][0])  # 0: not drawn at all, the same samples
+
+
+def test_epochs_auto_scales_with_the_training_frames():
+    from loop_core.errors import ConfigError
+    from loop_core.train import resolve_epochs
+
+    cfg = TrainConfig(epochs="auto", auto_images=12000, auto_epochs=(8, 200))
+    cfg.check()
+    assert resolve_epochs(cfg, 600) == 20 and resolve_epochs(cfg, 601) == 20
+    assert resolve_epochs(cfg, 40) == 200 and resolve_epochs(cfg, 10 ** 6) == 8
+    assert resolve_epochs(TrainConfig(epochs=7), 40) == 7
+    for bad in ({"epochs": "many"}, {"epochs": 0}, {"auto_epochs": (5, 2)},
+                {"auto_epochs": (0, 3)}, {"auto_images": 0}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            TrainConfig.from_mapping(bad)
+
+
+def test_epochs_auto_trains_that_many_epochs_and_the_checkpoint_records_its_schedule(toy, tmp_path):
+    from loop_core.model_io import read_checkpoint
+
+    # toy_00 with val_fraction 0.5, val_max_frames 2: 3 training frames; 7 samples -> 3 epochs
+    _, state = _train(toy, tmp_path, epochs="auto", auto_images=7, auto_epochs=(1, 10))
+    assert state.epoch == 3 and len(state.history) == 3
+    meta = read_checkpoint(tmp_path / "last.ckpt")["meta"]
+    assert meta["schedule"] == {"epochs": 3, "train_frames": 3, "val_frames": 2}
+    # a resumed auto run resolves the same number and has nothing left to do
+    _, again = _train(toy, tmp_path, epochs="auto", resume=True, auto_images=7, auto_epochs=(1, 10))
+    assert again.epoch == 3 and len(again.history) == 3

@@ -1,5 +1,7 @@
 # The paper's schedule (section 4.B): backbone frozen for 2 epochs, then all layers, lr 1e-3.
-epochs: 52
+epochs: 52                # or auto: as many as make auto_images training samples (few frames: many epochs)
+auto_images: 12000        # with epochs: auto, the augmented samples a run makes in all ...
+auto_epochs: [8, 200]     # ... within [min, max] epochs
 freeze_backbone_epochs: 2
 lr: 1.0e-3
 weight_decay: 0.0
