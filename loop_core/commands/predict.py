@@ -142,6 +142,7 @@ def main(cfg) -> int:
     from loop_core.draw import draw_obbs
     from loop_core.io import atomic_open, atomic_write_bytes, atomic_write_json
     from loop_core.methods import loop_predictor
+    from loop_core.model_health import warning
     from loop_core.model_io import classes_of
 
     from loop_core.device import announce
@@ -151,6 +152,9 @@ def main(cfg) -> int:
     names = [c.name for c in classes_of(meta)]
     threshold, how = resolve_threshold(cfg.score_threshold, meta)
     print(f"score_threshold {threshold:g} ({how})")
+    weak = warning(meta)
+    if weak:
+        print(weak)
     out = Path(cfg.out)
     stream = frames_of(cfg.images)
     tally = Tally(names, threshold)

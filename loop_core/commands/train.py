@@ -34,4 +34,23 @@ def main(cfg) -> int:
               f"train.time_budget_min and resume=true to finish it")
         return 1
     print(f"done: {summary}")
+    warn_if_weak(out)
     return 0
+
+
+def warn_if_weak(out) -> None:
+    """Print :func:`loop_core.model_health.warning` for the run's ``best.ckpt`` in ``out``
+    (nothing when the model is not weak, or there is no checkpoint)."""
+    from pathlib import Path
+
+    from loop_core.model_health import warning
+    from loop_core.model_io import read_checkpoint
+    from loop_core.train import CHECKPOINT_BEST
+
+    best = Path(out) / CHECKPOINT_BEST
+
+    if best.is_file():
+        ckpt = read_checkpoint(best, keys=("meta", "state"))
+        text = warning(ckpt["meta"], (ckpt.get("state") or {}).get("epoch"))
+        if text:
+            print(text)
