@@ -90,6 +90,7 @@ class Template:
     length_px: float | None = None
     _search: tuple | None = field(default=None, repr=False, compare=False)
     _coordinates: tuple | None = field(default=None, repr=False, compare=False)
+    _parts: tuple | None = field(default=None, repr=False, compare=False)
 
     def search_templates(self) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
         """``(edges, face intensity, face offset)`` at half resolution for :func:`search` (made
@@ -460,6 +461,33 @@ def correlation_many(template: Template, patches: np.ndarray, level: int = -1) -
     return out
 
 
+def _channel_parts(template: Template, huber: float) -> list:
+    """Per channel of ``template`` (intensity, edges), what :func:`align_many` needs on the
+    pixels where its weight is not 0 (the intensity's: the top face, half the template; the
+    others add nothing to any sum): ``(pixels, per-level template values, weights over their
+    sum, weights times the Huber threshold, moments)``, or ``None`` for a channel without weight.
+    The moments are ``1, X, Y, X^2, XY, Y^2`` of the pixels' coordinates (``(6, n)``)."""
+    X, Y, _ = template.coordinates()
+    Xf, Yf = X.ravel(), Y.ravel()
+    out = []
+    for tmpl, w in ((template.intensity, template.w_intensity), (template.edges, template.w_edges)):
+        wf = w.ravel().astype(np.float32)
+        sw = float(wf.sum())
+        if sw <= 0:
+            out.append(None)
+            continue
+        px = np.flatnonzero(wf != 0)
+        x, y = Xf[px], Yf[px]
+        out.append((px, [np.ascontiguousarray(t.ravel()[px], dtype=np.float32) for t in tmpl],
+                    (wf[px] / sw).astype(np.float32), (wf[px] * np.float32(huber)).astype(np.float32),
+                    np.stack([np.ones_like(x), x, y, x * x, x * y, y * y]).astype(np.float32)))
+    return out
+
+
+#: the lower triangle of a 4 x 4 matrix (rows, columns), filled from the upper one
+_LOWER = np.tril_indices(4, -1)
+
+
 def align_many(image: np.ndarray, template: Template, starts, rotation: bool = True,
                scale: bool = True, huber: float = 1.5, max_step_px: float = 2.0,
                levels: slice = slice(None)) -> list[AlignResult]:
@@ -470,18 +498,16 @@ def align_many(image: np.ndarray, template: Template, starts, rotation: bool = T
     s_all = len(P)
     if s_all == 0:
         return []
-    X, Y, L = template.coordinates()
-    Xf, Yf = X.ravel(), Y.ravel()
-    moments = np.stack([np.ones_like(Xf), Xf, Yf, Xf * Xf, Xf * Yf, Yf * Yf], axis=1)  # (N, 6)
+    _, _, L = template.coordinates()
     size = template.size
+    n_px = size[0] * size[1]
     active = np.array([k for k in range(4) if (k != 1 or rotation) and (k != 0 or scale)])
     steps = np.zeros(s_all, dtype=np.int64)
     run = list(range(len(LEVELS)))[levels]
-    chans = []
-    for tmpl, w in ((template.intensity, template.w_intensity), (template.edges, template.w_edges)):
-        wf = w.ravel()
-        chans.append((tmpl, wf, float(wf.sum())))
     huber32 = np.float32(huber)
+    if template._parts is None or template._parts[0] != huber:
+        template._parts = (huber, _channel_parts(template, huber))
+    parts = template._parts[1]
     for level in run:
         sigma, iters = LEVELS[level], ITERATIONS[level]
         live = np.arange(s_all)  # starts still iterating at this level
@@ -494,27 +520,51 @@ def align_many(image: np.ndarray, template: Template, starts, rotation: bool = T
             H = np.zeros((s, 4, 4))
             g = np.zeros((s, 4))
             used = np.zeros(s, dtype=bool)
-            for (tmpl, wf, sw), x in zip(chans, (inten, edges)):
-                if sw <= 0:
+            for ch, (part, x) in enumerate(zip(parts, (inten, edges))):
+                if part is None:
                     continue
-                xn, sd = _normalise_many(x.reshape(s, -1), wf, sw)
+                px, tmpl, wn, wc, moments = part
+                n = len(px)
+                full = n == n_px
+                x = x.reshape(s, n_px) if full else x.reshape(s, n_px)[:, px]
+                # normalise (the weighted mean and standard deviation of each patch)
+                d = x - (x @ wn)[:, None]
+                var = (d * d) @ wn
+                sd = np.sqrt(np.maximum(var.astype(np.float64), 1e-12))
                 ok = sd >= 1e-5
                 if not ok.any():
                     continue
-                gu, gv = (iu, iv) if x is inten else gradients_many(x)
-                gu, gv = gu.reshape(s, -1), gv.reshape(s, -1)
-                r = tmpl[level].ravel()[None, :] - xn
-                # Huber weights min(1, c / |r|), times the channel's weights over sd^2
-                wr = huber32 / np.maximum(np.abs(r), huber32)
-                wr *= wf[None, :]
-                wr *= (np.where(ok, 1.0, 0.0) / (sd * sd))[:, None].astype(np.float32)
+                gu, gv = (iu, iv) if ch == 0 else gradients_many(edges)
+                gu, gv = ((gu.reshape(s, n_px), gv.reshape(s, n_px)) if full else
+                          (gu.reshape(s, n_px)[:, px], gv.reshape(s, n_px)[:, px]))
+                # the residual r = template - (x - mean) / sd, in place of d
+                r = d
+                r *= (1.0 / sd).astype(np.float32)[:, None]
+                np.subtract(tmpl[level], r, out=r)
+                # q = w min(1, c / |r|): the Huber-weighted channel weights (1 / sd^2 apart)
+                q = np.abs(r)
+                np.maximum(q, huber32, out=q)
+                np.divide(wc, q, out=q)
+                q[~ok] = 0.0
                 # the Jacobian's columns are (gu X + gv Y, gv X - gu Y, gu, gv): H and g are
-                # sums of wr gu^2, wr gu gv, wr gv^2 and wr r gu, wr r gv against the moments
-                # 1, X, Y, X^2, XY, Y^2 of the template's coordinates
-                wgu, wgv = wr * gu, wr * gv
-                rs = r * sd[:, None].astype(np.float32)
-                sums = np.stack([wgu * gu, wgu * gv, wgv * gv, wgu * rs, wgv * rs], axis=1) @ moments
-                sums = sums.astype(np.float64)  # (s, 5 products, 6 moments)
+                # sums of q gu^2, q gu gv, q gv^2 (over sd^2) and q r gu, q r gv (over sd)
+                # against the moments 1, X, Y, X^2, XY, Y^2 of the template's coordinates
+                prod = np.empty((s, 5, n), np.float32)
+                qgu = q * gu
+                np.multiply(q, gv, out=q)
+                qgv = q
+                np.multiply(qgu, gu, out=prod[:, 0])
+                np.multiply(qgu, gv, out=prod[:, 1])
+                np.multiply(qgv, gv, out=prod[:, 2])
+                np.multiply(qgu, r, out=prod[:, 3])
+                np.multiply(qgv, r, out=prod[:, 4])
+                # (s, 5, 6), one matrix-vector product per moment: a matrix product (s 5, n) @
+                # (n, 6) goes to the threaded BLAS, 10-50 times slower on a busy machine
+                flat = prod.reshape(s * 5, n)
+                sums = np.stack([flat @ m for m in moments], axis=1).reshape(s, 5, 6).astype(np.float64)
+                inv_var = np.where(ok, 1.0 / (sd * sd), 0.0)
+                sums[:, :3] *= inv_var[:, None, None]
+                sums[:, 3:] *= (inv_var * sd)[:, None, None]
                 A_, B_, C_, EU, EV = (sums[:, k] for k in range(5))
                 one, x_, y_, xx, xy, yy = range(6)
                 H[:, 0, 0] += A_[:, xx] + 2 * B_[:, xy] + C_[:, yy]
@@ -532,8 +582,7 @@ def align_many(image: np.ndarray, template: Template, starts, rotation: bool = T
                 g[:, 2] += EU[:, one]
                 g[:, 3] += EV[:, one]
                 used |= ok
-            iu_ = np.triu_indices(4, 1)
-            H[:, iu_[1], iu_[0]] = H[:, iu_[0], iu_[1]]
+            H[:, _LOWER[0], _LOWER[1]] = H[:, _LOWER[1], _LOWER[0]]
             Ha = H[:, active][:, :, active]
             idx = np.arange(len(active))
             Ha[:, idx, idx] *= 1.0 + 1e-3
@@ -550,9 +599,9 @@ def align_many(image: np.ndarray, template: Template, starts, rotation: bool = T
                             solved[k] = False
             delta = np.zeros((s, 4))
             delta[:, active] = d
-            delta[:, :2] = np.clip(delta[:, :2] / L, -0.15, 0.15)
+            delta[:, :2] = np.minimum(np.maximum(delta[:, :2] / L, -0.15), 0.15)
             lim = max_step_px * (1 + sigma)
-            delta[:, 2:] = np.clip(delta[:, 2:], -lim, lim)
+            delta[:, 2:] = np.minimum(np.maximum(delta[:, 2:], -lim), lim)
             # compose (loop_core.pose.warp.compose) for the starts that took a step
             a, b, tx, ty = (P[live, k] for k in range(4))
             da, db, dtx, dty = (delta[:, k] for k in range(4))
