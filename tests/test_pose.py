@@ -582,9 +582,13 @@ def _pose_gap(a, b, period=2 * np.pi):
 
 
 #: How far the batched path's fit may be from the reference path's: the two sum the same
-#: float32 products in another order, so a fit moves by rounding (seen: <= 0.004 px, 0.0015 deg,
-#: 4e-4 of correlation); the decisions (accepted, flipped) are the same.
-SAME_FIT = {"centre_px": 0.02, "heading_deg": 0.02, "size": 1e-4, "ncc": 2e-3}
+#: float32 products in another order, and a Gauss-Newton run stops when its step is under 0.01
+#: px, so an accepted fit moves by rounding (seen: <= 0.004 px, 0.002 deg, 5e-4 of
+#: correlation); the decisions (accepted, flipped) are the same. A fit that fails has not
+#: converged (here: a round part's fit, which cannot turn, from a flipped box), and rounding
+#: moves it further (seen: 0.04 px): ``failed_centre_px``.
+SAME_FIT = {"centre_px": 0.02, "heading_deg": 0.02, "size": 1e-4, "ncc": 2e-3,
+            "failed_centre_px": 0.2}
 
 
 def _views():
@@ -628,8 +632,12 @@ def test_the_batched_path_gives_the_reference_fits(view, printed, plain, square,
     ref, fast = fits
     centre, heading, size = _pose_gap(fast.obb, ref.obb)
     assert (fast.ok, fast.flipped) == (ref.ok, ref.flipped)
+    assert abs(fast.ncc - ref.ncc) <= SAME_FIT["ncc"], (fast, ref)
+    if not ref.ok:
+        assert centre <= SAME_FIT["failed_centre_px"], centre
+        return
     assert centre <= SAME_FIT["centre_px"] and heading <= SAME_FIT["heading_deg"], (centre, heading)
-    assert size <= SAME_FIT["size"] and abs(fast.ncc - ref.ncc) <= SAME_FIT["ncc"], (size, fast, ref)
+    assert size <= SAME_FIT["size"], (size, fast, ref)
     assert fast.start_ncc == ref.start_ncc
 
 

@@ -484,8 +484,39 @@ def _channel_parts(template: Template, huber: float) -> list:
     return out
 
 
-#: the lower triangle of a 4 x 4 matrix (rows, columns), filled from the upper one
-_LOWER = np.tril_indices(4, -1)
+def _to_hg() -> np.ndarray:
+    """The ``(30, 20)`` matrix that takes the moment sums of :func:`align_many` (the products
+    ``q gu^2, q gu gv, q gv^2, q r gu, q r gv`` against the moments ``1, X, Y, X^2, XY, Y^2``,
+    product-major) to the Gauss-Newton matrix ``H`` (``(4, 4)``, row-major) and vector ``g``:
+    the Jacobian's columns are ``(gu X + gv Y, gv X - gu Y, gu, gv)``."""
+    m = np.zeros((5, 6, 20))
+    A, B, C, EU, EV = range(5)
+    one, x, y, xx, xy, yy = range(6)
+
+    def h(i, j, terms):
+        for prod, mom, c in terms:
+            m[prod, mom, 4 * i + j] += c
+            if i != j:
+                m[prod, mom, 4 * j + i] += c
+
+    h(0, 0, [(A, xx, 1), (B, xy, 2), (C, yy, 1)])
+    h(0, 1, [(A, xy, -1), (B, xx, 1), (B, yy, -1), (C, xy, 1)])
+    h(0, 2, [(A, x, 1), (B, y, 1)])
+    h(0, 3, [(B, x, 1), (C, y, 1)])
+    h(1, 1, [(C, xx, 1), (B, xy, -2), (A, yy, 1)])
+    h(1, 2, [(B, x, 1), (A, y, -1)])
+    h(1, 3, [(C, x, 1), (B, y, -1)])
+    h(2, 2, [(A, one, 1)])
+    h(2, 3, [(B, one, 1)])
+    h(3, 3, [(C, one, 1)])
+    for k, terms in enumerate([[(EU, x, 1), (EV, y, 1)], [(EV, x, 1), (EU, y, -1)],
+                               [(EU, one, 1)], [(EV, one, 1)]]):
+        for prod, mom, c in terms:
+            m[prod, mom, 16 + k] += c
+    return m.reshape(30, 20)
+
+
+_TO_HG = _to_hg()
 
 
 def align_many(image: np.ndarray, template: Template, starts, rotation: bool = True,
@@ -517,8 +548,7 @@ def align_many(image: np.ndarray, template: Template, starts, rotation: bool = T
             s = len(live)
             patches = sample_many(image, P[live], size)
             inten, iu, iv, edges = channels_and_gradients_many(patches, sigma)
-            H = np.zeros((s, 4, 4))
-            g = np.zeros((s, 4))
+            Hg = np.zeros((s, 30))  # the channels' moment sums (5 products x 6 moments)
             used = np.zeros(s, dtype=bool)
             for ch, (part, x) in enumerate(zip(parts, (inten, edges))):
                 if part is None:
@@ -561,55 +591,55 @@ def align_many(image: np.ndarray, template: Template, starts, rotation: bool = T
                 # (s, 5, 6), one matrix-vector product per moment: a matrix product (s 5, n) @
                 # (n, 6) goes to the threaded BLAS, 10-50 times slower on a busy machine
                 flat = prod.reshape(s * 5, n)
-                sums = np.stack([flat @ m for m in moments], axis=1).reshape(s, 5, 6).astype(np.float64)
+                sums = np.empty((6, s * 5), np.float32)
+                for j in range(6):
+                    np.dot(flat, moments[j], out=sums[j])
+                sums = sums.T.reshape(s, 5, 6).astype(np.float64)
                 inv_var = np.where(ok, 1.0 / (sd * sd), 0.0)
                 sums[:, :3] *= inv_var[:, None, None]
                 sums[:, 3:] *= (inv_var * sd)[:, None, None]
-                A_, B_, C_, EU, EV = (sums[:, k] for k in range(5))
-                one, x_, y_, xx, xy, yy = range(6)
-                H[:, 0, 0] += A_[:, xx] + 2 * B_[:, xy] + C_[:, yy]
-                H[:, 0, 1] += -A_[:, xy] + B_[:, xx] - B_[:, yy] + C_[:, xy]
-                H[:, 0, 2] += A_[:, x_] + B_[:, y_]
-                H[:, 0, 3] += B_[:, x_] + C_[:, y_]
-                H[:, 1, 1] += C_[:, xx] - 2 * B_[:, xy] + A_[:, yy]
-                H[:, 1, 2] += B_[:, x_] - A_[:, y_]
-                H[:, 1, 3] += C_[:, x_] - B_[:, y_]
-                H[:, 2, 2] += A_[:, one]
-                H[:, 2, 3] += B_[:, one]
-                H[:, 3, 3] += C_[:, one]
-                g[:, 0] += EU[:, x_] + EV[:, y_]
-                g[:, 1] += EV[:, x_] - EU[:, y_]
-                g[:, 2] += EU[:, one]
-                g[:, 3] += EV[:, one]
+                Hg += sums.reshape(s, 30)
                 used |= ok
-            H[:, _LOWER[0], _LOWER[1]] = H[:, _LOWER[1], _LOWER[0]]
-            Ha = H[:, active][:, :, active]
-            idx = np.arange(len(active))
-            Ha[:, idx, idx] *= 1.0 + 1e-3
-            d = np.zeros((s, len(active)))
+            Hg = Hg @ _TO_HG
+            k = len(active)
+            if k == 4:
+                Ha, ga = Hg[:, :16].reshape(s, 4, 4), Hg[:, 16:]
+            else:
+                Ha = Hg[:, :16].reshape(s, 4, 4)[:, active][:, :, active]
+                ga = Hg[:, 16:][:, active]
+            Ha.reshape(s, k * k)[:, ::k + 1] *= 1.0 + 1e-3  # the diagonals
+            d = np.zeros((s, k))
             solved = used.copy()
-            if solved.any():
+            if solved.all():
                 try:
-                    d[solved] = np.linalg.solve(Ha[solved], g[solved][:, active][:, :, None])[:, :, 0]
+                    d = np.linalg.solve(Ha, ga[:, :, None])[:, :, 0]
                 except np.linalg.LinAlgError:  # one singular start: solve them one by one
-                    for k in np.flatnonzero(solved):
-                        try:
-                            d[k] = np.linalg.solve(Ha[k], g[k, active])
-                        except np.linalg.LinAlgError:
-                            solved[k] = False
+                    solved[:] = False
+            if not solved.all():
+                for j in np.flatnonzero(used):
+                    try:
+                        d[j] = np.linalg.solve(Ha[j], ga[j])
+                        solved[j] = True
+                    except np.linalg.LinAlgError:
+                        solved[j] = False
             delta = np.zeros((s, 4))
             delta[:, active] = d
             delta[:, :2] = np.minimum(np.maximum(delta[:, :2] / L, -0.15), 0.15)
             lim = max_step_px * (1 + sigma)
             delta[:, 2:] = np.minimum(np.maximum(delta[:, 2:], -lim), lim)
             # compose (loop_core.pose.warp.compose) for the starts that took a step
-            a, b, tx, ty = (P[live, k] for k in range(4))
-            da, db, dtx, dty = (delta[:, k] for k in range(4))
-            new = np.stack([a * (1.0 + da) - b * db, b * (1.0 + da) + a * db,
-                            tx + a * dtx - b * dty, ty + b * dtx + a * dty], axis=1)
+            Pl = P[live]
+            a, b = Pl[:, 0], Pl[:, 1]
+            new = np.empty_like(Pl)
+            new[:, 0] = a * (1.0 + delta[:, 0]) - b * delta[:, 1]
+            new[:, 1] = b * (1.0 + delta[:, 0]) + a * delta[:, 1]
+            new[:, 2] = Pl[:, 2] + a * delta[:, 2] - b * delta[:, 3]
+            new[:, 3] = Pl[:, 3] + b * delta[:, 2] + a * delta[:, 3]
             P[live[solved]] = new[solved]
             steps[live[solved]] += 1
-            done = np.all(np.abs(delta[:, 2:]) < 0.01, axis=1) & np.all(np.abs(delta[:, :2]) * L < 0.01, axis=1)
+            small = np.abs(delta)
+            small[:, :2] *= L
+            done = (small < 0.01).all(axis=1)
             live = live[solved & ~done]
     final = correlation_many(template, sample_many(image, P, size), run[-1] if run else -1)
     return [AlignResult(P[k].copy(), float(final[k, 0]), float(final[k, 1]), float(final[k, 2]),
