@@ -662,3 +662,29 @@ def test_align_many_is_align_from_each_start(printed):
                 assert np.abs(got.params[2:] - want.params[2:]).max() < 0.02, (got, want)
                 assert np.abs(got.params[:2] - want.params[:2]).max() < 1e-3 * np.hypot(*want.params[:2]) + 1e-4
                 assert abs(got.ncc - want.ncc) < 2e-3
+
+
+@pytest.mark.parametrize("on_fail", ["drop", "lower", "keep"])
+def test_refining_only_what_is_output_gives_the_same_output(on_fail, printed):
+    """A caller that outputs detections scoring at least ``t`` (``loop predict``'s threshold)
+    may set ``min_score: t``: what it outputs is what it would output refining all of them.
+    The stage never raises a score, and its NMS lets a detection suppress only lower-scoring
+    ones, so a detection under ``t`` cannot change one over it."""
+    tex, template, _ = printed
+    img = render(tex, TRUE, np.random.default_rng(5))
+    dets = np.stack([TRUE + CASES["offset"], TRUE + CASES["flipped"], TRUE + CASES["scaled"],
+                     np.array([60.0, 50.0, 90.0, 36.0, 0.3]), np.array([250.0, 190.0, 80.0, 30.0, 2.0])])
+    pred = {"obb": dets, "cls": np.zeros(5, int), "score": np.array([0.3, 0.9, 0.05, 0.6, 0.1])}
+    threshold = 0.25
+    outputs = []
+    for min_score in (0.0, threshold):
+        out = PoseRefiner([template], [1], PoseConfig(min_score=min_score, on_fail=on_fail)
+                          ).refine(img, pred)
+        kept = out["score"] >= threshold
+        outputs.append({k: out[k][kept] for k in ("obb", "cls", "score", "pose_ok")})
+    every, only = outputs
+    assert len(every["score"]) == len(only["score"]) >= 1
+    for k in ("cls", "score", "pose_ok"):
+        assert np.array_equal(every[k], only[k]), k
+    # the same fits, to cv2.magnitude's last bit (its SIMD path depends on memory alignment)
+    assert np.allclose(every["obb"], only["obb"], rtol=0, atol=1e-6)

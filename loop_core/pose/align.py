@@ -526,9 +526,11 @@ def align_many(image: np.ndarray, template: Template, starts, rotation: bool = T
     iterations (each start stops where :func:`align` would stop it), computed on the stack of
     their patches. Returns one :class:`AlignResult` per start, in order."""
     P = np.array(starts, dtype=np.float64).reshape(-1, 4)
-    s_all = len(P)
-    if s_all == 0:
+    if len(P) == 0:
         return []
+    P, back = np.unique(P, axis=0, return_inverse=True)  # a start given twice is aligned once
+    back = back.ravel()
+    s_all = len(P)
     _, _, L = template.coordinates()
     size = template.size
     n_px = size[0] * size[1]
@@ -643,4 +645,4 @@ def align_many(image: np.ndarray, template: Template, starts, rotation: bool = T
             live = live[solved & ~done]
     final = correlation_many(template, sample_many(image, P, size), run[-1] if run else -1)
     return [AlignResult(P[k].copy(), float(final[k, 0]), float(final[k, 1]), float(final[k, 2]),
-                        int(steps[k])) for k in range(s_all)]
+                        int(steps[k])) for k in back]

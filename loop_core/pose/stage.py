@@ -9,7 +9,9 @@ The detector finds a part and gives a coarse pose (its AABB, an angle bin, the c
    flipped, and over translations within ``search_radius`` of its centre, picks a start;
 2. from it, and (``own_start``) from the detection's own centre and size turned to each end,
    :func:`loop_core.pose.align.align` fits centre, heading and scale to the template
-   (Gauss-Newton, sub-pixel, sub-degree); the best-correlating fit wins;
+   (Gauss-Newton, sub-pixel, sub-degree); the best-correlating fit wins. All the starts of a
+   detection are aligned at once (:func:`loop_core.pose.align.align_many`, one stack of
+   patches; ``PoseRefiner(reference=True)``: one after the other, the same fits to rounding);
 3. the fit is accepted when its correlation
    reaches ``min_ncc`` and beats the detector's own pose's, and it stayed near the detection
    (``max_shift``, ``max_scale``),
@@ -47,7 +49,11 @@ class PoseConfig:
     """Options of the pose stage (``conf/wrapper/default.yaml``, node ``pose``).
 
     :param enabled: run the stage (when the model carries templates).
-    :param min_score: detections scoring less are passed through unrefined (cost control).
+    :param min_score: detections scoring less are passed through unrefined (cost control). A
+        caller that outputs only the detections scoring at least ``t`` (``loop predict`` with
+        its threshold) may set it to ``t``: it outputs the same detections, with the same fits
+        (the stage never raises a score, and its NMS lets a detection suppress only lower-scoring
+        ones), and refines only those.
     :param flip: also try the opposite heading for parts of symmetry order 1.
     :param quarter_ratio: parts of symmetry order 1 or 2 whose template's top face is less
         elongated than this (length / width) also try the quarter turns (a near-square part's
