@@ -31,18 +31,68 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import time
 import uuid
 from pathlib import Path
 from typing import Callable, Iterable
 
+from loop_core.errors import PathError
 from loop_core.io import atomic_write_json
 
 POLICIES = ("auto", "stop", "recompute")
 #: Cell kinds whose outputs are costly to remake: ``on_change=auto`` stops rather than replace them.
 COSTLY = ("labels", "stitched", "train")
 UPSTREAM = "upstream"  # the inputs key holding ``{cell name: cell id}`` of the cells read
+
+
+def link_error(out: Path, link: Path, out_hint: str | None = None) -> PathError:
+    """The one-line refusal of a symbolic link found inside the output folder ``out``."""
+    try:
+        target = f" (to {os.readlink(link)})"
+    except OSError:
+        target = ""
+    return PathError(
+        f"{link} is a symbolic link{target}: LOOP never deletes or writes through a link inside "
+        f"its output folder {out}; remove the link (rm {link}) or give this run another folder "
+        f"(out={out_hint or out}_2, or any new path)")
+
+
+def refuse_links(out: Path, paths: Iterable[Path], out_hint: str | None = None) -> None:
+    """Raise :class:`PathError` when a folder or file between ``out`` (itself may be a link: the
+    user's choice) and one of ``paths`` is a symbolic link: deleting or writing ``path`` would
+    reach outside ``out``. A path outside ``out`` is not checked here."""
+    out = Path(out)
+    for path in paths:
+        try:
+            parts = Path(path).relative_to(out).parts
+        except ValueError:
+            continue
+        here = out
+        for part in parts:
+            here = here / part
+            if here.is_symlink():
+                raise link_error(out, here, out_hint)
+            if not here.exists():
+                break
+
+
+def refuse_links_inside(out: Path, allowed: Iterable[str] = (), out_hint: str | None = None) -> None:
+    """Raise :class:`PathError` for the first symbolic link to a folder anywhere under ``out``
+    (links to files are replaced, never written through, by LOOP's atomic writes), but for the
+    folders in ``allowed`` (relative to ``out``) whose entries are LOOP's own links (read only)."""
+    out = Path(out)
+    if not out.is_dir():
+        return
+    allowed = {Path(a) for a in allowed}
+    for top, dirs, _ in os.walk(out):
+        here = Path(top)
+        for name in sorted(dirs):
+            path = here / name
+            if path.is_symlink() and here.relative_to(out) not in allowed:
+                raise link_error(out, path, out_hint)
+        dirs[:] = [d for d in dirs if not (here / d).is_symlink()]
 
 
 class StaleCell(SystemExit):
@@ -221,6 +271,9 @@ class Cells:
             result: a difference in them neither makes a finished cell stale (it is reused as
             recorded) nor restarts a started one (it is continued, its marker rewritten).
         """
+        outputs = [Path(p) for p in outputs]
+        # nothing is read, deleted or written through a link inside <out> (it would reach outside)
+        refuse_links(self.out, [self.path(name), *outputs], self.out_hint)
         inputs = {} if inputs is None else json.loads(json.dumps(inputs, default=str))
         ignored = frozenset(ignore)
         mark = self.load(name)
@@ -241,7 +294,6 @@ class Cells:
         if fresh:
             self.recomputed.append(name)
             for stale in (*outputs, self.path(name), started):
-                stale = Path(stale)
                 if stale.is_dir():
                     shutil.rmtree(stale)
                 elif stale.exists():

@@ -18,3 +18,9 @@ class ConfigError(UserError, ValueError):
 
 class CheckpointError(UserError, ValueError):
     """A file that is not a LOOP checkpoint, or a checkpoint that does not fit this run."""
+
+
+class PathError(UserError, ValueError):
+    """A path that would make LOOP delete, write or read outside the folder it works in (a
+    symbolic link inside an output folder, a recorded path that is absolute or climbs out with
+    ``..``); the message names the path and the fix."""

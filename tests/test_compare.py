@@ -343,3 +343,66 @@ def test_a_model_trained_before_an_option_existed_is_not_taken_for_a_new_one(tmp
     cells.run("loop_10", lambda: {}, before_pose, kind="train")
     with pytest.raises(StaleCell, match="wrapper.pose.enabled: \\(absent\\) -> true"):
         cells.run("loop_10", lambda: {}, new, kind="train")
+
+
+# -- hostile run folders (issue 38) ------------------------------------------------------------
+
+def _elsewhere(tmp_path):
+    """A folder outside the run folder holding files a link inside it could expose."""
+    other = tmp_path / "elsewhere"
+    (other / "loop_30").mkdir(parents=True)
+    for name in ("best.ckpt", "results.json", "predictions_Simple.json"):
+        (other / "loop_30" / name).write_text("not LOOP's")
+    return other
+
+
+def _untouched(other):
+    assert sorted(p.name for p in (other / "loop_30").iterdir()) == [
+        "best.ckpt", "predictions_Simple.json", "results.json"]
+    assert all((other / "loop_30" / n).read_text() == "not LOOP's"
+               for n in ("best.ckpt", "results.json", "predictions_Simple.json"))
+
+
+@pytest.mark.parametrize("link", ["methods", "methods/loop_30", "cells"])
+def test_reruns_never_delete_or_write_through_a_link_inside_out(tmp_path, link):
+    """``methods/``, ``methods/loop_30`` or ``cells/`` a symbolic link to another folder: a
+    rerun of the model or of its evaluation is refused with one line naming the link and the
+    fix, and the link's target keeps every file (it used to lose them, and get checkpoints)."""
+    from loop_core.cells import Cells
+    from loop_core.errors import PathError
+
+    out, other = tmp_path / "run", _elsewhere(tmp_path)
+    out.mkdir()
+    target = {"methods": other, "methods/loop_30": other / "loop_30", "cells": other}[link]
+    (out / link).parent.mkdir(parents=True, exist_ok=True)
+    (out / link).symlink_to(target, target_is_directory=True)
+    mdir = out / "methods" / "loop_30"
+
+    def train():
+        (mdir / "best.ckpt").write_text("new model")
+        return {"checkpoint": str(mdir / "best.ckpt")}
+
+    for name, outputs in (("loop_30", [mdir]), ("eval_loop_30", [mdir / "results.json",
+                                                                 mdir / "predictions_Simple.json"])):
+        cells = Cells(out, rerun=[name], log=_quiet)
+        with pytest.raises(PathError) as err:
+            cells.run(name, train, {"seed": 0}, kind="train", outputs=outputs)
+        message = str(err.value)
+        assert "\n" not in message and str(out / link) in message
+        assert "symbolic link" in message and f"rm {out / link}" in message and "out=" in message
+        _untouched(other)
+    assert not list(other.glob("*.json")) and not (other / "loop_30.json").exists()
+
+
+def test_compare_refuses_a_linked_folder_before_touching_anything(tmp_path):
+    from loop_core.compare import run
+    from loop_core.errors import PathError
+
+    out, other = tmp_path / "run", _elsewhere(tmp_path)
+    out.mkdir()
+    (out / "report").symlink_to(other, target_is_directory=True)
+    cfg = _compare_cfg(f"out={out}", f"dataset.root={tmp_path / 'no_data'}")
+    with pytest.raises(PathError, match="report is a symbolic link"):
+        run(cfg, log=_quiet)
+    _untouched(other)
+    assert sorted(p.name for p in out.iterdir()) == ["report"]

@@ -372,9 +372,12 @@ def _forget_other_data(out: Path, root: Path, log) -> None:
 
 def run(cfg, log: Callable[[str], None] = print) -> dict:
     """Run (or resume) the comparison described by ``cfg`` (``conf/compare.yaml``)."""
-    from loop_core.cells import dataset_fingerprint
+    from loop_core.cells import dataset_fingerprint, refuse_links_inside
     from loop_core.methods import loop_predictor
 
+    # a folder link inside out would let a rerun delete or write outside it: refused first
+    # (``videos/``'s entries are this command's own links to the scenes' images, only read)
+    refuse_links_inside(Path(cfg.out), allowed=["videos"], out_hint=str(cfg.out))
     if cfg.get("gather"):
         return gather(cfg, log)
     out = Path(cfg.out)
