@@ -15,8 +15,8 @@ LOOP = Path(sys.executable).parent / "loop"
 
 pytestmark = pytest.mark.slow
 
-# SSDlite cannot train on a batch of one image: 3 divides the smoke runs' training frames
-SMOKE = ["experiment=smoke", "progress=false", "synthetic=false", "train.batch_size=3"]
+# the smoke experiment's own batch size: an epoch's last batch may hold one image (SSDlite trains on it)
+SMOKE = ["experiment=smoke", "progress=false", "synthetic=false"]
 
 
 def loop(*args, timeout=1500):

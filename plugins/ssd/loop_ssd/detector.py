@@ -79,8 +79,29 @@ class SSDDetector(nn.Module):
         if self.training:
             if targets is None:
                 raise ValueError("in training mode the model needs targets")
+            targets = to_torchvision_targets(targets, self.num_classes)
             if len(images) < 2 and self.variant.startswith("ssdlite"):
-                raise ValueError("SSDlite cannot train on a batch of one image (BatchNorm in its "
-                                 "extra layers): use train.batch_size >= 2")
-            return self.model(list(images), to_torchvision_targets(targets, self.num_classes))
+                # one image (an epoch's last batch): the 1x1 maps of SSDlite's extra layers hold
+                # one value per channel, too few for batch statistics; its BatchNorm layers
+                # normalise it with their running statistics instead (and keep them as they are)
+                with _batchnorm_frozen(self.model):
+                    return self.model(list(images), targets)
+            return self.model(list(images), targets)
         return from_torchvision_outputs(self.model(list(images)))
+
+
+class _batchnorm_frozen:
+    """Within: every BatchNorm layer of ``module`` in evaluation mode (running statistics, not
+    updated); on exit each layer's mode is restored."""
+
+    def __init__(self, module: nn.Module):
+        self.layers = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+
+    def __enter__(self):
+        self.modes = [m.training for m in self.layers]
+        for m in self.layers:
+            m.eval()
+
+    def __exit__(self, *exc):
+        for m, mode in zip(self.layers, self.modes):
+            m.train(mode)

@@ -79,10 +79,25 @@ def test_ssdlite_training_steps_lower_the_loss(entry):
     assert np.mean(totals[-3:]) < 0.7 * np.mean(totals[:3])
 
 
-def test_ssdlite_refuses_batch_of_one(entry):
+def test_ssdlite_trains_on_a_batch_of_one(entry):
+    """An epoch's last batch may hold one image (``loop compare detector=ssdlite`` ended in a
+    traceback there): its loss and gradients are finite, the BatchNorm layers normalise it with
+    their running statistics, which it leaves as they were, and every layer is back in training."""
+    torch.manual_seed(0)
+    model = lite(entry).train()
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    before = [m.running_mean.clone() for m in norms]
     images, targets = rectangles(1)
-    with pytest.raises(ValueError, match="batch_size >= 2"):
-        lite(entry).train()(images, targets)
+    losses = model(images, targets)
+    total = sum(losses.values())
+    assert torch.isfinite(total)
+    total.backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    assert all(torch.equal(m.running_mean, b) for m, b in zip(norms, before))
+    assert all(m.training for m in model.modules())
+    model(*rectangles(2))  # a batch of two still updates the statistics
+    assert not all(torch.equal(m.running_mean, b) for m, b in zip(norms, before))
 
 
 def test_eval_output_follows_the_contract(entry):

@@ -1,4 +1,4 @@
-# torchvision SSDlite320-MobileNetV3-Large (train with batch_size >= 2).
+# torchvision SSDlite320-MobileNetV3-Large.
 defaults:
   - ssd
   - _self_
