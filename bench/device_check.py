@@ -67,10 +67,14 @@ def figures(run: Path, dataset_root: Path, device: str, latency_frames: int,
     import torch
 
     from loop_core import device as devices
+    from loop_core.cells import Cells
     from loop_core.model_io import read_checkpoint
 
-    trained = json.loads((run / "cells" / "loop_10.json").read_text())
-    evaluated = json.loads((run / "cells" / "eval_loop_10.json").read_text())
+    cells = Cells(run, log=lambda *_: None)  # its paths are recorded relative to the run folder
+    trained, evaluated = cells.load("loop_10"), cells.load("eval_loop_10")
+    if trained is None or evaluated is None:
+        raise SystemExit(f"{run} has no finished loop_10 and eval_loop_10 cells "
+                         f"(cells/loop_10.json, cells/eval_loop_10.json): run the comparison first")
     history = trained["history"]
     checkpoint = Path(trained["checkpoint"])
     meta = read_checkpoint(checkpoint)["meta"]

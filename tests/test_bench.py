@@ -2,7 +2,17 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
 from bench import harness
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_every_benchmark_is_discovered_with_a_description():
@@ -72,3 +82,45 @@ def test_centre_sweep_sees_a_grid_snapping_detector():
     assert good["centre_err_px.p90"] < 0.01 and good["pass_rate"] == 1.0
     # every snapped centre is at least 6 px (half a cell) from the image centre in x and y
     assert bad["pass_rate"] == 0.0 and bad["centre_err_px.mean"] > 3.0
+
+
+def test_device_check_reads_the_cells_paths_relative_to_the_run_folder(tmp_path, monkeypatch):
+    """Cells record their files relative to ``out``: the figures step found the checkpoint only
+    when run from the folder above it (``bench/device_check.sh --dry-run`` failed there)."""
+    import loop_core.model_io
+    from bench import device_check
+
+    run = tmp_path / "work"
+    (run / "methods" / "loop_10").mkdir(parents=True)
+    (run / "methods" / "loop_10" / "best.ckpt").write_bytes(b"model")
+    (run / "cells").mkdir()
+    history = [{"epoch": 1, "images_per_s": 10.0, "val_mAP": 0.5}]
+    (run / "cells" / "loop_10.json").write_text(json.dumps(
+        {"checkpoint": "methods/loop_10/best.ckpt", "paths": ["checkpoint"], "history": history,
+         "train_minutes": 1.0}))
+    (run / "cells" / "eval_loop_10.json").write_text(json.dumps({"mAP": {"Simple": 0.4}}))
+    read = []
+    monkeypatch.setattr(loop_core.model_io, "read_checkpoint",
+                        lambda path: read.append(Path(path).read_bytes()) or {"meta": {}})
+    monkeypatch.setattr(device_check, "latency", lambda checkpoint, *a: {
+        "detector_ms": 1.0, "loop_ms": 2.0, "frames": 1, "read": Path(checkpoint).read_bytes()})
+    monkeypatch.chdir(tmp_path / "work" / "methods")  # anywhere but the run folder's parent
+    figures = device_check.figures(run, tmp_path / "data", "cpu", 1, 0)
+    assert read == [b"model"] and figures["latency"]["read"] == b"model"
+    assert figures["heldout_mAP"] == {"Simple": 0.4}
+
+
+@pytest.mark.slow
+def test_device_check_dry_run(tmp_path):
+    """``bench/device_check.sh --dry-run``: the GPU machine's prepared check, on the CPU and
+    tiny data (needs ``make wheels``)."""
+    if not list((ROOT / ".wheels").glob("*.whl")):
+        pytest.skip("no .wheels/: run `make wheels` first")
+    out = tmp_path / "out"
+    env = {**os.environ, "OUT": str(out), "PY": sys.executable}
+    run = subprocess.run(["bash", "bench/device_check.sh", "--dry-run"], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=1800)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    figures = json.loads((out / "device_check.json").read_text())
+    assert figures["epochs"] == 1 and figures["latency"]["frames"] == 3
+    assert (out / "history.json").is_file()
