@@ -1,0 +1,247 @@
+"""Latency of the pose stage (issue 37): ms per refined detection, the batched path against the
+reference one, on synthetic 640x480 frames, and where the stage's time goes.
+
+Each frame has five parts on clutter (a printed part, a plain one with a dark cap, a near-square
+one, a round one (symmetry order 0) and a striped bar (order 2)) and one detection per part
+with a detector's errors: centre off by ~2 px, heading by ~4 degrees, size by up to 10%, one in
+four flipped, the near-square part's one in four a quarter turn off. The templates are learnt
+from 16 views of each part, as ``loop train`` learns them from labelled frames. Both paths
+refine the same detections (:meth:`loop_core.pose.stage.PoseRefiner.refine`, one call per frame,
+``PoseRefiner(reference=True)`` for the one-by-one path, interleaved so that both see the same
+load). The figures: the median over the frames of each call's time over its detections, on 1
+and 2 OpenCV threads; the largest gap between the two paths' fits; where each path's time goes,
+per phase (search, coarse level, finer levels, the rest) and the functions with the most own
+time (cProfile; process time). The demo model's per-frame figures (detector alone, with the
+stage) are those of ``python -m bench pose_stage`` when ``make demo`` has run.
+"""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+from bench.harness import benchmark
+
+W, H = 640, 480
+PARTS = ("print", "plain", "square", "disc", "bar")
+SYMMETRY = {"print": 1, "plain": 1, "square": 1, "disc": 0, "bar": 2}
+
+
+def texture(kind: str) -> np.ndarray:
+    """A BGR part texture (x along the heading)."""
+    if kind == "print":
+        tex = np.full((36, 90, 3), (40, 150, 220), np.uint8)
+        cv2.putText(tex, "LOOP7", (4, 27), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (20, 20, 20), 2)
+        cv2.circle(tex, (80, 10), 5, (200, 30, 30), -1)
+    elif kind == "plain":
+        tex = np.full((36, 90, 3), (60, 60, 200), np.uint8)
+        tex[:, 72:] = (30, 30, 110)
+    elif kind == "square":
+        tex = np.full((50, 64, 3), (200, 200, 190), np.uint8)
+        cv2.rectangle(tex, (6, 8), (40, 20), (40, 40, 40), -1)
+        cv2.circle(tex, (50, 36), 7, (60, 60, 160), -1)
+    elif kind == "disc":
+        tex = np.full((56, 56, 3), (90, 170, 90), np.uint8)
+        cv2.circle(tex, (28, 28), 16, (30, 60, 30), 4)
+    elif kind == "bar":
+        tex = np.full((24, 110, 3), (170, 120, 60), np.uint8)
+        for x in (20, 45, 64, 89):
+            tex[:, x:x + 4] = (60, 40, 20)
+    else:
+        raise ValueError(kind)
+    return tex
+
+
+def clutter(rng, width: int = W, height: int = H) -> np.ndarray:
+    img = np.full((height, width, 3), 120, np.uint8)
+    for _ in range(int(60 * width * height / (320 * 240))):
+        x, y = int(rng.integers(0, width)), int(rng.integers(0, height))
+        c = tuple(int(v) for v in rng.integers(0, 255, 3))
+        if rng.random() < 0.5:
+            cv2.rectangle(img, (x, y), (x + int(rng.integers(5, 40)), y + int(rng.integers(5, 40))),
+                          c, -1)
+        else:
+            cv2.line(img, (x, y), (int(rng.integers(0, width)), int(rng.integers(0, height))), c, 2)
+    return cv2.GaussianBlur(img, (3, 3), 0)
+
+
+def paste(img: np.ndarray, tex: np.ndarray, obb: np.ndarray) -> np.ndarray:
+    """``tex`` pasted at ``obb`` (the LOOP convention) on ``img`` (float32)."""
+    cx, cy, w, h, th = obb
+    h0, w0 = tex.shape[:2]
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    A = R @ np.diag([w / w0, h / h0])
+    t = np.array([cx, cy]) - A @ np.array([w0 / 2.0, h0 / 2.0])
+    size = (img.shape[1], img.shape[0])
+    warped = cv2.warpAffine(tex, np.hstack([A, (A @ np.array([0.5, 0.5]) + t - 0.5)[:, None]]),
+                            size, flags=cv2.INTER_LINEAR).astype(np.float32)
+    mask = cv2.warpAffine(np.ones((h0 * 4, w0 * 4), np.float32),
+                          np.hstack([A / 4, (A @ np.array([0.125, 0.125]) + t - 0.5)[:, None]]),
+                          size, flags=cv2.INTER_LINEAR)[..., None]
+    return img * (1 - mask) + warped * mask
+
+
+def finish(img: np.ndarray, rng) -> np.ndarray:
+    return np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+
+
+def part_obb(kind: str, cx: float, cy: float, theta: float, scale: float = 1.0) -> np.ndarray:
+    h, w = texture(kind).shape[:2]
+    return np.array([cx, cy, w * scale, h * scale, theta])
+
+
+def learn_templates(rng) -> list:
+    from loop_core.pose.templates import TemplateConfig, crop_around, gray, learn_part_template
+
+    templates = []
+    for kind in PARTS:
+        tex, views = texture(kind), []
+        for _ in range(16):
+            obb = part_obb(kind, rng.uniform(110, 210), rng.uniform(90, 150),
+                           rng.uniform(0, 2 * np.pi), rng.uniform(0.9, 1.1))
+            img = paste(clutter(rng, 320, 240).astype(np.float32), tex, obb)
+            img = finish(img * rng.uniform(0.8, 1.2), rng)
+            noisy = obb + np.r_[rng.normal(0, 0.7, 2), 0, 0, rng.normal(0, np.radians(0.5))]
+            views.append(crop_around(gray(img), noisy))
+        templates.append(learn_part_template(views, TemplateConfig(),
+                                             rotation=SYMMETRY[kind] != 0)[0])
+    return templates
+
+
+def frame(rng) -> tuple[np.ndarray, dict]:
+    """A 640x480 frame with one of each part on a 3 x 2 grid of places, and the detector's
+    detections of them."""
+    img = clutter(rng).astype(np.float32)
+    places = rng.permutation(6)[:len(PARTS)]
+    dets = []
+    for c, (kind, place) in enumerate(zip(PARTS, places)):
+        cx, cy = 120 + 200 * (place % 3) + rng.uniform(-20, 20), 130 + 220 * (place // 3) + rng.uniform(-20, 20)
+        true = part_obb(kind, cx, cy, rng.uniform(0, 2 * np.pi), rng.uniform(0.9, 1.1))
+        img = paste(img, texture(kind), true)
+        det = true + np.r_[rng.normal(0, 2.0, 2), 0, 0, rng.normal(0, np.radians(4.0))]
+        det[2:4] *= rng.uniform(0.9, 1.1)
+        if SYMMETRY[kind] == 1 and rng.random() < 0.25:
+            det[4] += np.pi
+        if kind == "square" and rng.random() < 0.25:
+            det[4] += np.pi / 2
+        if SYMMETRY[kind] == 0:
+            det[4] = 0.0
+        dets.append(det)
+    pred = {"obb": np.array(dets), "cls": np.arange(len(PARTS)),
+            "score": rng.uniform(0.3, 0.95, len(PARTS))}
+    return finish(img, rng), pred
+
+
+def phase_shares(refiner, frames) -> dict:
+    """The share of the stage's process time per phase: the exhaustive search, the coarse level
+    of every start, the finer levels of the distinct ones, the rest (the detection's own
+    correlation, the frame's grey and anti-aliased copies, NMS)."""
+    from loop_core.pose import stage
+
+    spent = {"search": 0.0, "coarse": 0.0, "finish": 0.0}
+    real_search, real_align = stage.search, stage.PoseRefiner._align
+
+    def timed_search(*args, **kw):
+        start = time.process_time()
+        try:
+            return real_search(*args, **kw)
+        finally:
+            spent["search"] += time.process_time() - start
+
+    def timed_align(self, image, template, starts, rotation, levels):
+        start = time.process_time()
+        try:
+            return real_align(self, image, template, starts, rotation, levels)
+        finally:
+            spent["coarse" if levels == stage.COARSE else "finish"] += time.process_time() - start
+
+    stage.search, stage.PoseRefiner._align = timed_search, timed_align
+    try:
+        start = time.process_time()
+        for img, pred in frames:
+            refiner.refine(img, pred)
+        total = time.process_time() - start
+    finally:
+        stage.search, stage.PoseRefiner._align = real_search, real_align
+    spent["rest"] = total - sum(spent.values())
+    return {k: f"{100 * v / max(total, 1e-9):.0f}%" for k, v in spent.items()}
+
+
+def profile_shares(refiner, frames, top: int = 5) -> dict:
+    """The functions with the largest own process time (cProfile), as shares of the stage's."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile(time.process_time)
+    prof.enable()
+    for img, pred in frames:
+        refiner.refine(img, pred)
+    prof.disable()
+    stats = pstats.Stats(prof).stats
+    total = sum(v[2] for v in stats.values()) or 1.0
+    rows = sorted(stats.items(), key=lambda kv: -kv[1][2])[:top]
+    out = {}
+    for (path, line, name), v in rows:
+        where = name.strip("<>").replace("built-in method ", "") if path == "~" else \
+            f"{path.rsplit('/', 1)[-1]}:{name}"
+        out[where] = f"{100 * v[2] / total:.0f}%"
+    return out
+
+
+@benchmark("latency", "Pose stage latency: ms per refined detection, batched (align_many) against "
+                      "the reference one-by-one path, synthetic 640x480 frames with five parts "
+                      "(orders 1, 1, 1, 0, 2), 1 and 2 OpenCV threads; the fits' largest gap; "
+                      "each path's time by phase and by function")
+def latency(quick: bool) -> dict:
+    from loop_core.geometry import angle_difference
+    from loop_core.pose.stage import PoseConfig, PoseRefiner
+
+    rng = np.random.default_rng(37)
+    templates = learn_templates(rng)
+    symmetry = [SYMMETRY[k] for k in PARTS]
+    frames = [frame(rng) for _ in range(2 if quick else 12)]
+    paths = {name: PoseRefiner(templates, symmetry, PoseConfig(), reference=name == "reference")
+             for name in ("reference", "batched")}
+    figures = {"frames": len(frames), "detections_per_frame": len(PARTS)}
+    threads_before = cv2.getNumThreads()
+    outputs = {}
+    try:
+        for threads in ((1,) if quick else (1, 2)):
+            cv2.setNumThreads(threads)
+            for name, refiner in paths.items():
+                refiner.refine(*frames[0])  # warm-up
+            times = {name: [] for name in paths}
+            for img, pred in frames:
+                for name, refiner in paths.items():  # interleaved: the same load on both
+                    start = time.perf_counter()
+                    outputs[name, id(img)] = refiner.refine(img, pred)
+                    times[name].append(1000 * (time.perf_counter() - start) / len(pred["score"]))
+            for name, ms in times.items():
+                figures[f"{threads}_threads.{name}.ms_per_detection"] = round(float(np.median(ms)), 2)
+            figures[f"{threads}_threads.speedup"] = round(
+                float(np.median(times["reference"]) / np.median(times["batched"])), 2)
+    finally:
+        cv2.setNumThreads(threads_before)
+    gaps, same = [], 0
+    for img, _ in frames:
+        ref, fast = outputs["reference", id(img)], outputs["batched", id(img)]
+        same += int(np.array_equal(ref["cls"], fast["cls"])
+                    and np.array_equal(ref["pose_ok"], fast["pose_ok"]))
+        if np.array_equal(ref["cls"], fast["cls"]):
+            for a, b in zip(ref["obb"], fast["obb"]):
+                gaps.append((float(np.hypot(*(a[:2] - b[:2]))),
+                             float(np.degrees(abs(angle_difference(a[4], b[4]))))))
+    gaps = np.array(gaps) if gaps else np.zeros((1, 2))
+    figures["frames_with_the_same_detections_and_decisions"] = f"{same}/{len(frames)}"
+    figures["max_centre_gap_px"] = round(float(gaps[:, 0].max()), 4)
+    figures["max_heading_gap_deg"] = round(float(gaps[:, 1].max()), 4)
+    figures["refined"] = int(sum(o["pose_ok"].sum() for (n, _), o in outputs.items()
+                                 if n == "batched"))
+    for name in paths:
+        for phase, share in phase_shares(paths[name], frames[:6]).items():
+            figures[f"time.{name}.{phase}"] = share
+        for where, share in profile_shares(paths[name], frames[:4]).items():
+            figures[f"profile.{name}.{where}"] = share
+    return figures
