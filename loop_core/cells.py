@@ -45,6 +45,8 @@ POLICIES = ("auto", "stop", "recompute")
 #: Cell kinds whose outputs are costly to remake: ``on_change=auto`` stops rather than replace them.
 COSTLY = ("labels", "stitched", "train")
 UPSTREAM = "upstream"  # the inputs key holding ``{cell name: cell id}`` of the cells read
+#: The keys whose values the cells of ``loop compare`` read back as files they wrote.
+PATH_KEYS = ("checkpoint", "results", "dataset")
 
 
 def link_error(out: Path, link: Path, out_hint: str | None = None) -> PathError:
@@ -210,12 +212,38 @@ class Cells:
         return self.dir / f"{name}.started.json"
 
     def load(self, name: str) -> dict | None:
+        """The finished cell's record, its paths joined to ``out`` (``None``: not finished).
+
+        A path a cell records is a file it wrote inside ``out``: one listed under ``"paths"``
+        that is absolute or climbs out with ``..``, or a :data:`PATH_KEYS` value outside ``out``,
+        is refused (:class:`PathError` naming the cell's file), never followed."""
         path = self.path(name)
         if not path.is_file():
             return None
         mark = json.loads(path.read_text())
-        for key in mark.get("paths", ()):  # recorded relative to <out>: the folder may move
-            mark[key] = str(self.out / mark[key])
+        listed = mark.get("paths", [])
+
+        def refuse(what: str) -> PathError:
+            return PathError(
+                f"{path}: {what}; a cell records the files it wrote relative to its run folder "
+                f"{self.out}: remove {path} (the cell is computed again) or add rerun=[{name}]")
+
+        if not isinstance(listed, list) or not all(isinstance(k, str) for k in listed):
+            raise refuse(f"its \"paths\" is {json.dumps(listed)[:80]}, not a list of its keys")
+        for key in listed:  # recorded relative to <out>: the folder may move
+            value = mark.get(key)
+            if not isinstance(value, str) or not value:
+                raise refuse(f"its {key} {json.dumps(value)[:80]} is not a path")
+            if Path(value).is_absolute() or ".." in Path(value).parts:
+                raise refuse(f"its {key} {value!r} is absolute or climbs out with '..'")
+            mark[key] = str(self.out / value)
+        root = self.out.resolve()
+        for key in PATH_KEYS:  # older cells recorded them absolute: inside <out> or refused
+            value = mark.get(key)
+            if key in listed or not isinstance(value, str):
+                continue
+            if not Path(value).resolve().is_relative_to(root):  # relative: to the working folder
+                raise refuse(f"its {key} {value!r} is not a file inside the run folder")
         return mark
 
     def _portable(self, result: dict) -> dict:
@@ -276,9 +304,9 @@ class Cells:
         refuse_links(self.out, [self.path(name), *outputs], self.out_hint)
         inputs = {} if inputs is None else json.loads(json.dumps(inputs, default=str))
         ignored = frozenset(ignore)
-        mark = self.load(name)
-        started = self.started_path(name)
         fresh = name in self.rerun
+        mark = None if fresh else self.load(name)  # a rerun cell's record is not read
+        started = self.started_path(name)
         if mark is not None and not fresh:
             if same_inputs(mark.get("inputs"), inputs, ignored):
                 self.log(f"[compare] {name}: done earlier with the same inputs, skipped "

@@ -194,7 +194,8 @@ def test_new_option_counts_as_a_change_and_marks_without_inputs_are_not_trusted(
     assert differences({"wrapper": {"nms": "x"}}, {"wrapper": {"nms": "x", "pose": {"on": True}}}) \
         == ["wrapper.pose.on: (absent) -> true"]
     (tmp_path / "cells").mkdir()
-    (tmp_path / "cells" / "loop_10.json").write_text('{"checkpoint": "x"}')  # an older mark
+    (tmp_path / "cells" / "loop_10.json").write_text(  # an older mark: an absolute path
+        json.dumps({"checkpoint": str(tmp_path / "methods" / "loop_10" / "best.ckpt")}))
     with pytest.raises(StaleCell, match="recorded before cells kept their inputs"):
         Cells(tmp_path, log=_quiet).run("loop_10", lambda: {}, {"seed": 0}, kind="train")
 
@@ -406,3 +407,54 @@ def test_compare_refuses_a_linked_folder_before_touching_anything(tmp_path):
         run(cfg, log=_quiet)
     _untouched(other)
     assert sorted(p.name for p in out.iterdir()) == ["report"]
+
+
+@pytest.mark.parametrize("recorded", [
+    {"checkpoint": "OTHER/best.ckpt", "paths": ["checkpoint"]},  # absolute
+    {"checkpoint": "../elsewhere/loop_30/best.ckpt", "paths": ["checkpoint"]},
+    {"checkpoint": "methods/../../elsewhere/loop_30/best.ckpt", "paths": ["checkpoint"]},
+    {"results": "OTHER/results.json"},  # absolute, not listed: an older cell outside out
+    {"checkpoint": "methods/loop_30/best.ckpt", "paths": "checkpoint"},
+    {"checkpoint": 3, "paths": ["checkpoint"]},
+])
+def test_a_recorded_path_outside_out_is_refused_not_followed(tmp_path, recorded):
+    """A cell's record names files it wrote inside ``out``: one absolute or climbing out with
+    ``..`` is refused with the cell's file and the fix (it used to be followed: another run's
+    results went into the report, a LOOP_10 checkpoint was reported as LOOP_30)."""
+    from loop_core.cells import Cells
+    from loop_core.errors import PathError
+
+    out, other = tmp_path / "run", _elsewhere(tmp_path)
+    (out / "cells").mkdir(parents=True)
+    recorded = {k: v.replace("OTHER", str(other / "loop_30")) if isinstance(v, str) else v
+                for k, v in recorded.items()}
+    cell = out / "cells" / "loop_30.json"
+    cell.write_text(json.dumps({**recorded, "inputs": {"seed": 0}, "id": "x"}))
+    cells = Cells(out, log=_quiet)
+    with pytest.raises(PathError) as err:
+        cells.run("loop_30", lambda: pytest.fail("recomputed"), {"seed": 0}, kind="train")
+    message = str(err.value)
+    assert "\n" not in message and message.startswith(f"{cell}: ")
+    assert "rerun=[loop_30]" in message
+    with pytest.raises(PathError):
+        cells.id("loop_30")
+    # the fix the message names: the cell is computed again, its record replaced
+    again = Cells(out, rerun=["loop_30"], log=_quiet).run("loop_30", lambda: {"x": 1}, {"seed": 0},
+                                                          kind="train")
+    assert again["x"] == 1 and "checkpoint" not in again
+    _untouched(other)
+
+
+def test_recorded_paths_inside_out_still_load(tmp_path):
+    """Relative paths (today's cells) and absolute ones inside ``out`` (older cells) load."""
+    from loop_core.cells import Cells
+
+    out = tmp_path / "run"
+    (out / "cells").mkdir(parents=True)
+    (out / "cells" / "a.json").write_text(json.dumps(
+        {"checkpoint": "methods/a/best.ckpt", "paths": ["checkpoint"], "id": "1"}))
+    (out / "cells" / "b.json").write_text(json.dumps(
+        {"checkpoint": str(out / "methods" / "b" / "best.ckpt"), "results": {"mAP": 1}, "id": "2"}))
+    cells = Cells(out, log=_quiet)
+    assert cells.load("a")["checkpoint"] == str(out / "methods" / "a" / "best.ckpt")
+    assert cells.load("b")["checkpoint"] == str(out / "methods" / "b" / "best.ckpt")
