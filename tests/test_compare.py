@@ -458,3 +458,60 @@ def test_recorded_paths_inside_out_still_load(tmp_path):
     cells = Cells(out, log=_quiet)
     assert cells.load("a")["checkpoint"] == str(out / "methods" / "a" / "best.ckpt")
     assert cells.load("b")["checkpoint"] == str(out / "methods" / "b" / "best.ckpt")
+
+
+def test_qualitative_images_come_only_from_inside_the_dataset(tmp_path):
+    """A predictions file naming an image by an absolute path or one climbing out with ``..``
+    is refused with the file's name (its image used to be copied into the report)."""
+    from types import SimpleNamespace
+
+    import cv2
+    import numpy as np
+
+    from loop_core.compare.report import qualitative
+    from loop_core.errors import PathError
+
+    root, report = tmp_path / "data", tmp_path / "report"
+    (root / "scenes").mkdir(parents=True)
+    report.mkdir()
+    secret = tmp_path / "secret.png"
+    cv2.imwrite(str(secret), np.full((8, 8, 3), 255, np.uint8))
+    cv2.imwrite(str(root / "scenes" / "0.png"), np.zeros((8, 8, 3), np.uint8))
+    dataset = SimpleNamespace(root=root, class_names=["a"])
+    row = {"score": [0.9], "obb": [4, 4, 2, 2, 0], "cls": [0]}
+    predictions = tmp_path / "predictions_Simple.json"
+    predictions.write_text(json.dumps([{**row, "image": "scenes/0.png"}]))
+    assert qualitative(dataset, predictions, report, "Simple", 1) == ["qualitative_simple_0.jpg"]
+    for image in (str(secret), "../secret.png", "scenes/../../secret.png"):
+        predictions.write_text(json.dumps([{**row, "image": image}]))
+        with pytest.raises(PathError, match=f"^{predictions}: image .*not inside the dataset"):
+            qualitative(dataset, predictions, tmp_path / "report2", "Simple", 1)
+    assert not (tmp_path / "report2").exists()
+
+
+def test_gather_reads_each_method_from_the_gathered_folder_as_it_is_now(tmp_path, monkeypatch):
+    """A gathered run moved after its comparison: its methods' folders are found where it is
+    now (the recorded ``dir`` pointed at the old place, and its qualitative images were lost)."""
+    from types import SimpleNamespace
+
+    import loop_core.cells
+    import loop_core.compare as compare
+    import loop_core.compare_report
+
+    cfg = _compare_cfg(f"out={tmp_path / 'gathered'}")
+    reference = compare.eval_inputs(cfg, {})
+    moved = tmp_path / "moved"
+    (moved / "report").mkdir(parents=True)
+    (moved / "report" / "results.json").write_text(json.dumps({"methods": {"loop_30": {
+        "results": {}, "dir": str(tmp_path / "before" / "methods" / "loop_30"),
+        "detector": "yolov3_tiny",
+        "inputs": {"data": "held", "protocol": reference["protocol"]}}}}))
+    monkeypatch.setattr(compare, "ensure_data",
+                        lambda cfg, log: SimpleNamespace(split=lambda: {}))
+    monkeypatch.setattr(loop_core.cells, "dataset_fingerprint", lambda dataset, names: "held")
+    seen = {}
+    monkeypatch.setattr(loop_core.compare_report, "write_compare_report",
+                        lambda out, dataset, plan, labels, evals, cfg, log: seen.update(evals))
+    cfg = _compare_cfg(f"out={tmp_path / 'gathered'}", f"gather=[{moved}]")
+    compare.gather(cfg, log=_quiet)
+    assert seen["loop_30@yolov3_tiny"]["dir"] == str(moved / "methods" / "loop_30")

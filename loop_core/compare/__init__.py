@@ -591,7 +591,9 @@ def gather(cfg, log: Callable[[str], None] = print) -> dict:
             if key in evals:
                 raise SystemExit(f"gather: {key} comes from two of the gathered folders; "
                                  f"gather runs of different detectors")
-            evals[key] = {**entry, "dir": entry.get("dir")}
+            # the method's folder in the gathered run as it is now (the recorded "dir" is where
+            # it was: a moved folder lost its qualitative images)
+            evals[key] = {**entry, "dir": str(src / "methods" / name)}
             names.append(key)
     plan = Plan(list(cfg.steps), bool(cfg.synthetic), float(cfg.synthetic_step), baselines, None)
     log(f"[compare] gathered {len(evals)} methods from {len(sources)} folders: {', '.join(names)}")

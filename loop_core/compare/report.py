@@ -28,6 +28,7 @@ from loop_core import report
 from loop_core.compare.method import Method
 from loop_core.data.model import Dataset
 from loop_core.draw import draw_aabbs, draw_obbs
+from loop_core.errors import PathError
 from loop_core.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 
 GROUP_METRICS = ("precision", "recall", "fscore", "iou", "oiou")
@@ -170,10 +171,16 @@ def qualitative(dataset: Dataset, prediction_file: Path, out: Path, scene: str, 
     if not prediction_file.is_file() or count <= 0:
         return []
     rows = json.loads(prediction_file.read_text())
-    written = []
+    written, root = [], Path(dataset.root).resolve()
     for i in np.linspace(0, len(rows) - 1, min(count, len(rows))).round().astype(int):
         row = rows[i]
-        image = cv2.imread(str(dataset.root / row["image"]))
+        source = Path(dataset.root) / str(row["image"])
+        if not source.resolve().is_relative_to(root):  # absolute, or climbing out with ..
+            raise PathError(
+                f"{prediction_file}: image {row['image']!r} is not inside the dataset "
+                f"{dataset.root}; a predictions file names its frames relative to the dataset: "
+                f"remove it (its evaluation is computed again) or set qualitative=0")
+        image = cv2.imread(str(source))
         if image is None:
             continue
         score = np.asarray(row["score"])
