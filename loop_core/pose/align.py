@@ -12,7 +12,9 @@ normalisation (so exposure, white balance and contrast changes do not matter):
 ``loop_core.pose.warp`` by Gauss-Newton with a forward-compositional update, coarse to fine over
 Gaussian blur levels, with Huber weights so that an occluder or a highlight does not drag the
 pose. Pure NumPy + OpenCV on ``(Ht, Wt)`` patches: the cost per detection does not depend on the
-image size.
+image size. :func:`align_many` runs :func:`align` from several starts at once on the stack of
+their patches (one OpenCV call or NumPy expression per step for all of them), the way the pose
+stage aligns a detection's starts; :func:`score_maps` does the same for :func:`search`.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from loop_core.pose.warp import compose, sample, sampling_matrix, with_heading
+from loop_core.pose.warp import compose, sample, with_heading
 
 #: Gaussian blur (template pixels) of the coarse-to-fine levels, coarse first.
 LEVELS = (3.0, 1.5, 0.0)
