@@ -131,6 +131,23 @@ def image_line(name: str, cls, keep, names: list[str]) -> str:
     return line + (f"; {under} under the threshold" if under else "")
 
 
+TABLE_KEYS = ("x_mm", "y_mm", "heading_deg", "length_mm", "width_mm")
+
+
+def add_table_poses(instances: list[dict], obb, calib, name: str, shape) -> None:
+    """Give each instance its pose on the table (``"table": {x_mm, y_mm, heading_deg, length_mm,
+    width_mm}``, :meth:`loop_core.cell.calibration.Calibration.poses`); an image of another size
+    than the calibration's is refused, naming both."""
+    from loop_core.cell.calibration import CalibrationError
+
+    if (shape[1], shape[0]) != tuple(calib.image_size):
+        raise CalibrationError(f"{name}: {shape[1]}x{shape[0]} pixels, the calibration's camera "
+                               f"{calib.image_size[0]}x{calib.image_size[1]}; calibrate the camera "
+                               f"that took these images at this resolution (loop calibrate)")
+    for inst, pose in zip(instances, calib.poses(obb)):
+        inst["table"] = {k: round(float(v), 3) for k, v in zip(TABLE_KEYS, pose)}
+
+
 def main(cfg) -> int:
     import json
     from itertools import islice
@@ -155,6 +172,13 @@ def main(cfg) -> int:
     weak = warning(meta)
     if weak:
         print(weak)
+    calib = None
+    if cfg.get("calibration"):
+        from loop_core.cell.calibration import Calibration
+
+        calib = Calibration.load(cfg.calibration)
+        print(f"poses in table millimetres too ({cfg.calibration}: "
+              f"{calib.mm_per_px():.3f} mm per pixel at the image centre)")
     out = Path(cfg.out)
     stream = frames_of(cfg.images)
     tally = Tally(names, threshold)
@@ -166,11 +190,14 @@ def main(cfg) -> int:
                 keep = pred["score"] >= threshold
                 obb, cls, score = pred["obb"][keep], pred["cls"][keep], pred["score"][keep]
                 tally.add(pred["cls"], pred["score"], keep)
+                instances = [{"class": names[c], "obb": [float(v) for v in o],
+                              "score": round(float(s), 5)}
+                             for o, c, s in zip(obb, cls.tolist(), score)]
+                if calib is not None:
+                    add_table_poses(instances, obb, calib, name, image.shape)
                 fh.write(json.dumps({
                     "image": name, "width": image.shape[1], "height": image.shape[0],
-                    "instances": [{"class": names[c], "obb": [float(v) for v in o],
-                                   "score": round(float(s), 5)}
-                                  for o, c, s in zip(obb, cls.tolist(), score)]}) + "\n")
+                    "instances": instances}) + "\n")
                 if cfg.render:
                     canvas = draw_obbs(image.copy(), obb, cls, names, score)
                     ok, buf = cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 90])

@@ -1,0 +1,173 @@
+"""loop_core.cell.calibration and `loop calibrate`: on checkerboard views rendered by the
+generator's camera (loop_core.synth.boards) with a known lens, the intrinsics, the table's
+millimetres and a part's pose in mm come back within the issue's tolerances; bad input is refused
+with one line naming the file."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from loop_core.cell.calibration import Board, Calibration, CalibrationError, calibrate
+from loop_core.synth.boards import calibration_views, distort, render_board
+from loop_core.synth.camera import Camera, project
+
+BOARD = Board(9, 6, 25.0)
+K1 = -0.08  # a visible barrel distortion: 4 px at the image's corners
+
+
+def _write(folder, images):
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, image in enumerate(images):
+        cv2.imwrite(str(folder / f"view_{i:02d}.png"), image)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def camera():
+    return Camera.nominal()
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory, camera):
+    """Views of the board, the board on the table under the cell camera (turned and shifted), and
+    the calibration of them."""
+    root = tmp_path_factory.mktemp("calib")
+    views = _write(root / "views", calibration_views(camera, 9, 6, 25.0, n=10, k1=K1))
+    table_cam = camera.with_pose(x_mm=110.0, y_mm=55.0, yaw=0.3)
+    table = root / "table.png"
+    cv2.imwrite(str(table), render_board(table_cam, 9, 6, 25.0, k1=K1, seed=7))
+    return views, table, table_cam, calibrate(views, table, BOARD)
+
+
+def test_intrinsics_within_one_percent_of_the_camera(cell, camera):
+    _, _, _, calib = cell
+    truth = camera.K.copy()
+    truth[:2, 2] -= 0.5  # OpenCV's pixel centres
+    for (i, j) in ((0, 0), (1, 1), (0, 2), (1, 2)):
+        assert calib.K[i, j] == pytest.approx(truth[i, j], rel=0.01)
+    assert calib.dist[0] == pytest.approx(K1, abs=0.02)
+    assert calib.rms_px < 0.2 and calib.table_rms_mm < 0.1 and calib.views == 10
+
+
+def test_table_millimetres_within_half_a_millimetre(cell, camera):
+    _, _, table_cam, calib = cell
+    rng = np.random.default_rng(0)
+    # points all over the view, on and off the board, seen through the lens
+    truth = rng.uniform([-80, -60], [280, 190], (200, 2))
+    seen = distort(project(table_cam.plane_to_image(0.0), truth), camera, K1)
+    inside = np.all((seen > 0) & (seen < [camera.width, camera.height]), axis=1)
+    error = np.linalg.norm(calib.to_table(seen[inside]) - truth[inside], axis=1)
+    assert inside.sum() > 150 and error.max() < 0.5
+
+
+def test_a_part_pose_in_mm_and_degrees(cell, camera):
+    """A part's OBB as the cell camera sees it (no lens here, so the box is exact) -> its table
+    pose: centre within 0.5 mm, heading within 0.2 deg, sides within 0.5 mm."""
+    _, _, table_cam, calib = cell
+    plain = Calibration(calib.K, np.zeros(5), calib.image_size, calib.table_from_pixels,
+                        calib.rms_px, calib.table_rms_mm, calib.board, calib.views)
+    h = table_cam.plane_to_image(0.0)
+    scale = table_cam.scale(0.0)
+    for x, y, psi, length, width in ((60.0, 40.0, 10.0, 80.0, 30.0), (150.0, 100.0, 250.0, 40.0, 20.0)):
+        centre = project(h, np.array([[x, y]]))[0]
+        theta = np.radians(psi) - table_cam.yaw  # camera.py: psi on the table is psi - yaw on screen
+        obb = np.array([[centre[0], centre[1], length * scale, width * scale, theta % (2 * np.pi)]])
+        got = plain.poses(obb)[0]
+        assert np.hypot(got[0] - x, got[1] - y) < 0.5
+        assert abs((got[2] - psi + 180) % 360 - 180) < 0.2
+        assert got[3] == pytest.approx(length, abs=0.5) and got[4] == pytest.approx(width, abs=0.5)
+
+
+def test_the_table_frame_is_read_from_the_board_not_from_the_camera(cell, camera, tmp_path):
+    """The same board seen by a camera turned by 160 deg (OpenCV then lists its corners from
+    the other end) gives the same table coordinates."""
+    views, _, _, calib = cell
+    turned = camera.with_pose(x_mm=100.0, y_mm=62.5, yaw=np.radians(160))
+    path = tmp_path / "turned.png"
+    cv2.imwrite(str(path), render_board(turned, 9, 6, 25.0, k1=K1, seed=3))
+    other = calibrate(views, path, BOARD)
+    truth = np.array([[0.0, 0.0], [200.0, 0.0], [50.0, 100.0]])
+    seen = distort(project(turned.plane_to_image(0.0), truth), camera, K1)
+    assert np.abs(other.to_table(seen) - truth).max() < 0.5
+
+
+def test_save_and_load_give_the_same_calibration(cell, tmp_path):
+    calib = cell[3]
+    calib.save(tmp_path / "c.yaml")
+    again = Calibration.load(tmp_path / "c.yaml")
+    pts = np.array([[10.5, 20.5], [600.0, 400.0]])
+    assert np.allclose(again.to_table(pts), calib.to_table(pts), atol=1e-9)
+    assert again.board == calib.board and again.image_size == calib.image_size
+
+
+@pytest.mark.parametrize("text, says", [("K: [1, 2\n", "not YAML at line 2"), ("a: 1\n", "'K'"),
+                                        ("", "not a calibration file")])
+def test_a_file_that_is_not_a_calibration_is_named(tmp_path, text, says):
+    path = tmp_path / "c.yaml"
+    path.write_text(text)
+    with pytest.raises(CalibrationError) as err:
+        Calibration.load(path)
+    assert str(path) in str(err.value) and says in str(err.value) and "\n" not in str(err.value)
+    with pytest.raises(CalibrationError, match="no such file"):
+        Calibration.load(tmp_path / "none.yaml")
+
+
+def test_a_calibration_with_nan_is_refused(cell, tmp_path):
+    import yaml
+
+    data = cell[3].as_dict()
+    data["K"][0][0] = float("nan")
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(data))
+    with pytest.raises(CalibrationError, match="not a finite camera"):
+        Calibration.load(tmp_path / "c.yaml")
+
+
+def test_bad_boards_and_folders_are_refused_with_the_fix(cell, tmp_path):
+    views, table, _, _ = cell
+    with pytest.raises(CalibrationError, match=r"found in 0 of 10 images .*inner corners"):
+        calibrate(views, table, Board(8, 6, 25.0))
+    with pytest.raises(CalibrationError, match="no such folder"):
+        calibrate(tmp_path / "none", table, BOARD)
+    few = _write(tmp_path / "few", [cv2.imread(str(next(views.iterdir())))] * 2)
+    with pytest.raises(CalibrationError, match="2 images; .*at least 3"):
+        calibrate(few, table, BOARD)
+    with pytest.raises(CalibrationError, match="reprojection error .* over max_rms_px=0.001"):
+        calibrate(views, table, BOARD, max_rms_px=0.001)
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((480, 640), 128, np.uint8))
+    with pytest.raises(CalibrationError, match=f"table_image={blank}: .*not found"):
+        calibrate(views, blank, BOARD)
+    with pytest.raises(CalibrationError, match="looks the same turned half a turn"):
+        from loop_core.cell.calibration import board_grid
+
+        board_grid(np.zeros((8 * 6, 2)), Board(8, 6, 25.0), np.zeros((4, 4)))
+    for bad in ({"cols": 1}, {"square_mm": 0.0}, {"square_mm": float("nan")}):
+        with pytest.raises(CalibrationError):
+            Board(**{"cols": 9, "rows": 6, "square_mm": 25.0, **bad})
+
+
+def test_loop_calibrate_writes_the_file_predict_reads(cell, camera, compose, tmp_path, capsys):
+    from loop_core.commands import calibrate as command
+    from loop_core.commands.predict import add_table_poses
+
+    views, table, table_cam, calib = cell
+    out = tmp_path / "calibration.yaml"
+    cfg = compose("calibrate", [f"images={views}", f"table_image={table}", f"out={out}",
+                                "progress=false"])
+    assert command.main(cfg) == 0
+    said = capsys.readouterr().out
+    assert "10 views: reprojection error" in said and str(out) in said
+    loaded = Calibration.load(out)
+    centre = distort(project(table_cam.plane_to_image(0.0), np.array([[100.0, 50.0]])), camera, K1)
+    instances = [{"class": "part", "obb": [0.0] * 5, "score": 0.9}]
+    add_table_poses(instances, np.array([[*centre[0], 40.0, 20.0, 0.0]]), loaded, "f.jpg", (480, 640, 3))
+    pose = instances[0]["table"]
+    assert set(pose) == {"x_mm", "y_mm", "heading_deg", "length_mm", "width_mm"}
+    assert abs(pose["x_mm"] - 100.0) < 0.5 and abs(pose["y_mm"] - 50.0) < 0.5
+    with pytest.raises(CalibrationError, match="f.jpg: 320x240 pixels, the calibration's camera 640x480"):
+        add_table_poses(instances, np.zeros((1, 5)), loaded, "f.jpg", (240, 320, 3))
+    predict_cfg = compose("predict", ["checkpoint=x.ckpt", "images=x", "out=y",
+                                      f"calibration={out}"])
+    assert predict_cfg.calibration == str(out)
