@@ -102,7 +102,7 @@ class _FakePredictor:
         self.seen = []
 
 
-def _run_predict(tmp_path, compose, monkeypatch, capsys, threshold, meta):
+def _run_predict(tmp_path, compose, monkeypatch, capsys, threshold, meta, predictor=None):
     import cv2
 
     from loop_core import methods
@@ -112,7 +112,8 @@ def _run_predict(tmp_path, compose, monkeypatch, capsys, threshold, meta):
     images.mkdir(exist_ok=True)
     for i in range(3):
         cv2.imwrite(str(images / f"im_{i}.jpg"), np.full((80, 100, 3), 120, np.uint8))
-    monkeypatch.setattr(methods, "loop_predictor", lambda *a, **k: (_FakePredictor(), meta))
+    predictor = predictor or _FakePredictor()
+    monkeypatch.setattr(methods, "loop_predictor", lambda *a, **k: (predictor, meta))
     cfg = compose("predict", [f"checkpoint={tmp_path / 'x.ckpt'}", f"images={images}",
                               f"out={tmp_path / 'out'}", f"score_threshold={threshold}",
                               "batch_size=2"])
@@ -152,6 +153,21 @@ def test_predict_hints_when_most_scores_sit_under_the_threshold(tmp_path, compos
     # without a stored threshold the hint proposes the hidden detections' median score
     out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, 0.3, {"classes": META["classes"]})
     assert "try score_threshold=0.15," in out
+
+
+def test_predict_refines_only_what_it_outputs(tmp_path, compose, monkeypatch, capsys):
+    """The pose stage's ``min_score`` is raised to predict's threshold (the same poses written,
+    tests/test_pose.py), never lowered."""
+    from loop_core.pose.stage import PoseConfig, PoseRefiner
+
+    predictor = _FakePredictor()
+    predictor.pose_refiner = PoseRefiner([], [], PoseConfig(min_score=0.0))
+    _run_predict(tmp_path, compose, monkeypatch, capsys, 0.3, META, predictor)
+    assert predictor.pose_refiner.config.min_score == 0.3
+    predictor = _FakePredictor()
+    predictor.pose_refiner = PoseRefiner([], [], PoseConfig(min_score=0.5))
+    _run_predict(tmp_path, compose, monkeypatch, capsys, 0.3, META, predictor)
+    assert predictor.pose_refiner.config.min_score == 0.5
 
 
 def test_predict_default_threshold_is_auto():

@@ -131,6 +131,19 @@ def image_line(name: str, cls, keep, names: list[str]) -> str:
     return line + (f"; {under} under the threshold" if under else "")
 
 
+def refine_only_output(predictor, threshold: float) -> None:
+    """Let the model's pose stage refine only the detections that can be output: its
+    ``min_score`` raised to ``threshold``. The poses written are the same (the stage never
+    raises a score, and its suppression removes only lower-scoring detections: tests/test_pose.py);
+    detections under the threshold go unrefined, so a few that the stage would have dropped are
+    counted in the summary's detections under the threshold."""
+    from dataclasses import replace
+
+    refiner = getattr(predictor, "pose_refiner", None)
+    if refiner is not None and threshold > refiner.config.min_score:
+        refiner.config = replace(refiner.config, min_score=float(threshold))
+
+
 TABLE_KEYS = ("x_mm", "y_mm", "heading_deg", "length_mm", "width_mm")
 
 
@@ -172,6 +185,7 @@ def main(cfg) -> int:
     weak = warning(meta)
     if weak:
         print(weak)
+    refine_only_output(predictor, threshold)
     calib = None
     if cfg.get("calibration"):
         from loop_core.cell.calibration import Calibration
