@@ -128,4 +128,95 @@ def store(name: str, schema: type) -> None:
     ConfigStore.instance().store(group=SCHEMA_GROUP, name=name, node=schema, provider="loop-core")
 
 
-__all__ = ["SCHEMA_GROUP", "check", "schema_from_defaults", "schema_of", "store"]
+@dataclasses.dataclass(frozen=True)
+class Num:
+    """A finite number (``whole``: an integer) within ``[lo, hi]`` (``lo_open`` / ``hi_open``:
+    that end excluded; ``None``: no bound). A bool is not a number here."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    whole: bool = False
+
+    def ok(self, value) -> bool:
+        import math
+        import numbers
+
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            return False
+        if self.whole and not isinstance(value, numbers.Integral):
+            return False
+        value = float(value)
+        if not math.isfinite(value):
+            return False
+        if self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo):
+            return False
+        return self.hi is None or (value < self.hi if self.hi_open else value <= self.hi)
+
+    def text(self) -> str:
+        what = "a whole number" if self.whole else "a finite number"
+        if self.lo is not None and self.hi is not None:
+            return (f"{what} in {'(' if self.lo_open else '['}{self.lo:g}, "
+                    f"{self.hi:g}{')' if self.hi_open else ']'}")
+        if self.lo is not None:
+            return f"{what} {'>' if self.lo_open else '>='} {self.lo:g}"
+        if self.hi is not None:
+            return f"{what} {'<' if self.hi_open else '<='} {self.hi:g}"
+        return what
+
+
+@dataclasses.dataclass(frozen=True)
+class Flag:
+    """``true`` or ``false`` (a bool: the string ``'false'`` is not one)."""
+
+    def ok(self, value) -> bool:
+        return isinstance(value, bool)
+
+    def text(self) -> str:
+        return "true or false"
+
+
+@dataclasses.dataclass(frozen=True)
+class Each:
+    """A list of values each fitting ``rule``, of ``min_len`` to ``max_len`` entries."""
+
+    rule: Any
+    min_len: int = 0
+    max_len: int | None = None
+
+    def ok(self, value) -> bool:
+        if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, Iterable):
+            return False
+        value = list(value)
+        return (self.min_len <= len(value) <= (self.max_len or len(value))
+                and all(self.rule.ok(v) for v in value))
+
+    def text(self) -> str:
+        size = (f"{self.min_len} to {self.max_len}" if self.max_len else f"at least {self.min_len}")
+        return f"a list of {size} entries, each {self.rule.text()}"
+
+
+def check_values(values, where: str, rules: Mapping[str, Any],
+                 error: Callable[[str], Exception] = ConfigError,
+                 note: Mapping[str, str] | None = None
+                 ) -> None:
+    """Raise ``error("<where>.<key>=<value>: expected <rule>")`` for the first key of ``rules``
+    whose value (an attribute of ``values``, or its item for a mapping, whose absent keys keep
+    their defaults and are not checked) does not fit its rule (:class:`Num`, :class:`Flag`,
+    :class:`Each`; ``None`` is checked too); ``note[key]`` is added to the message (what the
+    option means)."""
+    for key, rule in rules.items():
+        if isinstance(values, Mapping):
+            if key not in values:
+                continue
+            value = values[key]
+        else:
+            value = getattr(values, key)
+        if not rule.ok(value):
+            extra = f" ({note[key]})" if note and key in note else ""
+            raise error(f"{where}.{key}={value!r}: expected {rule.text()}{extra}")
+
+
+__all__ = ["SCHEMA_GROUP", "Each", "Flag", "Num", "check", "check_values", "schema_from_defaults",
+           "schema_of", "store"]

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from loop_core.pose.align import Template, align, align_many, correlation, search
+from loop_core.pose.options import check_pose_config
 from loop_core.pose.templates import TemplateConfig, antialias, gray, scale_bucket
 from loop_core.pose.warp import obb_from_params, params_from_obb, sample, with_heading
 
@@ -119,6 +120,7 @@ class PoseConfig:
         if unknown:
             raise ValueError(f"unknown wrapper.pose.learn option(s) {sorted(unknown)}; valid: "
                              f"{sorted(TemplateConfig.__dataclass_fields__)}")
+        check_pose_config(self)  # types and ranges: loop_core.pose.options
 
     @classmethod
     def from_mapping(cls, mapping) -> "PoseConfig":
