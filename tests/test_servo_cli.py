@@ -45,6 +45,36 @@ def test_bad_settings_are_errors_that_name_the_file(tmp_path, compose):
         command.main(cfg)
 
 
+
+@pytest.mark.parametrize("override, expected", [
+    ("servo.k_t=nan", r"servo\.k_t=nan: expected a finite number in \(0, 2\)"),
+    ("servo.k_t=3", r"servo\.k_t=3: expected a finite number in \(0, 2\)"),
+    ("servo.tol_deg=nan", r"servo\.tol_deg=nan: expected a finite number in \(0, 180\]"),
+    ("servo.gate_mm=nan", r"servo\.gate_mm=nan: expected a finite number > 0"),
+    ("servo.tol_px=-1", r"servo\.tol_px=-1: expected a finite number in \(0, 1000\]"),
+    ("servo.settle=1.5", r"servo\.settle=1\.5: expected a whole number in \[1, 1000\]"),
+    ("servo.verify=yes", r"servo\.verify='yes': expected true or false"),
+    ("gripper.jaw_tol_mm=nan", r"gripper\.jaw_tol_mm=nan: expected a finite number > 0"),
+    ("gripper.heading_tol_deg=120", r"gripper\.heading_tol_deg=120: expected .*\(0, 90\]"),
+    ("cell.parts=[]", r"cell\.parts=\[\]: expected part names"),
+    ("cell.targets=[clip]", r"cell\.targets: \['clip'\] not among cell\.parts"),
+    ("cell.width=0", r"cell\.width=0: expected a whole number in \[16, 8192\]"),
+    ("cell.height_mm=-1", r"cell\.height_mm=-1: expected a finite number > 0"),
+    ("cell.noise_sigma=nan", r"cell\.noise_sigma=nan: expected a finite number in \[0, 255\]"),
+    ("oracle.position_px=nan", r"oracle\.position_px=nan: expected a finite number in \[0, 1000\]"),
+])
+def test_nonsense_values_are_refused_before_any_run(tmp_path, compose, override, expected):
+    """A value not finite, out of range or of the wrong type names the option and its range
+    (NaN gains and tolerances used to "succeed" with 0% or 0 runs; ``cell.width=0`` and
+    ``height_mm=-1`` gave tracebacks)."""
+    from loop_core.commands import servo as command
+
+    cfg = compose("servo", [f"out={tmp_path}", *SMALL, override])
+    with pytest.raises(SystemExit, match=f"^conf/servo.yaml: {expected}"):
+        command.main(cfg)
+    assert not list(tmp_path.iterdir())
+
+
 @pytest.fixture
 def tiny_checkpoint(tmp_path):
     """An untrained tiny detector saved as `loop train` would, for three classes (one of which

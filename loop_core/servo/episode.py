@@ -42,11 +42,28 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from loop_core.schema import Flag, Num, check_values
 from loop_core.servo.control import LAWS, heading_misalignment, is_aligned, velocity_command
 from loop_core.servo.grasp import Gripper, GraspResult, judge_grasp
 from loop_core.servo.oracle import DEFAULT_SYMMETRIC
 from loop_core.servo.sim import EyeInHand, image_to_table, obb_to_table, table_to_image
 from loop_core.synth.parts import PART_NAMES, PARTS
+
+
+#: A proportional step converges only for a gain in (0, 2).
+GAIN = Num(0, 2, lo_open=True, hi_open=True)
+#: The types and ranges of :class:`ServoConfig`'s options (checked when it is made).
+SERVO_RULES = {
+    "k_t": GAIN, "k_theta": GAIN, "tol_px": Num(0, 1000, lo_open=True),
+    "tol_deg": Num(0, 180, lo_open=True), "max_steps": Num(0, 100000, whole=True),
+    "gate_mm": Num(0, lo_open=True), "settle": Num(1, 1000, whole=True),
+    "acquire_score": Num(0, 1), "track_score": Num(0, 1), "search_deg": Num(0, 360, hi_open=True),
+    "verify": Flag(), "track_fit": Flag(), "coast": Flag(), "grey_retry": Flag(),
+    "find_after": Num(-1, whole=True), "find_ncc": Num(-1, 1), "confirm_below": Num(0, 1),
+    "confirm_ncc": Num(-1, 1)}
+SERVO_NOTES = {"k_t": "a proportional step converges only for a gain under 2",
+               "k_theta": "a proportional step converges only for a gain under 2",
+               "settle": "consecutive aligned views", "find_after": "-1: never"}
 
 
 @dataclass(frozen=True)
@@ -127,6 +144,7 @@ class ServoConfig:
     def __post_init__(self):
         if self.law not in LAWS:
             raise ValueError(f"servo law={self.law!r}; choose one of {', '.join(LAWS)}")
+        check_values(self, "servo", SERVO_RULES, note=SERVO_NOTES)
         if isinstance(self.symmetric_parts, str):
             names = PART_NAMES if self.symmetric_parts == "all" else (self.symmetric_parts,)
             object.__setattr__(self, "symmetric_parts", tuple(names))
@@ -134,18 +152,6 @@ class ServoConfig:
         if unknown:
             raise ValueError(f"symmetric_parts: unknown parts {unknown}; parts are: "
                              f"{', '.join(PART_NAMES)}")
-        if self.max_steps < 0 or self.k_t <= 0 or self.k_theta <= 0 or self.settle < 1:
-            raise ValueError(f"servo: max_steps must be >= 0, the gains > 0 and settle >= 1, "
-                             f"got {self}")
-        if self.find_after < -1 or not -1 <= self.find_ncc <= 1:
-            raise ValueError(f"servo: find_after must be >= -1 (-1: off) and find_ncc in [-1, 1], "
-                             f"got {self.find_after} and {self.find_ncc}")
-        if not (0 <= self.confirm_below <= 1 and -1 <= self.confirm_ncc <= 1):
-            raise ValueError(f"servo: confirm_below must be in [0, 1] and confirm_ncc in [-1, 1] "
-                             f"(-1: off), got {self.confirm_below} and {self.confirm_ncc}")
-        if not (0 <= self.acquire_score <= 1 and 0 <= self.track_score <= 1):
-            raise ValueError(f"servo: acquire_score and track_score must be in [0, 1], got "
-                             f"{self.acquire_score} and {self.track_score}")
 
     @property
     def score_floor(self) -> float:

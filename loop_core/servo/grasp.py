@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from loop_core.geometry import angle_difference
+from loop_core.schema import Num, check_values
 from loop_core.synth.parts import PARTS
 
 
@@ -39,8 +40,10 @@ class Gripper:
     max_opening_mm: float = 80.0
 
     def __post_init__(self):
-        if self.jaw_tol_mm <= 0 or self.heading_tol_deg <= 0 or self.max_opening_mm <= 0:
-            raise ValueError(f"gripper tolerances must be > 0, got {self}")
+        check_values(self, "gripper", {"jaw_tol_mm": Num(0, lo_open=True),
+                                       "heading_tol_deg": Num(0, 90, lo_open=True),
+                                       "max_opening_mm": Num(0, lo_open=True)},
+                     note={"heading_tol_deg": "the heading error is taken modulo 180 degrees"})
 
 
 @dataclass(frozen=True)

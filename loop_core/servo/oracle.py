@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from loop_core.schema import Num, check_values
 from loop_core.synth.parts import PART_NAMES
 
 DEFAULT_SYMMETRIC = ("artifact_orange", "box_brown")
@@ -38,12 +39,10 @@ class OracleNoise:
     score_low: float = 0.6
 
     def __post_init__(self):
-        for name in ("position_px", "angle_deg"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"oracle.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("flip_prob", "miss_prob", "min_visibility", "score_low"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"oracle.{name} must be in [0, 1], got {getattr(self, name)}")
+        check_values(self, "oracle", {"position_px": Num(0, 1000), "angle_deg": Num(0, 180),
+                                      **{name: Num(0, 1) for name in
+                                         ("flip_prob", "miss_prob", "min_visibility",
+                                          "score_low")}})
         unknown = [n for n in self.flip_parts if n not in PART_NAMES]
         if unknown:
             raise ValueError(f"oracle.flip_parts: unknown parts {unknown}; parts are: "

@@ -18,6 +18,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from loop_core.errors import ConfigError
+from loop_core.schema import Each, Num, check_values
 from loop_core.servo.episode import Episode, ServoConfig, run_episode
 from loop_core.servo.grasp import Gripper
 from loop_core.servo.sim import EyeInHand, Pose, camera_to_table_velocity
@@ -28,6 +30,14 @@ from loop_core.synth.realism import RealismConfig
 from loop_core.synth.render import Layout, make_layout
 
 DetectorFactory = Callable[[np.random.Generator], Callable]
+
+#: The types and ranges of :class:`CellConfig`'s options (checked when it is made).
+CELL_RULES = {
+    "width": Num(16, 8192, whole=True), "height": Num(16, 8192, whole=True),
+    "focal_per_width": Num(0, 100, lo_open=True), "height_mm": Num(0, lo_open=True),
+    "region_mm": Each(Num(0, lo_open=True), 2, 2), "min_gap_mm": Num(0),
+    "background_seed": Num(whole=True), "shadow": Num(0, 1), "noise_sigma": Num(0, 255),
+    "start_offset": Num(0, 1, hi_open=True)}
 
 
 @dataclass(frozen=True)
@@ -71,8 +81,15 @@ class CellConfig:
         if bad or not self.backgrounds:
             raise ValueError(f"cell.backgrounds: {bad or 'empty'}; choose from "
                              f"{', '.join(FAMILIES)}")
-        if not 0 <= self.start_offset < 1:
-            raise ValueError(f"cell.start_offset must be in [0, 1), got {self.start_offset}")
+        check_values(self, "cell", CELL_RULES)
+        for group in ("parts", "targets"):
+            if getattr(self, group) is not None and not getattr(self, group):
+                raise ConfigError(f"cell.{group}=[]: expected part names, or null for "
+                                  f"{'all 12' if group == 'parts' else 'every part of cell.parts'}")
+        missing = [n for n in (self.targets or ()) if n not in (self.parts or PART_NAMES)]
+        if missing:
+            raise ConfigError(f"cell.targets: {missing} not among cell.parts; a target must be "
+                              f"laid on the table")
 
     def camera(self) -> Camera:
         return Camera.nominal(self.width, self.height, self.focal_per_width, self.height_mm)
