@@ -144,6 +144,17 @@ def refine_only_output(predictor, threshold: float) -> None:
         refiner.config = replace(refiner.config, min_score=float(threshold))
 
 
+def frame_record(name: str, shape, obb, cls, score, names: list[str], calib=None) -> dict:
+    """One image's line of ``predictions.jsonl`` (and ``loop serve``'s answer): ``{"image",
+    "width", "height", "instances": [{"class", "obb", "score"[, "table"]}]}``; ``obb`` ``(N, 5)``
+    pixels (DESIGN.md), ``"table"`` with a calibration (:func:`add_table_poses`)."""
+    instances = [{"class": names[c], "obb": [float(v) for v in o], "score": round(float(s), 5)}
+                 for o, c, s in zip(obb, [int(c) for c in cls], score)]
+    if calib is not None:
+        add_table_poses(instances, obb, calib, name, shape)
+    return {"image": name, "width": int(shape[1]), "height": int(shape[0]), "instances": instances}
+
+
 TABLE_KEYS = ("x_mm", "y_mm", "heading_deg", "length_mm", "width_mm")
 
 
@@ -204,14 +215,8 @@ def main(cfg) -> int:
                 keep = pred["score"] >= threshold
                 obb, cls, score = pred["obb"][keep], pred["cls"][keep], pred["score"][keep]
                 tally.add(pred["cls"], pred["score"], keep)
-                instances = [{"class": names[c], "obb": [float(v) for v in o],
-                              "score": round(float(s), 5)}
-                             for o, c, s in zip(obb, cls.tolist(), score)]
-                if calib is not None:
-                    add_table_poses(instances, obb, calib, name, image.shape)
-                fh.write(json.dumps({
-                    "image": name, "width": image.shape[1], "height": image.shape[0],
-                    "instances": instances}) + "\n")
+                fh.write(json.dumps(frame_record(name, image.shape, obb, cls, score, names,
+                                                 calib)) + "\n")
                 if cfg.render:
                     canvas = draw_obbs(image.copy(), obb, cls, names, score)
                     ok, buf = cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 90])

@@ -1,0 +1,48 @@
+"""``loop serve``: a trained model's poses over HTTP and WebSocket (:mod:`loop_core.cell.service`)."""
+
+from __future__ import annotations
+
+HELP = "serve a trained model's poses over HTTP (POST /predict, /health, /metrics) and a live page of a camera"
+
+
+def build(cfg):
+    """``(app, service)`` of the config (loads the model; no server started)."""
+    from loop_core.cell.service import PoseService, check_bind, make_app
+    from loop_core.cell.stream import FrameStream
+    from loop_core.commands.predict import refine_only_output, resolve_threshold
+    from loop_core.errors import ConfigError
+    from loop_core.methods import loop_predictor
+    from loop_core.model_io import classes_of
+
+    check_bind(cfg.host, cfg.token)
+    for key in ("max_bytes", "max_pixels", "max_waiting", "port"):
+        value = cfg.get(key)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ConfigError(f"{key}={value!r}: a whole number >= 1")
+    if not (isinstance(cfg.fps, (int, float)) and 0 < float(cfg.fps) <= 1000):
+        raise ConfigError(f"fps={cfg.fps!r}: frames per second, a number in (0, 1000]")
+    calib = None
+    if cfg.calibration:
+        from loop_core.cell.calibration import Calibration
+
+        calib = Calibration.load(cfg.calibration)
+    predictor, meta = loop_predictor(cfg.checkpoint, batch_size=1)
+    threshold, _ = resolve_threshold(cfg.score_threshold, meta)
+    refine_only_output(predictor, threshold)
+    service = PoseService(predictor, [c.name for c in classes_of(meta)], threshold, calib,
+                          cfg.max_bytes, cfg.max_pixels, cfg.max_waiting, model=str(cfg.checkpoint))
+    stream = None
+    if cfg.source is not None:
+        stream = FrameStream(cfg.source, service, float(cfg.fps), bool(cfg.loop_video))
+    return make_app(service, cfg.token, stream), service
+
+
+def main(cfg) -> int:
+    import uvicorn
+
+    app, service = build(cfg)
+    print(f"serving {cfg.checkpoint} on http://{cfg.host}:{cfg.port} (score >= "
+          f"{service.threshold:g}{', table mm' if service.calibration else ''}"
+          f"{', live page at /' if cfg.source is not None else ''}); Ctrl-C stops")
+    uvicorn.run(app, host=str(cfg.host), port=int(cfg.port), log_level="warning")
+    return 0

@@ -1,0 +1,19 @@
+# `loop serve checkpoint=runs/mine/best.ckpt [calibration=calibration.yaml] [source=0]`
+# An HTTP service of a trained model's poses (POST /predict, GET /health, GET /metrics) and, with a
+# source, a live page (GET /) fed over WebSocket (/stream). See docs/cell.md.
+defaults:
+  - config
+  - _self_
+
+checkpoint: ???           # a checkpoint written by `loop train`
+calibration: null         # a file of `loop calibrate`: each part's table pose in mm too
+source: null              # camera index (0), video file, image folder or rtsp://...: the live page's frames
+fps: 15                   # the rate a file or folder source is read at (a camera sets its own)
+loop_video: false         # start a file source again at its end
+host: 127.0.0.1           # any other address needs a token
+port: 8000
+token: null               # clients send 'Authorization: Bearer <token>' (the page: ?token=)
+score_threshold: auto     # as loop predict's: auto is the checkpoint's validation threshold
+max_bytes: 20000000       # the largest image body accepted (413 over it)
+max_pixels: 40000000      # the largest image (width x height) accepted (413 over it)
+max_waiting: 8            # requests that may wait for the model; more get 503 at once
