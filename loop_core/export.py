@@ -16,7 +16,10 @@ so any runtime runs the graph). ``<model>.loop.json`` beside the ``.onnx`` file 
 
 With ``image=`` (the BGR uint8 frame the graph saw) the pose stage runs too, from the templates in
 ``<model>.pose.npz`` beside the sidecar (written when the model has a pose stage); without it,
-the poses are the detector's coarse ones.
+the poses are the detector's coarse ones. The sidecar records which templates belong to the model
+(``"pose_templates"``: the file's name and digest, or ``null`` for a model without a pose stage):
+an export removes another model's ``.pose.npz`` at its path, and :func:`load_sidecar` reads only
+the recorded file, refusing one whose bytes differ (:class:`~loop_core.errors.CheckpointError`).
 """
 
 from __future__ import annotations
@@ -56,8 +59,12 @@ class _ExportAdapter(torch.nn.Module):
 
 
 def export_onnx(model: torch.nn.Module, meta: dict, path: str | Path, height: int = 480,
-                width: int = 640, opset: int = 17) -> Path:
-    """Export ``model`` (eval mode) to ``path`` (atomic) and write its sidecar; returns ``path``."""
+                width: int = 640, opset: int = 17, pose: dict | None = None) -> Path:
+    """Export ``model`` (eval mode) to ``path`` (atomic), then the pose stage's templates
+    (``pose``: its state, ``wrapper.pose.state()``; ``None``: the model has none, and a
+    ``.pose.npz`` already at ``path``, another model's, is removed), then the sidecar that records
+    them (written last: a killed export leaves no sidecar that names other templates than its
+    own, see :func:`load_sidecar`); returns ``path``."""
     path = Path(path)
     model.eval()
     from loop_core.device import model_device
@@ -71,8 +78,28 @@ def export_onnx(model: torch.nn.Module, meta: dict, path: str | Path, height: in
                               dynamic_axes={"image": {1: "height", 2: "width"},
                                             "boxes": {0: "detections"}, "labels": {0: "detections"},
                                             "scores": {0: "detections"}})
-    atomic_write_json(sidecar_path(path), meta)
+    if pose is not None:
+        templates = write_pose_templates(path, pose)
+        record = {"file": templates.name, "blake2b": _file_digest(templates)}
+    else:
+        pose_path(path).unlink(missing_ok=True)
+        record = None
+    atomic_write_json(sidecar_path(path), {**meta, POSE_RECORD: record})
     return path
+
+
+#: The sidecar's key naming the pose templates exported with the model (``null``: none).
+POSE_RECORD = "pose_templates"
+
+
+def _file_digest(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as fh:
+        while chunk := fh.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def pose_path(onnx_path: str | Path) -> Path:
@@ -89,6 +116,8 @@ def write_pose_templates(onnx_path: str | Path, state: dict) -> Path:
         for key in ("intensity", "edges", "w_intensity", "w_edges"):
             arrays[f"{c}/{key}"] = np.asarray(part[key], dtype=np.float32)
         arrays[f"{c}/top"] = np.asarray([part["top_w"], part["top_h"]], dtype=np.float64)
+        if part.get("length_px") is not None:  # the length start (``wrapper.pose.length_start``)
+            arrays[f"{c}/length_px"] = np.asarray(float(part["length_px"]), dtype=np.float64)
     path = pose_path(onnx_path)
     with atomic_open(path, "wb") as fh:
         np.savez(fh, **arrays)
@@ -107,9 +136,12 @@ def read_pose_templates(onnx_path: str | Path, num_classes: int) -> dict | None:
                 parts.append(None)
                 continue
             top = data[f"{c}/top"]
-            parts.append({**{k: data[f"{c}/{k}"] for k in ("intensity", "edges", "w_intensity",
-                                                          "w_edges")},
-                          "top_w": float(top[0]), "top_h": float(top[1])})
+            part = {**{k: data[f"{c}/{k}"] for k in ("intensity", "edges", "w_intensity",
+                                                     "w_edges")},
+                    "top_w": float(top[0]), "top_h": float(top[1])}
+            if f"{c}/length_px" in data:
+                part["length_px"] = float(data[f"{c}/length_px"])
+            parts.append(part)
         return {"version": int(data["version"]), "templates": parts}
 
 
@@ -120,7 +152,18 @@ def load_sidecar(onnx_path: str | Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: it is written by `loop export` beside the model")
     meta = json.loads(path.read_text())
-    pose = read_pose_templates(onnx_path, len(meta["classes"]))
+    if POSE_RECORD in meta:  # the templates exported with the model, and only those
+        record, templates = meta[POSE_RECORD], pose_path(onnx_path)
+        if record is None:
+            return meta  # no pose stage: a .pose.npz beside it is another model's, not read
+        if not templates.is_file() or _file_digest(templates) != record.get("blake2b"):
+            from loop_core.errors import CheckpointError
+
+            what = "is missing" if not templates.is_file() else "is not the one exported with it"
+            raise CheckpointError(
+                f"{templates} {what} (its sidecar {path} records the pose templates' digest): "
+                f"export the model again (loop export checkpoint=... out={Path(onnx_path)})")
+    pose = read_pose_templates(onnx_path, len(meta["classes"]))  # an older sidecar: as found
     if pose is not None:
         meta["pose"] = pose
     return meta

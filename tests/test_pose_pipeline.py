@@ -117,3 +117,25 @@ def test_onnx_postprocess_runs_the_same_stage(trained, toy, tmp_path):
     b = wrapper.decode(*args, image=image)
     assert np.allclose(a["obb"], b["obb"]) and np.array_equal(a["pose_ok"], b["pose_ok"])
     assert "pose_ok" not in postprocess(*args, sidecar)
+
+
+def test_the_export_check_compares_with_the_checkpoint_not_the_sidecar(trained, toy, tmp_path):
+    """``loop export check=true check_image=``: the PyTorch side decodes with the checkpoint's
+    own pose stage, so an export whose sidecar lacks the templates shows as a difference (both
+    sides used to read the same sidecar, and agreed)."""
+    pytest.importorskip("onnxruntime")
+    from loop_core.commands.export import compare_with_onnxruntime
+    from loop_core.export import export_onnx, load_sidecar
+
+    model, wrapper, meta = load_model(trained[0])
+    model.score_thresh = 0.0  # an untrained detector: keep every candidate (some fits succeed)
+    frame = toy.image_path(toy.scene("toy_01").frames[1])
+    h, w = read_image(frame).shape[:2]
+    path = export_onnx(model, meta, tmp_path / "model.onnx", height=h, width=w)  # no templates
+    diff, n = compare_with_onnxruntime(model, path, load_sidecar(path), h, w, image_path=frame,
+                                       wrapper=wrapper)
+    assert n > 0 and not diff < 1e-2
+    export_onnx(model, meta, path, height=h, width=w, pose=wrapper.pose.state())
+    diff, n = compare_with_onnxruntime(model, path, load_sidecar(path), h, w, image_path=frame,
+                                       wrapper=wrapper)
+    assert n > 0 and diff < 1e-2

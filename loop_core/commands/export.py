@@ -6,10 +6,17 @@ HELP = "export a trained LOOP model to ONNX (decode + bin-aware NMS in loop_core
 
 
 def compare_with_onnxruntime(model, onnx_path, meta, height: int, width: int,
-                             seed: int = 0, image_path=None) -> tuple[float, int]:
+                             seed: int = 0, image_path=None, wrapper=None) -> tuple[float, int]:
     """``(max |obb difference|, number of oriented predictions)``, PyTorch vs onnxruntime, on one
     image: ``image_path`` (resized to ``width x height``) or a random one (infinite difference
-    when the two disagree on the number of detections)."""
+    when the two disagree on the number of detections).
+
+    :param meta: the sidecar (:func:`loop_core.export.load_sidecar`): the ONNX side's decode.
+    :param wrapper: the checkpoint's own wrapper (with its pose stage), for the PyTorch side's
+        decode, so that a sidecar or templates file that is not the model's shows as a
+        difference; ``None``: the PyTorch side is decoded with ``meta`` too (the graphs alone
+        are compared).
+    """
     import numpy as np
     import onnxruntime as ort
     import torch
@@ -36,8 +43,9 @@ def compare_with_onnxruntime(model, onnx_path, meta, height: int, width: int,
         return float("inf"), len(ref["boxes"])
     # on a real frame the pose stage runs too (templates from the sidecar's .pose.npz)
     a = postprocess(boxes, labels, scores, meta, image=bgr)
-    b = postprocess(ref["boxes"].numpy(), ref["labels"].numpy(), ref["scores"].numpy(), meta,
-                    image=bgr)
+    raw = (ref["boxes"].numpy(), ref["labels"].numpy(), ref["scores"].numpy())
+    b = (postprocess(*raw, meta, image=bgr) if wrapper is None
+         else wrapper.decode(*raw, image=bgr))
     if len(a["obb"]) != len(b["obb"]):
         return float("inf"), len(b["obb"])
     return set_difference(a["obb"], a["cls"], b["obb"], b["cls"]), len(b["obb"])
@@ -67,24 +75,27 @@ def set_difference(obb_a, cls_a, obb_b, cls_b) -> float:
 
 
 def main(cfg) -> int:
-    from loop_core.export import export_onnx, sidecar_path, write_pose_templates
+    from loop_core.export import export_onnx, pose_path, sidecar_path
     from loop_core.model_io import load_model
 
     from loop_core.device import announce
 
     announce()
     model, wrapper, meta = load_model(cfg.checkpoint)
-    path = export_onnx(model, meta, cfg.out, int(cfg.height), int(cfg.width), int(cfg.opset))
+    pose = None if wrapper.pose is None else wrapper.pose.state()
+    path = export_onnx(model, meta, cfg.out, int(cfg.height), int(cfg.width), int(cfg.opset),
+                       pose=pose)
     print(f"wrote {path} and {sidecar_path(path)}")
-    if wrapper.pose is not None:
-        print(f"wrote {write_pose_templates(path, wrapper.pose.state())} (the pose stage's "
-              f"templates: pass image= to loop_core.export.postprocess)")
+    if pose is not None:
+        print(f"wrote {pose_path(path)} (the pose stage's templates: pass image= to "
+              f"loop_core.export.postprocess)")
     if cfg.check:
         from loop_core.export import load_sidecar
 
         image = cfg.get("check_image")
+        # the ONNX side decodes with what was written; the PyTorch side with the checkpoint's
         diff, n = compare_with_onnxruntime(model, path, load_sidecar(path), int(cfg.height),
-                                           int(cfg.width), image_path=image)
+                                           int(cfg.width), image_path=image, wrapper=wrapper)
         print(f"onnxruntime vs PyTorch on {image or 'a random image'}: {n} oriented "
               f"predictions, max |obb difference| = {diff:.2e}")
         if n == 0:
