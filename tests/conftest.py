@@ -21,3 +21,40 @@ def compose():
         return loop_compose(config_name, list(overrides))
 
     return _compose
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def live_server():
+    """A real uvicorn server on loopback in a thread: ``start(app) -> base url``
+    (tests/test_cell_service.py, tests/test_cell_page.py)."""
+    import threading
+    import time
+
+    import uvicorn
+
+    servers = []
+
+    def start(app):
+        port = _free_port()
+        server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error"))
+        thread = threading.Thread(target=server.run, daemon=True)
+        thread.start()
+        for _ in range(200):
+            if server.started:
+                break
+            time.sleep(0.02)
+        servers.append((server, thread))
+        return f"http://127.0.0.1:{port}"
+
+    yield start
+    for server, thread in servers:
+        server.should_exit = True
+        thread.join(5)

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import socket
 import sys
 import threading
 import time
@@ -121,37 +120,6 @@ def test_a_token_is_required_on_every_route_and_off_loopback():
         check_bind("0.0.0.0", None)
     check_bind("0.0.0.0", "s3cret")
     check_bind("127.0.0.1", None)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture
-def live_server():
-    """A real uvicorn server on loopback in a thread: ``start(app) -> base url``."""
-    import uvicorn
-
-    servers = []
-
-    def start(app):
-        port = _free_port()
-        server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error"))
-        thread = threading.Thread(target=server.run, daemon=True)
-        thread.start()
-        for _ in range(200):
-            if server.started:
-                break
-            time.sleep(0.02)
-        servers.append((server, thread))
-        return f"http://127.0.0.1:{port}"
-
-    yield start
-    for server, thread in servers:
-        server.should_exit = True
-        thread.join(5)
 
 
 def test_concurrent_clients_get_their_own_answers_and_the_wait_is_bounded(live_server):
