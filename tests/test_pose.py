@@ -382,6 +382,24 @@ def test_distinct_poses_keeps_the_best_of_starts_that_met():
     assert len(distinct_poses(apart)) == 4
 
 
+def test_clear_winners_finishes_the_starts_near_the_best():
+    """After the coarse level, the default path finishes the starts within ``LOSING`` of the
+    best correlation, and always the best start of an end the search did not rule out."""
+    from loop_core.pose.align import AlignResult
+    from loop_core.pose.stage import LOSING, clear_winners
+
+    def result(ncc):
+        return AlignResult(np.array([1.0, 0.0, 10.0, 10.0]), ncc, ncc, ncc, 8)
+
+    # (flipped, ruled_out) flags; best first, as distinct_poses gives them
+    starts = [(result(0.8), (True, True)), (result(0.7), (False, False)),
+              (result(0.8 - LOSING - 0.01), (False, False)), (result(0.2), (True, True))]
+    assert [r.ncc for r, _ in clear_winners(starts, LOSING)] == [0.8, 0.7]
+    far = [starts[0], (result(0.3), (False, False)), (result(0.1), (False, False))]
+    assert [r.ncc for r, _ in clear_winners(far, LOSING)] == [0.8, 0.3]
+    assert clear_winners([], LOSING) == []
+
+
 def test_channels_and_gradients_are_those_of_the_channels():
     from loop_core.pose.align import channels, channels_and_gradients, gradients
 

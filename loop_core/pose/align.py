@@ -346,66 +346,43 @@ def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radi
 # -- many starts at once ---------------------------------------------------------------------
 #
 # :func:`align_many` is :func:`align` run from several starts of one template together: the
-# same Gauss-Newton steps, each start frozen where :func:`align` would stop it, with every
-# per-pixel operation done once on the stack of the starts' patches (one OpenCV call or one
-# NumPy expression per step instead of one per start). The patches are padded apart before each
-# filter, the way OpenCV pads one patch (reflect-101 for the blur, replicate for the
-# derivatives), so a stacked filter gives each patch what the filter gives it alone.
-
-
-def _border_index(n: int, pad: int, mode: str) -> np.ndarray:
-    """Indices ``-pad .. n + pad - 1`` folded into ``[0, n)`` like OpenCV's border: ``reflect``
-    (BORDER_REFLECT_101) or ``replicate``."""
-    i = np.arange(-pad, n + pad)
-    if mode == "replicate":
-        return np.clip(i, 0, n - 1)
-    if n == 1:
-        return np.zeros_like(i)
-    period = 2 * (n - 1)
-    i = np.mod(i, period)
-    return np.where(i >= n, period - i, i)
-
-
-def _padded(stack: np.ndarray, pad: int, mode: str) -> np.ndarray:
-    """``(S, H, W)`` -> ``(S * (H + 2 pad), W)`` float32: each patch given ``pad`` more rows
-    above and below with OpenCV's border ``mode``, the patches one under the other. The columns
-    are not padded: a filter of the stack pads them itself, as it pads one patch."""
-    s, h, w = stack.shape
-    out = np.empty((s, h + 2 * pad, w), np.float32)
-    out[:, pad:pad + h] = stack
-    if mode == "replicate":
-        out[:, :pad] = stack[:, :1]
-        out[:, pad + h:] = stack[:, h - 1:h]
-    elif pad < h:  # reflect-101: row -k is row k, row h - 1 + k is row h - 1 - k
-        out[:, :pad] = stack[:, pad:0:-1]
-        out[:, pad + h:] = stack[:, h - 2:h - 2 - pad:-1] if h - 2 - pad >= 0 else stack[:, h - 2::-1]
-    else:
-        out[:] = stack[:, _border_index(h, pad, mode)]
-    return out.reshape(s * (h + 2 * pad), w)
-
-
-def _cropped(flat: np.ndarray, s: int, h: int, pad: int) -> np.ndarray:
-    return flat.reshape(s, h + 2 * pad, -1)[:, pad:pad + h]
+# same Gauss-Newton steps, each start frozen where :func:`align` would stop it, with the
+# per-pixel arithmetic done once on the stack of the starts' patches (one NumPy expression per
+# step instead of one per start). The filters give each patch of a stack what the one-patch
+# filter gives it: the blur is OpenCV's on each patch (a stacked blur would need every patch
+# padded apart, more work than the calls it saves), the derivatives the Sobel kernels in NumPy
+# on the stack with OpenCV's replicated border (the same sums in the same order).
 
 
 def blur_many(stack: np.ndarray, sigma: float) -> np.ndarray:
     """:func:`blur` of every patch of ``(S, H, W)``."""
     if sigma <= 0:
         return stack
-    s, h, w = stack.shape
-    pad = int(np.ceil(4.0 * sigma)) + 1  # past OpenCV's kernel radius for float images
-    flat = cv2.GaussianBlur(_padded(stack, pad, "reflect"), (0, 0), sigma)
-    return np.ascontiguousarray(_cropped(flat, s, h, pad))
+    out = np.empty_like(stack)
+    for k in range(len(stack)):
+        cv2.GaussianBlur(stack[k], (0, 0), sigma, dst=out[k])
+    return out
 
 
 def gradients_many(stack: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`gradients` of every patch of ``(S, H, W)``."""
+    """:func:`gradients` of every patch of ``(S, H, W)``: the 3x3 Sobel kernels (a central
+    difference across, ``1 2 1`` along) over each patch with its border replicated, over 8."""
     s, h, w = stack.shape
-    flat = _padded(stack, 1, "replicate")
-    gu = cv2.Sobel(flat, cv2.CV_32F, 1, 0, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
-    gv = cv2.Sobel(flat, cv2.CV_32F, 0, 1, ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
-    return (np.ascontiguousarray(_cropped(gu, s, h, 1)),
-            np.ascontiguousarray(_cropped(gv, s, h, 1)))
+    x = np.empty((s, h + 2, w + 2), np.float32)
+    x[:, 1:-1, 1:-1] = stack
+    x[:, 0, 1:-1] = stack[:, 0]
+    x[:, -1, 1:-1] = stack[:, -1]
+    x[:, :, 0] = x[:, :, 1]
+    x[:, :, -1] = x[:, :, -2]
+    d = x[:, :, 2:] - x[:, :, :-2]
+    gu = d[:, :-2] + d[:, 2:]
+    gu += 2 * d[:, 1:-1]
+    gu *= np.float32(0.125)
+    m = x[:, :, :-2] + x[:, :, 2:]
+    m += 2 * x[:, :, 1:-1]
+    gv = m[:, 2:] - m[:, :-2]
+    gv *= np.float32(0.125)
+    return gu, gv
 
 
 def channels_and_gradients_many(stack: np.ndarray, sigma: float):
@@ -419,11 +396,10 @@ def sample_many(image: np.ndarray, params: np.ndarray, size: tuple[int, int]) ->
     """:func:`loop_core.pose.warp.sample` at each pose of ``(S, 4)``: ``(S, Ht, Wt)``."""
     wt, ht = size
     P = np.asarray(params, dtype=np.float64).reshape(-1, 4)
-    a, b, tx, ty = P[:, 0], P[:, 1], P[:, 2], P[:, 3]
+    a, b, tx, ty = P.T
     u0, v0 = 0.5 - wt / 2.0, 0.5 - ht / 2.0  # loop_core.pose.warp.sampling_matrix, vectorised
-    M = np.empty((len(P), 2, 3))
-    M[:, 0, 0], M[:, 0, 1], M[:, 0, 2] = a, -b, a * u0 - b * v0 + tx - 0.5
-    M[:, 1, 0], M[:, 1, 1], M[:, 1, 2] = b, a, b * u0 + a * v0 + ty - 0.5
+    M = np.stack([a, -b, a * u0 - b * v0 + tx - 0.5, b, a, b * u0 + a * v0 + ty - 0.5],
+                 axis=1).reshape(-1, 2, 3)
     out = np.empty((len(P), ht, wt), np.float32)
     for k in range(len(P)):
         cv2.warpAffine(image, M[k], size, dst=out[k],
@@ -530,8 +506,10 @@ def align_many(image: np.ndarray, template: Template, starts, rotation: bool = T
     P = np.array(starts, dtype=np.float64).reshape(-1, 4)
     if len(P) == 0:
         return []
-    P, back = np.unique(P, axis=0, return_inverse=True)  # a start given twice is aligned once
-    back = back.ravel()
+    index: dict = {}  # a start given twice is aligned once: its rows, in order, and where
+    back = np.array([index.setdefault(row, len(index)) for row in map(tuple, P.tolist())])
+    if len(index) < len(P):
+        P = np.array(list(index), dtype=np.float64)
     s_all = len(P)
     _, _, L = template.coordinates()
     size = template.size
@@ -560,7 +538,7 @@ def align_many(image: np.ndarray, template: Template, starts, rotation: bool = T
                 px, tmpl, wn, wc, moments = part
                 n = len(px)
                 full = n == n_px
-                x = x.reshape(s, n_px) if full else x.reshape(s, n_px)[:, px]
+                x = x.reshape(s, n_px) if full else np.take(x.reshape(s, n_px), px, axis=1)
                 # normalise (the weighted mean and standard deviation of each patch)
                 d = x - (x @ wn)[:, None]
                 var = (d * d) @ wn
@@ -570,7 +548,8 @@ def align_many(image: np.ndarray, template: Template, starts, rotation: bool = T
                     continue
                 gu, gv = (iu, iv) if ch == 0 else gradients_many(edges)
                 gu, gv = ((gu.reshape(s, n_px), gv.reshape(s, n_px)) if full else
-                          (gu.reshape(s, n_px)[:, px], gv.reshape(s, n_px)[:, px]))
+                          (np.take(gu.reshape(s, n_px), px, axis=1),
+                           np.take(gv.reshape(s, n_px), px, axis=1)))
                 # the residual r = template - (x - mean) / sd, in place of d
                 r = d
                 r *= (1.0 / sd).astype(np.float32)[:, None]

@@ -11,7 +11,9 @@ The detector finds a part and gives a coarse pose (its AABB, an angle bin, the c
    :func:`loop_core.pose.align.align` fits centre, heading and scale to the template
    (Gauss-Newton, sub-pixel, sub-degree); the best-correlating fit wins. All the starts of a
    detection are aligned at once (:func:`loop_core.pose.align.align_many`, one stack of
-   patches; ``PoseRefiner(reference=True)``: one after the other, the same fits to rounding);
+   patches), and a start that correlates :data:`LOSING` below the best one after the coarse
+   level is not finished (``PoseRefiner(reference=True)``: every start, one after the other;
+   the same fits to rounding: ``SAME_FIT`` in tests/test_pose.py);
 3. the fit is accepted when its correlation
    reaches ``min_ncc`` and beats the detector's own pose's, and it stayed near the detection
    (``max_shift``, ``max_scale``),
@@ -42,6 +44,12 @@ COARSE, FINISH = slice(0, 1), slice(1, None)
 SAME_POSE = (0.5, np.radians(0.5), 0.01)
 #: Correlation by which a fit may fall short of its start's and still count as not worse.
 NOT_WORSE = 1e-4
+#: A start whose correlation after the coarse level is this much below the best start's is not
+#: finished (the default path; ``reference=True`` finishes every start). Over 700 detections of
+#: the latency benchmark's frames the winning start was at most 0.05 below the best one after
+#: the coarse level; the starts this rules out are another end or a wrong place (0.3-0.7 below),
+#: which never converge and would take every iteration of the finer levels.
+LOSING = 0.25
 STATE_VERSION = 1
 
 
@@ -177,6 +185,17 @@ def distinct_poses(results: list, tol: tuple = SAME_POSE) -> list:
     return kept
 
 
+def clear_winners(distinct: list, margin: float) -> list:
+    """The ``(AlignResult, (flipped, ruled_out))`` pairs of :func:`distinct_poses` (best first)
+    whose correlation is within ``margin`` of the best one's, and the best of those whose end
+    the search did not rule out (the stage's choice needs one)."""
+    if not distinct:
+        return distinct
+    floor = distinct[0][0].ncc - margin
+    first_kept = next((k for k, (_, (_, ruled)) in enumerate(distinct) if not ruled), None)
+    return [rf for k, rf in enumerate(distinct) if rf[0].ncc >= floor or k == first_kept]
+
+
 class PoseRefiner:
     """Refines oriented detections with per-part templates.
 
@@ -185,9 +204,10 @@ class PoseRefiner:
     :param symmetry: symmetry order per class (1, 2, 4 or 0).
     :param config: :class:`PoseConfig` or a mapping of its fields.
     :param reference: align every start on its own (:func:`loop_core.pose.align.align`, one
-        start after the other) instead of all the starts of a detection at once
-        (:func:`loop_core.pose.align.align_many`, the default): the same fits, slower; kept
-        for the tests and the latency benchmark that compare the two.
+        start after the other) and finish every distinct one, instead of all the starts of a
+        detection at once (:func:`loop_core.pose.align.align_many`, the default) and only
+        those within :data:`LOSING` of the best after the coarse level: the same fits, slower;
+        kept for the tests and the latency benchmark that compare the two.
     """
 
     def __init__(self, templates: list, symmetry, config: PoseConfig | dict | None = None,
@@ -259,6 +279,8 @@ class PoseRefiner:
         # starts that the coarse level brought to one pose are finished once (the best of them);
         # the best fit of the ends the search kept and of those it ruled out, kept apart
         distinct = distinct_poses(coarse)
+        if not self.reference:
+            distinct = clear_winners(distinct, LOSING)
         finished = self._align(image, template, [first.params for first, _ in distinct],
                                order != 0, FINISH)
         best = {False: None, True: None}
