@@ -66,9 +66,10 @@ def refuse_links(out: Path, paths: Iterable[Path], out_hint: str | None = None) 
     user's choice) and one of ``paths`` is a symbolic link: deleting or writing ``path`` would
     reach outside ``out``. A path outside ``out`` is not checked here."""
     out = Path(out)
+    base = Path(os.path.abspath(out))  # one spelling for both (no link is resolved)
     for path in paths:
         try:
-            parts = Path(path).relative_to(out).parts
+            parts = Path(os.path.abspath(path)).relative_to(base).parts
         except ValueError:
             continue
         here = out

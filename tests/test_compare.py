@@ -515,3 +515,19 @@ def test_gather_reads_each_method_from_the_gathered_folder_as_it_is_now(tmp_path
     cfg = _compare_cfg(f"out={tmp_path / 'gathered'}", f"gather=[{moved}]")
     compare.gather(cfg, log=_quiet)
     assert seen["loop_30@yolov3_tiny"]["dir"] == str(moved / "methods" / "loop_30")
+
+
+def test_a_link_is_found_whether_out_and_outputs_are_spelt_relative_or_absolute(tmp_path,
+                                                                                monkeypatch):
+    from loop_core.cells import Cells
+    from loop_core.errors import PathError
+
+    other = _elsewhere(tmp_path)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "methods").symlink_to(other, target_is_directory=True)
+    monkeypatch.chdir(tmp_path)
+    cells = Cells(Path("run"), rerun=["loop_30"], log=_quiet)  # out=run, outputs absolute
+    with pytest.raises(PathError, match="methods is a symbolic link"):
+        cells.run("loop_30", dict, {}, kind="train",
+                  outputs=[tmp_path / "run" / "methods" / "loop_30"])
+    _untouched(other)
