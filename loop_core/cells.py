@@ -82,19 +82,19 @@ def refuse_links(out: Path, paths: Iterable[Path], out_hint: str | None = None) 
 
 
 def refuse_links_inside(out: Path, allowed: Iterable[str] = (), out_hint: str | None = None) -> None:
-    """Raise :class:`PathError` for the first symbolic link to a folder anywhere under ``out``
-    (links to files are replaced, never written through, by LOOP's atomic writes), but for the
-    folders in ``allowed`` (relative to ``out``) whose entries are LOOP's own links (read only)."""
+    """Raise :class:`PathError` for the first symbolic link anywhere under ``out`` (to a folder:
+    a rerun would delete or write there; to a file: it would be read into the results), but for
+    the entries of the folders in ``allowed`` (relative to ``out``): LOOP's own links, only read."""
     out = Path(out)
     if not out.is_dir():
         return
     allowed = {Path(a) for a in allowed}
-    for top, dirs, _ in os.walk(out):
+    for top, dirs, files in os.walk(out):
         here = Path(top)
-        for name in sorted(dirs):
-            path = here / name
-            if path.is_symlink() and here.relative_to(out) not in allowed:
-                raise link_error(out, path, out_hint)
+        if here.relative_to(out) not in allowed:
+            for name in sorted(dirs + files):
+                if (here / name).is_symlink():
+                    raise link_error(out, here / name, out_hint)
         dirs[:] = [d for d in dirs if not (here / d).is_symlink()]
 
 

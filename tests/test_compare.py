@@ -409,6 +409,22 @@ def test_compare_refuses_a_linked_folder_before_touching_anything(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["report"]
 
 
+def test_compare_refuses_a_linked_file_and_allows_its_own_scene_links(tmp_path):
+    """A file link (another run's ``results.json``) would be read into the report: refused;
+    ``videos/<scene>``, the links ``loop compare`` makes to the scenes' images, are not."""
+    from loop_core.cells import refuse_links_inside
+    from loop_core.errors import PathError
+
+    out, other = tmp_path / "run", _elsewhere(tmp_path)
+    (out / "videos").mkdir(parents=True)
+    (out / "videos" / "scene_0").symlink_to(other, target_is_directory=True)
+    refuse_links_inside(out, allowed=["videos"])
+    (out / "methods" / "loop_30").mkdir(parents=True)
+    (out / "methods" / "loop_30" / "results.json").symlink_to(other / "loop_30" / "results.json")
+    with pytest.raises(PathError, match="loop_30/results.json is a symbolic link"):
+        refuse_links_inside(out, allowed=["videos"])
+
+
 @pytest.mark.parametrize("recorded", [
     {"checkpoint": "OTHER/best.ckpt", "paths": ["checkpoint"]},  # absolute
     {"checkpoint": "../elsewhere/loop_30/best.ckpt", "paths": ["checkpoint"]},
