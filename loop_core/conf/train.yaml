@@ -3,7 +3,7 @@
 defaults:
   - config
   - detector: yolov3_tiny   # any installed plugin or conf/detector preset (`loop plugins`)
-  - train: cpu
+  - train: auto            # cpu (30 epochs cosine over a 12-minute clock), paper, gpu, smoke
   - wrapper: default
   - _self_
 
