@@ -171,3 +171,29 @@ def test_loop_calibrate_writes_the_file_predict_reads(cell, camera, compose, tmp
     predict_cfg = compose("predict", ["checkpoint=x.ckpt", "images=x", "out=y",
                                       f"calibration={out}"])
     assert predict_cfg.calibration == str(out)
+
+
+def test_the_servo_cells_parts_in_mm_against_their_ground_truth(tmp_path, camera):
+    """The simulated cell (loop_core.servo.sim) calibrated with the board laid at the table's
+    origin: each part's ground-truth box in the cell camera's view comes back at its layout pose
+    (centre within 0.5 mm, heading within 0.3 deg)."""
+    from loop_core.servo.sim import EyeInHand, Pose
+    from loop_core.synth.parts import part_index
+    from loop_core.synth.render import Layout
+
+    views = _write(tmp_path / "views", calibration_views(camera, 9, 6, 25.0, n=10, seed=1))
+    pose = Pose(90.0, 40.0, 0.3)
+    table = tmp_path / "table.png"
+    cv2.imwrite(str(table), render_board(camera.with_pose(x_mm=pose.x_mm, y_mm=pose.y_mm,
+                                                          yaw=pose.yaw), 9, 6, 25.0, seed=2))
+    calib = calibrate(views, table, BOARD)
+    layout = Layout([part_index("glue"), part_index("box_brown"), part_index("clip")],
+                    [[20.0, 10.0, 0.4], [150.0, 60.0, 2.0], [60.0, 120.0, 4.0]])
+    cell = EyeInHand(layout, camera, pose, background="black", shadow=0.0)
+    _, obb, visible = cell.view()
+    got = calib.poses(obb)
+    truth = cell.true_poses()
+    assert visible.min() > 0.95
+    assert np.hypot(*(got[:, :2] - truth[:, :2]).T).max() < 0.5
+    heading = (got[:, 2] - np.degrees(truth[:, 2]) + 180) % 360 - 180
+    assert np.abs(heading).max() < 0.3
