@@ -659,6 +659,48 @@ def test_the_batched_path_gives_the_reference_fits(view, printed, plain, square,
     assert fast.start_ncc == ref.start_ncc
 
 
+def test_a_frame_of_parts_gives_the_reference_fits(printed, plain, square):
+    """All the detections of a frame refined together (the starts of every detection of a part
+    in one :func:`loop_core.pose.align.align_many`, each in the copy of the frame for its scale)
+    give the fits of ``reference=True``: three parts (orders 1, 1 and 2), each detected several
+    times (flipped, quarter-turned, offset, at other scales, a duplicate), and a detection of a
+    part without a template."""
+    parts = [(printed[0], np.array([85.0, 70.0, 90.0, 36.0, np.radians(20.0)])),
+             (plain[0], np.array([225.0, 170.0, 90.0, 36.0, np.radians(-35.0)])),
+             (square[0], np.array([240.0, 65.0, 64.0, 50.0, np.radians(60.0)]))]
+    rng = np.random.default_rng(11)
+    img = None
+    for tex, obb in parts:
+        img = render(tex, obb, rng, background=img)
+    off = [np.zeros(5), np.array([2.0, -1.5, 0, 0, np.pi + np.radians(3.0)]),
+           np.array([-1.0, 1.0, 0, 0, np.radians(-5.0)]), np.zeros(5)]
+    scales = [1.0, 1.0, 1.12, 0.85]
+    obbs, classes = [], []
+    for c, (_, obb) in enumerate(parts):
+        for k, (o, sc) in enumerate(zip(off, scales)):
+            det = obb + o
+            det[2:4] *= sc
+            if c == 2 and k == 2:
+                det[4] += np.pi / 2
+            obbs.append(det)
+            classes.append(c)
+    obbs += [obbs[0].copy(), np.array([160.0, 120.0, 50.0, 20.0, 0.5])]  # a duplicate; class 3
+    classes += [0, 3]
+    pred = {"obb": np.array(obbs), "cls": np.array(classes),
+            "score": np.linspace(0.9, 0.3, len(obbs))}
+    templates, symmetry = [printed[1], plain[1], square[1], None], [1, 1, 2, 1]
+    ref, fast = (PoseRefiner(templates, symmetry, PoseConfig(nms_iou=1.0), reference=r
+                             ).refine(img, pred) for r in (True, False))
+    for k in ("cls", "score", "pose_ok"):
+        assert np.array_equal(ref[k], fast[k]), k
+    assert np.isnan(ref["pose_ncc"][ref["cls"] == 3]).all() and ref["pose_ok"][ref["cls"] < 3].all()
+    assert np.allclose(ref["pose_ncc"], fast["pose_ncc"], rtol=0, atol=SAME_FIT["ncc"], equal_nan=True)
+    for a, b, c in zip(ref["obb"], fast["obb"], ref["cls"]):
+        centre, heading, size = _pose_gap(a, b, np.pi if c == 2 else 2 * np.pi)
+        assert centre <= SAME_FIT["centre_px"] and heading <= SAME_FIT["heading_deg"], (centre, heading)
+        assert size <= SAME_FIT["size"], size
+
+
 def test_align_many_is_align_from_each_start(printed):
     """From starts that converge and starts that do not (far, turned, the other end), each of
     :func:`align_many`'s results is :func:`align`'s from that start: the same steps, the pose

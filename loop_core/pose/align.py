@@ -392,8 +392,9 @@ def channels_and_gradients_many(stack: np.ndarray, sigma: float):
     return p, gu, gv, cv2.magnitude(gu, gv)
 
 
-def sample_many(image: np.ndarray, params: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """:func:`loop_core.pose.warp.sample` at each pose of ``(S, 4)``: ``(S, Ht, Wt)``."""
+def sample_many(image, params: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """:func:`loop_core.pose.warp.sample` at each pose of ``(S, 4)``: ``(S, Ht, Wt)``.
+    ``image``: one image, or a sequence of ``S``, one per pose."""
     wt, ht = size
     P = np.asarray(params, dtype=np.float64).reshape(-1, 4)
     a, b, tx, ty = P.T
@@ -401,8 +402,9 @@ def sample_many(image: np.ndarray, params: np.ndarray, size: tuple[int, int]) ->
     M = np.stack([a, -b, a * u0 - b * v0 + tx - 0.5, b, a, b * u0 + a * v0 + ty - 0.5],
                  axis=1).reshape(-1, 2, 3)
     out = np.empty((len(P), ht, wt), np.float32)
+    images = image if isinstance(image, (list, tuple)) else [image] * len(P)
     for k in range(len(P)):
-        cv2.warpAffine(image, M[k], size, dst=out[k],
+        cv2.warpAffine(images[k], M[k], size, dst=out[k],
                        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                        borderMode=cv2.BORDER_REPLICATE)
     return out
@@ -495,21 +497,38 @@ def _to_hg() -> np.ndarray:
 
 
 _TO_HG = _to_hg()
+#: Rows (4 starts' 5 products) per matrix-vector product of :func:`align_many`: a larger one
+#: is shared out over OpenBLAS's threads, which wait for each other on a machine whose cores are
+#: busy (15 starts in one product: the stage 2-3x slower on a loaded 2-core machine).
+ROWS = 20
 
 
-def align_many(image: np.ndarray, template: Template, starts, rotation: bool = True,
+def align_many(image, template: Template, starts, rotation: bool = True,
                scale: bool = True, huber: float = 1.5, max_step_px: float = 2.0,
                levels: slice = slice(None)) -> list[AlignResult]:
     """:func:`align` from each of ``starts`` (``(S, 4)`` similarities), all at once: the same
     iterations (each start stops where :func:`align` would stop it), computed on the stack of
-    their patches. Returns one :class:`AlignResult` per start, in order."""
+    their patches. ``image``: the image of every start, or a sequence of ``S`` images, one per
+    start (the pose stage aligns all the detections of a part in a frame together, each in the
+    copy of the frame anti-aliased for its scale). Returns one :class:`AlignResult` per start,
+    in order."""
     P = np.array(starts, dtype=np.float64).reshape(-1, 4)
     if len(P) == 0:
         return []
-    index: dict = {}  # a start given twice is aligned once: its rows, in order, and where
-    back = np.array([index.setdefault(row, len(index)) for row in map(tuple, P.tolist())])
+    if isinstance(image, (list, tuple)):
+        if len(image) != len(P):
+            raise ValueError(f"{len(image)} images for {len(P)} starts")
+        pool: dict = {}
+        which = [pool.setdefault(id(im), (len(pool), im))[0] for im in image]
+        images = [im for _, im in pool.values()]
+    else:
+        which, images = [0] * len(P), [image]
+    index: dict = {}  # a start given twice (in one image) is aligned once: the rows, in order
+    back = np.array([index.setdefault((w,) + row, len(index))
+                     for w, row in zip(which, map(tuple, P.tolist()))])
     if len(index) < len(P):
-        P = np.array(list(index), dtype=np.float64)
+        P = np.array([key[1:] for key in index], dtype=np.float64)
+    img_of = [images[key[0]] for key in index]
     s_all = len(P)
     _, _, L = template.coordinates()
     size = template.size
@@ -528,7 +547,8 @@ def align_many(image: np.ndarray, template: Template, starts, rotation: bool = T
             if len(live) == 0:
                 break
             s = len(live)
-            patches = sample_many(image, P[live], size)
+            patches = sample_many(img_of[0] if len(images) == 1 else [img_of[k] for k in live],
+                                  P[live], size)
             inten, iu, iv, edges = channels_and_gradients_many(patches, sigma)
             Hg = np.zeros((s, 30))  # the channels' moment sums (5 products x 6 moments)
             used = np.zeros(s, dtype=bool)
@@ -571,12 +591,14 @@ def align_many(image: np.ndarray, template: Template, starts, rotation: bool = T
                 np.multiply(qgv, gv, out=prod[:, 2])
                 np.multiply(qgu, r, out=prod[:, 3])
                 np.multiply(qgv, r, out=prod[:, 4])
-                # (s, 5, 6), one matrix-vector product per moment: a matrix product (s 5, n) @
-                # (n, 6) goes to the threaded BLAS, 10-50 times slower on a busy machine
+                # (s, 5, 6), one matrix-vector product per moment and block of ROWS rows: a
+                # matrix product (s 5, n) @ (n, 6), or a matrix-vector product of many starts,
+                # goes to the threaded BLAS, 2-50 times slower on a busy machine
                 flat = prod.reshape(s * 5, n)
                 sums = np.empty((6, s * 5), np.float32)
                 for j in range(6):
-                    np.dot(flat, moments[j], out=sums[j])
+                    for r0 in range(0, s * 5, ROWS):
+                        np.dot(flat[r0:r0 + ROWS], moments[j], out=sums[j, r0:r0 + ROWS])
                 sums = sums.T.reshape(s, 5, 6).astype(np.float64)
                 inv_var = np.where(ok, 1.0 / (sd * sd), 0.0)
                 sums[:, :3] *= inv_var[:, None, None]
@@ -624,6 +646,7 @@ def align_many(image: np.ndarray, template: Template, starts, rotation: bool = T
             small[:, :2] *= L
             done = (small < 0.01).all(axis=1)
             live = live[solved & ~done]
-    final = correlation_many(template, sample_many(image, P, size), run[-1] if run else -1)
+    final = correlation_many(template, sample_many(img_of[0] if len(images) == 1 else img_of,
+                                                   P, size), run[-1] if run else -1)
     return [AlignResult(P[k].copy(), float(final[k, 0]), float(final[k, 1]), float(final[k, 2]),
                         int(steps[k])) for k in back]

@@ -157,6 +157,22 @@ class Fit:
     start_ncc: float = float("nan")
 
 
+@dataclass
+class _Plan:
+    """One detection's starts (:meth:`PoseRefiner._plan`): its part, the part's template and
+    symmetry order, the detection ``obb`` and its similarity ``p0``, the frame's copy for its
+    scale, the starts ``froms`` and their ``(flipped, ruled_out)`` flags."""
+
+    cls: int
+    template: Template
+    order: int
+    obb: np.ndarray
+    p0: np.ndarray
+    image: np.ndarray
+    froms: list
+    flags: list
+
+
 def end_turns(order: int, flip: bool, quarter: bool) -> list[float]:
     """The turns (radians) away from the detector's heading that the search starts from: 0;
     a half turn for an order-1 part with ``flip``; the quarter turns for an order-1 (both) or
@@ -222,14 +238,71 @@ class PoseRefiner:
     # -- one detection -------------------------------------------------------------------
 
     def _align(self, image, template, starts, rotation: bool, levels: slice) -> list:
-        """:func:`align` from each start: all at once (:func:`align_many`), or one by one with
-        ``reference``."""
+        """:func:`align` from each start: all at once (:func:`align_many`; ``image`` one image
+        or one per start), or one by one with ``reference``."""
         if self.reference:
             return [align(image, template, p, rotation=rotation, levels=levels) for p in starts]
         return align_many(image, template, starts, rotation=rotation, levels=levels)
 
     def fit_one(self, images: "_ScaledImages", obb: np.ndarray, cls: int) -> Fit | None:
         """Refine one detection; ``None`` when the part has no template."""
+        return self.fit_many(images, [obb], [cls])[0]
+
+    def fit_many(self, images: "_ScaledImages", obbs, classes) -> list:
+        """Refine the detections ``obbs`` (``(K, 5)``) of parts ``classes`` of one frame: one
+        :class:`Fit` each, ``None`` where the part has no template. The starts of all the
+        detections of a part are aligned together (one :func:`align_many` per part and level;
+        ``reference``: each detection on its own, each start on its own)."""
+        plans = [self._plan(images, np.asarray(obb, dtype=np.float64), int(cls))
+                 for obb, cls in zip(obbs, classes)]
+        if self.reference:
+            return [None if plan is None else self._decide(plan, self._finish(plan, self._align(
+                plan.image, plan.template, plan.froms, plan.order != 0, COARSE))) for plan in plans]
+        coarse = self._align_parts(plans, [plan and plan.froms for plan in plans], COARSE)
+        distinct = [None if plan is None else self._distinct(plan, results)
+                    for plan, results in zip(plans, coarse)]
+        finished = self._align_parts(
+            plans, [d and [first.params for first, _ in d] for d in distinct], FINISH)
+        return [None if plan is None else self._decide(plan, list(zip(done, d)))
+                for plan, d, done in zip(plans, distinct, finished)]
+
+    def _align_parts(self, plans: list, starts: list, levels: slice) -> list:
+        """``starts[i]`` of each detection ``plans[i]`` aligned over ``levels``: the starts of
+        all the detections of one part in one :meth:`_align` (each in its detection's image)."""
+        out = [None] * len(plans)
+        parts: dict = {}
+        for i, plan in enumerate(plans):
+            if plan is not None:
+                parts.setdefault(plan.cls, []).append(i)
+        for members in parts.values():
+            first = plans[members[0]]
+            froms = [p for i in members for p in starts[i]]
+            image = [plans[i].image for i in members for _ in starts[i]]
+            results = self._align(image, first.template, froms, first.order != 0, levels)
+            at = 0
+            for i in members:
+                out[i] = results[at:at + len(starts[i])]
+                at += len(starts[i])
+        return out
+
+    def _distinct(self, plan: "_Plan", coarse: list) -> list:
+        """The starts to finish after the coarse level: one per pose the coarse level brought
+        them to (the best of them), less (not ``reference``) those :data:`LOSING` below the best."""
+        distinct = distinct_poses(list(zip(coarse, plan.flags)))
+        return distinct if self.reference else clear_winners(distinct, LOSING)
+
+    def _finish(self, plan: "_Plan", coarse: list) -> list:
+        """``(finished, (coarse, flags))`` pairs of one detection's distinct starts."""
+        distinct = self._distinct(plan, coarse)
+        finished = self._align(plan.image, plan.template, [first.params for first, _ in distinct],
+                               plan.order != 0, FINISH)
+        return list(zip(finished, distinct))
+
+    def _plan(self, images: "_ScaledImages", obb: np.ndarray, cls: int) -> "_Plan | None":
+        """One detection's starts: an exhaustive search over headings near the detector's (and
+        the opposite ones) and translations near its centre gives the best start at each end;
+        each end that the search could not rule out also starts from the detection's own pose
+        (``own_start``) and its labelled length (``length_start``)."""
         template = self.templates[cls]
         if template is None:
             return None
@@ -237,9 +310,6 @@ class PoseRefiner:
         order = self.symmetry[cls]
         p0 = params_from_obb(obb, template.top_w)
         image = images.for_scale(float(np.hypot(p0[0], p0[1])))
-        # an exhaustive search over headings near the detector's (and the opposite ones) and
-        # translations near its centre gives the best start at each end; Gauss-Newton from
-        # each end that the search could not rule out, and the best full-resolution fit wins
         offsets = np.radians(np.asarray(cfg.search_deg, dtype=np.float64)) if order != 0 else np.zeros(1)
         turns = end_turns(order, cfg.flip, template.top_w / template.top_h < cfg.quarter_ratio)
         ends = [offsets + t for t in turns]
@@ -275,16 +345,16 @@ class PoseRefiner:
             for params in froms:
                 froms_all.append(params)
                 flags.append((turns[end] == np.pi, ruled_out))
-        coarse = list(zip(self._align(image, template, froms_all, order != 0, COARSE), flags))
-        # starts that the coarse level brought to one pose are finished once (the best of them);
-        # the best fit of the ends the search kept and of those it ruled out, kept apart
-        distinct = distinct_poses(coarse)
-        if not self.reference:
-            distinct = clear_winners(distinct, LOSING)
-        finished = self._align(image, template, [first.params for first, _ in distinct],
-                               order != 0, FINISH)
+        return _Plan(cls, template, order, obb, p0, image, froms_all, flags)
+
+    def _decide(self, plan: "_Plan", finished: list) -> Fit:
+        """The detection's fit from its finished starts (``(result, (coarse, flags))`` pairs):
+        the best fit of the ends the search kept and of those it ruled out, kept apart; then
+        accepted or not."""
+        cfg = self.config
+        template, obb, order = plan.template, plan.obb, plan.order
         best = {False: None, True: None}
-        for result, (_, (flipped, ruled_out)) in zip(finished, distinct):
+        for result, (_, (flipped, ruled_out)) in finished:
             if best[ruled_out] is None or result.ncc > best[ruled_out][0].ncc:
                 best[ruled_out] = (result, flipped)
         kept, ruled = best[False], best[True]  # the search's best end is never ruled out
@@ -298,7 +368,7 @@ class PoseRefiner:
         # never worse than the detection by the template's own measure: the fit must correlate
         # at least as well as the detector's pose does (to NOT_WORSE: a pose that is already
         # exact, e.g. a tracker's prediction, is not refused for a rounding-level difference)
-        before = correlation(template, sample(image, p0, template.size))[0]
+        before = correlation(template, sample(plan.image, plan.p0, template.size))[0]
         # the part's width is the larger of the detection's and the fit's: a box found too small
         # (a battery at 0.8 of its width, 21 px off) must not refuse the right pose for that
         width = max(float(obb[3]), float(refined[3]), 1.0)
@@ -352,10 +422,9 @@ class PoseRefiner:
             return out
         images = _ScaledImages(gray(image))
         keep = np.ones(n, dtype=bool)
-        for i in range(n):
-            if out["score"][i] < cfg.min_score:
-                continue
-            fit = self.fit_one(images, out["obb"][i], int(out["cls"][i]))
+        chosen = np.flatnonzero(out["score"] >= cfg.min_score)
+        fits = self.fit_many(images, out["obb"][chosen], out["cls"][chosen])
+        for i, fit in zip(chosen, fits):
             if fit is None:
                 continue
             ncc[i] = fit.ncc
