@@ -5,8 +5,9 @@
 the shoot of 2023-08-17 (one version per photograph, symmetry order 2: the polygons carry no
 head/tail). The steps, each resumable (a rerun skips what is on disk under ``runs/transfer``):
 
-1. ``loop train dataset.root=data/rokey`` as a user runs it, with the schedule given by
-   ``LOOP_TRANSFER_TRAIN`` (default ``train.epochs=auto train.schedule_on=steps``);
+1. ``loop train dataset.root=data/rokey codec.angle_step=STEP`` as a user runs it (its defaults,
+   or the options of ``LOOP_TRANSFER_TRAIN``), for each step of ``LOOP_TRANSFER_STEPS``
+   (default ``10``; e.g. ``10,30``: the coarser bins give each class x bin more examples);
 2. the model on the test shoot with the pose stage and without it (``wrapper.pose.enabled=false``):
    mAP at IoU 0.5 over every prediction; P, R, F, mean IoU and median centre error of the true
    positives at the checkpoint's own threshold (what ``loop predict`` keeps); ms per image;
@@ -37,9 +38,8 @@ from bench.harness import benchmark
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("LOOP_TRANSFER_DATA", ROOT / "data" / "rokey"))
 WORK = Path(os.environ.get("LOOP_TRANSFER_OUT", ROOT / "runs" / "transfer"))
-TRAIN_ARGS = shlex.split(os.environ.get("LOOP_TRANSFER_TRAIN",
-                                        "train.epochs=auto train.schedule_on=steps "
-                                        "train.time_budget_min=240"))
+TRAIN_ARGS = shlex.split(os.environ.get("LOOP_TRANSFER_TRAIN", ""))  # "": loop train's defaults
+STEPS = [int(s) for s in os.environ.get("LOOP_TRANSFER_STEPS", "10").split(",")]
 ULTRA_PY = ROOT / ".venv-ultralytics" / "bin" / "python"
 ULTRA_SCRIPT = Path(__file__).resolve().parent / "ultralytics_obb.py"
 TEST_SPLIT = "test"
@@ -74,14 +74,14 @@ def cached_json(path: Path, make) -> dict:
     return value
 
 
-def train_loop(out: Path) -> dict:
+def train_loop(out: Path, extra: list[str] = ()) -> dict:
     """``loop train`` on the training shoots, as a user runs it (resumable)."""
     def make():
         cmd = [str(ROOT / ".venv" / "bin" / "loop"), "train", f"dataset.root={DATA}",
-               f"out={out}", "resume=true", "progress=false", *TRAIN_ARGS]
+               f"out={out}", "resume=true", "progress=false", *extra, *TRAIN_ARGS]
         cost = run_logged(cmd, out.with_suffix(".log"))
         history = json.loads((out / "history.json").read_text())
-        return {**cost, "args": TRAIN_ARGS, "epochs": len(history),
+        return {**cost, "args": [*extra, *TRAIN_ARGS], "epochs": len(history),
                 "best_val_mAP": max((h.get("val_mAP", 0.0) for h in history), default=0.0)}
     return cached_json(out.with_suffix(".train.json"), make)
 
@@ -203,18 +203,25 @@ if (DATA / "dataset.yaml").is_file():
                    "train_frames": int(sum(len(s) for s in train_ds.scenes)),
                    "train_photographs": int(sum(s.meta.get("photographs", len(s))
                                                 for s in train_ds.scenes))}
-        loop_out = WORK / "loop_10"
-        cost = train_loop(loop_out)
-        figures.update({"loop.train_args": " ".join(cost["args"]), "loop.epochs": cost["epochs"],
-                        "loop.train_cpu_s": cost["cpu_s"], "loop.train_wall_s": cost["wall_s"],
-                        "loop.best_val_mAP": round(cost["best_val_mAP"], 4)})
-        for pose in (True, False):
-            name = "loop" if pose else "loop_no_pose"
-            info, preds = eval_loop(dataset, frames, loop_out / "best.ckpt", pose)
-            figures.update(figures_of(score_at(dataset, frames, preds, info["threshold"]), name))
-            figures[f"{name}.threshold"] = info["threshold"]
-            figures[f"{name}.ms_per_image"] = info["ms_per_image"]
+        budget_cpu_s = None
+        for step in STEPS:
+            name = f"loop_{step}"
+            loop_out = WORK / name
+            cost = train_loop(loop_out, [f"codec.angle_step={step}"])
+            budget_cpu_s = budget_cpu_s or cost["cpu_s"]  # the first model's, for the peer
+            figures.update({f"{name}.train_args": " ".join(cost["args"]),
+                            f"{name}.epochs": cost["epochs"], f"{name}.train_cpu_s": cost["cpu_s"],
+                            f"{name}.train_wall_s": cost["wall_s"],
+                            f"{name}.best_val_mAP": round(cost["best_val_mAP"], 4)})
+            for pose in (True, False):
+                label = name if pose else f"{name}_no_pose"
+                info, preds = eval_loop(dataset, frames, loop_out / "best.ckpt", pose)
+                figures.update(figures_of(score_at(dataset, frames, preds, info["threshold"]),
+                                          label))
+                figures[f"{label}.threshold"] = info["threshold"]
+                figures[f"{label}.ms_per_image"] = info["ms_per_image"]
+        figures["load_avg_1min_at_end"] = round(os.getloadavg()[0], 2)
         if ULTRA_PY.is_file() and not quick:
-            figures.update(run_ultralytics(dataset, train_ds, frames, cost["cpu_s"],
+            figures.update(run_ultralytics(dataset, train_ds, frames, budget_cpu_s,
                                            WORK / "yolo11n_obb"))
         return figures
