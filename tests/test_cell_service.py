@@ -223,6 +223,7 @@ def test_loop_serve_serves_a_trained_model_as_loop_predict_writes_it(trained, co
     cfg = compose("serve", [f"checkpoint={ckpt}", "score_threshold=0"])
     app, service = serve.build(cfg)
     client = TestClient(app)
+    assert client.get("/health").json()["weak_model"].startswith("WARNING: this model is weak")
     answer = client.post(f"/predict?name={image_path.name}", content=image_path.read_bytes()).json()
     pcfg = compose("predict", [f"checkpoint={ckpt}", f"images={image_path}",
                                f"out={tmp_path / 'pred'}", "render=false", "score_threshold=0"])

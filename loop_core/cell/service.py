@@ -89,6 +89,7 @@ class PoseService:
         self.max_bytes, self.max_pixels, self.max_waiting = int(max_bytes), int(max_pixels), int(max_waiting)
         self.lock = threading.Lock()
         self.metrics = Metrics()
+        self.weak: str | None = None  # loop_core.model_health.warning of the model, if weak
 
     def decode(self, body: bytes) -> np.ndarray:
         """The BGR image of a request body, or :class:`ServiceError` 400/413."""
@@ -224,6 +225,7 @@ def make_app(service: PoseService, token: str | None = None, stream=None):
         return JSONResponse({"status": "ok", "model": service.model, "classes": service.names,
                              "score_threshold": service.threshold,
                              "calibrated": service.calibration is not None,
+                             "weak_model": service.weak,
                              "stream": stream is not None})
 
     async def metrics(request):

@@ -31,6 +31,9 @@ def build(cfg):
     refine_only_output(predictor, threshold)
     service = PoseService(predictor, [c.name for c in classes_of(meta)], threshold, calib,
                           cfg.max_bytes, cfg.max_pixels, cfg.max_waiting, model=str(cfg.checkpoint))
+    from loop_core.model_health import warning
+
+    service.weak = warning(meta)  # printed by main, in /health
     stream = None
     if cfg.source is not None:
         stream = FrameStream(cfg.source, service, float(cfg.fps), bool(cfg.loop_video))
@@ -44,5 +47,7 @@ def main(cfg) -> int:
     print(f"serving {cfg.checkpoint} on http://{cfg.host}:{cfg.port} (score >= "
           f"{service.threshold:g}{', table mm' if service.calibration else ''}"
           f"{', live page at /' if cfg.source is not None else ''}); Ctrl-C stops")
+    if service.weak:
+        print(service.weak)
     uvicorn.run(app, host=str(cfg.host), port=int(cfg.port), log_level="warning")
     return 0
