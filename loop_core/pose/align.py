@@ -397,15 +397,13 @@ def sample_many(image, params: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     ``image``: one image, or a sequence of ``S``, one per pose."""
     wt, ht = size
     P = np.asarray(params, dtype=np.float64).reshape(-1, 4)
-    a, b, tx, ty = P.T
-    u0, v0 = 0.5 - wt / 2.0, 0.5 - ht / 2.0  # loop_core.pose.warp.sampling_matrix, vectorised
-    M = np.stack([a, -b, a * u0 - b * v0 + tx - 0.5, b, a, b * u0 + a * v0 + ty - 0.5],
-                 axis=1).reshape(-1, 2, 3)
+    u0, v0 = 0.5 - wt / 2.0, 0.5 - ht / 2.0  # loop_core.pose.warp.sampling_matrix, per pose
     out = np.empty((len(P), ht, wt), np.float32)
-    images = image if isinstance(image, (list, tuple)) else [image] * len(P)
-    for k in range(len(P)):
-        cv2.warpAffine(images[k], M[k], size, dst=out[k],
-                       flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+    many = isinstance(image, (list, tuple))
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    for k, (a, b, tx, ty) in enumerate(P.tolist()):
+        M = np.array([[a, -b, a * u0 - b * v0 + tx - 0.5], [b, a, b * u0 + a * v0 + ty - 0.5]])
+        cv2.warpAffine(image[k] if many else image, M, size, dst=out[k], flags=flags,
                        borderMode=cv2.BORDER_REPLICATE)
     return out
 
