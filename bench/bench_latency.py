@@ -1,18 +1,22 @@
-"""Latency of the pose stage (issue 37): ms per refined detection, the batched path against the
+"""Latency of the pose stage (issue 37): ms per refined detection, the default path against the
 reference one, on synthetic 640x480 frames, and where the stage's time goes.
 
 Each frame has five parts on clutter (a printed part, a plain one with a dark cap, a near-square
 one, a round one (symmetry order 0) and a striped bar (order 2)) and one detection per part
 with a detector's errors: centre off by ~2 px, heading by ~4 degrees, size by up to 10%, one in
-four flipped, the near-square part's one in four a quarter turn off. The templates are learnt
+four flipped, the near-square part's one in four a quarter turn off (``one_each``); six of the
+frames again with two more, lower-scoring detections of each part with other errors, as the
+wrapper's score floor keeps them in evaluation mode (``three_each``). The templates are learnt
 from 16 views of each part, as ``loop train`` learns them from labelled frames. Both paths
-refine the same detections (:meth:`loop_core.pose.stage.PoseRefiner.refine`, one call per frame,
-``PoseRefiner(reference=True)`` for the one-by-one path, interleaved so that both see the same
-load). The figures: the median over the frames of each call's time over its detections, on 1
-and 2 OpenCV threads; the largest gap between the two paths' fits; where each path's time goes,
-per phase (search, coarse level, finer levels, the rest) and the functions with the most own
-time (cProfile; process time). The demo model's per-frame figures (detector alone, with the
-stage) are those of ``python -m bench pose_stage`` when ``make demo`` has run.
+refine the same detections (:meth:`loop_core.pose.stage.PoseRefiner.refine`, one call per frame:
+the default path aligns the starts of all the detections of a part together and does not finish
+the starts that lose the coarse level; ``PoseRefiner(reference=True)`` aligns them one by one),
+interleaved so that both see the same load. The figures: the median over the frames of each
+call's time over its detections, on 1 and 2 OpenCV threads; the largest gap between the two
+paths' accepted fits; where each path's time goes, per phase (search, coarse level, finer
+levels, the rest) and the functions with the most own time (cProfile; process time), on the
+``one_each`` frames. The demo model's per-frame figures (detector alone, with the stage) are
+those of ``python -m bench pose_stage`` when ``make demo`` has run.
 """
 
 from __future__ import annotations
@@ -134,6 +138,22 @@ def frame(rng) -> tuple[np.ndarray, dict]:
     return finish(img, rng), pred
 
 
+def with_duplicates(pred: dict, rng, copies: int = 2) -> dict:
+    """``pred`` with ``copies`` more detections of each part, lower-scoring and with other
+    errors (centre ~3 px, heading ~6 degrees, size ~5%), as a detector's output kept down to
+    the wrapper's score floor has them (evaluation mode): the stage refines them all."""
+    k = len(pred["score"])
+    obbs, scores = [pred["obb"]], [pred["score"]]
+    for c in range(copies):
+        jitter = np.c_[rng.normal(0, 3.0, (k, 2)), np.zeros((k, 2)), rng.normal(0, np.radians(6.0), k)]
+        obb = pred["obb"] + jitter
+        obb[:, 2:4] *= rng.uniform(0.95, 1.05, (k, 1))
+        obbs.append(obb)
+        scores.append(pred["score"] * rng.uniform(0.05, 0.4, k))
+    return {"obb": np.concatenate(obbs), "cls": np.tile(pred["cls"], copies + 1),
+            "score": np.concatenate(scores)}
+
+
 def phase_shares(refiner, frames) -> dict:
     """The share of the stage's process time per phase: the exhaustive search, the coarse level
     of every start, the finer levels of the distinct ones, the rest (the detection's own
@@ -190,10 +210,13 @@ def profile_shares(refiner, frames, top: int = 5) -> dict:
     return out
 
 
-@benchmark("latency", "Pose stage latency: ms per refined detection, batched (align_many) against "
-                      "the reference one-by-one path, synthetic 640x480 frames with five parts "
-                      "(orders 1, 1, 1, 0, 2), 1 and 2 OpenCV threads; the fits' largest gap; "
-                      "each path's time by phase and by function")
+@benchmark("latency", "Pose stage latency: ms per refined detection, the default path (the starts "
+                      "of every detection of a part aligned together, align_many; starts that "
+                      "lose the coarse level not finished) against the reference one-by-one "
+                      "path, synthetic 640x480 frames with five parts (orders 1, 1, 1, 0, 2), one "
+                      "detection each and three each (evaluation mode's duplicates), 1 and 2 "
+                      "OpenCV threads; the fits' largest gap; each path's time by phase and by "
+                      "function")
 def latency(quick: bool) -> dict:
     from loop_core.geometry import angle_difference
     from loop_core.pose.stage import PoseConfig, PoseRefiner
@@ -201,47 +224,54 @@ def latency(quick: bool) -> dict:
     rng = np.random.default_rng(37)
     templates = learn_templates(rng)
     symmetry = [SYMMETRY[k] for k in PARTS]
-    frames = [frame(rng) for _ in range(2 if quick else 12)]
+    single = [frame(rng) for _ in range(2 if quick else 12)]
+    sets = {"one_each": single,
+            "three_each": [(img, with_duplicates(pred, rng)) for img, pred in single[:6]]}
     paths = {name: PoseRefiner(templates, symmetry, PoseConfig(), reference=name == "reference")
              for name in ("reference", "batched")}
-    figures = {"frames": len(frames), "detections_per_frame": len(PARTS)}
+    figures = {"frames": len(single), "frames_three_each": len(sets["three_each"])}
     threads_before = cv2.getNumThreads()
     outputs = {}
     try:
         for threads in ((1,) if quick else (1, 2)):
             cv2.setNumThreads(threads)
             for name, refiner in paths.items():
-                refiner.refine(*frames[0])  # warm-up
-            times = {name: [] for name in paths}
-            for img, pred in frames:
-                for name, refiner in paths.items():  # interleaved: the same load on both
-                    start = time.perf_counter()
-                    outputs[name, id(img)] = refiner.refine(img, pred)
-                    times[name].append(1000 * (time.perf_counter() - start) / len(pred["score"]))
-            for name, ms in times.items():
-                figures[f"{threads}_threads.{name}.ms_per_detection"] = round(float(np.median(ms)), 2)
-            figures[f"{threads}_threads.speedup"] = round(
-                float(np.median(times["reference"]) / np.median(times["batched"])), 2)
+                refiner.refine(*single[0])  # warm-up
+            for label, frames in sets.items():
+                times = {name: [] for name in paths}
+                for img, pred in frames:
+                    for name, refiner in paths.items():  # interleaved: the same load on both
+                        start = time.perf_counter()
+                        outputs[name, label, id(img)] = refiner.refine(img, pred)
+                        times[name].append(1000 * (time.perf_counter() - start) / len(pred["score"]))
+                for name, ms in times.items():
+                    figures[f"{threads}_threads.{label}.{name}.ms_per_detection"] = round(
+                        float(np.median(ms)), 2)
+                figures[f"{threads}_threads.{label}.speedup"] = round(
+                    float(np.median(times["reference"]) / np.median(times["batched"])), 2)
     finally:
         cv2.setNumThreads(threads_before)
-    gaps, same = [], 0
-    for img, _ in frames:
-        ref, fast = outputs["reference", id(img)], outputs["batched", id(img)]
-        same += int(np.array_equal(ref["cls"], fast["cls"])
-                    and np.array_equal(ref["pose_ok"], fast["pose_ok"]))
-        if np.array_equal(ref["cls"], fast["cls"]):
-            for a, b in zip(ref["obb"], fast["obb"]):
-                gaps.append((float(np.hypot(*(a[:2] - b[:2]))),
-                             float(np.degrees(abs(angle_difference(a[4], b[4]))))))
+    gaps, same, compared = [], 0, 0
+    for label, frames in sets.items():
+        for img, _ in frames:
+            ref, fast = outputs["reference", label, id(img)], outputs["batched", label, id(img)]
+            compared += 1
+            alike = (np.array_equal(ref["cls"], fast["cls"])
+                     and np.array_equal(ref["pose_ok"], fast["pose_ok"]))
+            same += int(alike)
+            if alike:
+                for a, b in zip(ref["obb"][ref["pose_ok"]], fast["obb"][fast["pose_ok"]]):
+                    gaps.append((float(np.hypot(*(a[:2] - b[:2]))),
+                                 float(np.degrees(abs(angle_difference(a[4], b[4]))))))
     gaps = np.array(gaps) if gaps else np.zeros((1, 2))
-    figures["frames_with_the_same_detections_and_decisions"] = f"{same}/{len(frames)}"
+    figures["frames_with_the_same_detections_and_decisions"] = f"{same}/{compared}"
     figures["max_centre_gap_px"] = round(float(gaps[:, 0].max()), 4)
     figures["max_heading_gap_deg"] = round(float(gaps[:, 1].max()), 4)
-    figures["refined"] = int(sum(o["pose_ok"].sum() for (n, _), o in outputs.items()
-                                 if n == "batched"))
+    figures["refined"] = int(sum(o["pose_ok"].sum() for (n, label, _), o in outputs.items()
+                                 if n == "batched" and label == "one_each"))
     for name in paths:
-        for phase, share in phase_shares(paths[name], frames[:6]).items():
+        for phase, share in phase_shares(paths[name], single[:6]).items():
             figures[f"time.{name}.{phase}"] = share
-        for where, share in profile_shares(paths[name], frames[:4]).items():
+        for where, share in profile_shares(paths[name], single[:4]).items():
             figures[f"profile.{name}.{where}"] = share
     return figures
