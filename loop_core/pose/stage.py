@@ -9,11 +9,12 @@ The detector finds a part and gives a coarse pose (its AABB, an angle bin, the c
    flipped, and over translations within ``search_radius`` of its centre, picks a start;
 2. from it, and (``own_start``) from the detection's own centre and size turned to each end,
    :func:`loop_core.pose.align.align` fits centre, heading and scale to the template
-   (Gauss-Newton, sub-pixel, sub-degree); the best-correlating fit wins. All the starts of a
-   detection are aligned at once (:func:`loop_core.pose.align.align_many`, one stack of
-   patches), and a start that correlates :data:`LOSING` below the best one after the coarse
-   level is not finished (``PoseRefiner(reference=True)``: every start, one after the other;
-   the same fits to rounding: ``SAME_FIT`` in tests/test_pose.py);
+   (Gauss-Newton, sub-pixel, sub-degree); the best-correlating fit wins. The starts of all
+   the detections of a part in a frame are aligned at once (:func:`loop_core.pose.align.align_many`,
+   one stack of patches per level), and a start that correlates :data:`LOSING` below its
+   detection's best one after the coarse level is not finished (``PoseRefiner(reference=True)``:
+   every start of every detection, one after the other; the same fits to rounding:
+   ``SAME_FIT`` in tests/test_pose.py);
 3. the fit is accepted when its correlation
    reaches ``min_ncc`` and beats the detector's own pose's, and it stayed near the detection
    (``max_shift``, ``max_scale``),
