@@ -336,11 +336,15 @@ def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radi
     else:
         pairs = [score_map(image, template, p, radius) for p in poses]
         maps, r = [m for m, _ in pairs], pairs[0][1]
-    out = []
-    for k, (p, score) in enumerate(zip(poses, maps)):
-        _, value, _, (x, y) = cv2.minMaxLoc(score)
-        out.append(SearchResult(shifted(p, x, y, r), float(value), k))
-    return out
+    best = [cv2.minMaxLoc(score) for score in maps]
+    # shifted() of every heading's best entry at once: the same arithmetic, element by element
+    P = np.array(poses, dtype=np.float64)
+    dx = np.array([loc[0] for _, _, _, loc in best], dtype=np.float64) - r
+    dy = np.array([loc[1] for _, _, _, loc in best], dtype=np.float64) - r
+    a, b = P[:, 0], P[:, 1]
+    P[:, 2] += 2.0 * (a * dx - b * dy)
+    P[:, 3] += 2.0 * (b * dx + a * dy)
+    return [SearchResult(P[k], float(value), k) for k, (_, value, _, _) in enumerate(best)]
 
 
 # -- many starts at once ---------------------------------------------------------------------
