@@ -720,7 +720,7 @@ def _fit_processes(model, wrapper, dataset, cfg: TrainConfig, out_dir, meta, see
     OpenCV's thread pool does not survive a fork), on ``CPUs / processes`` torch and OpenCV
     threads, with ``batch_size / processes`` images per step; the ranks share the validation
     frames (:func:`validate`), rank 0 scores them, writes the checkpoints and reports. This
-    process waits for them and returns rank 0's final state.
+    process waits for them and returns rank 0's final state; the ranks die with it.
     """
     import pickle
 
@@ -743,15 +743,21 @@ def _fit_processes(model, wrapper, dataset, cfg: TrainConfig, out_dir, meta, see
         f"process and step (train.processes)")
     mp.start_processes(_rank_main, nprocs=n, join=True, start_method="spawn",
                        args=(n, _free_port(), threads, queue, model, wrapper, dataset, share,
-                             str(out_dir), meta, seed, resume, progress, log, extras))
+                             str(out_dir), meta, seed, resume, progress, log, extras,
+                             os.getpid()))
     return TrainState(**queue.get())
 
 
 def _rank_main(rank: int, world: int, port: int, threads: int, queue, model, wrapper, dataset,
-               cfg, out_dir, meta, seed, resume, progress, log, extras) -> None:
-    """One process of :func:`_fit_processes`."""
+               cfg, out_dir, meta, seed, resume, progress, log, extras, parent_pid) -> None:
+    """One process of :func:`_fit_processes`; it ends when the process that started it dies
+    (``kill -9`` included: :func:`loop_core.processes.die_with_parent`), so no rank goes on
+    writing ``out`` beside a rerun."""
     import torch.distributed as dist
 
+    from loop_core.processes import die_with_parent
+
+    die_with_parent(parent_pid)
     os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "RANK": str(rank),
                        "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank),
                        "LOCAL_WORLD_SIZE": str(world)})

@@ -216,3 +216,73 @@ def test_validation_split_over_ranks_scores_as_one_process(tmp_path):
     mp.start_processes(_validate_rank, args=(2, _free_port(), str(tmp_path / "toy"), str(out)),
                        nprocs=2, join=True, start_method="spawn")
     assert json.loads(out.read_text())["mAP"] == pytest.approx(alone["mAP"], abs=1e-12)
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid and fields[0] != "Z":
+                kids.append(int(entry.name))
+    return kids
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux)")
+def test_train_ranks_die_with_a_killed_parent(tmp_path):
+    """``loop train train.processes=2`` killed by ``kill -9``: its ranks end with it (issue 38,
+    item 2; they went on writing ``last.ckpt`` and ``history.json``, two writers beside a
+    rerun). Started as a shell's ``loop train ... &`` starts it, with SIGINT ignored: torch's
+    own guard (``PR_SET_PDEATHSIG`` with SIGINT) does nothing then."""
+    import signal
+    import time
+
+    make_toy_dataset(tmp_path / "toy", scenes=3, frames=8)
+    out = tmp_path / "out"
+    parent = subprocess.Popen(
+        [str(BIN / "loop"), "train", f"dataset.root={tmp_path / 'toy'}", "detector=yolov3_tiny",
+         "detector.input_size=128", "train=smoke", "train.epochs=500", "train.batch_size=2",
+         "train.processes=2", f"out={out}", "codec.angle_step=30", "progress=false",
+         f"runs_dir={tmp_path / 'runs'}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    kids: list[int] = []
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and parent.poll() is None:
+            kids = _children(parent.pid)  # the two ranks (and multiprocessing's resource tracker)
+            if len(kids) >= 2 and (out / "history.json").is_file():  # the ranks are training
+                break
+            time.sleep(0.2)
+        assert parent.poll() is None and (out / "history.json").is_file(), kids
+        kids = _children(parent.pid)
+        assert len(kids) >= 2, kids
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and any(_alive(p) for p in kids):
+            time.sleep(0.2)
+        left = [p for p in kids if _alive(p)]
+        assert not left, f"training ranks outlived their killed parent: {left}"
+        history = (out / "history.json").read_bytes()
+        time.sleep(2)
+        assert (out / "history.json").read_bytes() == history  # nobody writes the folder now
+        assert not (out / "done.json").exists()
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        for p in kids:
+            if _alive(p):
+                os.kill(p, signal.SIGKILL)

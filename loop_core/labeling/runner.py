@@ -36,6 +36,7 @@ from loop_core.io import atomic_open, atomic_write_json, atomic_write_text, remo
 from loop_core.labeling import first_labels, quality, report
 from loop_core.labeling.propagate import Options, Propagator
 from loop_core.labeling.video_io import VideoSource, find_videos
+from loop_core.processes import die_with_parent
 
 REPORT_DIR = "labeling"
 SUMMARY_FILE = "summary.json"
@@ -182,31 +183,9 @@ def _visibility(boxes: np.ndarray, shape) -> np.ndarray:
     return inside.mean(axis=1)
 
 
-def _die_with_parent(parent_pid: int) -> None:
-    """Make this worker process end when the labelling process that started it dies, even by
-    ``kill -9`` (which runs no clean-up): Linux's ``PR_SET_PDEATHSIG``, and elsewhere a daemon
-    thread that watches the parent id. A worker left behind would go on writing the dataset."""
-    import signal
-    import threading
-
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        PR_SET_PDEATHSIG = 1
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-    except (OSError, AttributeError):
-        pass
-    if os.getppid() != parent_pid:  # the parent died before the line above
-        os._exit(1)
-
-    def watch():
-        while True:
-            time.sleep(1.0)
-            if os.getppid() != parent_pid:
-                os._exit(1)
-
-    threading.Thread(target=watch, name="loop-parent-watch", daemon=True).start()
+#: Each pool worker ends when the labelling process that started it dies, ``kill -9`` included
+#: (a worker left behind would go on writing the dataset).
+_die_with_parent = die_with_parent
 
 
 def _init_pool(lock, parent_pid: int | None = None) -> None:
