@@ -1,15 +1,27 @@
-"""Processes LOOP starts: a child that dies with its parent.
+"""Processes LOOP starts and the folders they write: a child that dies with its parent, and one
+writer per output folder.
 
 * :func:`die_with_parent` - called first thing in a worker or training rank: the process ends
   when the LOOP command that started it dies, even by ``kill -9`` (which runs no clean-up). A
   child left behind would go on writing the run's folder beside a rerun.
+* :func:`out_lock` - the exclusive lock a command holds on its ``out`` (``out/.loop.lock``) while
+  it writes there: a second ``loop label``, ``loop train`` or ``loop compare`` on the same folder
+  is refused with one line instead of interleaving its writes with the first one's.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import time
+from pathlib import Path
+from typing import Iterator
+
+from loop_core.errors import UserError
+
+#: The lock file a command holds in its output folder.
+LOCK_NAME = ".loop.lock"
 
 #: Seconds between two looks at the parent's id where ``PR_SET_PDEATHSIG`` is not available.
 PARENT_POLL_S = 1.0
@@ -40,3 +52,62 @@ def die_with_parent(parent_pid: int, poll_s: float = PARENT_POLL_S) -> None:
                 os._exit(1)
 
     threading.Thread(target=watch, name="loop-parent-watch", daemon=True).start()
+
+
+class FolderBusy(UserError):
+    """Another LOOP command holds the lock of the output folder; the message names the folder,
+    that command's pid and the fix."""
+
+
+@contextlib.contextmanager
+def out_lock(out: str | os.PathLike, command: str) -> Iterator[Path]:
+    """Hold the exclusive lock of output folder ``out`` (created if missing) for the ``with``
+    block; :class:`FolderBusy` at once (no wait) when another process holds it.
+
+    The lock is ``fcntl.flock`` on ``out/.loop.lock``: the kernel releases it when its holder
+    ends, ``kill -9`` included, so a killed run never leaves a folder locked. The file stays
+    (removing it would let two processes lock two different files); it records the holder's pid
+    and command for the message of the one refused. Where ``fcntl`` is missing (Windows) there
+    is no lock."""
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / LOCK_NAME
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield path
+        return
+    try:  # never through a link: the lock file is truncated and written
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o666)
+    except OSError as exc:
+        from loop_core.errors import PathError
+
+        if path.is_symlink():
+            raise PathError(f"{path} is a symbolic link: LOOP writes its lock there; remove it "
+                            f"(rm {path}) or give another out=") from None
+        raise PathError(f"{path}: cannot create LOOP's lock file in out ({exc.strerror}); "
+                        f"give an out= folder you can write") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _holder(path)
+            raise FolderBusy(
+                f"out={folder} is in use by {holder} (it holds {path}): wait for it to end, or "
+                f"give this run another out=") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()} loop {command}\n".encode())
+        yield path
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _holder(path: Path) -> str:
+    """``"pid 1234 (loop train)"`` from a lock file, as far as it can be read."""
+    try:
+        pid, _, what = path.read_text(encoding="utf-8", errors="replace").strip().partition(" ")
+    except OSError:
+        pid, what = "", ""
+    if not pid.isdigit():
+        return "another LOOP command (pid unknown)"
+    return f"another LOOP command (pid {pid}{', ' + what if what else ''})"

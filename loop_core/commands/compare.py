@@ -7,6 +7,8 @@ HELP = "the paper's comparison end to end (label, train LOOP_k, SIFT/BOLD, evalu
 
 def main(cfg) -> int:
     from loop_core.compare import run
+    from loop_core.processes import out_lock
 
-    run(cfg)
+    with out_lock(cfg.out, "compare"):  # one comparison at a time in a run folder
+        run(cfg)
     return 0

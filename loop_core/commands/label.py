@@ -18,17 +18,20 @@ def main(cfg) -> int:
     from loop_core.data.errors import FormatError
     from loop_core.labeling.runner import label_all
     from loop_core.labeling.video_io import VideoError
+    from loop_core.processes import out_lock
 
     options = OmegaConf.to_container(cfg.propagate, resolve=True) if cfg.get("propagate") else {}
     classes = cfg.get("classes")
     if classes is not None and not isinstance(classes, str):
         classes = OmegaConf.to_container(classes, resolve=True)
     try:
-        result = label_all(cfg.video, cfg.first, cfg.out, first_format=cfg.get("first_format"),
-                           classes=classes, workers=cfg.get("workers"), options=options,
-                           preview_every=int(cfg.preview_every),
-                           jpeg_quality=int(cfg.jpeg_quality), progress=bool(cfg.progress),
-                           force=bool(cfg.force), name=cfg.get("name"))
+        with out_lock(cfg.out, "label"):  # one writer per dataset folder
+            result = label_all(cfg.video, cfg.first, cfg.out,
+                               first_format=cfg.get("first_format"), classes=classes,
+                               workers=cfg.get("workers"), options=options,
+                               preview_every=int(cfg.preview_every),
+                               jpeg_quality=int(cfg.jpeg_quality), progress=bool(cfg.progress),
+                               force=bool(cfg.force), name=cfg.get("name"))
     except (VideoError, FormatError, FileNotFoundError, ValueError, TypeError) as exc:
         print(f"loop label: {exc}")
         return 2

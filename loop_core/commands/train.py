@@ -11,8 +11,12 @@ def default_out(cfg, preset: str) -> str:
 
 
 def main(cfg) -> int:
+    import contextlib
+    import os
+
     from loop_core.commands._common import detector_preset, require_dataset
     from loop_core.data.formats.native import read_dataset
+    from loop_core.processes import out_lock
     from loop_core.train import train_model
 
     root = require_dataset(cfg, "train")
@@ -23,9 +27,13 @@ def main(cfg) -> int:
                          f"pass scenes=[...]")
     preset = detector_preset(cfg)
     out = cfg.out if cfg.out is not None else default_out(cfg, preset)
-    state = train_model(dataset.subset(names), cfg.detector, cfg.codec, cfg.wrapper, cfg.train,
-                        out, seed=int(cfg.seed), resume=bool(cfg.resume),
-                        progress=bool(cfg.progress), preset=preset)
+    # one run at a time in a folder; under torchrun rank 0 holds it for all the ranks
+    first = int(os.environ.get("RANK", "0")) == 0
+    lock = out_lock(out, "train") if first else contextlib.nullcontext()
+    with lock:
+        state = train_model(dataset.subset(names), cfg.detector, cfg.codec, cfg.wrapper,
+                            cfg.train, out, seed=int(cfg.seed), resume=bool(cfg.resume),
+                            progress=bool(cfg.progress), preset=preset)
     best = max((h.get("val_mAP", -1) for h in state.history), default=-1)
     summary = (f"{state.epoch} epochs, {state.elapsed_s / 60:.1f} min"
                + (f", best val mAP {best:.3f}" if best >= 0 else "") + f"; checkpoints in {out}")
