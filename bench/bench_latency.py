@@ -6,7 +6,8 @@ one, a round one (symmetry order 0) and a striped bar (order 2)) and one detecti
 with a detector's errors: centre off by ~2 px, heading by ~4 degrees, size by up to 10%, one in
 four flipped, the near-square part's one in four a quarter turn off (``one_each``); six of the
 frames again with two more, lower-scoring detections of each part with other errors, as the
-wrapper's score floor keeps them in evaluation mode (``three_each``). The templates are learnt
+wrapper's score floor keeps them in evaluation mode (``three_each``); the other six likewise,
+with ~2 px and ~5 degrees more error (``three_each_rough``). The templates are learnt
 from 16 views of each part, as ``loop train`` learns them from labelled frames. Both paths
 refine the same detections (:meth:`loop_core.pose.stage.PoseRefiner.refine`, one call per frame:
 the default path aligns the starts of all the detections of a part together and does not finish
@@ -154,6 +155,14 @@ def with_duplicates(pred: dict, rng, copies: int = 2) -> dict:
             "score": np.concatenate(scores)}
 
 
+def rougher(pred: dict, rng) -> dict:
+    """``pred`` with more of a detector's errors: centre ~2 px and heading ~5 degrees more."""
+    out = dict(pred, obb=pred["obb"].copy())
+    out["obb"][:, :2] += rng.normal(0, 2.0, (len(out["obb"]), 2))
+    out["obb"][:, 4] += rng.normal(0, np.radians(5.0), len(out["obb"]))
+    return out
+
+
 def phase_shares(refiner, frames) -> dict:
     """The share of the stage's process time per phase: the exhaustive search, the coarse level
     of every start, the finer levels of the distinct ones, the rest (the detection's own
@@ -214,9 +223,9 @@ def profile_shares(refiner, frames, top: int = 5) -> dict:
                       "of every detection of a part aligned together, align_many; starts that "
                       "lose the coarse level not finished) against the reference one-by-one "
                       "path, synthetic 640x480 frames with five parts (orders 1, 1, 1, 0, 2), one "
-                      "detection each and three each (evaluation mode's duplicates), 1 and 2 "
-                      "OpenCV threads; the fits' largest gap; each path's time by phase and by "
-                      "function")
+                      "detection each and three each (evaluation mode's duplicates; also with "
+                      "rougher errors), 1 and 2 OpenCV threads; the fits' largest gap; each "
+                      "path's time by phase and by function")
 def latency(quick: bool) -> dict:
     from loop_core.geometry import angle_difference
     from loop_core.pose.stage import PoseConfig, PoseRefiner
@@ -225,11 +234,15 @@ def latency(quick: bool) -> dict:
     templates = learn_templates(rng)
     symmetry = [SYMMETRY[k] for k in PARTS]
     single = [frame(rng) for _ in range(2 if quick else 12)]
+    half = len(single) // 2
     sets = {"one_each": single,
-            "three_each": [(img, with_duplicates(pred, rng)) for img, pred in single[:6]]}
+            "three_each": [(img, with_duplicates(pred, rng)) for img, pred in single[:half]],
+            "three_each_rough": [(img, rougher(with_duplicates(pred, rng), rng))
+                                 for img, pred in single[half:]]}
     paths = {name: PoseRefiner(templates, symmetry, PoseConfig(), reference=name == "reference")
              for name in ("reference", "batched")}
-    figures = {"frames": len(single), "frames_three_each": len(sets["three_each"])}
+    figures = {"frames": len(single), "frames_three_each": len(sets["three_each"]),
+               "frames_three_each_rough": len(sets["three_each_rough"])}
     threads_before = cv2.getNumThreads()
     outputs = {}
     try:
@@ -262,11 +275,13 @@ def latency(quick: bool) -> dict:
             if alike:
                 for a, b in zip(ref["obb"][ref["pose_ok"]], fast["obb"][fast["pose_ok"]]):
                     gaps.append((float(np.hypot(*(a[:2] - b[:2]))),
-                                 float(np.degrees(abs(angle_difference(a[4], b[4]))))))
-    gaps = np.array(gaps) if gaps else np.zeros((1, 2))
+                                 float(np.degrees(abs(angle_difference(a[4], b[4])))),
+                                 abs(float(b[2] / a[2]) - 1.0)))
+    gaps = np.array(gaps) if gaps else np.zeros((1, 3))
     figures["frames_with_the_same_detections_and_decisions"] = f"{same}/{compared}"
     figures["max_centre_gap_px"] = round(float(gaps[:, 0].max()), 4)
     figures["max_heading_gap_deg"] = round(float(gaps[:, 1].max()), 4)
+    figures["max_size_gap"] = float(f"{gaps[:, 2].max():.2g}")
     figures["refined"] = int(sum(o["pose_ok"].sum() for (n, label, _), o in outputs.items()
                                  if n == "batched" and label == "one_each"))
     for name in paths:

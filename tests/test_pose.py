@@ -599,12 +599,17 @@ def _pose_gap(a, b, period=2 * np.pi):
             abs(float(a[2] / b[2]) - 1.0))
 
 
-#: How far the batched path's fit may be from the reference path's: the two sum the same
+#: How far the default path's fit may be from the reference path's: the two sum the same
 #: float32 products in another order, and a Gauss-Newton run stops when its step is under 0.01
-#: px, so an accepted fit moves by rounding (seen: <= 0.004 px, 0.002 deg, 5e-4 of
-#: correlation); the decisions (accepted, flipped) are the same. A fit that fails has not
-#: converged (here: a round part's fit, which cannot turn, from a flipped box), and rounding
-#: moves it further (seen: 0.04 px): ``failed_centre_px``.
+#: px, so an accepted fit moves by rounding (seen on these views: <= 0.003 px, 0.002 deg,
+#: 5e-5 of size, 2e-4 of correlation); the decisions (accepted, flipped) are the same. The
+#: default path also leaves unfinished the starts that lose the coarse level by ``LOSING``:
+#: where one of them would have finished at the same place, a hair better, the fit moves by as
+#: much (seen on 360 detections of the latency benchmark's frames, three per part with ~2 px
+#: and ~5 deg more error: <= 0.011 px, 0.031 deg, 2.5e-4 of size, 2.2e-4 of correlation, no
+#: decision changed; ``python -m bench latency`` reports its own frames' largest gaps).
+#: A fit that fails has not converged (here: a round part's fit, which cannot turn, from a
+#: flipped box), and rounding moves it further (seen: 0.04 px): ``failed_centre_px``.
 SAME_FIT = {"centre_px": 0.02, "heading_deg": 0.02, "size": 1e-4, "ncc": 2e-3,
             "failed_centre_px": 0.2}
 
