@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from loop_core.errors import PathError
-from loop_core.io import atomic_write_json
+from loop_core.io import atomic_write_json, read_record
 
 POLICIES = ("auto", "stop", "recompute")
 #: Cell kinds whose outputs are costly to remake: ``on_change=auto`` stops rather than replace them.
@@ -221,7 +221,7 @@ class Cells:
         path = self.path(name)
         if not path.is_file():
             return None
-        mark = json.loads(path.read_text())
+        mark = read_record(path, f"remove it (the cell is computed again) or add rerun=[{name}]")
         listed = mark.get("paths", [])
 
         def refuse(what: str) -> PathError:
@@ -316,7 +316,8 @@ class Cells:
             self._stale(name, kind, mark.get("inputs"), inputs, started=False)
             fresh = True
         elif started.is_file() and not fresh:
-            old = json.loads(started.read_text()).get("inputs")
+            old = read_record(started, f"remove it (the cell starts again) or add "
+                                       f"rerun=[{name}]").get("inputs")
             if not same_inputs(old, inputs, ignored):
                 self._stale(name, kind, old, inputs, started=True)
                 fresh = True

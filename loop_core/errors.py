@@ -24,3 +24,14 @@ class PathError(UserError, ValueError):
     """A path that would make LOOP delete, write or read outside the folder it works in (a
     symbolic link inside an output folder, a recorded path that is absolute or climbs out with
     ``..``); the message names the path and the fix."""
+
+
+class RecordError(UserError, ValueError):
+    """A file LOOP wrote for itself (a cell's record, a finished run's mark) that is truncated,
+    not JSON, or not what LOOP writes there; the message names the file and the fix."""
+
+
+class DiskFullError(UserError, OSError):
+    """A write that failed for want of room: a full disk (``ENOSPC``), a quota (``EDQUOT``) or
+    the file size limit (``EFBIG``, ``ulimit -f``); the message names the file and the fix. The
+    file's old content, if any, is intact (:func:`loop_core.io.atomic_open`)."""

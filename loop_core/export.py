@@ -33,7 +33,7 @@ import torch
 
 from loop_core.codec import AngleCodec
 from loop_core.data.model import ClassInfo
-from loop_core.io import atomic_open, atomic_write_json
+from loop_core.io import atomic_open, atomic_write_json, read_record
 from loop_core.model_io import make_wrapper
 
 SIDECAR_SUFFIX = ".loop.json"
@@ -125,24 +125,52 @@ def write_pose_templates(onnx_path: str | Path, state: dict) -> Path:
 
 
 def read_pose_templates(onnx_path: str | Path, num_classes: int) -> dict | None:
-    """The inverse of :func:`write_pose_templates` (``None`` when the model has none)."""
+    """The inverse of :func:`write_pose_templates` (``None`` when the model has none); a file
+    that is not one (not a ``.npz``, members missing or of the wrong shape, values not finite:
+    :func:`loop_core.model_io.pose_state_problem`) is a :class:`CheckpointError` naming it."""
+    import zipfile
+
+    from loop_core.errors import CheckpointError
+    from loop_core.model_io import pose_state_problem
+
     path = pose_path(onnx_path)
     if not path.is_file():
         return None
-    with np.load(path, allow_pickle=False) as data:
-        parts = []
-        for c in range(num_classes):
-            if f"{c}/top" not in data:
-                parts.append(None)
-                continue
-            top = data[f"{c}/top"]
-            part = {**{k: data[f"{c}/{k}"] for k in ("intensity", "edges", "w_intensity",
-                                                     "w_edges")},
-                    "top_w": float(top[0]), "top_h": float(top[1])}
-            if f"{c}/length_px" in data:
-                part["length_px"] = float(data[f"{c}/length_px"])
-            parts.append(part)
-        return {"version": int(data["version"]), "templates": parts}
+
+    def refuse(problem: str) -> CheckpointError:
+        return CheckpointError(f"{path}: {problem}: not the pose templates `loop export` writes; "
+                               f"export the model again (loop export checkpoint=... "
+                               f"out={Path(onnx_path)})")
+
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            names = set(data.files)
+            wanted = ["version"] + [f"{c}/{k}" for c in range(num_classes) if f"{c}/top" in names
+                                    for k in ("intensity", "edges", "w_intensity", "w_edges")]
+            missing = [k for k in wanted if k not in names]
+            if missing:
+                raise refuse(f"it has no member {', '.join(map(repr, missing[:4]))}")
+            parts = []
+            for c in range(num_classes):
+                if f"{c}/top" not in names:
+                    parts.append(None)
+                    continue
+                top = data[f"{c}/top"]
+                part = {**{k: data[f"{c}/{k}"] for k in ("intensity", "edges", "w_intensity",
+                                                         "w_edges")},
+                        "top_w": float(top[0]), "top_h": float(top[1])}
+                if f"{c}/length_px" in data:
+                    part["length_px"] = float(data[f"{c}/length_px"])
+                parts.append(part)
+            state = {"version": int(data["version"]), "templates": parts}
+    except CheckpointError:
+        raise
+    except (KeyError, ValueError, TypeError, IndexError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise refuse(f"it cannot be read as one ({type(exc).__name__}: {exc})") from None
+    problem = pose_state_problem(state, num_classes)
+    if problem:
+        raise refuse(f"its templates {problem}")
+    return state
 
 
 def load_sidecar(onnx_path: str | Path) -> dict:
@@ -151,7 +179,8 @@ def load_sidecar(onnx_path: str | Path) -> dict:
     path = sidecar_path(onnx_path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: it is written by `loop export` beside the model")
-    meta = json.loads(path.read_text())
+    meta = read_record(path, f"export the model again (loop export checkpoint=... "
+                             f"out={Path(onnx_path)})")
     if POSE_RECORD in meta:  # the templates exported with the model, and only those
         record, templates = meta[POSE_RECORD], pose_path(onnx_path)
         if record is None:

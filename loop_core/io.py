@@ -7,6 +7,7 @@ stays intact until the new one is complete.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import tempfile
@@ -37,10 +38,34 @@ def atomic_open(path: str | os.PathLike, mode: str = "w", **kwargs) -> Iterator[
             fh.flush()
             os.fsync(fh.fileno())
         _commit(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        full = no_room(exc)
+        if full is not None:
+            from loop_core.errors import DiskFullError
+
+            raise DiskFullError(
+                f"{path}: no room to write it ([Errno {full.errno}] {full.strerror}: a full "
+                f"disk, a quota or the file size limit); nothing half-written is left and the "
+                f"old file, if any, is intact: free space (df -h {path.parent}) or raise the "
+                f"limit (ulimit -f), then run the command again") from None
         raise
+
+
+#: The errors of a write that found no room: a full disk, a quota, the file size limit.
+NO_ROOM = frozenset(e for e in (errno.ENOSPC, errno.EFBIG, getattr(errno, "EDQUOT", None)) if e)
+
+
+def no_room(exc: BaseException) -> OSError | None:
+    """The ``OSError`` of :data:`NO_ROOM` behind ``exc`` (itself, or what it was raised from or
+    during: ``torch.save`` turns one into a ``RuntimeError``), or ``None``."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if isinstance(exc, OSError) and exc.errno in NO_ROOM:
+            return exc
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return None
 
 
 def _commit(tmp: str, path: Path) -> None:
@@ -96,6 +121,30 @@ def atomic_save_torch(obj: Any, path: str | os.PathLike) -> None:
 
     with atomic_open(path, "wb") as fh:
         torch.save(obj, fh)
+
+
+def read_record(path: str | os.PathLike, fix: str) -> dict:
+    """The JSON object in ``path``, a file LOOP wrote for itself (a cell's record, a finished
+    run's mark); :class:`~loop_core.errors.RecordError` naming the file, what is wrong and
+    ``fix`` when it is truncated, not UTF-8 JSON or not an object."""
+    from loop_core.errors import RecordError
+
+    path = Path(path)
+    try:
+        value = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        why = f"not UTF-8 text (byte {exc.start})"
+    except json.JSONDecodeError as exc:
+        cut = exc.pos >= len(exc.doc.rstrip()) or exc.msg.startswith("Unterminated")
+        why = (f"{'truncated' if cut else 'not'} JSON ({exc.msg} at line {exc.lineno} "
+               f"column {exc.colno})")
+    except RecursionError:
+        why = "JSON nested too deep"
+    else:
+        if isinstance(value, dict):
+            return value
+        why = f"a JSON {type(value).__name__}, not the object LOOP writes there"
+    raise RecordError(f"{path}: {why}: {fix}")
 
 
 def json_default(obj: Any) -> Any:

@@ -149,12 +149,76 @@ def load_model(checkpoint: str | Path, wrapper_overrides=None, device=None):
         raise CheckpointError(f"{path}: not {EXPECTED}: its 'meta' is incomplete or invalid "
                               f"({type(exc).__name__}: {exc})") from None
     wrapper = make_wrapper(classes, codec, meta["wrapper"], wrapper_overrides)
-    wrapper.attach_pose(ckpt.get("pose"))
+    pose = ckpt.get("pose")
+    if pose is not None:
+        problem = pose_state_problem(pose, len(classes))
+        if problem:
+            raise CheckpointError(f"{path}: its pose templates ('pose') {problem}: not what "
+                                  f"`loop train` writes; train the model again, or use another "
+                                  f"checkpoint")
+    wrapper.attach_pose(pose)
     model = build_detector(meta["detector"], codec)
     model.load_state_dict(ckpt["model"])
     model.to(devices.resolve(device))
     model.eval()
     return model, wrapper, meta
+
+
+def pose_state_problem(state, num_classes: int) -> str | None:
+    """What is wrong with a pose stage's templates as read from a file (a checkpoint's
+    ``pose`` entry, an export's ``.pose.npz``: :func:`loop_core.pose.stage.templates_state`),
+    or ``None``: one template or ``None`` per class, each channel a stack of
+    ``len(pose.align.LEVELS)`` finite ``(H, W)`` images over finite ``(H, W)`` weights, its
+    top face's sides finite and positive. Checked before the pose stage is built, so that a
+    crafted file is one error naming it, not a ``KeyError`` or a NaN score later."""
+    import math
+
+    import numpy as np
+
+    from loop_core.pose.align import LEVELS
+    from loop_core.pose.stage import STATE_VERSION
+
+    if not isinstance(state, dict):
+        return f"are a {type(state).__name__}, not a mapping"
+    if state.get("version") != STATE_VERSION:
+        return f"have version {state.get('version')!r}, not {STATE_VERSION}"
+    parts = state.get("templates")
+    if not isinstance(parts, (list, tuple)) or len(parts) != num_classes:
+        return (f"hold {type(parts).__name__ if not isinstance(parts, (list, tuple)) else len(parts)}"
+                f" templates, not a list of one per class ({num_classes})")
+    for c, part in enumerate(parts):
+        if part is None:
+            continue
+        if not isinstance(part, dict):
+            return f"hold a {type(part).__name__} for class {c}, not a template"
+        missing = [k for k in ("intensity", "edges", "w_intensity", "w_edges", "top_w", "top_h")
+                   if k not in part]
+        if missing:
+            return f"lack {', '.join(missing)} in class {c}'s template"
+        try:
+            arrays = {k: np.asarray(part[k], dtype=np.float32) for k in
+                      ("intensity", "edges", "w_intensity", "w_edges")}
+            sides = {k: float(part[k]) for k in ("top_w", "top_h")}
+            if part.get("length_px") is not None:
+                sides["length_px"] = float(part["length_px"])
+        except (TypeError, ValueError) as exc:
+            return f"hold a value that is no number in class {c}'s template ({exc})"
+        shape = arrays["w_intensity"].shape
+        if len(shape) != 2 or min(shape) < 4:
+            return f"hold weights of shape {shape} in class {c}'s template, not (H, W) of 4 px or more"
+        for key in ("intensity", "edges"):
+            if arrays[key].shape != (len(LEVELS), *shape):
+                return (f"hold {key} of shape {arrays[key].shape} in class {c}'s template, not "
+                        f"{(len(LEVELS), *shape)} (one image per level over its weights' shape)")
+        if arrays["w_edges"].shape != shape:
+            return f"hold w_edges of shape {arrays['w_edges'].shape} in class {c}'s template, not {shape}"
+        for key, value in arrays.items():
+            if not np.isfinite(value).all():
+                return f"hold a value that is not finite in class {c}'s {key}"
+        for key, value in sides.items():
+            if not math.isfinite(value) or value <= 0:
+                return f"hold {key}={value} in class {c}'s template, not a finite size > 0"
+    return None
 
 
 def classes_of(meta: dict) -> list[ClassInfo]:

@@ -36,8 +36,9 @@ import torch
 from loop_core import device as devices
 from loop_core.augment import AugmentConfig, augment, on_table
 from loop_core.data.model import Dataset
-from loop_core.errors import CheckpointError, ConfigError
-from loop_core.io import atomic_save_torch, atomic_write_json, json_default, remove_stale_temps
+from loop_core.errors import CheckpointError, ConfigError, RecordError
+from loop_core.io import (atomic_save_torch, atomic_write_json, json_default, read_record,
+                          remove_stale_temps)
 from loop_core import contracts
 from loop_core.wrapper import LoopWrapper
 from loop_core.inference import bgr_to_tensor, predict_oriented, read_image  # noqa: F401  (re-exported)
@@ -829,7 +830,12 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     out_dir = Path(out_dir)
     done = out_dir / "done.json"
     if resume and done.is_file():
-        state = TrainState(**json.loads(done.read_text()))
+        fix = "remove it (resume=true then continues from last.ckpt)"
+        try:
+            state = TrainState(**read_record(done, fix))
+        except TypeError as exc:  # other keys than a TrainState's
+            raise RecordError(f"{done}: not the finished run's state LOOP writes ({exc}): "
+                              f"{fix}") from None
         log(f"{out_dir}: already trained ({state.epoch} epochs); skipped")
         return state
     seed_everything(seed)

@@ -461,6 +461,38 @@ def test_a_recorded_path_outside_out_is_refused_not_followed(tmp_path, recorded)
     _untouched(other)
 
 
+@pytest.mark.parametrize("content,why", [
+    ('{"inputs": {"seed": 0}, "id": "x", "checkpoint": "meth', "truncated JSON"),
+    ("", "truncated JSON"),
+    ('{"inputs": {"seed": 0}, id: 1}', "not JSON"),
+    ('["inputs", "id"]', "a JSON list, not the object"),
+    ("null", "a JSON NoneType"),
+    (b'{"id": "\xff\xfe"}', "not UTF-8"),
+])
+@pytest.mark.parametrize("which", ["finished", "started"])
+def test_a_truncated_or_mistyped_cell_record_names_its_file_and_the_fix(tmp_path, content, why,
+                                                                        which):
+    """A cell's record (finished, or its ``.started.json``) cut short by a full disk or edited
+    by hand is one ``RecordError`` naming the file and the fix (it was a ``JSONDecodeError``
+    or an ``AttributeError`` traceback); ``rerun=`` does not read it and replaces it."""
+    from loop_core.cells import Cells
+    from loop_core.errors import RecordError, UserError
+
+    out = tmp_path / "run"
+    (out / "cells").mkdir(parents=True)
+    cells = Cells(out, log=_quiet)
+    cell = cells.path("loop_30") if which == "finished" else cells.started_path("loop_30")
+    cell.write_bytes(content if isinstance(content, bytes) else content.encode())
+    with pytest.raises(RecordError) as err:
+        cells.run("loop_30", lambda: pytest.fail("computed"), {"seed": 0}, kind="train")
+    message = str(err.value)
+    assert isinstance(err.value, UserError) and "\n" not in message
+    assert message.startswith(f"{cell}: {why}") and "rerun=[loop_30]" in message
+    again = Cells(out, rerun=["loop_30"], log=_quiet).run("loop_30", lambda: {"x": 1},
+                                                          {"seed": 0}, kind="train")
+    assert again["x"] == 1 and Cells(out, log=_quiet).load("loop_30")["x"] == 1
+
+
 def test_recorded_paths_inside_out_still_load(tmp_path):
     """Relative paths (today's cells) and absolute ones inside ``out`` (older cells) load."""
     from loop_core.cells import Cells

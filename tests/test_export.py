@@ -76,3 +76,58 @@ def test_the_templates_keep_the_parts_length(tmp_path):
     assert read_pose_templates(tmp_path / "m.onnx", 1)["templates"][0]["length_px"] == 41.5
     write_pose_templates(tmp_path / "n.onnx", _state(0.5))
     assert "length_px" not in read_pose_templates(tmp_path / "n.onnx", 1)["templates"][0]
+
+
+def _npz(path, **arrays):
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
+def _crafted_pose_files(path):
+    """``.pose.npz`` files beside ``path`` that are not what ``loop export`` writes, each with
+    the words its error must say."""
+    good = {"version": np.asarray(1), "0/intensity": np.zeros((3, 8, 16), np.float32),
+            "0/edges": np.zeros((3, 8, 16), np.float32),
+            "0/w_intensity": np.ones((8, 16), np.float32),
+            "0/w_edges": np.ones((8, 16), np.float32), "0/top": np.asarray([12.0, 6.0])}
+    yield lambda p: p.write_bytes(b"PK\x03\x04 not a zip"), "cannot be read"
+    yield lambda p: p.write_bytes(b""), "cannot be read"
+    yield lambda p: _npz(p, r=np.zeros(3)), "no member 'version'"
+    yield lambda p: _npz(p, **{k: v for k, v in good.items() if k != "0/edges"}), "no member '0/edges'"
+    yield lambda p: _npz(p, **{**good, "0/intensity": np.zeros((8, 16), np.float32)}), "shape"
+    yield lambda p: _npz(p, **{**good, "0/w_edges": np.ones((4, 4), np.float32)}), "shape"
+    yield lambda p: _npz(p, **{**good, "0/edges": np.full((3, 8, 16), np.nan, np.float32)}), \
+        "not finite"
+    yield lambda p: _npz(p, **{**good, "0/top": np.asarray([np.inf, 6.0])}), "top_w=inf"
+    yield lambda p: _npz(p, **{**good, "0/top": np.asarray([1.0])}), "cannot be read"
+    yield lambda p: _npz(p, **{**good, "version": np.asarray(7)}), "version 7"
+    yield lambda p: _npz(p, **{**good, "0/intensity": np.array([object()] * 3)}), "cannot be read"
+
+
+def test_crafted_pose_templates_are_one_error_naming_the_file(tmp_path):
+    """A ``.pose.npz`` that is no zip, lacks a member, holds another shape, NaN or an object
+    array is a ``CheckpointError`` naming it and the fix (they were ``KeyError``, ``ValueError``
+    or ``BadZipFile`` tracebacks, or NaN scores later)."""
+    from loop_core.errors import CheckpointError
+    from loop_core.export import pose_path, read_pose_templates
+
+    onnx = tmp_path / "m.onnx"
+    for write, words in _crafted_pose_files(onnx):
+        write(pose_path(onnx))
+        with pytest.raises(CheckpointError) as err:
+            read_pose_templates(onnx, 1)
+        message = str(err.value)
+        assert message.startswith(f"{pose_path(onnx)}: ") and "\n" not in message, message
+        assert words in message and "export the model again" in message, (words, message)
+
+
+def test_a_truncated_sidecar_names_its_file(tmp_path):
+    from loop_core.errors import RecordError
+    from loop_core.export import export_onnx, load_sidecar, sidecar_path
+
+    path = tmp_path / "model.onnx"
+    export_onnx(_Fixed(), META, path, height=32, width=48)
+    text = sidecar_path(path).read_text()
+    sidecar_path(path).write_text(text[: len(text) // 2])
+    with pytest.raises(RecordError, match=f"^{sidecar_path(path)}: truncated JSON.*export the model again"):
+        load_sidecar(path)

@@ -306,6 +306,45 @@ def test_user_errors_are_one_class():
     assert issubclass(CheckpointError, ValueError)
 
 
+# -- issue 38, item 8: a crafted pose entry names the checkpoint ------------------------------
+
+def _template(**change):
+    """A template as a checkpoint holds it (tensors: ``weights_only`` loads no NumPy array)."""
+    part = {"intensity": torch.zeros(3, 8, 16), "edges": torch.zeros(3, 8, 16),
+            "w_intensity": torch.ones(8, 16), "w_edges": torch.ones(8, 16),
+            "top_w": 12.0, "top_h": 6.0}
+    return {k: v for k, v in {**part, **change}.items() if v is not None}
+
+
+@pytest.mark.parametrize("pose,words", [
+    ({"version": 1, "templates": [{"r": 1.0}, None]}, "lack intensity"),
+    ({"version": 1, "templates": "rr"}, "not a list of one per class (2)"),
+    ({"version": 1, "templates": [None]}, "hold 1 templates"),
+    ({"version": 2, "templates": [None, None]}, "version 2"),
+    ("pose", "str, not a mapping"),
+    ({"version": 1, "templates": [_template(top_w=None), None]}, "lack top_w"),
+    ({"version": 1, "templates": [_template(edges=torch.zeros(8, 16)), None]}, "shape"),
+    ({"version": 1, "templates": [_template(intensity=torch.full((3, 8, 16), float("nan"))),
+                                  None]}, "not finite"),
+    ({"version": 1, "templates": [_template(top_h=-1.0), None]}, "top_h=-1.0"),
+    ({"version": 1, "templates": [_template(top_h="wide"), None]}, "no number"),
+])
+def test_a_crafted_pose_entry_is_one_error_naming_the_checkpoint(toy, tmp_path, pose, words):
+    """A checkpoint whose ``pose`` entry is not the templates ``loop train`` writes is a
+    ``CheckpointError`` naming the file and the fix (a ``KeyError 'r'``, a ``ValueError`` or
+    NaN scores before)."""
+    _train(toy, tmp_path / "m", epochs=1)
+    ckpt = torch.load(tmp_path / "m" / "last.ckpt", weights_only=True)
+    ckpt["pose"] = pose
+    crafted = tmp_path / "crafted.ckpt"
+    torch.save(ckpt, crafted)
+    with pytest.raises(CheckpointError) as err:
+        load_model(crafted)
+    message = str(err.value)
+    assert message.startswith(f"{crafted}: its pose templates ('pose') ") and "\n" not in message
+    assert words in message and "train the model again" in message, message
+
+
 # -- item 7: files honour the umask -----------------------------------------------------------
 
 def test_atomic_files_honour_the_umask(tmp_path):

@@ -237,3 +237,19 @@ def test_epochs_auto_trains_that_many_epochs_and_the_checkpoint_records_its_sche
     # a resumed auto run resolves the same number and has nothing left to do
     _, again = _train(toy, tmp_path, epochs="auto", resume=True, auto_images=7, auto_epochs=(1, 10))
     assert again.epoch == 3 and len(again.history) == 3
+
+
+@pytest.mark.parametrize("content", ['{"epoch": 3, "history": [', '[3]', '{"epochs": 3}'])
+def test_a_truncated_or_mistyped_done_json_names_its_file_and_the_fix(tmp_path, content):
+    """``resume=true`` reads a finished run's ``done.json``: cut short (a full disk) or not a
+    run's state, it is one ``RecordError`` naming the file and the fix (it was a
+    ``JSONDecodeError`` or ``TypeError`` traceback)."""
+    from loop_core.errors import RecordError
+    from loop_core.train import train_model
+
+    (tmp_path / "done.json").write_text(content)
+    with pytest.raises(RecordError) as err:
+        train_model(None, None, None, None, None, tmp_path, resume=True, log=lambda *_: None)
+    message = str(err.value)
+    assert message.startswith(f"{tmp_path / 'done.json'}: ") and "\n" not in message
+    assert "remove it (resume=true then continues from last.ckpt)" in message

@@ -30,7 +30,7 @@ from loop_core.compare.method import Method
 from loop_core.data.formats import native
 from loop_core.data.model import Dataset
 from loop_core.errors import ConfigError
-from loop_core.io import atomic_write_json
+from loop_core.io import atomic_write_json, read_record
 from loop_core.model_io import to_plain
 
 SCENES = ("Simple", "Hard")
@@ -354,7 +354,8 @@ def _forget_other_data(out: Path, root: Path, log) -> None:
     now = dataset_fingerprint(root)
     cells = [c for c in (out / "cells").glob("*.json") if c.name != mark.name]
     if mark.is_file():
-        stale = json.loads(mark.read_text()).get("fingerprint") != now
+        stale = read_record(mark, "remove it (the cells are then checked against the "
+                                  "data's files)").get("fingerprint") != now
     else:  # results of an older LOOP that kept no mark: data written after them are new data
         stamps = list((Path(root) / "scenes").glob("*/synth.json"))
         stale = bool(cells and stamps) and max(p.stat().st_mtime for p in stamps) > min(

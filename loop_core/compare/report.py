@@ -29,7 +29,7 @@ from loop_core.compare.method import Method
 from loop_core.data.model import Dataset
 from loop_core.draw import draw_aabbs, draw_obbs
 from loop_core.errors import PathError
-from loop_core.io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from loop_core.io import atomic_write_bytes, atomic_write_json, atomic_write_text, read_record
 
 GROUP_METRICS = ("precision", "recall", "fscore", "iou", "oiou")
 
@@ -37,7 +37,8 @@ GROUP_METRICS = ("precision", "recall", "fscore", "iou", "oiou")
 def _load(evals: dict) -> dict[str, dict]:
     """Each method's results: the file a cell names, or the dict a gathered report holds."""
     return {name: e["results"] if isinstance(e["results"], dict)
-            else json.loads(Path(e["results"]).read_text()) for name, e in evals.items()}
+            else read_record(e["results"], f"add rerun=[eval_{name}] (it is evaluated again)")
+            for name, e in evals.items()}
 
 
 def main_loop_method(results: dict[str, dict]) -> str | None:

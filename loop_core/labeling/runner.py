@@ -203,8 +203,12 @@ def _worker(job: LabelJob) -> dict:
     identity = mp.current_process()._identity
     if job.progress and job.position is None and identity:
         job.position = int(identity[0])  # one bar line per pool worker, under the videos bar
+    from loop_core.errors import DiskFullError
+
     try:
         return label_video(job)
+    except DiskFullError:  # no room for any video: the run stops, saying which file and why
+        raise
     except Exception as exc:  # one bad video must not stop the others; reported by the parent
         return {"name": job.video.name, "video": str(job.video.path), "complete": False,
                 "error": f"{type(exc).__name__}: {exc}"}
