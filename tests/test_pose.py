@@ -640,12 +640,30 @@ def square():
     return near_square()
 
 
+#: align_many's two loops: the compiled one (numba) and the NumPy one on the stack
+LOOPS = ["compiled", "numpy"]
+
+
+@pytest.fixture(params=LOOPS)
+def loop(request, monkeypatch):
+    """Runs a test with :func:`loop_core.pose.align.align_many`'s compiled loop (skipped
+    without numba) or its NumPy loop."""
+    from loop_core.pose import align as align_module
+
+    if request.param == "compiled":
+        pytest.importorskip("numba")
+        assert align_module._compiled is not None
+    monkeypatch.setattr(align_module, "COMPILED", request.param == "compiled")
+    return request.param
+
+
 @pytest.mark.parametrize("view", _views(), ids=lambda v: v[0])
-def test_the_batched_path_gives_the_reference_fits(view, printed, plain, square, shaft):
+def test_the_batched_path_gives_the_reference_fits(view, printed, plain, square, shaft, loop):
     """``PoseRefiner(reference=False)`` (every start of a detection aligned in one stack,
-    :func:`loop_core.pose.align.align_many`) gives the fits of ``reference=True`` (one
-    :func:`align` after the other) to :data:`SAME_FIT`, on round (order 0), symmetric (2, 4)
-    and plain parts, from flipped, quarter-turned and scaled detections."""
+    :func:`loop_core.pose.align.align_many`, with its compiled loop and with its NumPy loop)
+    gives the fits of ``reference=True`` (one :func:`align` after the other) to
+    :data:`SAME_FIT`, on round (order 0), symmetric (2, 4) and plain parts, from flipped,
+    quarter-turned and scaled detections."""
     _, kind, sym, true, det, seed = view
     tex, template = {"print": printed[:2], "plain": plain[:2], "square": square,
                      "shaft": shaft[:2]}[kind]
@@ -664,7 +682,7 @@ def test_the_batched_path_gives_the_reference_fits(view, printed, plain, square,
     assert fast.start_ncc == ref.start_ncc
 
 
-def test_a_frame_of_parts_gives_the_reference_fits(printed, plain, square):
+def test_a_frame_of_parts_gives_the_reference_fits(printed, plain, square, loop):
     """All the detections of a frame refined together (the starts of every detection of a part
     in one :func:`loop_core.pose.align.align_many`, each in the copy of the frame for its scale)
     give the fits of ``reference=True``: three parts (orders 1, 1 and 2), each detected several
@@ -706,7 +724,7 @@ def test_a_frame_of_parts_gives_the_reference_fits(printed, plain, square):
         assert size <= SAME_FIT["size"], size
 
 
-def test_align_many_is_align_from_each_start(printed):
+def test_align_many_is_align_from_each_start(printed, loop):
     """From starts that converge and starts that do not (far, turned, the other end), each of
     :func:`align_many`'s results is :func:`align`'s from that start: the same steps, the pose
     within rounding."""
@@ -727,6 +745,74 @@ def test_align_many_is_align_from_each_start(printed):
                 assert np.abs(got.params[2:] - want.params[2:]).max() < 0.02, (got, want)
                 assert np.abs(got.params[:2] - want.params[:2]).max() < 1e-3 * np.hypot(*want.params[:2]) + 1e-4
                 assert abs(got.ncc - want.ncc) < 2e-3
+
+
+def test_the_compiled_loop_is_the_numpy_loop(printed, monkeypatch):
+    """:func:`align_many`'s compiled loop and its NumPy loop give the same results from the
+    same starts (steps within one, poses and correlations to rounding: the tolerances of
+    :func:`test_align_many_is_align_from_each_start`, as a start that does not converge may
+    take one step more or less), one image or one per start; images it does not take (of several shapes, or not float32) go to the NumPy loop."""
+    pytest.importorskip("numba")
+    from loop_core.pose import align as align_module
+    from loop_core.pose.templates import antialias
+    from loop_core.pose.warp import with_heading
+
+    tex, template, _ = printed
+    img = gray(render(tex, TRUE, np.random.default_rng(5))).astype(np.float32)
+    soft = antialias(img, 1.5)
+    p0 = params_from_obb(TRUE + CASES["all at once"], template.top_w)
+    starts = [p0, with_heading(p0, np.pi), with_heading(p0, 0.2), with_heading(p0, np.pi / 2),
+              params_from_obb(TRUE, template.top_w), p0]
+    for images in (img, [img, soft, img, soft, img, img]):
+        for rotation in (True, False):
+            for levels in (slice(0, 1), slice(1, None), slice(None), slice(0, 0)):
+                got = {}
+                for compiled in (True, False):
+                    monkeypatch.setattr(align_module, "COMPILED", compiled)
+                    got[compiled] = align_module.align_many(images, template, starts,
+                                                            rotation=rotation, levels=levels)
+                for a, b in zip(got[True], got[False]):
+                    assert abs(a.iterations - b.iterations) <= 1, (a, b)
+                    assert np.abs(a.params[2:] - b.params[2:]).max() < 0.02, (a, b)
+                    assert (np.abs(a.params[:2] - b.params[:2]).max()
+                            < 1e-3 * np.hypot(*b.params[:2]) + 1e-4), (a, b)
+                    assert abs(a.ncc - b.ncc) < 2e-3 and abs(a.ncc_edges - b.ncc_edges) < 2e-3
+    monkeypatch.setattr(align_module, "COMPILED", True)
+    calls = []
+    monkeypatch.setattr(align_module, "_align_compiled", lambda *a: calls.append(a))
+    align_module.align_many([img, img[:-1]], template, starts[:2])
+    assert calls == []
+    assert not align_module._compilable([img.astype(np.float64)])
+
+
+def test_the_compiled_pieces_are_opencvs():
+    """The compiled loop's sampling, blur and Sobel pair give what ``cv2.warpAffine``
+    (bilinear, replicated border, OpenCV's fixed-point coordinates), ``cv2.GaussianBlur`` and
+    ``cv2.Sobel`` give, to float32 rounding, inside the image and across its border."""
+    pytest.importorskip("numba")
+    from loop_core.pose import _compiled
+    from loop_core.pose.align import LEVELS, gaussian_kernel, gradients
+
+    rng = np.random.default_rng(4)
+    image = rng.uniform(0, 255, (120, 160)).astype(np.float32)
+    for p in ([1.2, 0.3, 80.0, 60.0], [-0.9, 0.8, 10.0, 115.0], [0.5, -0.5, 150.5, 3.2],
+              [1.0, 0.0, 40.25, 30.75], [0.7071, 0.7071, -5.0, 60.0]):
+        for size in ((33, 17), (79, 41), (5, 30)):
+            out = np.empty(size[::-1], np.float32)
+            _compiled.sample(image, *p, out)
+            assert np.allclose(out, sample(image, np.array(p), size), rtol=0, atol=1e-3), (p, size)
+    for h, w in ((41, 79), (80, 93), (13, 30)):
+        patch = rng.uniform(0, 255, (h, w)).astype(np.float32)
+        pad = np.empty((h + 40, w + 40), np.float32)
+        for sigma in LEVELS + (0.75,):
+            out = np.empty_like(patch)
+            _compiled.blur(patch, gaussian_kernel(sigma), pad, out)
+            want = cv2.GaussianBlur(patch, (0, 0), sigma) if sigma > 0 else patch
+            assert np.allclose(out, want, rtol=0, atol=1e-3), sigma
+        gu, gv = np.empty_like(patch), np.empty_like(patch)
+        _compiled.sobel(patch, pad, gu, gv)
+        eu, ev = gradients(patch)
+        assert np.allclose(gu, eu, rtol=0, atol=1e-4) and np.allclose(gv, ev, rtol=0, atol=1e-4)
 
 
 @pytest.mark.parametrize("on_fail", ["drop", "lower", "keep"])

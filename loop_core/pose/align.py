@@ -14,7 +14,9 @@ Gaussian blur levels, with Huber weights so that an occluder or a highlight does
 pose. Pure NumPy + OpenCV on ``(Ht, Wt)`` patches: the cost per detection does not depend on the
 image size. :func:`align_many` runs :func:`align` from several starts at once on the stack of
 their patches (one OpenCV call or NumPy expression per step for all of them), the way the pose
-stage aligns a detection's starts; :func:`score_maps` does the same for :func:`search`.
+stage aligns a detection's starts; :func:`score_maps` does the same for :func:`search`. With
+numba installed (:data:`COMPILED`), :func:`align_many` runs its iterations in one compiled call
+(:mod:`loop_core.pose._compiled`: the same arithmetic, pixel loop by pixel loop).
 """
 
 from __future__ import annotations
@@ -25,6 +27,14 @@ import cv2
 import numpy as np
 
 from loop_core.pose.warp import compose, sample, with_heading
+
+try:  # the compiled inner loop of align_many (numba); without it, the NumPy path
+    from loop_core.pose import _compiled
+except ImportError:  # pragma: no cover - numba is in requirements.txt
+    _compiled = None
+#: :func:`align_many` runs its compiled loop (:mod:`loop_core.pose._compiled`) when numba is
+#: installed; False: the NumPy path on the stack (the same fits to rounding).
+COMPILED = _compiled is not None
 
 #: Gaussian blur (template pixels) of the coarse-to-fine levels, coarse first.
 LEVELS = (3.0, 1.5, 0.0)
@@ -93,6 +103,7 @@ class Template:
     _search: tuple | None = field(default=None, repr=False, compare=False)
     _coordinates: tuple | None = field(default=None, repr=False, compare=False)
     _parts: tuple | None = field(default=None, repr=False, compare=False)
+    _packed: tuple | None = field(default=None, repr=False, compare=False)
 
     def search_templates(self) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
         """``(edges, face intensity, face offset)`` at half resolution for :func:`search` (made
@@ -531,6 +542,9 @@ def align_many(image, template: Template, starts, rotation: bool = True,
     if len(index) < len(P):
         P = np.array([key[1:] for key in index], dtype=np.float64)
     img_of = [images[key[0]] for key in index]
+    if COMPILED and _compilable(images):  # the same iterations in one compiled call
+        return _align_compiled(images, [key[0] for key in index], P, template, rotation, scale,
+                               huber, max_step_px, levels, back)
     s_all = len(P)
     _, _, L = template.coordinates()
     size = template.size
@@ -651,4 +665,78 @@ def align_many(image, template: Template, starts, rotation: bool = True,
     final = correlation_many(template, sample_many(img_of[0] if len(images) == 1 else img_of,
                                                    P, size), run[-1] if run else -1)
     return [AlignResult(P[k].copy(), float(final[k, 0]), float(final[k, 1]), float(final[k, 2]),
+                        int(steps[k])) for k in back]
+
+
+def gaussian_kernel(sigma: float) -> np.ndarray:
+    """The float32 kernel of ``cv2.GaussianBlur(float32 image, (0, 0), sigma)``
+    (``cv2.getGaussianKernel`` of size ``round(8 sigma + 1) | 1``); ``[1]`` for ``sigma <= 0``."""
+    if sigma <= 0:
+        return np.ones(1, np.float32)
+    n = int(np.rint(sigma * 8 + 1)) | 1
+    x = np.arange(n) - (n - 1) * 0.5
+    k = np.exp(-0.5 / (sigma * sigma) * x * x).astype(np.float32)
+    return (k.astype(np.float64) * (1.0 / float(k.astype(np.float64).sum()))).astype(np.float32)
+
+
+def _compilable(images: list) -> bool:
+    """The compiled loop takes float32 grey images of one shape (the frame and its copies)."""
+    first = images[0]
+    return all(isinstance(im, np.ndarray) and im.dtype == np.float32 and im.ndim == 2
+               and im.shape == first.shape for im in images)
+
+
+def _packed(template: Template, huber: float) -> tuple:
+    """What :func:`loop_core.pose._compiled.align_stack` needs of ``template`` (made once per
+    Huber threshold): the levels' blur kernels, and per channel the flat indices of its weighted
+    pixels, its template values there per level, the weights times ``huber`` and over their
+    sum, the pixels' coordinates over ``L``; the channels' sums of weights."""
+    if template._packed is not None and template._packed[0] == huber:
+        return template._packed[1]
+    X, Y, _ = template.coordinates()
+    Xf, Yf = X.ravel(), Y.ravel()
+    kernels = [gaussian_kernel(sigma) for sigma in LEVELS]
+    bank = np.zeros((len(LEVELS), max(len(k) for k in kernels)), np.float32)
+    for i, k in enumerate(kernels):
+        bank[i, :len(k)] = k
+    lengths = np.array([len(k) for k in kernels], dtype=np.int64)
+    out = [bank, lengths, np.asarray(LEVELS, dtype=np.float64),
+           np.asarray(ITERATIONS, dtype=np.int64)]
+    sums = np.zeros(2)
+    for c, (tmpl, w) in enumerate(((template.intensity, template.w_intensity),
+                                   (template.edges, template.w_edges))):
+        wf = w.ravel().astype(np.float64)
+        sw = float(wf.sum())
+        px = np.flatnonzero(wf != 0) if sw > 0 else np.zeros(0, dtype=np.int64)
+        sums[c] = max(sw, 0.0)
+        out += [px.astype(np.int64),
+                np.ascontiguousarray(np.stack([t.ravel()[px] for t in tmpl]), dtype=np.float64),
+                wf[px] * huber, wf[px] / (sw if sw > 0 else 1.0),
+                Xf[px].astype(np.float64), Yf[px].astype(np.float64)]
+    out.append(sums)
+    template._packed = (huber, tuple(out))
+    return template._packed[1]
+
+
+def _align_compiled(images: list, which: list, P: np.ndarray, template: Template,
+                    rotation: bool, scale: bool, huber: float, max_step_px: float,
+                    levels: slice, back: np.ndarray) -> list[AlignResult]:
+    """:func:`align_many`'s distinct starts ``P`` (in ``images[which[s]]``) aligned by the
+    compiled loop; the results in the order ``back``."""
+    bank, lengths, sigmas, iterations, *channels, sums = _packed(template, huber)
+    run = np.array(list(range(len(LEVELS)))[levels], dtype=np.int64)
+    final = int(run[-1]) if len(run) else len(LEVELS) - 1
+    idx = np.array([k for k in range(4) if (k != 1 or rotation) and (k != 0 or scale)],
+                   dtype=np.int64)
+    stack = images[0][None] if len(images) == 1 else np.stack(images)
+    stack = np.ascontiguousarray(stack, dtype=np.float32)
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    steps = np.zeros(len(P), dtype=np.int64)
+    out = np.zeros((len(P), 3))
+    _, _, L = template.coordinates()
+    wt, ht = template.size
+    _compiled.align_stack(stack, np.asarray(which, dtype=np.int64), P, steps, run, final,
+                          iterations, bank, lengths, sigmas, *channels, sums, idx, float(L),
+                          float(huber), float(max_step_px), ht, wt, out)
+    return [AlignResult(P[k].copy(), float(out[k, 0]), float(out[k, 1]), float(out[k, 2]),
                         int(steps[k])) for k in back]

@@ -1,0 +1,386 @@
+"""The Gauss-Newton alignment of :func:`loop_core.pose.align.align_many` compiled with numba.
+
+One call aligns every start over the levels asked, start after start, pixel loop after pixel
+loop: the same arithmetic as :func:`loop_core.pose.align.align` without a Python or OpenCV call
+per step. Each piece gives what the OpenCV or NumPy function that :func:`align` calls gives:
+
+* :func:`sample` is ``cv2.warpAffine(INTER_LINEAR | WARP_INVERSE_MAP, BORDER_REPLICATE)`` on a
+  float32 image, with OpenCV's fixed-point coordinates (1/1024 pixel, rounded to even) and its
+  1/32-pixel interpolation weights, so the samples are OpenCV's to float32 rounding;
+* :func:`blur` is ``cv2.GaussianBlur(patch, (0, 0), sigma)`` (the kernel of
+  ``cv2.getGaussianKernel``, given by the caller; rows then columns; ``BORDER_REFLECT_101``);
+* :func:`sobel` is the 3x3 Sobel pair over 8 with the border replicated, :func:`magnitude`
+  ``cv2.magnitude``;
+* the normalisation, the Huber weights, ``H`` and ``g``, the solve (Gaussian elimination with
+  partial pivoting; a zero pivot is ``np.linalg.solve``'s singular matrix), the step limits,
+  the composition and the convergence test are :func:`align`'s.
+
+Sums are in float64 (OpenCV and BLAS sum float32 in their own orders): the results are the
+NumPy path's to rounding. ``cache=True``: the compilation (seconds) is paid once per machine and
+kept beside this file in ``__pycache__``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, error_model="numpy")
+def _reflect101(p, n):
+    """OpenCV's ``borderInterpolate(p, n, BORDER_REFLECT_101)``."""
+    if 0 <= p < n:
+        return p
+    if n == 1:
+        return 0
+    while p < 0 or p >= n:
+        if p < 0:
+            p = -p
+        else:
+            p = 2 * n - 2 - p
+    return p
+
+
+@njit(cache=True, error_model="numpy")
+def sample(image, a, b, tx, ty, out):
+    """The image seen through the similarity ``(a, b, tx, ty)`` into ``out`` ``(Ht, Wt)``
+    (:func:`loop_core.pose.warp.sample`, as OpenCV computes it)."""
+    h, w = image.shape
+    ht, wt = out.shape
+    u0, v0 = 0.5 - wt / 2.0, 0.5 - ht / 2.0
+    m00, m01, m02 = a, -b, a * u0 - b * v0 + tx - 0.5
+    m10, m11, m12 = b, a, b * u0 + a * v0 + ty - 0.5
+    du = np.empty(wt, np.int64)
+    dv = np.empty(wt, np.int64)
+    for x in range(wt):
+        du[x] = np.int64(np.rint(m00 * x * 1024.0))
+        dv[x] = np.int64(np.rint(m10 * x * 1024.0))
+    for y in range(ht):
+        x0 = np.int64(np.rint((m01 * y + m02) * 1024.0)) + 16
+        y0 = np.int64(np.rint((m11 * y + m12) * 1024.0)) + 16
+        for x in range(wt):
+            X = (x0 + du[x]) >> 5
+            Y = (y0 + dv[x]) >> 5
+            ax = np.float32(X & 31) * np.float32(1.0 / 32.0)
+            ay = np.float32(Y & 31) * np.float32(1.0 / 32.0)
+            xi, yi = X >> 5, Y >> 5
+            if 0 <= xi and xi + 1 < w and 0 <= yi and yi + 1 < h:
+                xa, xb, ya, yb = xi, xi + 1, yi, yi + 1
+            else:
+                xa = min(max(xi, 0), w - 1)
+                xb = min(max(xi + 1, 0), w - 1)
+                ya = min(max(yi, 0), h - 1)
+                yb = min(max(yi + 1, 0), h - 1)
+            bx = np.float32(1.0) - ax
+            by = np.float32(1.0) - ay
+            out[y, x] = ((image[ya, xa] * (by * bx) + image[ya, xb] * (by * ax))
+                         + (image[yb, xa] * (ay * bx) + image[yb, xb] * (ay * ax)))
+
+
+@njit(cache=True, error_model="numpy")
+def blur(src, kernel, pad, out):
+    """``src`` blurred by the symmetric separable ``kernel`` (odd length; length 1: a copy)
+    into ``out``; ``pad``: scratch of at least ``(H + len(kernel), W + len(kernel))``."""
+    h, w = src.shape
+    k = len(kernel)
+    if k == 1:
+        out[:, :] = src
+        return
+    c = k // 2
+    row = pad[h + 2 * c]  # the last row: one source row with its borders
+    # (the loops below index views by the loop variable alone, which LLVM vectorises)
+    for y in range(h):
+        for x in range(w + 2 * c):
+            row[x] = src[y, _reflect101(x - c, w)]
+        t = pad[c + y, :w]
+        mid = row[c:c + w]
+        for x in range(w):
+            t[x] = kernel[c] * mid[x]
+        for j in range(c):
+            kj = kernel[j]
+            left = row[j:j + w]
+            right = row[k - 1 - j:k - 1 - j + w]
+            for x in range(w):
+                t[x] += kj * (left[x] + right[x])
+    for y in range(c):  # the rows' borders
+        pad[c - 1 - y, :w] = pad[c + _reflect101(-1 - y, h), :w]
+        pad[c + h + y, :w] = pad[c + _reflect101(h + y, h), :w]
+    for y in range(h):
+        o = out[y]
+        mid = pad[y + c, :w]
+        for x in range(w):
+            o[x] = kernel[c] * mid[x]
+        for j in range(c):
+            kj = kernel[j]
+            top = pad[y + j, :w]
+            bottom = pad[y + k - 1 - j, :w]
+            for x in range(w):
+                o[x] += kj * (top[x] + bottom[x])
+
+
+@njit(cache=True, error_model="numpy")
+def sobel(src, pad, gu, gv):
+    """``(d/du, d/dv)`` of ``src`` into ``gu``, ``gv`` (3x3 Sobel over 8, border replicated;
+    ``pad``: scratch of at least ``(H + 2, W + 2)``)."""
+    h, w = src.shape
+    for y in range(h + 2):
+        sy = min(max(y - 1, 0), h - 1)
+        r = pad[y]
+        for x in range(w):
+            r[x + 1] = src[sy, x]
+        r[0] = src[sy, 0]
+        r[w + 1] = src[sy, w - 1]
+    for y in range(h):
+        u, v = gu[y], gv[y]
+        ul, um, ur = pad[y, 0:w], pad[y, 1:w + 1], pad[y, 2:w + 2]
+        dl, dm, dr = pad[y + 2, 0:w], pad[y + 2, 1:w + 1], pad[y + 2, 2:w + 2]
+        ml, mr = pad[y + 1, 0:w], pad[y + 1, 2:w + 2]
+        for x in range(w):
+            du = (ur[x] - ul[x]) + (dr[x] - dl[x]) + np.float32(2.0) * (mr[x] - ml[x])
+            dv = (dl[x] + dr[x] + np.float32(2.0) * dm[x]) - (ul[x] + ur[x] + np.float32(2.0) * um[x])
+            u[x] = np.float32(0.125) * du
+            v[x] = np.float32(0.125) * dv
+
+
+@njit(cache=True, error_model="numpy")
+def magnitude(gu, gv, out):
+    h, w = gu.shape
+    for y in range(h):
+        for x in range(w):
+            out[y, x] = np.sqrt(gu[y, x] * gu[y, x] + gv[y, x] * gv[y, x])
+
+
+#: Floating-point freedoms of the sums below: reassociation (so that LLVM may vectorise a sum)
+#: and fused multiply-adds; nothing that changes what a NaN or an infinity does.
+SUMS = {"reassoc", "contract"}
+
+
+@njit(cache=True, error_model="numpy")
+def _gather(x, px, out):
+    """``x[px]`` into ``out`` (``x`` itself when ``px`` is every pixel)."""
+    if len(px) == len(x):
+        return x
+    for i in range(len(px)):
+        out[i] = x[px[i]]
+    return out[:len(px)]
+
+
+@njit(cache=True, fastmath=SUMS, error_model="numpy")
+def _mean_sd(x, wn):
+    """The weighted mean and standard deviation (floored at 1e-6) of ``x`` under the weights
+    ``wn`` (summing to 1)."""
+    mu = 0.0
+    for i in range(len(x)):
+        mu += wn[i] * x[i]
+    var = 0.0
+    for i in range(len(x)):
+        d = x[i] - mu
+        var += wn[i] * d * d
+    return mu, np.sqrt(max(var, 1e-12))
+
+
+@njit(cache=True, fastmath=SUMS, error_model="numpy")
+def _accumulate(x, gu, gv, tmpl, wc, wn, X, Y, huber, H, g):
+    """Add one channel's Huber-weighted Gauss-Newton ``H`` ``(4, 4)`` (upper triangle) and
+    ``g`` ``(4,)``, from its weighted pixels' values ``x`` and gradients ``gu``, ``gv``; False
+    (nothing added) when the patch is flat there."""
+    mu, sd = _mean_sd(x, wn)
+    if sd < 1e-5:
+        return False
+    inv_sd = 1.0 / sd
+    inv_var = inv_sd * inv_sd
+    h00 = h01 = h02 = h03 = h11 = h12 = h13 = h22 = h23 = h33 = 0.0
+    g0 = g1 = g2 = g3 = 0.0
+    for i in range(len(x)):
+        r = tmpl[i] - (x[i] - mu) * inv_sd
+        q = wc[i] / max(abs(r), huber)  # the weight times min(1, huber / |r|)
+        u, v = np.float64(gu[i]), np.float64(gv[i])
+        c0 = u * X[i] + v * Y[i]
+        c1 = v * X[i] - u * Y[i]
+        qh = q * inv_var
+        qc0, qc1, qu, qv = qh * c0, qh * c1, qh * u, qh * v
+        h00 += qc0 * c0
+        h01 += qc0 * c1
+        h02 += qc0 * u
+        h03 += qc0 * v
+        h11 += qc1 * c1
+        h12 += qc1 * u
+        h13 += qc1 * v
+        h22 += qu * u
+        h23 += qu * v
+        h33 += qv * v
+        qg = q * r * inv_sd
+        g0 += qg * c0
+        g1 += qg * c1
+        g2 += qg * u
+        g3 += qg * v
+    H[0, 0] += h00
+    H[0, 1] += h01
+    H[0, 2] += h02
+    H[0, 3] += h03
+    H[1, 1] += h11
+    H[1, 2] += h12
+    H[1, 3] += h13
+    H[2, 2] += h22
+    H[2, 3] += h23
+    H[3, 3] += h33
+    g[0] += g0
+    g[1] += g1
+    g[2] += g2
+    g[3] += g3
+    return True
+
+
+@njit(cache=True, fastmath=SUMS, error_model="numpy")
+def _weighted_dot(x, t, wn, mu):
+    """``sum(wn * t * (x - mu))``."""
+    c = 0.0
+    for i in range(len(x)):
+        c += wn[i] * t[i] * (x[i] - mu)
+    return c
+
+
+@njit(cache=True, error_model="numpy")
+def _solve(A, b):
+    """``A x = b`` in place (``b`` becomes ``x``) by Gaussian elimination with partial
+    pivoting; False for a singular ``A`` (a zero pivot)."""
+    n = len(b)
+    for c in range(n):
+        p = c
+        for r in range(c + 1, n):
+            if abs(A[r, c]) > abs(A[p, c]):
+                p = r
+        if A[p, c] == 0.0:
+            return False
+        if p != c:
+            for k in range(n):
+                A[c, k], A[p, k] = A[p, k], A[c, k]
+            b[c], b[p] = b[p], b[c]
+        for r in range(c + 1, n):
+            f = A[r, c] / A[c, c]
+            for k in range(c, n):
+                A[r, k] -= f * A[c, k]
+            b[r] -= f * b[c]
+    for c in range(n - 1, -1, -1):
+        s = b[c]
+        for k in range(c + 1, n):
+            s -= A[c, k] * b[k]
+        b[c] = s / A[c, c]
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _channels(patch, kernel, pad, inten, iu, iv, edges, eu, ev, with_edges):
+    """The intensity (blurred), its gradients, the edge channel (their magnitude) and, with
+    ``with_edges``, the edge channel's gradients (``pad``: scratch)."""
+    blur(patch, kernel, pad, inten)
+    sobel(inten, pad, iu, iv)
+    magnitude(iu, iv, edges)
+    if with_edges:
+        sobel(edges, pad, eu, ev)
+
+
+@njit(cache=True, error_model="numpy")
+def align_stack(images, which, P, steps, run, final, iterations, kernels, lengths, sigmas,
+                px_i, tmpl_i, wc_i, wn_i, X_i, Y_i, px_e, tmpl_e, wc_e, wn_e, X_e, Y_e, sums,
+                idx, L, huber, max_step_px, ht, wt, out):
+    """:func:`loop_core.pose.align.align` from each start ``P[s]`` (``(S, 4)``, updated in
+    place) in ``images[which[s]]`` (``(N, H, W)`` float32) over the levels ``run``; ``steps``
+    ``(S,)`` counts the steps taken; ``out`` ``(S, 3)`` gets the correlations ``(ncc,
+    intensity, edges)`` at the level ``final``. Per level ``l``: ``iterations[l]`` steps at most, blur
+    ``kernels[l, :lengths[l]]``, blur sigma ``sigmas[l]``. Per channel (``_i``: intensity,
+    ``_e``: edges; an empty ``px``: a channel without weight): the flat indices ``px`` of its
+    weighted pixels, its template values there per level ``tmpl`` ``(levels, n)``, the weights
+    times ``huber`` ``wc`` and over their sum ``wn``, and the pixels' template coordinates over
+    ``L`` (``X``, ``Y``); ``sums``: the two channels' sums of weights. ``idx``: the parameters
+    estimated (indices into ``(a, b, tx, ty)``)."""
+    n = ht * wt
+    patch = np.empty((ht, wt), np.float32)
+    c = kernels.shape[1]
+    pad = np.empty((ht + c + 2, wt + c + 2), np.float32)
+    inten = np.empty((ht, wt), np.float32)
+    iu = np.empty((ht, wt), np.float32)
+    iv = np.empty((ht, wt), np.float32)
+    edges = np.empty((ht, wt), np.float32)
+    eu = np.empty((ht, wt), np.float32)
+    ev = np.empty((ht, wt), np.float32)
+    fi, fiu, fiv = inten.reshape(n), iu.reshape(n), iv.reshape(n)
+    fe, feu, fev = edges.reshape(n), eu.reshape(n), ev.reshape(n)
+    has_i, has_e = len(px_i) > 0, len(px_e) > 0
+    bx = np.empty(n, np.float32)  # a channel's weighted pixels, gathered
+    bu = np.empty(n, np.float32)
+    bv = np.empty(n, np.float32)
+    k = len(idx)
+    H = np.zeros((4, 4))
+    g = np.zeros(4)
+    A = np.zeros((k, k))
+    b = np.zeros(k)
+    delta = np.zeros(4)
+    for s in range(len(P)):
+        image = images[which[s]]
+        for level in run:
+            kernel = kernels[level, :lengths[level]]
+            lim = max_step_px * (1.0 + sigmas[level])
+            for _ in range(iterations[level]):
+                sample(image, P[s, 0], P[s, 1], P[s, 2], P[s, 3], patch)
+                _channels(patch, kernel, pad, inten, iu, iv, edges, eu, ev, has_e)
+                H[:, :] = 0.0
+                g[:] = 0.0
+                used = False
+                if has_i:
+                    used |= _accumulate(_gather(fi, px_i, bx), _gather(fiu, px_i, bu),
+                                        _gather(fiv, px_i, bv), tmpl_i[level], wc_i, wn_i,
+                                        X_i, Y_i, huber, H, g)
+                if has_e:
+                    used |= _accumulate(_gather(fe, px_e, bx), _gather(feu, px_e, bu),
+                                        _gather(fev, px_e, bv), tmpl_e[level], wc_e, wn_e,
+                                        X_e, Y_e, huber, H, g)
+                if not used:
+                    break
+                for r in range(k):
+                    for c in range(k):
+                        i, j = idx[r], idx[c]
+                        A[r, c] = H[min(i, j), max(i, j)]
+                    A[r, r] *= 1.0 + 1e-3
+                    b[r] = g[idx[r]]
+                if not _solve(A, b):
+                    break
+                delta[:] = 0.0
+                for r in range(k):
+                    delta[idx[r]] = b[r]
+                # rotation/scale were solved in units of 1/L; translation in template pixels
+                delta[0] = min(max(delta[0] / L, -0.15), 0.15)
+                delta[1] = min(max(delta[1] / L, -0.15), 0.15)
+                delta[2] = min(max(delta[2], -lim), lim)
+                delta[3] = min(max(delta[3], -lim), lim)
+                pa, pb, ptx, pty = P[s, 0], P[s, 1], P[s, 2], P[s, 3]
+                P[s, 0] = pa * (1.0 + delta[0]) - pb * delta[1]
+                P[s, 1] = pb * (1.0 + delta[0]) + pa * delta[1]
+                P[s, 2] = ptx + pa * delta[2] - pb * delta[3]
+                P[s, 3] = pty + pb * delta[2] + pa * delta[3]
+                steps[s] += 1
+                if (abs(delta[2]) < 0.01 and abs(delta[3]) < 0.01
+                        and abs(delta[0]) * L < 0.01 and abs(delta[1]) * L < 0.01):
+                    break
+        level = final
+        sample(image, P[s, 0], P[s, 1], P[s, 2], P[s, 3], patch)
+        _channels(patch, kernels[level, :lengths[level]], pad, inten, iu, iv, edges, eu, ev,
+                  False)
+        total = 0.0
+        out[s, 0] = 0.0
+        for col in range(1, 3):
+            if col == 1:
+                x, px, tm, wn = fi, px_i, tmpl_i[level], wn_i
+            else:
+                x, px, tm, wn = fe, px_e, tmpl_e[level], wn_e
+            out[s, col] = 0.0
+            if len(px) == 0:
+                continue
+            xs = _gather(x, px, bx)
+            mu, sd = _mean_sd(xs, wn)
+            sw = sums[col - 1]
+            if sd >= 1e-5:
+                out[s, col] = _weighted_dot(xs, tm, wn, mu) / sd
+            out[s, 0] += sw * out[s, col]
+            total += sw
+        out[s, 0] /= max(total, 1e-12)
