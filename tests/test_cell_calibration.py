@@ -126,7 +126,7 @@ def test_a_calibration_with_nan_is_refused(cell, tmp_path):
 
 def test_bad_boards_and_folders_are_refused_with_the_fix(cell, tmp_path):
     views, table, _, _ = cell
-    with pytest.raises(CalibrationError, match=r"found in 0 of 10 images .*inner corners"):
+    with pytest.raises(CalibrationError, match=r"found in [0-2] of 10 images .*inner corners"):
         calibrate(views, table, Board(8, 6, 25.0))
     with pytest.raises(CalibrationError, match="no such folder"):
         calibrate(tmp_path / "none", table, BOARD)

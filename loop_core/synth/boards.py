@@ -86,8 +86,9 @@ def distort(points: np.ndarray, camera: Camera, k1: float) -> np.ndarray:
 
 def calibration_views(camera: Camera, cols: int, rows: int, square_mm: float, n: int = 12,
                       k1: float = 0.0, seed: int = 0) -> list[np.ndarray]:
-    """``n`` views of the board centred under the camera, the camera tilted (up to 0.35 rad),
-    turned and shifted a little differently in each, as a person takes calibration images."""
+    """``n`` views of the board, the camera tilted (up to 0.35 rad), turned and moved
+    differently in each so that the board is seen all over the image, as a person takes
+    calibration images."""
     from loop_core.synth.camera import project
 
     rng = np.random.default_rng(seed)
@@ -99,7 +100,9 @@ def calibration_views(camera: Camera, cols: int, rows: int, square_mm: float, n:
                                 height_mm=camera.height_mm * float(rng.uniform(0.85, 1.15)))
         # move the camera until the board's centre is seen near the image's (a tilted camera
         # looks away from the point under it)
-        aim = np.array([view.width / 2, view.height / 2]) + rng.uniform(-30, 30, 2)
+        # the board seen all over the image, as a calibration wants (the lens model is only
+        # measured where the board has been)
+        aim = np.array([view.width, view.height]) * (0.5 + rng.uniform(-0.22, 0.22, 2))
         for _ in range(3):
             seen = project(view.image_to_plane(0.0), aim)
             view = view.with_pose(x_mm=view.x_mm + float(centre[0] - seen[0]),
