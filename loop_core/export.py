@@ -143,6 +143,7 @@ def read_pose_templates(onnx_path: str | Path, num_classes: int) -> dict | None:
                                f"out={Path(onnx_path)})")
 
     try:
+        check_npz_size(path, pose_file_limit(num_classes), refuse)
         with np.load(path, allow_pickle=False) as data:
             names = set(data.files)
             wanted = ["version"] + [f"{c}/{k}" for c in range(num_classes) if f"{c}/top" in names
@@ -171,6 +172,41 @@ def read_pose_templates(onnx_path: str | Path, num_classes: int) -> dict | None:
     if problem:
         raise refuse(f"its templates {problem}")
     return state
+
+
+def pose_file_limit(num_classes: int) -> int:
+    """The most bytes the arrays of a ``.pose.npz`` of ``num_classes`` classes may hold: one
+    template a class, each of at most :data:`~loop_core.pose.options.MAX_TEMPLATE_SIDE` a side
+    (its channels per level and its weights, float32), plus 1 MiB."""
+    from loop_core.pose.align import LEVELS
+    from loop_core.pose.options import MAX_TEMPLATE_SIDE
+
+    per_class = (2 * len(LEVELS) + 2) * 4 * MAX_TEMPLATE_SIDE ** 2
+    return max(1, int(num_classes)) * per_class + (1 << 20)
+
+
+def check_npz_size(path: Path, limit: int, refuse) -> None:
+    """Refuse (``raise refuse(problem)``) an ``.npz`` whose arrays would take more than
+    ``limit`` bytes once read, before any is decompressed: the members' sizes the zip declares
+    and the shapes their ``.npy`` headers declare (a deflate bomb of a few MB reached 6.7 GB)."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as archive:
+        members = archive.infolist()
+        declared = sum(m.file_size for m in members)
+        if declared > limit:
+            raise refuse(f"its members hold {declared} bytes uncompressed, over the limit of "
+                         f"{limit} for its classes (a deflate bomb?)")
+        total = 0
+        for member in members:
+            with archive.open(member) as fh:
+                version = np.lib.format.read_magic(fh)
+                shape, _, dtype = (np.lib.format.read_array_header_1_0(fh) if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0(fh))
+            total += int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+            if total > limit:
+                raise refuse(f"its arrays' headers declare more than {limit} bytes, the limit "
+                             f"for its classes (a deflate bomb?)")
 
 
 def load_sidecar(onnx_path: str | Path) -> dict:

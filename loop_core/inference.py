@@ -32,7 +32,11 @@ def bgr_to_tensor(image: np.ndarray, device=None) -> torch.Tensor:
 
 
 def read_image(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    """The BGR image at ``path``; a :class:`~loop_core.data.errors.FormatError` when it cannot
+    be read or is over ``MAX_IMAGE_PIXELS`` (``loop_core.data.formats._common``)."""
+    from loop_core.data.formats._common import read_color_image
+
+    image = read_color_image(path)
     if image is None:
         from loop_core.data.errors import FormatError
 

@@ -168,14 +168,16 @@ def pose_state_problem(state, num_classes: int) -> str | None:
     """What is wrong with a pose stage's templates as read from a file (a checkpoint's
     ``pose`` entry, an export's ``.pose.npz``: :func:`loop_core.pose.stage.templates_state`),
     or ``None``: one template or ``None`` per class, each channel a stack of
-    ``len(pose.align.LEVELS)`` finite ``(H, W)`` images over finite ``(H, W)`` weights, its
-    top face's sides finite and positive. Checked before the pose stage is built, so that a
+    ``len(pose.align.LEVELS)`` finite ``(H, W)`` images over finite ``(H, W)`` weights, at
+    most :data:`~loop_core.pose.options.MAX_TEMPLATE_SIDE` a side, its top face's sides finite
+    and positive. Checked before the pose stage is built, so that a
     crafted file is one error naming it, not a ``KeyError`` or a NaN score later."""
     import math
 
     import numpy as np
 
     from loop_core.pose.align import LEVELS
+    from loop_core.pose.options import MAX_TEMPLATE_SIDE
     from loop_core.pose.stage import STATE_VERSION
 
     if not isinstance(state, dict):
@@ -206,6 +208,10 @@ def pose_state_problem(state, num_classes: int) -> str | None:
         shape = arrays["w_intensity"].shape
         if len(shape) != 2 or min(shape) < 4:
             return f"hold weights of shape {shape} in class {c}'s template, not (H, W) of 4 px or more"
+        if max(shape) > MAX_TEMPLATE_SIDE:
+            return (f"hold a {shape[1]}x{shape[0]} template for class {c}: over the limit of "
+                    f"{MAX_TEMPLATE_SIDE} px a side (what wrapper.pose.learn can make; its cost "
+                    f"per detection grows with its area)")
         for key in ("intensity", "edges"):
             if arrays[key].shape != (len(LEVELS), *shape):
                 return (f"hold {key} of shape {arrays[key].shape} in class {c}'s template, not "

@@ -131,3 +131,45 @@ def test_a_truncated_sidecar_names_its_file(tmp_path):
     sidecar_path(path).write_text(text[: len(text) // 2])
     with pytest.raises(RecordError, match=f"^{sidecar_path(path)}: truncated JSON.*export the model again"):
         load_sidecar(path)
+
+
+def test_a_deflate_bomb_or_an_oversized_template_is_refused_with_its_limit(tmp_path):
+    """Issue 38, item 4: a ``.pose.npz`` whose arrays would take more than a template of the
+    largest size per class is refused before anything is decompressed (a 7 MB file reached
+    6.7 GB), and so is one whose header lies about its size; a template over
+    ``MAX_TEMPLATE_SIDE`` a side is refused (2000x2000 cost 29 s per detection)."""
+    import io
+    import time
+    import zipfile
+
+    from loop_core.errors import CheckpointError
+    from loop_core.export import pose_file_limit, pose_path, read_pose_templates
+    from loop_core.pose.options import MAX_TEMPLATE_SIDE
+
+    onnx = tmp_path / "m.onnx"
+    limit = pose_file_limit(1)
+    with open(pose_path(onnx), "wb") as fh:
+        np.savez_compressed(fh, version=np.asarray(1),
+                            **{"0/intensity": np.zeros(limit // 4 + 1, np.float32)})
+    assert pose_path(onnx).stat().st_size < limit // 100  # a small file
+    start = time.perf_counter()
+    with pytest.raises(CheckpointError, match=f"uncompressed, over the limit of {limit} "):
+        read_pose_templates(onnx, 1)
+    assert time.perf_counter() - start < 2.0
+    # a member whose zip entry is small but whose .npy header claims a huge array
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f4", "fortran_order": False,
+                                                  "shape": (100_000, 100_000)})
+    with zipfile.ZipFile(pose_path(onnx), "w") as archive:
+        archive.writestr("version.npy", header.getvalue() + b"\0" * 16)
+    with pytest.raises(CheckpointError, match=f"headers declare more than {limit} bytes"):
+        read_pose_templates(onnx, 1)
+    side = MAX_TEMPLATE_SIDE + 1
+    big = {"intensity": np.zeros((3, 8, side), np.float32), "edges": np.zeros((3, 8, side), np.float32),
+           "w_intensity": np.ones((8, side), np.float32), "w_edges": np.ones((8, side), np.float32),
+           "top_w": 12.0, "top_h": 6.0}
+    from loop_core.export import write_pose_templates
+
+    write_pose_templates(onnx, {"version": 1, "templates": [big]})
+    with pytest.raises(CheckpointError, match=f"over the limit of {MAX_TEMPLATE_SIDE} px a side"):
+        read_pose_templates(onnx, 1)

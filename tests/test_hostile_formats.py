@@ -359,3 +359,101 @@ def test_angle_codec_refuses_a_step_that_makes_too_many_bins():
     with pytest.raises(ValueError, match="step_deg"):
         AngleCodec(3, step_deg=1e-3)
     assert AngleCodec(1, step_deg=0.5).num_expanded == 720
+
+
+# -- issue 38, item 4: bombs and oversize inputs are refused with their limit ------------------
+
+def _write_alias_bomb(root: Path) -> None:
+    text = (root / "dataset.yaml").read_text()
+    lines = ["  meta:", "    level_0: &level_0 [lol, lol, lol, lol, lol, lol, lol, lol, lol]"]
+    for i in range(1, 9):
+        lines.append(f"    level_{i}: &level_{i} [" + ", ".join([f"*level_{i - 1}"] * 9) + "]")
+    # the first scene's meta replaced by the bomb
+    head, rest = text.split("  meta:", 1)
+    rest = rest.split("\n", 1)[1]
+    (root / "dataset.yaml").write_text(head + "\n".join(lines) + "\n" + rest)
+
+
+def test_a_yaml_alias_bomb_in_a_scenes_meta_is_refused_with_its_limit(toy):
+    """9 levels of 9 aliases: 387 million strings once expanded (``loop compare`` hung at
+    11.4 GB in the cells' scene fingerprint); refused at once, the limit stated."""
+    import time
+
+    from loop_core.data.formats._common import YAML_ALIAS_LIMIT
+
+    native.write_dataset(toy)
+    _write_alias_bomb(toy.root)
+    start = time.perf_counter()
+    with pytest.raises(FormatError, match=f"aliases expand it .* over the limit of "
+                                          f"{YAML_ALIAS_LIMIT}") as err:
+        native.read_dataset(toy.root)
+    assert time.perf_counter() - start < 2.0
+    assert str(err.value).startswith(f"{toy.root / 'dataset.yaml'}: ")
+
+
+def test_a_recursive_yaml_alias_is_refused_and_plain_aliases_still_read(toy):
+    native.write_dataset(toy)
+    path = toy.root / "dataset.yaml"
+    text = path.read_text()
+    path.write_text(text.replace("format: loop-native", "format: loop-native\nloop: &loop [1, *loop]", 1))
+    with pytest.raises(FormatError, match="refers to a node that holds it"):
+        native.read_dataset(toy.root)
+    head, rest = text.split("  meta:", 1)
+    rest = rest.split("\n", 1)[1]
+    path.write_text(head + "  meta: &shared {split: train, light: dim}\n" + rest.replace(
+        "  meta:", "  meta: *shared\n  old_meta:", 1))
+    data = native.read_dataset(toy.root)
+    assert data.scenes[0].meta["light"] == "dim"
+
+
+def _png(path: Path, width: int, height: int) -> Path:
+    """A black grey PNG of ``width`` x ``height``: a few kB for tens of megapixels."""
+    import struct
+    import zlib
+
+    def chunk(kind, data):
+        return (struct.pack(">I", len(data)) + kind + data
+                + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+
+    raw = zlib.compress(b"\0" * ((width + 1) * height), 9)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height,
+                                                                      8, 0, 0, 0, 0))
+                     + chunk(b"IDAT", raw) + chunk(b"IEND", b""))
+    return path
+
+
+def test_an_image_over_the_pixel_limit_is_refused_before_it_is_decoded(tmp_path, toy):
+    """An image of 48 MP (a 47 kB PNG) or 200 MP is a FormatError stating the limit wherever
+    LOOP reads images: training and evaluation (``read_image``), ``loop predict`` (a file, a
+    folder), ``loop label``'s image folders, and a dataset's frame declaring such a size
+    (108 MP took 6 GB: about 48 bytes a pixel)."""
+    import time
+
+    from loop_core.commands.predict import frames_of
+    from loop_core.data.formats._common import MAX_IMAGE_PIXELS
+    from loop_core.inference import read_image
+    from loop_core.labeling.video_io import VideoSource
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    big = _png(folder / "000000.png", 8000, 6000)
+    huge = _png(tmp_path / "huge.png", 20000, 10000)
+    limit = f"over the limit of {MAX_IMAGE_PIXELS} "
+    start = time.perf_counter()
+    for path in (big, huge):
+        with pytest.raises(FormatError, match=limit):
+            read_image(path)
+        with pytest.raises(FormatError, match=limit):
+            list(frames_of(path))
+    with pytest.raises(FormatError, match=limit):
+        list(frames_of(folder))
+    with pytest.raises(FormatError, match=limit):
+        list(VideoSource.of(folder).frames())
+    assert time.perf_counter() - start < 10.0
+    native.write_dataset(toy)
+    labels = toy.root / "scenes" / toy.scenes[0].name / "labels.jsonl"
+    _edit_line(labels, 0, lambda rec: rec.update(width=10000, height=10000))
+    with pytest.raises(FormatError, match=f"10000x10000 = 100000000 pixels, over the limit of "
+                                          f"{MAX_IMAGE_PIXELS}") as err:
+        native.read_dataset(toy.root, check_images=False)
+    assert str(err.value).startswith(f"{labels}:1: ")

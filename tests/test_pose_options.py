@@ -42,7 +42,8 @@ def test_a_nonsense_pose_option_is_refused_with_its_range(key, value, expected):
 
 
 @pytest.mark.parametrize("key, value", [
-    ("max_len", 4000), ("max_len", 0), ("max_len", 32.5), ("margin", NAN), ("max_views", 0),
+    ("max_len", 4000), ("max_len", 0), ("max_len", 32.5), ("margin", NAN), ("margin", 1.5),
+    ("max_views", 0),
     ("congeal", -1), ("min_visibility", 1.5), ("edge_weight", INF)])
 def test_a_nonsense_template_option_is_refused_with_its_range(key, value):
     with pytest.raises(ConfigError, match=f"^wrapper\\.pose\\.learn\\.{key}=.*: expected "):

@@ -20,13 +20,12 @@ def frames_of(path):
     """``(name, BGR image)`` pairs of an image file, an image folder or a video."""
     from pathlib import Path
 
-    import cv2
-
+    from loop_core.data.formats._common import read_color_image
     from loop_core.labeling.video_io import IMAGE_EXTENSIONS, VideoSource, image_files
 
     path = Path(path)
     if path.is_file() and path.suffix.lower() in IMAGE_EXTENSIONS:
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        image = read_color_image(path)  # over MAX_IMAGE_PIXELS: a FormatError
         if image is None:
             raise SystemExit(f"{path}: not a readable image")
         yield path.name, image

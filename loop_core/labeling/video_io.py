@@ -93,8 +93,10 @@ def _folder_frames(folder: Path) -> Iterator[np.ndarray | None]:
     files = image_files(folder)
     if not files:
         raise VideoError(f"{folder}: no images ({', '.join(IMAGE_EXTENSIONS)}) in this folder")
+    from loop_core.data.formats._common import read_color_image
+
     for path in files:
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        img = read_color_image(path)  # over MAX_IMAGE_PIXELS: a FormatError, not a skipped frame
         yield img if img is not None and img.size else None
 
 
@@ -104,7 +106,11 @@ def _file_frames(path: Path) -> Iterator[np.ndarray]:
         cap.release()
         raise VideoError(f"{path}: OpenCV cannot open this video (fix: check the file is a "
                          "complete video in a format FFmpeg reads, or pass an image folder)")
+    from loop_core.data.formats._common import check_image_pixels
+
     try:
+        check_image_pixels(path, int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+                           int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         index = 0
         while True:
             ok, frame = cap.read()

@@ -12,8 +12,14 @@ from loop_core.schema import Each, Flag, Num, check_values
 
 #: The search radius is at most this many part widths (its cost grows with its square).
 MAX_SEARCH_RADIUS = 5.0
-#: The longest side of a learnt template, pixels (its cost per detection grows with its area).
+#: The longest side of a learnt template's top face, pixels (its cost per detection grows with
+#: its area).
 MAX_TEMPLATE_LEN = 512
+#: The widest margin around the top face, as a fraction of its width.
+MAX_MARGIN = 1.0
+#: The longest side of a whole template (top face and margins), pixels: the most that
+#: ``wrapper.pose.learn`` can make; a template read from a file beyond it is refused.
+MAX_TEMPLATE_SIDE = int(MAX_TEMPLATE_LEN * (1 + 2 * MAX_MARGIN))
 
 POSE_RULES = {
     "enabled": Flag(),
@@ -43,7 +49,7 @@ NOTES = {
 }
 LEARN_RULES = {
     "max_len": Num(8, MAX_TEMPLATE_LEN, whole=True),
-    "margin": Num(0, 2),
+    "margin": Num(0, MAX_MARGIN),
     "max_views": Num(1, 10000, whole=True),
     "congeal": Num(0, 20, whole=True),
     "min_visibility": Num(0, 1),

@@ -275,18 +275,69 @@ def class_row(c: ClassInfo) -> dict:
             "textured": bool(c.textured)}
 
 
+#: The most nodes that YAML aliases (``*name``) may add to a file when expanded: an alias bomb
+#: (each level aliasing the one above several times) grows exponentially, and every reader of
+#: the data (a scene's fingerprint, a JSON record) would expand it.
+YAML_ALIAS_LIMIT = 100_000
+
+
 def load_yaml(path: Path):
-    """``(data, root_node)`` of a YAML file; a syntax error is a :class:`FormatError` at its line."""
+    """``(data, root_node)`` of a YAML file; a syntax error is a :class:`FormatError` at its
+    line, and so are aliases that expand to more than :data:`YAML_ALIAS_LIMIT` nodes beyond the
+    file's own, or that refer to themselves."""
     text = read_text(path)
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
+        check_aliases(node, path)
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = None if mark is None else mark.line + 1
         raise FormatError(path, line, f"invalid YAML: {getattr(exc, 'problem', exc)}",
                           "fix the syntax; the file may be truncated") from None
+    except RecursionError:
+        raise FormatError(path, None, "YAML nested too deep to read",
+                          "write the file with less nesting") from None
     return data, node
+
+
+def check_aliases(root, path: Path, limit: int = YAML_ALIAS_LIMIT) -> None:
+    """Refuse a composed YAML whose aliases expand it by more than ``limit`` nodes, or refer to
+    a node that holds them (a cycle), before anything expands it (iterative: no recursion)."""
+    if root is None:
+        return
+    size: dict[int, int] = {}  # node id -> nodes under it, aliases expanded
+    open_: set[int] = set()
+    stack = [(root, False)]
+    while stack:
+        node, done = stack.pop()
+        key = id(node)
+        children = ([n for pair in node.value for n in pair] if isinstance(node, yaml.MappingNode)
+                    else list(node.value) if isinstance(node, yaml.SequenceNode) else [])
+        if done:
+            open_.discard(key)
+            size[key] = 1 + sum(size[id(c)] for c in children)
+            continue
+        if key in size:
+            continue
+        if key in open_:
+            line = node.start_mark.line + 1 if node.start_mark else None
+            raise FormatError(path, line, "a YAML alias refers to a node that holds it (a cycle)",
+                              "write the value out instead of an alias")
+        open_.add(key)
+        stack.append((node, True))
+        for child in children:
+            if id(child) in open_:
+                line = child.start_mark.line + 1 if child.start_mark else None
+                raise FormatError(path, line, "a YAML alias refers to a node that holds it "
+                                  "(a cycle)", "write the value out instead of an alias")
+            if id(child) not in size:
+                stack.append((child, False))
+    own = len(size)  # distinct nodes: the file's own
+    if size[id(root)] - own > limit:
+        raise FormatError(path, None, f"its YAML aliases expand it to {size[id(root)]} nodes, "
+                          f"{size[id(root)] - own} more than its own {own}: over the limit of "
+                          f"{limit} (an alias bomb?)", "write the values out instead of aliases")
 
 
 def item_lines(node, key: str) -> list[int | None]:
@@ -545,6 +596,35 @@ def finish(raw_scenes: Iterable[RawScene], root: Path, name: str, classes=None,
 
 # -- images ---------------------------------------------------------------------------------------
 
+#: The most pixels of an image LOOP reads (40 MP, as ``loop serve``'s ``max_pixels``): decoded
+#: and converted it takes about 48 bytes a pixel (108 MP took 6 GB).
+MAX_IMAGE_PIXELS = 40_000_000
+
+
+def check_image_pixels(path, width: int, height: int, line: int | None = None) -> None:
+    """A :class:`FormatError` naming ``path`` when a ``width`` x ``height`` image is over
+    :data:`MAX_IMAGE_PIXELS`."""
+    if int(width) * int(height) > MAX_IMAGE_PIXELS:
+        raise FormatError(path, line, f"an image of {width}x{height} = {int(width) * int(height)} "
+                          f"pixels, over the limit of {MAX_IMAGE_PIXELS} ({MAX_IMAGE_PIXELS / 1e6:g} MP)",
+                          "resize the images (cv2.resize, or the camera's resolution)")
+
+
+def read_color_image(path: Path):
+    """The BGR image at ``path`` (``cv2.imread``), or ``None`` when it cannot be read; over
+    :data:`MAX_IMAGE_PIXELS` by its header (before decoding: a small file may claim a huge
+    image) or decoded, a :class:`FormatError`."""
+    import cv2
+
+    size = image_size(path)
+    if size is not None:
+        check_image_pixels(path, *size)
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is not None:
+        check_image_pixels(path, image.shape[1], image.shape[0])
+    return image
+
+
 def image_size(path: Path) -> tuple[int, int] | None:
     """``(width, height)`` of an image file from its header, or ``None`` if it cannot be read."""
     try:
@@ -557,6 +637,11 @@ def image_size(path: Path) -> tuple[int, int] | None:
     try:
         with Image.open(path) as im:
             return int(im.size[0]), int(im.size[1])
+    except Image.DecompressionBombError:  # Pillow's own limit, far over LOOP's
+        raise FormatError(path, None, f"an image of more than {2 * Image.MAX_IMAGE_PIXELS} "
+                          f"pixels (Pillow's limit), over the limit of {MAX_IMAGE_PIXELS} "
+                          f"({MAX_IMAGE_PIXELS / 1e6:g} MP)",
+                          "resize the images (cv2.resize, or the camera's resolution)") from None
     except (OSError, SyntaxError, ValueError):
         return None
 

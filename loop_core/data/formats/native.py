@@ -38,8 +38,8 @@ import numpy as np
 import yaml
 
 from loop_core.data.errors import FormatError
-from loop_core.data.formats._common import (WritePlan, check_folder_name, check_integer,
-                                            check_relative, check_scene,
+from loop_core.data.formats._common import (WritePlan, check_folder_name, check_image_pixels,
+                                            check_integer, check_relative, check_scene,
                                             check_unique_images, check_writable, image_size,
                                             item_lines, key_line, load_yaml, parse_class_list,
                                             read_text, unique_names)
@@ -206,6 +206,7 @@ def parse_frame_line(path: Path, lineno: int, line: str, index: dict[str, int],
     if width <= 0 or height <= 0:
         raise FormatError(path, lineno, f"image size {width}x{height} is not positive",
                           "give the image size in pixels")
+    check_image_pixels(path, width, height, lineno)
     if check_images:
         image = root / rec["image"]
         if not image.is_file():
