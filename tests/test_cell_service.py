@@ -181,6 +181,16 @@ def test_the_stream_sends_the_newest_frames_and_counts_the_dropped(tmp_path):
     assert last["instances"][0]["obb"][:2] == [5 + i + 0.5, 10 + i % 20 + 0.5]
 
 
+def test_a_source_that_cannot_be_read_is_said_not_raised(tmp_path):
+    service = _service()
+    stream = FrameStream(tmp_path / "no_such_video.mp4", service)
+    with TestClient(make_app(service, stream=stream)) as client:
+        with client.websocket_connect("/stream") as ws:
+            message = ws.receive_json()
+        assert message["end"] and "no_such_video.mp4" in message["error"]
+        assert "no_such_video.mp4" in client.get("/health").json()["stream_error"]
+
+
 def test_no_page_without_a_source():
     client = TestClient(make_app(_service()))
     r = client.get("/")

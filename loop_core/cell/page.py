@@ -86,7 +86,10 @@ socket.onopen = () => { document.getElementById("status").textContent = "live"; 
 socket.onclose = () => { document.getElementById("status").textContent = "closed"; };
 socket.onmessage = (event) => {
   const message = JSON.parse(event.data);
-  if (message.end) { document.getElementById("status").textContent = "the source ended"; return; }
+  if (message.end) {
+    document.getElementById("status").textContent = message.error ? message.error : "the source ended";
+    return;
+  }
   document.getElementById("frame").textContent = message.frame;
   document.getElementById("latency").textContent = message.ms !== undefined ? message.ms.toFixed(1) : "-";
   document.getElementById("dropped").textContent = message.dropped;

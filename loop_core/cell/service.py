@@ -226,7 +226,8 @@ def make_app(service: PoseService, token: str | None = None, stream=None):
                              "score_threshold": service.threshold,
                              "calibrated": service.calibration is not None,
                              "weak_model": service.weak,
-                             "stream": stream is not None})
+                             "stream": stream is not None,
+                             "stream_error": stream.error if stream is not None else None})
 
     async def metrics(request):
         return JSONResponse(service.metrics.as_dict())
@@ -251,8 +252,8 @@ def make_app(service: PoseService, token: str | None = None, stream=None):
         try:
             while True:
                 message = await stream.next_message(seen)
-                if message is None:  # the source ended
-                    await websocket.send_json({"end": True})
+                if message.get("end"):  # the source ended (or failed: its error)
+                    await websocket.send_json(message)
                     break
                 seen = message["frame"]
                 await websocket.send_json(message)

@@ -28,6 +28,7 @@ class FrameStream:
         self._frame_ready = threading.Condition()
         self._message = None         # the latest message for the clients
         self._ended = False
+        self.error: str | None = None  # why the source stopped, when it failed
         self._stop = threading.Event()
         self._loop = None
         self._changed: asyncio.Event | None = None
@@ -87,6 +88,8 @@ class FrameStream:
                         self.service.metrics.stream_dropped += 1
                     self._latest = (index, frame)
                     self._frame_ready.notify_all()
+        except Exception as err:  # a source that cannot be opened or read: said, not raised
+            self.error = f"source={self.source}: {err}".splitlines()[0]
         finally:
             with self._frame_ready:
                 self._ended = True
@@ -118,7 +121,8 @@ class FrameStream:
 
     def _publish(self, message) -> None:
         def set_():
-            self._message = message if message is not None else {"end": True, "frame": None}
+            self._message = (message if message is not None else
+                             {"end": True, "frame": None, "error": self.error})
             self._changed.set()
         if self._loop is not None and not self._loop.is_closed():
             self._loop.call_soon_threadsafe(set_)
@@ -126,12 +130,13 @@ class FrameStream:
     # -- clients -------------------------------------------------------------------------
 
     async def next_message(self, seen: int) -> dict | None:
-        """The latest message newer than frame ``seen`` (waits for one); ``None`` at the end."""
+        """The latest message newer than frame ``seen`` (waits for one); the end message
+        (``{"end": True, "error": ...}``) at the end."""
         while True:
             m = self._message
             if m is not None:
                 if m.get("end"):
-                    return None
+                    return m
                 if m["frame"] > seen:
                     return m
             self._changed.clear()
