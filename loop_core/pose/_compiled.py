@@ -66,7 +66,7 @@ def sample(image, a, b, tx, ty, out):
             xi, yi = X >> 5, Y >> 5
             if 0 <= xi and xi + 1 < w and 0 <= yi and yi + 1 < h:
                 xa, xb, ya, yb = xi, xi + 1, yi, yi + 1
-            else:
+            else:  # the border replicated
                 xa = min(max(xi, 0), w - 1)
                 xb = min(max(xi + 1, 0), w - 1)
                 ya = min(max(yi, 0), h - 1)
@@ -90,8 +90,13 @@ def blur(src, kernel, pad, out):
     row = pad[h + 2 * c]  # the last row: one source row with its borders
     # (the loops below index views by the loop variable alone, which LLVM vectorises)
     for y in range(h):
-        for x in range(w + 2 * c):
-            row[x] = src[y, _reflect101(x - c, w)]
+        r = src[y]
+        inner = row[c:c + w]
+        for x in range(w):
+            inner[x] = r[x]
+        for x in range(c):  # the borders
+            row[x] = r[_reflect101(x - c, w)]
+            row[c + w + x] = r[_reflect101(w + x, w)]
         t = pad[c + y, :w]
         mid = row[c:c + w]
         for x in range(w):
@@ -384,3 +389,21 @@ def align_stack(images, which, P, steps, run, final, iterations, kernels, length
             out[s, 0] += sw * out[s, col]
             total += sw
         out[s, 0] /= max(total, 1e-12)
+
+
+@njit(cache=True, error_model="numpy")
+def search_patches(image, P, kernel, patches, edges):
+    """For :func:`loop_core.pose.align.score_maps`: the image sampled at each pose ``P[k]``
+    (``(K, 4)``) and blurred by ``kernel`` into ``patches[k]`` (``(K, Ht, Wt)``), and its
+    gradients' magnitude into ``edges[k]``."""
+    _, ht, wt = patches.shape
+    c = len(kernel)
+    pad = np.empty((ht + c + 2, wt + c + 2), np.float32)
+    raw = np.empty((ht, wt), np.float32)
+    gu = np.empty((ht, wt), np.float32)
+    gv = np.empty((ht, wt), np.float32)
+    for k in range(len(P)):
+        sample(image, P[k, 0], P[k, 1], P[k, 2], P[k, 3], raw)
+        blur(raw, kernel, pad, patches[k])
+        sobel(patches[k], pad, gu, gv)
+        magnitude(gu, gv, edges[k])

@@ -307,16 +307,23 @@ def shifted(p: np.ndarray, x: int, y: int, r: int) -> np.ndarray:
 def score_maps(image: np.ndarray, template: Template, poses, radius: float
                ) -> tuple[list[np.ndarray], int]:
     """:func:`score_map` of each pose of ``poses`` ``(K, 4)``, their patches sampled and
-    filtered as one stack (:func:`blur_many`, :func:`gradients_many`); the same maps."""
+    filtered as one stack (in one compiled call with :data:`COMPILED`, else :func:`blur_many`,
+    :func:`gradients_many`); the same maps."""
     edges_t, face_t, (fx, fy) = template.search_templates()
     th, tw = edges_t.shape
     r = max(1, int(round(radius / 2.0)))
     size = (tw + 2 * r, th + 2 * r)
     half = np.array(poses, dtype=np.float64).reshape(-1, 4)
     half[:, :2] *= 2.0  # two image pixels per search pixel along each template axis
-    patches = blur_many(sample_many(image, half, size), LEVELS[SEARCH_LEVEL] / 2.0)
-    gu, gv = gradients_many(patches)
-    magnitude = cv2.magnitude(gu, gv)
+    if COMPILED and _compilable([image]):  # the same patches in one compiled call
+        patches = np.empty((len(half), size[1], size[0]), np.float32)
+        magnitude = np.empty_like(patches)
+        _compiled.search_patches(image, half, gaussian_kernel(LEVELS[SEARCH_LEVEL] / 2.0),
+                                 patches, magnitude)
+    else:
+        patches = blur_many(sample_many(image, half, size), LEVELS[SEARCH_LEVEL] / 2.0)
+        gu, gv = gradients_many(patches)
+        magnitude = cv2.magnitude(gu, gv)
     out = []
     for k in range(len(half)):
         score = cv2.matchTemplate(magnitude[k], edges_t, cv2.TM_CCOEFF_NORMED)
