@@ -36,7 +36,7 @@ import torch
 from loop_core import device as devices
 from loop_core.augment import AugmentConfig, augment, on_table
 from loop_core.data.model import Dataset
-from loop_core.errors import CheckpointError, ConfigError, RecordError
+from loop_core.errors import CheckpointError, ConfigError, RecordError, UserError
 from loop_core.io import (atomic_save_torch, atomic_write_json, json_default, read_record,
                           remove_stale_temps)
 from loop_core import contracts
@@ -742,10 +742,24 @@ def _fit_processes(model, wrapper, dataset, cfg: TrainConfig, out_dir, meta, see
     queue = context.SimpleQueue()
     log(f"training in {n} processes of {threads} thread(s), {share.batch_size} images per "
         f"process and step (train.processes)")
-    mp.start_processes(_rank_main, nprocs=n, join=True, start_method="spawn",
-                       args=(n, _free_port(), threads, queue, model, wrapper, dataset, share,
-                             str(out_dir), meta, seed, resume, progress, log, extras,
-                             os.getpid()))
+    try:
+        mp.start_processes(_rank_main, nprocs=n, join=True, start_method="spawn",
+                           args=(n, _free_port(), threads, queue, model, wrapper, dataset, share,
+                                 str(out_dir), meta, seed, resume, progress, log, extras,
+                                 os.getpid()))
+    except mp.ProcessRaisedException:
+        # a rank's user error (a full disk, a file it read) is this command's: one line
+        while not queue.empty():
+            got = queue.get()
+            if "user_error" in got:
+                raise UserError(got["user_error"]) from None
+        raise
+    except RuntimeError as exc:  # the model's tensors go to the ranks through shared memory
+        if "File too large" not in str(exc) and "No space left" not in str(exc):
+            raise
+        raise UserError(f"train.processes={n}: the model cannot be shared with the ranks "
+                        f"({str(exc).strip()}): free /dev/shm or raise the file size limit "
+                        f"(ulimit -f), or train in one process (train.processes=1)") from None
     return TrainState(**queue.get())
 
 
@@ -770,6 +784,9 @@ def _rank_main(rank: int, world: int, port: int, threads: int, queue, model, wra
                     progress=progress, log=log, extras=extras, device="cpu")
         if rank == 0:
             queue.put(asdict(state))
+    except UserError as exc:  # told to the parent, which prints it as one line
+        queue.put({"user_error": str(exc)})
+        raise
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()

@@ -286,3 +286,41 @@ def test_train_ranks_die_with_a_killed_parent(tmp_path):
         for p in kids:
             if _alive(p):
                 os.kill(p, signal.SIGKILL)
+
+
+def _limited_train(tmp_path, limit: int) -> tuple[subprocess.CompletedProcess, Path, str]:
+    import resource
+
+    make_toy_dataset(tmp_path / "toy", scenes=3, frames=8)
+    out = tmp_path / "out"
+    run = subprocess.run(
+        [str(BIN / "loop"), "train", f"dataset.root={tmp_path / 'toy'}", "detector=yolov3_tiny",
+         "detector.input_size=128", "train=smoke", "train.epochs=1", "train.batch_size=2",
+         "train.processes=2", f"out={out}", "codec.angle_step=30", "progress=false",
+         f"runs_dir={tmp_path / 'runs'}"],
+        capture_output=True, text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"},
+        preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit)))
+    said = run.stdout + run.stderr
+    assert run.returncode == 2, said[-3000:]
+    assert "Traceback" not in said, said[-3000:]
+    lines = [ln for ln in run.stderr.splitlines() if ln.startswith("loop train: ")]
+    assert len(lines) == 1, said[-3000:]
+    return run, out, lines[0]
+
+
+@pytest.mark.slow
+def test_a_ranks_full_disk_is_one_line_of_loop_train(tmp_path):
+    """A full disk (``ulimit -f``) while rank 0 writes a checkpoint: ``loop train`` prints the
+    rank's error as one line naming the file, exit status 2 (it was the ranks' traceback).
+    Slow: a whole epoch before the first checkpoint."""
+    # the model's largest tensor (shared with the ranks) fits, the first checkpoint does not
+    _, out, line = _limited_train(tmp_path, 6_000_000)
+    assert line.startswith(f"loop train: {out}") and "no room to write it" in line
+
+
+def test_no_room_to_share_the_model_with_the_ranks_is_one_line(tmp_path):
+    """The model goes to the ranks through shared memory (files in /dev/shm): no room there is
+    one line saying so and what to do."""
+    _, _, line = _limited_train(tmp_path, 1_000_000)
+    assert "train.processes=2: the model cannot be shared with the ranks" in line
+    assert "train.processes=1" in line
