@@ -1,5 +1,7 @@
-"""Latency of the pose stage (issue 37): ms per refined detection, the default path against the
-reference one, on synthetic 640x480 frames, and where the stage's time goes.
+"""Latency of the pose stage (issue 37): ms per refined detection, the default path (with
+``align_many``'s compiled loop, and with its NumPy loop) against the reference one, on synthetic
+640x480 frames, where the stage's time goes, and the compiled loop's first call (compiling, and
+loading the compiled code from numba's cache).
 
 Each frame has five parts on clutter (a printed part, a plain one with a dark cap, a near-square
 one, a round one (symmetry order 0) and a striped bar (order 2)) and one detection per part
@@ -11,8 +13,10 @@ with ~2 px and ~5 degrees more error (``three_each_rough``). The templates are l
 from 16 views of each part, as ``loop train`` learns them from labelled frames. Both paths
 refine the same detections (:meth:`loop_core.pose.stage.PoseRefiner.refine`, one call per frame:
 the default path aligns the starts of all the detections of a part together and does not finish
-the starts that lose the coarse level; ``PoseRefiner(reference=True)`` aligns them one by one),
-interleaved so that both see the same load. The figures: the median over the frames of each
+the starts that lose the coarse level, in ``align_many``'s compiled loop (``compiled``, numba)
+or its NumPy loop (``numpy``, ``loop_core.pose.align.COMPILED = False``);
+``PoseRefiner(reference=True)`` aligns them one by one), interleaved so that all see the same
+load. The figures: the median over the frames of each
 call's time over its detections, on 1 and 2 OpenCV threads; the largest gap between the two
 paths' accepted fits; where each path's time goes, per phase (search, coarse level, finer
 levels, the rest) and the functions with the most own time (cProfile; process time), on the
@@ -163,6 +167,38 @@ def rougher(pred: dict, rng) -> dict:
     return out
 
 
+def first_call() -> dict:
+    """Seconds of a fresh process's first ``align_many`` and ``score_maps`` (the compiled
+    loop's two entry points): with an empty numba cache (the compilation, paid once per
+    machine) and again with the cache it left."""
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    code = ("import time; t = time.perf_counter(); import numpy as np; "
+            "from loop_core.pose import align; from loop_core.pose.templates import "
+            "learn_part_template, TemplateConfig; rng = np.random.default_rng(0); "
+            "views = [(rng.uniform(0, 255, (60, 120)).astype(np.float32), "
+            "np.array([60.0, 30.0, 60.0, 24.0, 0.0])) for _ in range(4)]; "
+            "tmpl = learn_part_template(views, TemplateConfig())[0]; "
+            "img = rng.uniform(0, 255, (240, 320)).astype(np.float32); t0 = time.perf_counter(); "
+            "align.align_many(img, tmpl, [[1.0, 0.0, 160.0, 120.0]]); "
+            "align.score_maps(img, tmpl, [[1.0, 0.0, 160.0, 120.0]], 8.0); "
+            "print(time.perf_counter() - t0, t0 - t, align.COMPILED)")
+    out = {}
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        for label in ("compile", "cached"):
+            run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                                 text=True, check=True)
+            first, setup, compiled = run.stdout.split()
+            if compiled != "True":
+                return {"first_call": "numba not installed: the NumPy loop"}
+            out[f"first_call_s.{label}"] = round(float(first), 2)
+    return out
+
+
 def phase_shares(refiner, frames) -> dict:
     """The share of the stage's process time per phase: the exhaustive search, the coarse level
     of every start, the finer levels of the distinct ones, the rest (the detection's own
@@ -220,12 +256,12 @@ def profile_shares(refiner, frames, top: int = 5) -> dict:
 
 
 @benchmark("latency", "Pose stage latency: ms per refined detection, the default path (the starts "
-                      "of every detection of a part aligned together, align_many; starts that "
-                      "lose the coarse level not finished) against the reference one-by-one "
-                      "path, synthetic 640x480 frames with five parts (orders 1, 1, 1, 0, 2), one "
+                      "of every detection of a part aligned together, align_many, in its "
+                      "compiled loop and in its NumPy loop; starts that lose the coarse level "
+                      "not finished) against the reference one-by-one path, synthetic 640x480 frames with five parts (orders 1, 1, 1, 0, 2), one "
                       "detection each and three each (evaluation mode's duplicates; also with "
                       "rougher errors), 1 and 2 OpenCV threads; the fits' largest gap; each "
-                      "path's time by phase and by function")
+                      "path's time by phase and by function; the compiled loop's first call")
 def latency(quick: bool) -> dict:
     from loop_core.geometry import angle_difference
     from loop_core.pose.stage import PoseConfig, PoseRefiner
@@ -239,8 +275,21 @@ def latency(quick: bool) -> dict:
             "three_each": [(img, with_duplicates(pred, rng)) for img, pred in single[:half]],
             "three_each_rough": [(img, rougher(with_duplicates(pred, rng), rng))
                                  for img, pred in single[half:]]}
+    from loop_core.pose import align as align_module
+
+    compiled = align_module._compiled is not None
+    names = ("reference", "numpy") + (("compiled",) if compiled else ())
     paths = {name: PoseRefiner(templates, symmetry, PoseConfig(), reference=name == "reference")
-             for name in ("reference", "batched")}
+             for name in names}
+    fast = names[-1]  # the default path
+
+    def refine(name, img, pred):
+        """``paths[name]`` on one frame, with align_many's compiled loop for ``compiled``."""
+        align_module.COMPILED = name == "compiled"
+        try:
+            return paths[name].refine(img, pred)
+        finally:
+            align_module.COMPILED = compiled
     figures = {"frames": len(single), "frames_three_each": len(sets["three_each"]),
                "frames_three_each_rough": len(sets["three_each_rough"])}
     threads_before = cv2.getNumThreads()
@@ -248,32 +297,33 @@ def latency(quick: bool) -> dict:
     try:
         for threads in ((1,) if quick else (1, 2)):
             cv2.setNumThreads(threads)
-            for name, refiner in paths.items():
-                refiner.refine(*single[0])  # warm-up
+            for name in paths:
+                refine(name, *single[0])  # warm-up (and the compiled loop loaded)
             for label, frames in sets.items():
                 times = {name: [] for name in paths}
                 for img, pred in frames:
-                    for name, refiner in paths.items():  # interleaved: the same load on both
+                    for name in paths:  # interleaved: the same load on all
                         start = time.perf_counter()
-                        outputs[name, label, id(img)] = refiner.refine(img, pred)
+                        outputs[name, label, id(img)] = refine(name, img, pred)
                         times[name].append(1000 * (time.perf_counter() - start) / len(pred["score"]))
                 for name, ms in times.items():
                     figures[f"{threads}_threads.{label}.{name}.ms_per_detection"] = round(
                         float(np.median(ms)), 2)
-                figures[f"{threads}_threads.{label}.speedup"] = round(
-                    float(np.median(times["reference"]) / np.median(times["batched"])), 2)
+                for base in names[:-1]:
+                    figures[f"{threads}_threads.{label}.speedup_over_{base}"] = round(
+                        float(np.median(times[base]) / np.median(times[fast])), 2)
     finally:
         cv2.setNumThreads(threads_before)
     gaps, same, compared = [], 0, 0
     for label, frames in sets.items():
         for img, _ in frames:
-            ref, fast = outputs["reference", label, id(img)], outputs["batched", label, id(img)]
+            ref, got = outputs["reference", label, id(img)], outputs[fast, label, id(img)]
             compared += 1
-            alike = (np.array_equal(ref["cls"], fast["cls"])
-                     and np.array_equal(ref["pose_ok"], fast["pose_ok"]))
+            alike = (np.array_equal(ref["cls"], got["cls"])
+                     and np.array_equal(ref["pose_ok"], got["pose_ok"]))
             same += int(alike)
             if alike:
-                for a, b in zip(ref["obb"][ref["pose_ok"]], fast["obb"][fast["pose_ok"]]):
+                for a, b in zip(ref["obb"][ref["pose_ok"]], got["obb"][got["pose_ok"]]):
                     gaps.append((float(np.hypot(*(a[:2] - b[:2]))),
                                  float(np.degrees(abs(angle_difference(a[4], b[4])))),
                                  abs(float(b[2] / a[2]) - 1.0)))
@@ -283,10 +333,16 @@ def latency(quick: bool) -> dict:
     figures["max_heading_gap_deg"] = round(float(gaps[:, 1].max()), 4)
     figures["max_size_gap"] = float(f"{gaps[:, 2].max():.2g}")
     figures["refined"] = int(sum(o["pose_ok"].sum() for (n, label, _), o in outputs.items()
-                                 if n == "batched" and label == "one_each"))
+                                 if n == fast and label == "one_each"))
     for name in paths:
-        for phase, share in phase_shares(paths[name], single[:6]).items():
-            figures[f"time.{name}.{phase}"] = share
-        for where, share in profile_shares(paths[name], single[:4]).items():
-            figures[f"profile.{name}.{where}"] = share
+        align_module.COMPILED = name == "compiled"
+        try:
+            for phase, share in phase_shares(paths[name], single[:6]).items():
+                figures[f"time.{name}.{phase}"] = share
+            for where, share in profile_shares(paths[name], single[:4]).items():
+                figures[f"profile.{name}.{where}"] = share
+        finally:
+            align_module.COMPILED = compiled
+    if not quick:
+        figures.update(first_call())
     return figures
