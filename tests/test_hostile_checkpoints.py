@@ -328,6 +328,10 @@ def _template(**change):
                                   None]}, "not finite"),
     ({"version": 1, "templates": [_template(top_h=-1.0), None]}, "top_h=-1.0"),
     ({"version": 1, "templates": [_template(top_h="wide"), None]}, "no number"),
+    ({"version": 1, "templates": [_template(  # issue 38, item 4: 29 s a detection at 2000x2000
+        intensity=torch.zeros(3, 8, 1537), edges=torch.zeros(3, 8, 1537),
+        w_intensity=torch.ones(8, 1537), w_edges=torch.ones(8, 1537)), None]},
+     "over the limit of 1536 px a side"),
 ])
 def test_a_crafted_pose_entry_is_one_error_naming_the_checkpoint(toy, tmp_path, pose, words):
     """A checkpoint whose ``pose`` entry is not the templates ``loop train`` writes is a
