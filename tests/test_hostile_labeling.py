@@ -266,3 +266,14 @@ def test_a_video_whose_name_is_no_folder_name_is_refused(tmp_path, clip):
     with pytest.raises(ValueError, match="folder"):
         _label(videos / "..mp4", first, tmp_path / "out")
     assert (tmp_path / "out" / "scenes" / "keep").is_dir()
+
+
+@pytest.mark.parametrize("content", ["[1]", '{"complete": tr', "null", b"\xff\xfe"])
+def test_a_truncated_or_mistyped_completion_mark_means_not_done(tmp_path, content):
+    """A video's ``summary.json`` cut short or not an object is no completion mark: the video
+    is labelled again (a JSON list was an ``AttributeError`` traceback)."""
+    mark = tmp_path / runner.REPORT_DIR / "v1" / runner.SUMMARY_FILE
+    mark.parent.mkdir(parents=True)
+    mark.write_bytes(content if isinstance(content, bytes) else content.encode())
+    assert runner.is_done(tmp_path, "v1") is False
+    assert runner.complete_summaries(tmp_path) == []

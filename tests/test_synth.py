@@ -265,3 +265,20 @@ def test_ensure_dataset_generates_once(tmp_path):
     assert labels.stat().st_mtime_ns == mtime
     user = OmegaConf.create({"name": "mine", "root": str(tmp_path / "mine")})
     assert ensure_dataset(user) == tmp_path / "mine" and not (tmp_path / "mine").exists()
+
+
+@pytest.mark.parametrize("content", ["[1]", '{"scene": "s', "3", b"\xff"])
+def test_a_truncated_or_mistyped_stamp_is_a_missing_scene(tmp_path, content):
+    """A scene's ``synth.json`` cut short or not an object: the scene is generated again (a JSON
+    list was an ``AttributeError`` traceback) and the fingerprint skips it."""
+    import importlib
+    from types import SimpleNamespace
+
+    module = importlib.import_module("loop_core.synth.generate")  # the package's `generate`
+    spec = SimpleNamespace(name="s", seed=0)                      # is the function
+    stamp = module.stamp_path(tmp_path, "s")
+    stamp.parent.mkdir(parents=True)
+    (tmp_path / native.labels_path("s")).write_text("")
+    stamp.write_bytes(content if isinstance(content, bytes) else content.encode())
+    assert module.scene_status(tmp_path, spec, None) == "missing"
+    assert module.dataset_fingerprint(tmp_path) is not None  # computed, this stamp skipped

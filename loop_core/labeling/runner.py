@@ -73,9 +73,10 @@ def is_done(out: Path, name: str) -> bool:
     if not path.is_file():
         return False
     try:
-        return bool(json.loads(path.read_text()).get("complete"))
-    except (json.JSONDecodeError, OSError):
-        return False
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+        return False  # cut short or unreadable: not a completion mark, the video is redone
+    return isinstance(summary, dict) and bool(summary.get("complete"))
 
 
 def _frames_checked(job: LabelJob):

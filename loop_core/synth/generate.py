@@ -47,8 +47,10 @@ def scene_status(root: Path, spec: SceneSpec, params: SynthParams) -> str:
     if not path.is_file() or not labels.is_file():
         return "missing"
     try:
-        stamp = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
+        stamp = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return "missing"
+    if not isinstance(stamp, dict):  # not a stamp: the scene is generated again
         return "missing"
     if stamp.get("scene") != spec.name or stamp.get("seed") != spec.seed:
         return "different"
@@ -79,8 +81,10 @@ def dataset_fingerprint(root: str | Path) -> str | None:
     h = hashlib.sha1()
     for path in stamps:
         try:
-            st = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError):
+            st = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+            continue
+        if not isinstance(st, dict):
             continue
         h.update(json.dumps([st.get("scene"), st.get("seed"), st.get("generator"),
                              st.get("digest")]).encode())
