@@ -95,15 +95,17 @@ def out_lock(out: str | os.PathLike, command: str) -> Iterator[Path]:
             raise FolderBusy(
                 f"out={folder} is in use by {holder} (it holds {path}): wait for it to end, or "
                 f"give this run another out=") from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()} loop {command}\n".encode())
+        with contextlib.suppress(OSError):  # who holds it, for the message (a full disk: none)
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()} loop {command}\n".encode())
         yield path
     finally:
         os.close(fd)  # releases the lock
 
 
 def _holder(path: Path) -> str:
-    """``"pid 1234 (loop train)"`` from a lock file, as far as it can be read."""
+    """``"another LOOP command (pid 1234, loop train)"`` from a lock file, as far as it can be
+    read."""
     try:
         pid, _, what = path.read_text(encoding="utf-8", errors="replace").strip().partition(" ")
     except OSError:
