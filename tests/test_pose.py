@@ -803,10 +803,12 @@ def test_the_compiled_pieces_are_opencvs():
             assert np.allclose(out, sample(image, np.array(p), size), rtol=0, atol=1e-3), (p, size)
     for h, w in ((41, 79), (80, 93), (13, 30)):
         patch = rng.uniform(0, 255, (h, w)).astype(np.float32)
-        pad = np.empty((h + 40, w + 40), np.float32)
+        pad = np.empty((h + 2, w + 2), np.float32)
         for sigma in LEVELS + (0.75,):
             out = np.empty_like(patch)
-            _compiled.blur(patch, gaussian_kernel(sigma), pad, out)
+            kernel = gaussian_kernel(sigma)
+            scratch = np.empty(_compiled.blur_scratch(h, w, len(kernel)), np.float32)
+            _compiled.blur(patch, kernel, scratch, out)
             want = cv2.GaussianBlur(patch, (0, 0), sigma) if sigma > 0 else patch
             assert np.allclose(out, want, rtol=0, atol=1e-3), sigma
         gu, gv = np.empty_like(patch), np.empty_like(patch)

@@ -78,49 +78,68 @@ def sample(image, a, b, tx, ty, out):
 
 
 @njit(cache=True, error_model="numpy")
-def blur(src, kernel, pad, out):
+def blur_scratch(h, w, k):
+    """The float32 scratch :func:`blur` needs for an ``(h, w)`` patch and a kernel of ``k``."""
+    return 2 * h * (w + k) + (h + k) * w
+
+
+@njit(cache=True, error_model="numpy")
+def blur(src, kernel, scratch, out):
     """``src`` blurred by the symmetric separable ``kernel`` (odd length; length 1: a copy)
-    into ``out``; ``pad``: scratch of at least ``(H + len(kernel), W + len(kernel))``."""
+    into ``out`` (C-contiguous); ``scratch``: 1-D float32 of at least :func:`blur_scratch`.
+    Each pass is one loop per tap over the whole padded patch as one flat array (the rows
+    after each other), which LLVM vectorises; the sums that straddle two rows are not kept."""
     h, w = src.shape
     k = len(kernel)
     if k == 1:
         out[:, :] = src
         return
     c = k // 2
-    row = pad[h + 2 * c]  # the last row: one source row with its borders
-    # (the loops below index views by the loop variable alone, which LLVM vectorises)
+    w2 = w + 2 * c
+    n2 = h * w2
+    rows = scratch[:n2]  # each source row with its borders (BORDER_REFLECT_101)
+    across = scratch[n2:2 * n2]  # the row pass, at the row's stride
+    cols = scratch[2 * n2:2 * n2 + (h + 2 * c) * w]  # the row pass with the rows' borders
     for y in range(h):
         r = src[y]
-        inner = row[c:c + w]
+        inner = rows[y * w2 + c:y * w2 + c + w]
         for x in range(w):
             inner[x] = r[x]
-        for x in range(c):  # the borders
-            row[x] = r[_reflect101(x - c, w)]
-            row[c + w + x] = r[_reflect101(w + x, w)]
-        t = pad[c + y, :w]
-        mid = row[c:c + w]
-        for x in range(w):
-            t[x] = kernel[c] * mid[x]
-        for j in range(c):
-            kj = kernel[j]
-            left = row[j:j + w]
-            right = row[k - 1 - j:k - 1 - j + w]
-            for x in range(w):
-                t[x] += kj * (left[x] + right[x])
-    for y in range(c):  # the rows' borders
-        pad[c - 1 - y, :w] = pad[c + _reflect101(-1 - y, h), :w]
-        pad[c + h + y, :w] = pad[c + _reflect101(h + y, h), :w]
+        for x in range(c):
+            rows[y * w2 + x] = r[_reflect101(x - c, w)]
+            rows[y * w2 + c + w + x] = r[_reflect101(w + x, w)]
+    m = n2 - 2 * c
+    mid = rows[c:c + m]
+    kc = kernel[c]
+    for i in range(m):
+        across[i] = kc * mid[i]
+    for j in range(c):
+        kj = kernel[j]
+        left = rows[j:j + m]
+        right = rows[k - 1 - j:k - 1 - j + m]
+        for i in range(m):
+            across[i] += kj * (left[i] + right[i])
     for y in range(h):
-        o = out[y]
-        mid = pad[y + c, :w]
+        t = cols[(c + y) * w:(c + y + 1) * w]
+        a = across[y * w2:y * w2 + w]
         for x in range(w):
-            o[x] = kernel[c] * mid[x]
-        for j in range(c):
-            kj = kernel[j]
-            top = pad[y + j, :w]
-            bottom = pad[y + k - 1 - j, :w]
-            for x in range(w):
-                o[x] += kj * (top[x] + bottom[x])
+            t[x] = a[x]
+    for y in range(c):  # the rows' borders
+        top = _reflect101(-1 - y, h)
+        bottom = _reflect101(h + y, h)
+        cols[(c - 1 - y) * w:(c - y) * w] = cols[(c + top) * w:(c + top + 1) * w]
+        cols[(c + h + y) * w:(c + h + y + 1) * w] = cols[(c + bottom) * w:(c + bottom + 1) * w]
+    n = h * w
+    o = out.reshape(n)
+    mid = cols[c * w:c * w + n]
+    for i in range(n):
+        o[i] = kc * mid[i]
+    for j in range(c):
+        kj = kernel[j]
+        top = cols[j * w:j * w + n]
+        bottom = cols[(k - 1 - j) * w:(k - 1 - j) * w + n]
+        for i in range(n):
+            o[i] += kj * (top[i] + bottom[i])
 
 
 @njit(cache=True, error_model="numpy")
@@ -142,7 +161,8 @@ def sobel(src, pad, gu, gv):
         ml, mr = pad[y + 1, 0:w], pad[y + 1, 2:w + 2]
         for x in range(w):
             du = (ur[x] - ul[x]) + (dr[x] - dl[x]) + np.float32(2.0) * (mr[x] - ml[x])
-            dv = (dl[x] + dr[x] + np.float32(2.0) * dm[x]) - (ul[x] + ur[x] + np.float32(2.0) * um[x])
+            dv = ((dl[x] + dr[x] + np.float32(2.0) * dm[x])
+                  - (ul[x] + ur[x] + np.float32(2.0) * um[x]))
             u[x] = np.float32(0.125) * du
             v[x] = np.float32(0.125) * dv
 
@@ -275,10 +295,10 @@ def _solve(A, b):
 
 
 @njit(cache=True, error_model="numpy")
-def _channels(patch, kernel, pad, inten, iu, iv, edges, eu, ev, with_edges):
+def _channels(patch, kernel, scratch, pad, inten, iu, iv, edges, eu, ev, with_edges):
     """The intensity (blurred), its gradients, the edge channel (their magnitude) and, with
-    ``with_edges``, the edge channel's gradients (``pad``: scratch)."""
-    blur(patch, kernel, pad, inten)
+    ``with_edges``, the edge channel's gradients (``scratch``, ``pad``: scratch)."""
+    blur(patch, kernel, scratch, inten)
     sobel(inten, pad, iu, iv)
     magnitude(iu, iv, edges)
     if with_edges:
@@ -292,7 +312,8 @@ def align_stack(images, which, P, steps, run, final, iterations, kernels, length
     """:func:`loop_core.pose.align.align` from each start ``P[s]`` (``(S, 4)``, updated in
     place) in ``images[which[s]]`` (``(N, H, W)`` float32) over the levels ``run``; ``steps``
     ``(S,)`` counts the steps taken; ``out`` ``(S, 3)`` gets the correlations ``(ncc,
-    intensity, edges)`` at the level ``final``. Per level ``l``: ``iterations[l]`` steps at most, blur
+    intensity, edges)`` at the level ``final``. Per level ``l``: ``iterations[l]`` steps at
+    most, blur
     ``kernels[l, :lengths[l]]``, blur sigma ``sigmas[l]``. Per channel (``_i``: intensity,
     ``_e``: edges; an empty ``px``: a channel without weight): the flat indices ``px`` of its
     weighted pixels, its template values there per level ``tmpl`` ``(levels, n)``, the weights
@@ -301,8 +322,8 @@ def align_stack(images, which, P, steps, run, final, iterations, kernels, length
     estimated (indices into ``(a, b, tx, ty)``)."""
     n = ht * wt
     patch = np.empty((ht, wt), np.float32)
-    c = kernels.shape[1]
-    pad = np.empty((ht + c + 2, wt + c + 2), np.float32)
+    pad = np.empty((ht + 2, wt + 2), np.float32)
+    scratch = np.empty(blur_scratch(ht, wt, kernels.shape[1]), np.float32)
     inten = np.empty((ht, wt), np.float32)
     iu = np.empty((ht, wt), np.float32)
     iv = np.empty((ht, wt), np.float32)
@@ -328,7 +349,7 @@ def align_stack(images, which, P, steps, run, final, iterations, kernels, length
             lim = max_step_px * (1.0 + sigmas[level])
             for _ in range(iterations[level]):
                 sample(image, P[s, 0], P[s, 1], P[s, 2], P[s, 3], patch)
-                _channels(patch, kernel, pad, inten, iu, iv, edges, eu, ev, has_e)
+                _channels(patch, kernel, scratch, pad, inten, iu, iv, edges, eu, ev, has_e)
                 H[:, :] = 0.0
                 g[:] = 0.0
                 used = False
@@ -369,8 +390,8 @@ def align_stack(images, which, P, steps, run, final, iterations, kernels, length
                     break
         level = final
         sample(image, P[s, 0], P[s, 1], P[s, 2], P[s, 3], patch)
-        _channels(patch, kernels[level, :lengths[level]], pad, inten, iu, iv, edges, eu, ev,
-                  False)
+        _channels(patch, kernels[level, :lengths[level]], scratch, pad, inten, iu, iv, edges,
+                  eu, ev, False)
         total = 0.0
         out[s, 0] = 0.0
         for col in range(1, 3):
@@ -397,13 +418,13 @@ def search_patches(image, P, kernel, patches, edges):
     (``(K, 4)``) and blurred by ``kernel`` into ``patches[k]`` (``(K, Ht, Wt)``), and its
     gradients' magnitude into ``edges[k]``."""
     _, ht, wt = patches.shape
-    c = len(kernel)
-    pad = np.empty((ht + c + 2, wt + c + 2), np.float32)
+    pad = np.empty((ht + 2, wt + 2), np.float32)
+    scratch = np.empty(blur_scratch(ht, wt, len(kernel)), np.float32)
     raw = np.empty((ht, wt), np.float32)
     gu = np.empty((ht, wt), np.float32)
     gv = np.empty((ht, wt), np.float32)
     for k in range(len(P)):
         sample(image, P[k, 0], P[k, 1], P[k, 2], P[k, 3], raw)
-        blur(raw, kernel, pad, patches[k])
+        blur(raw, kernel, scratch, patches[k])
         sobel(patches[k], pad, gu, gv)
         magnitude(gu, gv, edges[k])
