@@ -425,7 +425,8 @@ def _png(path: Path, width: int, height: int) -> Path:
 def test_an_image_over_the_pixel_limit_is_refused_before_it_is_decoded(tmp_path, toy):
     """An image of 48 MP (a 47 kB PNG) or 200 MP is a FormatError stating the limit wherever
     LOOP reads images: training and evaluation (``read_image``), ``loop predict`` (a file, a
-    folder), ``loop label``'s image folders, and a dataset's frame declaring such a size
+    folder), ``loop label``'s image folders, the torch dataset (``load_image``), and a
+    dataset's frame declaring such a size
     (108 MP took 6 GB: about 48 bytes a pixel)."""
     import time
 
@@ -449,6 +450,10 @@ def test_an_image_over_the_pixel_limit_is_refused_before_it_is_decoded(tmp_path,
         list(frames_of(folder))
     with pytest.raises(FormatError, match=limit):
         list(VideoSource.of(folder).frames())
+    from loop_core.data.torch_dataset import load_image
+
+    with pytest.raises(FormatError, match=limit):
+        load_image(big)
     assert time.perf_counter() - start < 10.0
     native.write_dataset(toy)
     labels = toy.root / "scenes" / toy.scenes[0].name / "labels.jsonl"

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from typing import Callable, Sequence
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset as TorchDataset
@@ -30,9 +29,12 @@ def load_image(path, width: int | None = None, height: int | None = None) -> tor
     """An image file as a ``(3, H, W)`` float32 RGB tensor in ``[0, 1]``.
 
     :param width, height: the size the labels expect; a different size is an error.
-    :raises FormatError: when the file is missing, unreadable or of the wrong size.
+    :raises FormatError: when the file is missing, unreadable, of the wrong size or over
+        ``MAX_IMAGE_PIXELS`` (``loop_core.data.formats._common``).
     """
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    from loop_core.data.formats._common import read_color_image
+
+    bgr = read_color_image(path)
     if bgr is None:
         raise FormatError(path, None, "image is missing or cannot be decoded",
                           "restore the image or remove its frame from the labels")
