@@ -66,10 +66,12 @@ def out_lock(out: str | os.PathLike, command: str) -> Iterator[Path]:
 
     The lock is ``fcntl.flock`` on ``out/.loop.lock``: the kernel releases it when its holder
     ends, ``kill -9`` included, so a killed run never leaves a folder locked. The file stays
-    (removing it would let two processes lock two different files); it records the holder's pid
-    and command for the message of the one refused. Where ``fcntl`` is missing (Windows) there
-    is no lock."""
+    while the folder holds anything else; it records the holder's pid and command for the
+    message of the one refused. A folder this call created and that is still empty at the end
+    (the command stopped before writing) is removed, lock file included. Where ``fcntl`` is
+    missing (Windows) there is no lock."""
     folder = Path(out)
+    created = not folder.exists()
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / LOCK_NAME
     try:
@@ -77,30 +79,52 @@ def out_lock(out: str | os.PathLike, command: str) -> Iterator[Path]:
     except ImportError:  # pragma: no cover - not POSIX
         yield path
         return
-    try:  # never through a link: the lock file is truncated and written
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o666)
-    except OSError as exc:
-        from loop_core.errors import PathError
-
-        if path.is_symlink():
-            raise PathError(f"{path} is a symbolic link: LOOP writes its lock there; remove it "
-                            f"(rm {path}) or give another out=") from None
-        raise PathError(f"{path}: cannot create LOOP's lock file in out ({exc.strerror}); "
-                        f"give an out= folder you can write") from None
+    fd = _locked(path, folder, fcntl)
     try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = _holder(path)
-            raise FolderBusy(
-                f"out={folder} is in use by {holder} (it holds {path}): wait for it to end, or "
-                f"give this run another out=") from None
         with contextlib.suppress(OSError):  # who holds it, for the message (a full disk: none)
             os.ftruncate(fd, 0)
             os.write(fd, f"{os.getpid()} loop {command}\n".encode())
         yield path
     finally:
+        if created:  # nothing written: the folder goes (the lock file first, still held)
+            with contextlib.suppress(OSError):
+                if [p.name for p in folder.iterdir()] == [LOCK_NAME]:
+                    path.unlink()
+                    folder.rmdir()
         os.close(fd)  # releases the lock
+
+
+def _locked(path: Path, folder: Path, fcntl) -> int:
+    """A descriptor of ``path`` holding its exclusive lock, or :class:`FolderBusy`. A lock
+    won on a file that another holder removed meanwhile (it is no longer ``path``) is taken
+    again on the file now there."""
+    for _ in range(10):
+        folder.mkdir(parents=True, exist_ok=True)  # again: its last holder may have removed it
+        try:  # never through a link: the lock file is truncated and written
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o666)
+        except OSError as exc:
+            from loop_core.errors import PathError
+
+            if path.is_symlink():
+                raise PathError(f"{path} is a symbolic link: LOOP writes its lock there; remove "
+                                f"it (rm {path}) or give another out=") from None
+            raise PathError(f"{path}: cannot create LOOP's lock file in out ({exc.strerror}); "
+                            f"give an out= folder you can write") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise FolderBusy(
+                f"out={folder} is in use by {_holder(path)} (it holds {path}): wait for it to "
+                f"end, or give this run another out=") from None
+        try:
+            if os.stat(path, follow_symlinks=False).st_ino == os.fstat(fd).st_ino:
+                return fd
+        except FileNotFoundError:
+            pass
+        os.close(fd)  # removed by its last holder after we opened it: again
+    raise FolderBusy(f"out={folder}: its lock file {path} keeps changing; give this run "
+                     f"another out=")
 
 
 def _holder(path: Path) -> str:

@@ -101,3 +101,20 @@ def test_label_train_and_compare_refuse_a_folder_another_command_writes(tmp_path
     finally:
         os.kill(holder.pid, signal.SIGKILL)
         holder.wait()
+
+
+def test_a_folder_the_lock_created_and_nothing_else_wrote_is_removed(tmp_path):
+    """A command stopped before writing (a typo in ``video=``) leaves no ``out`` behind; a
+    folder that existed, or that the command wrote into, keeps its lock file."""
+    new = tmp_path / "new" / "out"
+    with out_lock(new, "label"):
+        assert (new / LOCK_NAME).is_file()
+    assert not new.exists() and (tmp_path / "new").is_dir()
+    with out_lock(new, "label"):
+        (new / "dataset.yaml").write_text("x")
+    assert sorted(p.name for p in new.iterdir()) == [LOCK_NAME, "dataset.yaml"]
+    old = tmp_path / "old"
+    old.mkdir()
+    with out_lock(old, "train"):
+        pass
+    assert [p.name for p in old.iterdir()] == [LOCK_NAME]
