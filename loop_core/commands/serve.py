@@ -14,6 +14,12 @@ def build(cfg):
     from loop_core.methods import loop_predictor
     from loop_core.model_io import classes_of
 
+    try:
+        import starlette  # noqa: F401
+        import uvicorn  # noqa: F401
+    except ImportError as err:
+        raise ConfigError(f"loop serve needs Starlette and uvicorn ({err.name} is not installed): "
+                          f"pip install 'loop-core[serve]' (make install has them)") from None
     check_bind(cfg.host, cfg.token)
     for key in ("max_bytes", "max_pixels", "max_waiting", "port"):
         value = cfg.get(key)
