@@ -155,9 +155,15 @@ def run_ultralytics(dataset, train_ds, frames, cpu_s: float, out: Path) -> dict:
     data = out / "data"
     if not (data / "data.yaml").is_file():
         write_yolo(_split_for_ultralytics(train_ds), data)
+    # the same CPU time: a fixed number of epochs (LOOP_TRANSFER_ULTRA_EPOCHS, chosen from a
+    # measured CPU time per epoch: its schedule then ends where its training does), or else
+    # Ultralytics' own wall-clock cap at cpu_s over two cores (which a busy machine shortens)
+    epochs = os.environ.get("LOOP_TRANSFER_ULTRA_EPOCHS")
+    budget = (["--epochs", str(int(epochs))] if epochs else
+              ["--epochs", "300", "--hours", f"{cpu_s / 2 / 3600:.4f}"])
     cost = cached_json(out / "train.json", lambda: run_logged(
         [str(ULTRA_PY), str(ULTRA_SCRIPT), "train", str(data / "data.yaml"), str(out / "yolo"),
-         "--epochs", "300", "--hours", f"{cpu_s / 2 / 3600:.4f}"], out / "train.log"))
+         *budget], out / "train.log"))
     lists = {}
     for name, fr, ds in (("test", frames, dataset), ("val", None, None)):
         if name == "val":

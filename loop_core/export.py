@@ -109,7 +109,8 @@ def pose_path(onnx_path: str | Path) -> Path:
 
 def write_pose_templates(onnx_path: str | Path, state: dict) -> Path:
     """The pose stage's templates beside the ONNX model, as a plain ``.npz`` (no pickle)."""
-    arrays = {"version": np.asarray(state["version"])}
+    arrays = {"version": np.asarray(state["version"]),
+              "off": np.asarray(state.get("off", []), dtype=np.int64)}  # parts passed unrefined
     for c, part in enumerate(state["templates"]):
         if part is None:
             continue
@@ -163,7 +164,8 @@ def read_pose_templates(onnx_path: str | Path, num_classes: int) -> dict | None:
                 if f"{c}/length_px" in data:
                     part["length_px"] = float(data[f"{c}/length_px"])
                 parts.append(part)
-            state = {"version": int(data["version"]), "templates": parts}
+            off = [int(c) for c in data["off"].ravel()] if "off" in names else []
+            state = {"version": int(data["version"]), "templates": parts, "off": off}
     except CheckpointError:
         raise
     except (KeyError, ValueError, TypeError, IndexError, OSError, EOFError, zipfile.BadZipFile) as exc:

@@ -188,6 +188,10 @@ def pose_state_problem(state, num_classes: int) -> str | None:
     if not isinstance(parts, (list, tuple)) or len(parts) != num_classes:
         return (f"hold {type(parts).__name__ if not isinstance(parts, (list, tuple)) else len(parts)}"
                 f" templates, not a list of one per class ({num_classes})")
+    off = state.get("off", [])
+    if not isinstance(off, (list, tuple)) or not all(
+            isinstance(c, int) and not isinstance(c, bool) and 0 <= c < num_classes for c in off):
+        return f"list parts off {off!r}, not class indices under {num_classes}"
     for c, part in enumerate(parts):
         if part is None:
             continue

@@ -92,6 +92,8 @@ class TrainConfig:
         with a gradient scaler; off on the CPU), ``off``, ``bf16`` or ``fp16`` (CUDA only).
     :param grad_clip: clip the gradient norm to this (0: off).
     :param visibility_threshold: instances less visible than this are not targets.
+    :param pose_check: at the end, check the pose stage part by part on the validation frames
+        and switch it off for the parts whose AP it costs (:func:`check_pose_stage`).
     :param augment: :class:`loop_core.augment.AugmentConfig` fields, or ``None`` for none.
     """
 
@@ -116,6 +118,7 @@ class TrainConfig:
     amp: str = "auto"
     grad_clip: float = 10.0
     visibility_threshold: float = 0.5
+    pose_check: bool = True
     augment: dict | None = field(default_factory=dict)
 
     @classmethod
@@ -162,6 +165,8 @@ class TrainConfig:
                 bad(key, "a finite number >= 0")
         if not self.lr > 0:
             bad("lr", "a positive number, e.g. 1e-3")
+        if not isinstance(self.pose_check, bool):
+            bad("pose_check", "true or false")
         if self.batch_size % self.processes:
             bad("batch_size", f"a multiple of train.processes={self.processes} (each process "
                               f"loads an equal share of a batch)")
@@ -463,8 +468,10 @@ def _lr_factor(cfg: TrainConfig, state: TrainState, total_steps: int) -> float:
 
 
 def validate(model, wrapper: LoopWrapper, dataset: Dataset, items, visibility_threshold: float,
-             batch_size: int = 8, rank: int = 0, world: int = 1) -> dict | None:
-    """mAP (and the full result) of the model on frames ``items`` of ``dataset``.
+             batch_size: int = 8, rank: int = 0, world: int = 1, refine: bool = False
+             ) -> dict | None:
+    """mAP (and the full result) of the model on frames ``items`` of ``dataset`` (``refine``:
+    with the wrapper's pose stage; the epochs' validation runs without it).
 
     With ``world`` > 1 (a rank of a process group, every rank calling), each rank predicts every
     ``world``-th frame with rank 0's batch-norm statistics and weights (DDP keeps the weights
@@ -480,7 +487,7 @@ def validate(model, wrapper: LoopWrapper, dataset: Dataset, items, visibility_th
         for buffer in model.buffers():  # each rank's last step updated its own running stats
             dist.broadcast(buffer, 0)
     preds = predict_oriented(model, wrapper, (read_image(dataset.image_path(f)) for f in mine),
-                             batch_size, refine=False)
+                             batch_size, refine=refine)
     if world > 1:
         shares = [None] * world
         dist.all_gather_object(shares, preds)
@@ -872,8 +879,40 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     state = fit(model, wrapper, dataset, cfg, out_dir, meta, seed=seed, resume=resume,
                 progress=progress, log=log, extras=extras, device=device)
     if int(os.environ.get("RANK", "0")) == 0 and not state.capped:  # a capped run is not done
+        check_pose_stage(out_dir, dataset, cfg, log, device=device)
         atomic_write_json(done, asdict(state))
     return state
+
+
+def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
+                     log: Callable[[str], None] = print, device=None) -> dict | None:
+    """The pose stage of ``out_dir/best.ckpt`` checked part by part on the validation frames
+    (:mod:`loop_core.pose.check`): the parts whose validation AP it costs are switched off in the
+    checkpoint (its ``pose`` entry's ``off``), and ``meta["pose_check"]`` records the check.
+    Returns that record; ``None`` without ``train.pose_check``, a pose stage or validation frames."""
+    from loop_core.model_io import load_model, read_checkpoint
+    from loop_core.pose.check import parts_off, report, summary
+
+    best = Path(out_dir) / CHECKPOINT_BEST
+    if not cfg.pose_check or not best.is_file():
+        return None
+    ckpt = read_checkpoint(best)
+    _, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
+    if ckpt.get("pose") is None or not val_items:
+        return None
+    model, wrapper, _ = load_model(best, device=device)
+    if not wrapper.refines_poses:
+        return None
+    wrapper.pose.off = frozenset()  # every part measured
+    results = {refine: validate(model, wrapper, dataset, val_items, cfg.visibility_threshold,
+                                cfg.batch_size, refine=refine) for refine in (True, False)}
+    off = parts_off(results[True], results[False])
+    record = report(results[True], results[False], off, dataset.class_names)
+    ckpt["pose"] = {**ckpt["pose"], "off": off}
+    ckpt["meta"] = {**ckpt["meta"], "pose_check": record}
+    atomic_save_torch(ckpt, best)
+    log(summary(record))
+    return record
 
 
 def learn_pose_stage(dataset: Dataset, wrapper: LoopWrapper, cfg: TrainConfig,

@@ -228,9 +228,12 @@ class PoseRefiner:
     """
 
     def __init__(self, templates: list, symmetry, config: PoseConfig | dict | None = None,
-                 reference: bool = False):
+                 reference: bool = False, off=()):
         self.reference = bool(reference)
         self.templates = list(templates)
+        # parts whose detections pass unrefined: the validation check of `loop train` found the
+        # stage costing them (loop_core.pose.check); their templates are kept
+        self.off = frozenset(int(c) for c in off)
         self.symmetry = [int(s) for s in symmetry]
         if len(self.symmetry) != len(self.templates):
             raise ValueError(f"{len(self.templates)} templates for {len(self.symmetry)} classes")
@@ -305,7 +308,7 @@ class PoseRefiner:
         each end that the search could not rule out also starts from the detection's own pose
         (``own_start``) and its labelled length (``length_start``)."""
         template = self.templates[cls]
-        if template is None:
+        if template is None or cls in self.off:
             return None
         cfg = self.config
         order = self.symmetry[cls]
@@ -444,11 +447,11 @@ class PoseRefiner:
 
     def state(self) -> dict:
         """What a checkpoint stores: plain values and tensors only (``weights_only`` loads it)."""
-        return templates_state(self.templates)
+        return templates_state(self.templates, self.off)
 
     @classmethod
     def from_state(cls, state: dict, symmetry, config=None) -> "PoseRefiner":
-        return cls(templates_from_state(state), symmetry, config)
+        return cls(templates_from_state(state), symmetry, config, off=state.get("off", ()))
 
 
 def _at_length(p0: np.ndarray, template: Template, tolerance: float) -> np.ndarray | None:
@@ -495,8 +498,9 @@ def _oriented_nms(pred: dict, iou_threshold: float) -> dict:
     return {k: v[alive] for k, v in pred.items()}
 
 
-def templates_state(templates: list) -> dict:
-    """Templates as plain values and tensors (a checkpoint's ``pose`` entry)."""
+def templates_state(templates: list, off=()) -> dict:
+    """Templates as plain values and tensors (a checkpoint's ``pose`` entry); ``off``: the parts
+    whose detections pass unrefined (:attr:`PoseRefiner.off`)."""
     import torch
 
     parts = []
@@ -510,7 +514,7 @@ def templates_state(templates: list) -> dict:
                       "w_edges": torch.from_numpy(t.w_edges),
                       "top_w": float(t.top_w), "top_h": float(t.top_h),
                       **({} if t.length_px is None else {"length_px": float(t.length_px)})})
-    return {"version": STATE_VERSION, "templates": parts}
+    return {"version": STATE_VERSION, "templates": parts, "off": sorted(int(c) for c in off)}
 
 
 def templates_from_state(state: dict) -> list:

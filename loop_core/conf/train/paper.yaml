@@ -23,6 +23,8 @@ amp: auto                 # mixed precision: auto (bf16 on a CUDA card that has 
                           # scaler; float32 on the CPU), off, bf16, fp16 (CUDA only). docs/gpu.md
 grad_clip: 10.0
 visibility_threshold: ${oc.select:dataset.visibility_threshold,0.5}  # less visible instances are not targets
+pose_check: true          # at the end, the pose stage checked part by part on the validation frames: off for
+                          # the parts whose validation AP it costs (loop_core.pose.check)
 augment:
   rotate: true            # random turn in [0, 360): every angle bin gets examples
   rotate_prob: 1.0

@@ -1,0 +1,114 @@
+"""loop_core.pose.check and train.check_pose_stage: the pose stage is switched off for the parts
+whose validation AP it costs, those parts' detections then pass unrefined, and the choice
+travels with the checkpoint and its ONNX export."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from test_pose import learnt, part_texture, render  # noqa: E402
+
+from loop_core.pose.check import TOLERANCE, parts_off, report, summary  # noqa: E402
+from loop_core.pose.stage import PoseConfig, PoseRefiner  # noqa: E402
+
+
+def _result(aps, m):
+    return {"per_class": [{"ap": a} for a in aps], "mAP": m, "num_images": 7}
+
+
+def test_a_part_whose_ap_falls_is_off_and_the_rest_stay_on():
+    with_stage = _result([0.90, 0.30, 0.50 - TOLERANCE / 2, None, 0.2], 0.5)
+    without = _result([0.85, 0.45, 0.50, None, None], 0.6)
+    off = parts_off(with_stage, without)
+    assert off == [1]  # 2 fell by less than the tolerance; 3 and 4 have nothing to compare
+    record = report(with_stage, without, off, ["a", "b", "c", "d", "e"])
+    assert record["parts"]["b"] == {"ap_with": 0.3, "ap_without": 0.45, "on": False}
+    assert record["parts"]["d"]["on"] and record["frames"] == 7
+    line = summary(record)
+    assert "on for 4 parts, off for 1" in line and "b AP 0.450 -> 0.300" in line
+    assert "off for" not in summary(report(with_stage, without, [], list("abcde")))
+
+
+@pytest.fixture(scope="module")
+def template():
+    return learnt("print")[1]
+
+
+def test_a_part_that_is_off_passes_unrefined(template):
+    rng = np.random.default_rng(3)
+    true = np.array([160.0, 120.0, 90.0, 36.0, 0.3])
+    image = render(part_texture("print", rng), true, rng)
+    detection = true + [4.0, -3.0, 8.0, 0.0, np.radians(7)]
+    pred = {"obb": detection[None], "cls": np.array([0]), "score": np.array([0.9])}
+    on = PoseRefiner([template], [1], PoseConfig(min_score=0.0)).refine(image, pred)
+    off = PoseRefiner([template], [1], PoseConfig(min_score=0.0), off=[0]).refine(image, pred)
+    assert np.abs(on["obb"][0, :2] - true[:2]).max() < 1.0  # refined
+    assert np.array_equal(off["obb"], pred["obb"]) and np.array_equal(off["score"], pred["score"])
+    state = PoseRefiner([template], [1], off=[0]).state()
+    assert state["off"] == [0] and PoseRefiner.from_state(state, [1]).off == {0}
+
+
+def test_the_off_list_is_checked_and_exported(template, tmp_path):
+    from loop_core.export import read_pose_templates, write_pose_templates
+    from loop_core.model_io import pose_state_problem
+
+    state = PoseRefiner([template, None], [1, 1], off=[1]).state()
+    assert pose_state_problem(state, 2) is None
+    for bad in ([2], [-1], ["0"], "0", [True]):
+        assert "parts off" in pose_state_problem({**state, "off": bad}, 2)
+    onnx = tmp_path / "m.onnx"
+    write_pose_templates(onnx, state)
+    assert read_pose_templates(onnx, 2)["off"] == [1]
+
+
+def test_check_pose_stage_switches_off_what_costs_ap(tmp_path, monkeypatch):
+    """The check on a real checkpoint: the validation runs both ways, the parts it costs are
+    written into best.ckpt (templates kept) with the record, and a reloaded model skips them."""
+    import torch
+
+    from loop_core import train
+    from loop_core.model_io import load_model, read_checkpoint
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
+    from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny
+    from toydata import fcos_tiny_setup, make_toy_dataset, register_fcos_tiny
+
+    register_fcos_tiny("fcos_tiny_check")
+    toy = make_toy_dataset(tmp_path / "toy")
+    codec, wrapper, meta = fcos_tiny_setup(toy, "fcos_tiny_check", 30.0)
+    cfg = train.TrainConfig(epochs=1, batch_size=2, val_fraction=0.5, val_max_frames=2)
+    pose = train.learn_pose_stage(toy, wrapper, cfg, log=lambda *_: None)
+    assert pose is not None
+    torch.manual_seed(0)
+    model = build_fcos_tiny(codec.num_expanded, CONFIG)
+    out = tmp_path / "model"
+    train.fit(model, wrapper, toy, cfg, out, meta, progress=False, log=lambda *_: None,
+              extras={"pose": pose})
+    # the validation, told apart: with the stage class 1 loses AP, class 0 gains
+    calls = []
+
+    def fake_validate(model, wrapper, dataset, items, vis, batch, refine=False, **_):
+        calls.append((refine, len(items)))
+        aps = [0.6, 0.2] if refine else [0.5, 0.4]
+        return {"per_class": [{"ap": a} for a in aps], "mAP": float(np.mean(aps)),
+                "num_images": len(items)}
+
+    monkeypatch.setattr(train, "validate", fake_validate)
+    said = []
+    record = train.check_pose_stage(out, toy, cfg, log=said.append)
+    assert sorted(calls) == [(False, 2), (True, 2)]
+    assert [p["on"] for p in record["parts"].values()] == [True, False]
+    assert "off for 1" in said[0]
+    ckpt = read_checkpoint(out / "best.ckpt")
+    assert ckpt["pose"]["off"] == [1] and ckpt["meta"]["pose_check"] == record
+    assert sum(t is not None for t in ckpt["pose"]["templates"]) == sum(
+        t is not None for t in pose["templates"])  # templates kept
+    _, reloaded, _ = load_model(out / "best.ckpt")
+    assert reloaded.pose.off == {1}
+    assert train.check_pose_stage(out, toy, train.TrainConfig(pose_check=False)) is None
