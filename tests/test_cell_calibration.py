@@ -166,6 +166,9 @@ def test_loop_calibrate_writes_the_file_predict_reads(cell, camera, compose, tmp
     pose = instances[0]["table"]
     assert set(pose) == {"x_mm", "y_mm", "heading_deg", "length_mm", "width_mm"}
     assert abs(pose["x_mm"] - 100.0) < 0.5 and abs(pose["y_mm"] - 50.0) < 0.5
+    add_table_poses(instances, np.array([[*centre[0], 40.0, 20.0, 0.0]]), loaded, "f.jpg",
+                    (480, 640, 3), (np.eye(3), np.zeros(3)))
+    assert set(instances[0]["robot"]) == {"x_m", "y_m", "z_m", "yaw_deg"}
     with pytest.raises(CalibrationError, match="f.jpg: 320x240 pixels, the calibration's camera 640x480"):
         add_table_poses(instances, np.zeros((1, 5)), loaded, "f.jpg", (240, 320, 3))
     predict_cfg = compose("predict", ["checkpoint=x.ckpt", "images=x", "out=y",
@@ -197,3 +200,60 @@ def test_the_servo_cells_parts_in_mm_against_their_ground_truth(tmp_path, camera
     assert np.hypot(*(got[:, :2] - truth[:, :2]).T).max() < 0.5
     heading = (got[:, 2] - np.degrees(truth[:, 2]) + 180) % 360 - 180
     assert np.abs(heading).max() < 0.3
+
+
+def _handeye_yaml(path, R, t, on_hand=False):
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    path.write_text(f"eye_on_hand: {str(on_hand).lower()}\nrobot_base_frame: base_link\n"
+                    f"tracking_base_frame: camera_color_optical_frame\ntransformation:\n"
+                    f"  qw: {w}\n  qx: {x}\n  qy: {y}\n  qz: {z}\n"
+                    f"  x: {t[0]}\n  y: {t[1]}\n  z: {t[2]}\n")
+    return path
+
+
+def test_the_cameras_pose_over_the_table_and_poses_in_the_robots_base_frame(cell, camera, tmp_path):
+    """The camera's pose from the board on the table against the generator's camera, and a
+    part's pose in the robot's base frame through an easy_handeye file against the composed
+    truth (within 0.5 mm and 0.3 deg)."""
+    from loop_core.cell.calibration import read_handeye
+
+    _, _, table_cam, calib = cell
+    R_true = table_cam.rotation().T  # camera.py: the camera's axes are R's columns in the table
+    t_true = -R_true @ np.array([table_cam.x_mm, table_cam.y_mm, -table_cam.height_mm])
+    R, t = calib.camera_from_table
+    assert np.degrees(np.arccos(np.clip((np.trace(R.T @ R_true) - 1) / 2, -1, 1))) < 0.1
+    assert np.abs(t - t_true).max() < 1.0
+    # a camera 0.9 m over the robot's base, looking down, turned 30 deg about the vertical
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    R_bc = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([1.0, -1.0, -1.0])
+    t_bc = np.array([0.45, -0.10, 0.90])
+    R_he, t_he = read_handeye(_handeye_yaml(tmp_path / "he.yaml", R_bc, t_bc))
+    assert np.allclose(R_he, R_bc, atol=1e-9) and np.allclose(t_he, t_bc)
+    x, y, psi = 100.0, 50.0, np.radians(40.0)
+    centre = distort(project(table_cam.plane_to_image(0.0), np.array([[x, y]])), camera, K1)[0]
+    obb = np.array([[*centre, 60.0, 20.0, (psi - table_cam.yaw) % (2 * np.pi)]])
+    got = calib.robot_poses(obb, (R_he, t_he))[0]
+    truth = R_bc @ ((R_true @ [x, y, 0.0] + t_true) / 1000.0) + t_bc
+    assert np.abs(got[:3] - truth).max() < 0.0005
+    d = R_bc @ R_true @ [np.cos(psi), np.sin(psi), 0.0]
+    assert abs((got[3] - np.degrees(np.arctan2(d[1], d[0])) + 180) % 360 - 180) < 0.3
+    calib.save(tmp_path / "c.yaml")
+    again = Calibration.load(tmp_path / "c.yaml")
+    assert np.allclose(again.camera_from_table[0], R) and np.allclose(again.camera_from_table[1], t)
+
+
+def test_a_camera_on_the_hand_and_bad_handeye_files_are_refused(tmp_path):
+    from loop_core.cell.calibration import read_handeye
+
+    with pytest.raises(CalibrationError, match="eye_on_hand is true"):
+        read_handeye(_handeye_yaml(tmp_path / "hand.yaml", np.eye(3), [0, 0, 0], on_hand=True))
+    (tmp_path / "q.yaml").write_text("transformation: {qw: 2, qx: 0, qy: 0, qz: 0, x: 0, y: 0, z: 0}\n")
+    with pytest.raises(CalibrationError, match="norm 2.0000, not 1"):
+        read_handeye(tmp_path / "q.yaml")
+    (tmp_path / "k.yaml").write_text("transformation: {qw: 1}\n")
+    with pytest.raises(CalibrationError, match="not an easy_handeye calibration"):
+        read_handeye(tmp_path / "k.yaml")
+    with pytest.raises(CalibrationError, match="no such file"):
+        read_handeye(tmp_path / "none.yaml")

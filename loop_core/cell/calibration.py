@@ -111,6 +111,9 @@ class Calibration:
     :param rms_px: RMS reprojection error of the intrinsics over the board views (pixels).
     :param table_rms_mm: RMS error of the table homography at the board's corners (mm).
     :param board: the board. :param views: how many views the intrinsics come from.
+    :param camera_from_table: ``(R, t)``: a table point ``(x_mm, y_mm, 0)`` is ``R @ p + t`` (mm)
+        in the camera's optical frame (OpenCV's: ``x`` right, ``y`` down, ``z`` along the view),
+        from the board on the table (``cv2.solvePnP``); ``None`` in a file without it.
     """
 
     K: np.ndarray
@@ -121,6 +124,7 @@ class Calibration:
     table_rms_mm: float
     board: Board
     views: int
+    camera_from_table: tuple | None = None  # (R (3, 3), t (3,) mm): table point -> camera frame
 
     # -- pixels -> millimetres ------------------------------------------------------------
 
@@ -166,6 +170,24 @@ class Calibration:
         m = self.to_table(c)
         return float(0.5 * (np.linalg.norm(m[1] - m[0]) + np.linalg.norm(m[2] - m[0])))
 
+    def robot_poses(self, obbs: np.ndarray, base_from_camera: tuple) -> np.ndarray:
+        """OBBs ``(N, 5)`` -> ``(N, 4)`` poses in the robot's base frame: ``(x_m, y_m, z_m,
+        yaw_deg)``, the part's centre on the table plane and its heading turned into the base
+        frame (the angle of the heading's direction projected onto the base's ``xy`` plane, from
+        ``x`` towards ``y``). ``base_from_camera`` is ``(R, t_m)`` (:func:`read_handeye`)."""
+        if self.camera_from_table is None:
+            raise CalibrationError("this calibration has no camera pose over the table (a file "
+                                   "of an older loop calibrate): calibrate again")
+        R_ct, t_ct = (np.asarray(a, np.float64) for a in self.camera_from_table)
+        R_bc, t_bc = (np.asarray(a, np.float64) for a in base_from_camera)
+        poses = self.poses(obbs)
+        h = np.radians(poses[:, 2])
+        p = np.column_stack([poses[:, :2], np.zeros(len(poses))])
+        centre = (p @ R_ct.T + t_ct) / 1000.0 @ R_bc.T + t_bc
+        d = np.column_stack([np.cos(h), np.sin(h), np.zeros(len(h))]) @ R_ct.T @ R_bc.T
+        yaw = np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 360.0
+        return np.column_stack([centre, yaw])
+
     # -- file -------------------------------------------------------------------------------
 
     def as_dict(self) -> dict:
@@ -176,7 +198,10 @@ class Calibration:
                 "mm_per_px": self.mm_per_px(),
                 "board": {"cols": int(self.board.cols), "rows": int(self.board.rows),
                           "square_mm": float(self.board.square_mm)},
-                "views": int(self.views)}
+                "views": int(self.views),
+                **({} if self.camera_from_table is None else {"camera_from_table": {
+                    "R": np.asarray(self.camera_from_table[0]).tolist(),
+                    "t_mm": np.asarray(self.camera_from_table[1]).ravel().tolist()}})}
 
     def save(self, path: str | Path) -> None:
         """Write the YAML file atomically."""
@@ -215,8 +240,11 @@ class Calibration:
             size = tuple(int(v) for v in data["image_size"])
             b = data["board"]
             board = Board(int(b["cols"]), int(b["rows"]), float(b["square_mm"]))
+            pose = data.get("camera_from_table")
+            pose = None if pose is None else (np.array(pose["R"], np.float64).reshape(3, 3),
+                                              np.array(pose["t_mm"], np.float64).reshape(3))
             out = cls(K, dist, (size[0], size[1]), H, float(data["rms_px"]),
-                      float(data["table_rms_mm"]), board, int(data["views"]))
+                      float(data["table_rms_mm"]), board, int(data["views"]), pose)
         except (TypeError, KeyError, ValueError, IndexError) as err:
             raise CalibrationError(f"{path}: not a calibration file (bad or missing "
                                    f"{err}); {fix}") from None
@@ -347,4 +375,48 @@ def calibrate(images: str | Path, table_image: str | Path, board: Board,
                                f"not found; lay the whole board flat on the table in view")
     grid = board_grid(corners, board, image)
     H, table_rms = table_homography(grid, board, K, dist.ravel())
-    return Calibration(K, dist.ravel(), size, H, float(rms), table_rms, board, len(found))
+    rows, cols = grid.shape[:2]
+    obj = np.stack(np.meshgrid(np.arange(cols), np.arange(rows)), axis=-1).reshape(-1, 2) \
+        * float(board.square_mm)
+    ok, rvec, tvec = cv2.solvePnP(np.c_[obj, np.zeros(len(obj))].astype(np.float64),
+                                  grid.reshape(-1, 1, 2).astype(np.float64), K, dist)
+    pose = (cv2.Rodrigues(rvec)[0], tvec.ravel()) if ok else None
+    return Calibration(K, dist.ravel(), size, H, float(rms), table_rms, board, len(found), pose)
+
+
+def read_handeye(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(R, t_m)`` of a camera-to-robot calibration as easy_handeye writes it (a YAML file with
+    ``eye_on_hand: false`` and ``transformation: {qw, qx, qy, qz, x, y, z}``: the camera's optical
+    frame in the robot's base frame, metres): a camera point ``p`` is ``R @ p + t`` in the base
+    frame. A camera on the robot's hand (``eye_on_hand: true``) needs the hand's pose at each
+    image and is refused."""
+    import yaml
+
+    path = Path(path)
+    fix = "give the YAML file easy_handeye saved for a camera fixed over the cell"
+    try:
+        data = yaml.safe_load(path.read_text())
+        if data.get("eye_on_hand"):
+            raise CalibrationError(f"{path}: eye_on_hand is true: a camera on the robot's hand "
+                                   f"moves with it, so its parts' base-frame poses need the "
+                                   f"hand's pose at each image; LOOP takes a fixed camera "
+                                   f"(eye_on_hand: false)")
+        t = data["transformation"]
+        q = np.array([float(t[k]) for k in ("qw", "qx", "qy", "qz")])
+        xyz = np.array([float(t[k]) for k in ("x", "y", "z")])
+    except CalibrationError:
+        raise
+    except FileNotFoundError:
+        raise CalibrationError(f"handeye={path}: no such file; {fix}") from None
+    except (OSError, AttributeError, KeyError, TypeError, ValueError, yaml.YAMLError) as err:
+        raise CalibrationError(f"{path}: not an easy_handeye calibration ({type(err).__name__}: "
+                               f"{err}); {fix}") from None
+    norm = float(np.linalg.norm(q))
+    if not (np.isfinite(q).all() and np.isfinite(xyz).all() and abs(norm - 1.0) < 1e-3):
+        raise CalibrationError(f"{path}: its rotation quaternion has norm {norm:.4f}, not 1 (or a "
+                               f"value is not finite); {fix}")
+    w, x, y, z = q / norm
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return R, xyz

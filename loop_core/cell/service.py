@@ -83,9 +83,9 @@ class PoseService:
 
     def __init__(self, predictor, names: list[str], threshold: float, calibration=None,
                  max_bytes: int = MAX_BYTES, max_pixels: int = MAX_PIXELS, max_waiting: int = 8,
-                 model: str = ""):
+                 model: str = "", handeye=None):
         self.predictor, self.names, self.threshold = predictor, list(names), float(threshold)
-        self.calibration, self.model = calibration, model
+        self.calibration, self.model, self.handeye = calibration, model, handeye
         self.max_bytes, self.max_pixels, self.max_waiting = int(max_bytes), int(max_pixels), int(max_waiting)
         self.lock = threading.Lock()
         self.metrics = Metrics()
@@ -126,7 +126,7 @@ class PoseService:
             self.metrics.images += 1
         keep = pred["score"] >= self.threshold
         record = frame_record(name, image.shape, pred["obb"][keep], pred["cls"][keep],
-                              pred["score"][keep], self.names, self.calibration)
+                              pred["score"][keep], self.names, self.calibration, self.handeye)
         record["ms"] = round(ms, 2)
         return record
 

@@ -143,21 +143,42 @@ def refine_only_output(predictor, threshold: float) -> None:
         refiner.config = replace(refiner.config, min_score=float(threshold))
 
 
-def frame_record(name: str, shape, obb, cls, score, names: list[str], calib=None) -> dict:
+def frame_record(name: str, shape, obb, cls, score, names: list[str], calib=None,
+                 handeye=None) -> dict:
     """One image's line of ``predictions.jsonl`` (and ``loop serve``'s answer): ``{"image",
     "width", "height", "instances": [{"class", "obb", "score"[, "table"]}]}``; ``obb`` ``(N, 5)``
     pixels (DESIGN.md), ``"table"`` with a calibration (:func:`add_table_poses`)."""
     instances = [{"class": names[c], "obb": [float(v) for v in o], "score": round(float(s), 5)}
                  for o, c, s in zip(obb, [int(c) for c in cls], score)]
     if calib is not None:
-        add_table_poses(instances, obb, calib, name, shape)
+        add_table_poses(instances, obb, calib, name, shape, handeye)
     return {"image": name, "width": int(shape[1]), "height": int(shape[0]), "instances": instances}
+
+
+def robot_frame(cfg, calib):
+    """``(R, t_m)`` of ``cfg.handeye`` (easy_handeye's YAML), or ``None``; it needs a
+    calibration (:class:`~loop_core.errors.ConfigError` otherwise)."""
+    from loop_core.errors import ConfigError
+
+    if not cfg.get("handeye"):
+        return None
+    if calib is None:
+        raise ConfigError(f"handeye={cfg.handeye} needs calibration=... too (the camera's pose "
+                          f"over the table comes from loop calibrate)")
+    from loop_core.cell.calibration import read_handeye
+
+    handeye = read_handeye(cfg.handeye)
+    print(f"poses in the robot's base frame too ({cfg.handeye})")
+    return handeye
 
 
 TABLE_KEYS = ("x_mm", "y_mm", "heading_deg", "length_mm", "width_mm")
 
 
-def add_table_poses(instances: list[dict], obb, calib, name: str, shape) -> None:
+ROBOT_KEYS = ("x_m", "y_m", "z_m", "yaw_deg")
+
+
+def add_table_poses(instances: list[dict], obb, calib, name: str, shape, handeye=None) -> None:
     """Give each instance its pose on the table (``"table": {x_mm, y_mm, heading_deg, length_mm,
     width_mm}``, :meth:`loop_core.cell.calibration.Calibration.poses`); an image of another size
     than the calibration's is refused, naming both."""
@@ -169,6 +190,10 @@ def add_table_poses(instances: list[dict], obb, calib, name: str, shape) -> None
                                f"that took these images at this resolution (loop calibrate)")
     for inst, pose in zip(instances, calib.poses(obb)):
         inst["table"] = {k: round(float(v), 3) for k, v in zip(TABLE_KEYS, pose)}
+    if handeye is not None:  # the robot's base frame too (easy_handeye's camera pose)
+        for inst, pose in zip(instances, calib.robot_poses(obb, handeye)):
+            inst["robot"] = {k: round(float(v), 6 if k != "yaw_deg" else 3)
+                             for k, v in zip(ROBOT_KEYS, pose)}
 
 
 def main(cfg) -> int:
@@ -203,6 +228,7 @@ def main(cfg) -> int:
         calib = Calibration.load(cfg.calibration)
         print(f"poses in table millimetres too ({cfg.calibration}: "
               f"{calib.mm_per_px():.3f} mm per pixel at the image centre)")
+    handeye = robot_frame(cfg, calib)
     out = Path(cfg.out)
     stream = frames_of(cfg.images)
     tally = Tally(names, threshold)
@@ -215,7 +241,7 @@ def main(cfg) -> int:
                 obb, cls, score = pred["obb"][keep], pred["cls"][keep], pred["score"][keep]
                 tally.add(pred["cls"], pred["score"], keep)
                 fh.write(json.dumps(frame_record(name, image.shape, obb, cls, score, names,
-                                                 calib)) + "\n")
+                                                 calib, handeye)) + "\n")
                 if cfg.render:
                     canvas = draw_obbs(image.copy(), obb, cls, names, score)
                     ok, buf = cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 90])

@@ -32,11 +32,15 @@ def build(cfg):
         from loop_core.cell.calibration import Calibration
 
         calib = Calibration.load(cfg.calibration)
+    from loop_core.commands.predict import robot_frame
+
+    handeye = robot_frame(cfg, calib)
     predictor, meta = loop_predictor(cfg.checkpoint, batch_size=1)
     threshold, _ = resolve_threshold(cfg.score_threshold, meta)
     refine_only_output(predictor, threshold)
     service = PoseService(predictor, [c.name for c in classes_of(meta)], threshold, calib,
-                          cfg.max_bytes, cfg.max_pixels, cfg.max_waiting, model=str(cfg.checkpoint))
+                          cfg.max_bytes, cfg.max_pixels, cfg.max_waiting, model=str(cfg.checkpoint),
+                          handeye=handeye)
     from loop_core.model_health import warning
 
     service.weak = warning(meta)  # printed by main, in /health

@@ -9,6 +9,7 @@ out: ???                  # predictions.jsonl, summary.json + rendered/ images
 score_threshold: auto     # predictions below this are neither written nor drawn. auto: the threshold
                           # that maximised the F-score on the validation frames when the checkpoint
                           # was written (stored in it by `loop train`); 0 for older checkpoints
+handeye: null             # easy_handeye's YAML of the fixed camera (with calibration=): poses in the robot's base frame too
 calibration: null         # a file of `loop calibrate`: each part's pose on the table too (mm, degrees)
 render: true              # draw OBB, heading arrow, name and score on each image
 list_images: true         # print each image's count of parts

@@ -6,6 +6,7 @@ defaults:
   - _self_
 
 checkpoint: ???           # a checkpoint written by `loop train`
+handeye: null             # easy_handeye's YAML of the fixed camera (with calibration=): poses in the robot's base frame too
 calibration: null         # a file of `loop calibrate`: each part's table pose in mm too
 source: null              # camera index (0), video file, image folder or rtsp://...: the live page's frames
 fps: 15                   # the rate a file or folder source is read at (a camera sets its own)
