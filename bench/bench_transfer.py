@@ -8,7 +8,9 @@ head/tail). The steps, each resumable (a rerun skips what is on disk under ``run
 1. ``loop train dataset.root=data/rokey codec.angle_step=STEP`` as a user runs it (its defaults,
    or the options of ``LOOP_TRANSFER_TRAIN``), for each step of ``LOOP_TRANSFER_STEPS``
    (default ``10``; e.g. ``10,30``: the coarser bins give each class x bin more examples);
-2. the model on the test shoot with the pose stage and without it (``wrapper.pose.enabled=false``):
+2. the model on the test shoot with the pose stage as ``loop train`` checked it (the parts whose
+   validation AP it cost switched off), with it on every part, and without it
+   (``wrapper.pose.enabled=false``):
    mAP at IoU 0.5 over every prediction; P, R, F, mean IoU and median centre error of the true
    positives at the checkpoint's own threshold (what ``loop predict`` keeps); ms per image;
 3. Ultralytics YOLO11n-OBB from scratch on the same training frames (the same validation frames
@@ -101,11 +103,26 @@ def score_at(dataset, frames, preds, threshold: float) -> dict:
     return score(dataset, frames, preds, score_threshold=threshold)
 
 
-def eval_loop(dataset, frames, checkpoint: Path, pose: bool) -> tuple[dict, list]:
+def ensure_pose_check(out: Path, train_ds) -> None:
+    """The end of ``loop train`` for a model trained before it checked its pose stage
+    (:func:`loop_core.train.check_pose_stage`, on the run's own validation frames)."""
+    from loop_core.model_io import read_checkpoint
+    from loop_core.train import TrainConfig, check_pose_stage
+
+    meta = read_checkpoint(out / "best.ckpt")["meta"]
+    if "pose_check" not in meta and "schedule" in meta:
+        check_pose_stage(out, train_ds, TrainConfig(val_max_frames=meta["schedule"]["val_frames"]))
+
+
+def eval_loop(dataset, frames, checkpoint: Path, pose) -> tuple[dict, list]:
+    """The model's predictions on ``frames``: with its pose stage (``True``: as checked, the parts
+    it costs off; ``"all"``: on every part), or without (``False``)."""
     from loop_core.methods import loop_predictor, predict_frames
 
     over = None if pose else {"pose": {"enabled": False}}
     predictor, meta = loop_predictor(checkpoint, wrapper_overrides=over)
+    if pose == "all" and predictor.pose_refiner is not None:
+        predictor.pose_refiner.off = frozenset()
     started = time.perf_counter()
     preds = predict_frames(predictor, dataset, frames)
     ms = 1000 * (time.perf_counter() - started) / max(1, len(frames))
@@ -219,8 +236,9 @@ if (DATA / "dataset.yaml").is_file():
                             f"{name}.epochs": cost["epochs"], f"{name}.train_cpu_s": cost["cpu_s"],
                             f"{name}.train_wall_s": cost["wall_s"],
                             f"{name}.best_val_mAP": round(cost["best_val_mAP"], 4)})
-            for pose in (True, False):
-                label = name if pose else f"{name}_no_pose"
+            ensure_pose_check(loop_out, train_ds)
+            for pose, label in ((True, name), ("all", f"{name}_all_parts"),
+                                (False, f"{name}_no_pose")):
                 info, preds = eval_loop(dataset, frames, loop_out / "best.ckpt", pose)
                 figures.update(figures_of(score_at(dataset, frames, preds, info["threshold"]),
                                           label))
