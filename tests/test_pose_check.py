@@ -22,17 +22,22 @@ def _result(aps, m):
     return {"per_class": [{"ap": a} for a in aps], "mAP": m, "num_images": 7}
 
 
-def test_a_part_whose_ap_falls_is_off_and_the_rest_stay_on():
-    with_stage = _result([0.90, 0.30, 0.50 - TOLERANCE / 2, None, 0.2], 0.5)
-    without = _result([0.85, 0.45, 0.50, None, None], 0.6)
+def test_a_part_whose_usable_ap_falls_is_off_and_the_rest_stay_on():
+    with_stage = _result([0.90, 0.30, 0.50 - TOLERANCE / 2, None, 0.2, 0.80], 0.5)
+    without = _result([0.85, 0.45, 0.50, None, None, 0.90], 0.6)
+    # part 5 loses AP with the stage, but the stage turns its flipped headings round
+    without["pose"] = {"per_class": [{"flip_rate": 0.0}] * 5 + [{"flip_rate": 0.3}]}
+    with_stage["pose"] = {"per_class": [{"flip_rate": 0.0}] * 5 + [{"flip_rate": 0.0}]}
     off = parts_off(with_stage, without)
     assert off == [1]  # 2 fell by less than the tolerance; 3 and 4 have nothing to compare
-    record = report(with_stage, without, off, ["a", "b", "c", "d", "e"])
-    assert record["parts"]["b"] == {"ap_with": 0.3, "ap_without": 0.45, "on": False}
-    assert record["parts"]["d"]["on"] and record["frames"] == 7
+    record = report(with_stage, without, off, ["a", "b", "c", "d", "e", "f"])
+    assert record["parts"]["b"] == {"ap_with": 0.3, "ap_without": 0.45, "usable_ap_with": 0.3,
+                                    "usable_ap_without": 0.45, "on": False}
+    assert record["parts"]["f"]["usable_ap_without"] == pytest.approx(0.63)
+    assert record["parts"]["d"]["on"] and record["parts"]["f"]["on"] and record["frames"] == 7
     line = summary(record)
-    assert "on for 4 parts, off for 1" in line and "b AP 0.450 -> 0.300" in line
-    assert "off for" not in summary(report(with_stage, without, [], list("abcde")))
+    assert "on for 5 parts, off for 1" in line and "b 0.450 -> 0.300" in line
+    assert "off for" not in summary(report(with_stage, without, [], list("abcdef")))
 
 
 @pytest.fixture(scope="module")
