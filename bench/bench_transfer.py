@@ -201,7 +201,9 @@ def run_ultralytics(dataset, train_ds, frames, cpu_s: float, out: Path) -> dict:
     ds, fr, pred = lists["test"]
     ms = json.loads((out / "test_pred.cost.json").read_text())["ms_per_image"]
     figures = figures_of(score_at(ds, fr, pred, best["score_threshold"]), "yolo11n_obb")
-    figures.update({"yolo11n_obb.threshold": best["score_threshold"],
+    figures.update({"yolo11n_obb.budget": f"{epochs} epochs" if epochs else
+                    f"Ultralytics time={cpu_s / 2 / 3600:.4f} h",
+                    "yolo11n_obb.threshold": best["score_threshold"],
                     "yolo11n_obb.train_cpu_s": cost["cpu_s"],
                     "yolo11n_obb.train_wall_s": cost["wall_s"],
                     "yolo11n_obb.ms_per_image": ms})
