@@ -12,6 +12,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from procs import alive, children  # noqa: E402
+
 from toydata import make_toy_dataset  # noqa: E402
 
 BIN = Path(sys.executable).parent
@@ -218,27 +220,6 @@ def test_validation_split_over_ranks_scores_as_one_process(tmp_path):
     assert json.loads(out.read_text())["mAP"] == pytest.approx(alone["mAP"], abs=1e-12)
 
 
-def _children(pid: int) -> list[int]:
-    kids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid and fields[0] != "Z":
-                kids.append(int(entry.name))
-    return kids
-
-
-def _alive(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
-
-
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux)")
 def test_train_ranks_die_with_a_killed_parent(tmp_path):
     """``loop train train.processes=2`` killed by ``kill -9``: its ranks end with it (issue 38,
@@ -262,19 +243,19 @@ def test_train_ranks_die_with_a_killed_parent(tmp_path):
     try:
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline and parent.poll() is None:
-            kids = _children(parent.pid)  # the two ranks (and multiprocessing's resource tracker)
+            kids = children(parent.pid)  # the two ranks (and multiprocessing's resource tracker)
             if len(kids) >= 2 and (out / "history.json").is_file():  # the ranks are training
                 break
             time.sleep(0.2)
         assert parent.poll() is None and (out / "history.json").is_file(), kids
-        kids = _children(parent.pid)
+        kids = children(parent.pid)
         assert len(kids) >= 2, kids
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait()
         deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and any(_alive(p) for p in kids):
+        while time.monotonic() < deadline and any(alive(p) for p in kids):
             time.sleep(0.2)
-        left = [p for p in kids if _alive(p)]
+        left = [p for p in kids if alive(p)]
         assert not left, f"training ranks outlived their killed parent: {left}"
         history = (out / "history.json").read_bytes()
         time.sleep(2)
@@ -284,7 +265,7 @@ def test_train_ranks_die_with_a_killed_parent(tmp_path):
         if parent.poll() is None:
             parent.kill()
         for p in kids:
-            if _alive(p):
+            if alive(p):
                 os.kill(p, signal.SIGKILL)
 
 

@@ -17,6 +17,10 @@ import pytest
 
 cv2 = pytest.importorskip("cv2")
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from procs import alive, children  # noqa: E402
+
 from loop_core import io as loop_io  # noqa: E402
 from loop_core.data.errors import FormatError  # noqa: E402
 from loop_core.data.formats import native  # noqa: E402
@@ -199,28 +203,6 @@ def test_resumed_summary_keeps_the_skipped_videos(tmp_path, clip):
     assert summary["labelled_this_run"] == ["v2"]
 
 
-def _children(pid: int) -> list[int]:
-    kids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            fields = stat.rsplit(")", 1)[1].split()
-            if int(fields[1]) == pid and fields[0] != "Z":
-                kids.append(int(entry.name))
-    return kids
-
-
-def _alive(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
-
-
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux)")
 def test_pool_workers_die_with_a_killed_parent(tmp_path, big_clip):
     long_clip = big_clip * 60  # 240 frames a video: far longer than the 3 s the test waits
@@ -237,7 +219,7 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path, big_clip):
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             # the pool's workers (the resource tracker is a child too, so wait for 3)
-            workers = _children(parent.pid)
+            workers = children(parent.pid)
             if len(workers) >= 3 and any((tmp_path / "out" / "scenes").glob("*/images/*.jpg")):
                 break
             time.sleep(0.2)
@@ -245,15 +227,15 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path, big_clip):
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait()
         deadline = time.monotonic() + 3
-        while time.monotonic() < deadline and any(_alive(p) for p in workers):
+        while time.monotonic() < deadline and any(alive(p) for p in workers):
             time.sleep(0.2)
-        left = [p for p in workers if _alive(p)]
+        left = [p for p in workers if alive(p)]
         assert not left, f"workers outlived their killed parent: {left}"
     finally:
         if parent.poll() is None:
             parent.kill()
         for p in workers:
-            if _alive(p):
+            if alive(p):
                 os.kill(p, signal.SIGKILL)
 
 
