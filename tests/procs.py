@@ -31,3 +31,23 @@ def alive(pid: int) -> bool:
         return _state_and_parent(Path(f"/proc/{pid}/stat").read_text())[0] != "Z"
     except OSError:
         return False
+
+
+def wait_gone(pids: list[int], seconds: float) -> list[int]:
+    """Wait up to ``seconds`` for ``pids`` to end; those still alive then."""
+    import time
+
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and any(alive(p) for p in pids):
+        time.sleep(0.2)
+    return [p for p in pids if alive(p)]
+
+
+def kill_all(pids: list[int]) -> None:
+    """SIGKILL every one of ``pids`` still alive (a test's clean-up)."""
+    import os
+    import signal
+
+    for p in pids:
+        if alive(p):
+            os.kill(p, signal.SIGKILL)

@@ -12,7 +12,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from procs import alive, children  # noqa: E402
+from procs import children, kill_all, wait_gone  # noqa: E402
 
 from toydata import make_toy_dataset  # noqa: E402
 
@@ -220,6 +220,14 @@ def test_validation_split_over_ranks_scores_as_one_process(tmp_path):
     assert json.loads(out.read_text())["mAP"] == pytest.approx(alone["mAP"], abs=1e-12)
 
 
+def _two_rank_train(tmp_path, out, epochs: int) -> list[str]:
+    """``loop train`` of the toy data in ``tmp_path / "toy"`` in two processes, seconds a step."""
+    return [str(BIN / "loop"), "train", f"dataset.root={tmp_path / 'toy'}", "detector=yolov3_tiny",
+            "detector.input_size=128", "train=smoke", f"train.epochs={epochs}",
+            "train.batch_size=2", "train.processes=2", f"out={out}", "codec.angle_step=30",
+            "progress=false", f"runs_dir={tmp_path / 'runs'}"]
+
+
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux)")
 def test_train_ranks_die_with_a_killed_parent(tmp_path):
     """``loop train train.processes=2`` killed by ``kill -9``: its ranks end with it (issue 38,
@@ -232,10 +240,7 @@ def test_train_ranks_die_with_a_killed_parent(tmp_path):
     make_toy_dataset(tmp_path / "toy", scenes=3, frames=8)
     out = tmp_path / "out"
     parent = subprocess.Popen(
-        [str(BIN / "loop"), "train", f"dataset.root={tmp_path / 'toy'}", "detector=yolov3_tiny",
-         "detector.input_size=128", "train=smoke", "train.epochs=500", "train.batch_size=2",
-         "train.processes=2", f"out={out}", "codec.angle_step=30", "progress=false",
-         f"runs_dir={tmp_path / 'runs'}"],
+        _two_rank_train(tmp_path, out, epochs=500),
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         env={**os.environ, "OMP_NUM_THREADS": "1"},
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
@@ -252,10 +257,7 @@ def test_train_ranks_die_with_a_killed_parent(tmp_path):
         assert len(kids) >= 2, kids
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait()
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and any(alive(p) for p in kids):
-            time.sleep(0.2)
-        left = [p for p in kids if alive(p)]
+        left = wait_gone(kids, 5)
         assert not left, f"training ranks outlived their killed parent: {left}"
         history = (out / "history.json").read_bytes()
         time.sleep(2)
@@ -264,9 +266,7 @@ def test_train_ranks_die_with_a_killed_parent(tmp_path):
     finally:
         if parent.poll() is None:
             parent.kill()
-        for p in kids:
-            if alive(p):
-                os.kill(p, signal.SIGKILL)
+        kill_all(kids)
 
 
 def _limited_train(tmp_path, limit: int) -> tuple[subprocess.CompletedProcess, Path, str]:
@@ -275,10 +275,7 @@ def _limited_train(tmp_path, limit: int) -> tuple[subprocess.CompletedProcess, P
     make_toy_dataset(tmp_path / "toy", scenes=3, frames=8)
     out = tmp_path / "out"
     run = subprocess.run(
-        [str(BIN / "loop"), "train", f"dataset.root={tmp_path / 'toy'}", "detector=yolov3_tiny",
-         "detector.input_size=128", "train=smoke", "train.epochs=1", "train.batch_size=2",
-         "train.processes=2", f"out={out}", "codec.angle_step=30", "progress=false",
-         f"runs_dir={tmp_path / 'runs'}"],
+        _two_rank_train(tmp_path, out, epochs=1),
         capture_output=True, text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"},
         preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit)))
     said = run.stdout + run.stderr

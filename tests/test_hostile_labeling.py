@@ -19,7 +19,7 @@ cv2 = pytest.importorskip("cv2")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from procs import alive, children  # noqa: E402
+from procs import children, kill_all, wait_gone  # noqa: E402
 
 from loop_core import io as loop_io  # noqa: E402
 from loop_core.data.errors import FormatError  # noqa: E402
@@ -226,17 +226,12 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path, big_clip):
         assert len(workers) >= 3, workers
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait()
-        deadline = time.monotonic() + 3
-        while time.monotonic() < deadline and any(alive(p) for p in workers):
-            time.sleep(0.2)
-        left = [p for p in workers if alive(p)]
+        left = wait_gone(workers, 3)
         assert not left, f"workers outlived their killed parent: {left}"
     finally:
         if parent.poll() is None:
             parent.kill()
-        for p in workers:
-            if alive(p):
-                os.kill(p, signal.SIGKILL)
+        kill_all(workers)
 
 
 def test_a_video_whose_name_is_no_folder_name_is_refused(tmp_path, clip):
