@@ -1,6 +1,6 @@
 """LOOP: 3-DoF poses (x, y, heading) of parts on a table from any 2D object detector.
 
-Public API (DESIGN.md section 2): ``loop_core.geometry``, ``loop_core.codec``,
+Public API (docs/architecture.md): ``loop_core.geometry``, ``loop_core.codec``,
 ``loop_core.evaluation``, ``loop_core.labeling``. Importing this package has no side effects.
 """
 

@@ -2,7 +2,7 @@
 
 An oriented box becomes an axis-aligned box plus an *expanded class* that encodes the base class
 and the quantised heading, so that any axis-aligned detector can learn orientation as
-classification (DESIGN.md section 1, "Angle codec"):
+classification (docs/architecture.md, "Conventions and public API"; docs/codec.md):
 
 * A class of symmetry order ``s`` has period ``P = 2*pi/s`` (``s = 0``: round, no angle). With
   the quantisation step ``step`` (radians; configs say degrees) it gets ``k = ceil(P / step)``

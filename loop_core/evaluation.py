@@ -3,7 +3,7 @@ mean IoU and OIoU of the true positives, AP, mAP, group rows and precision/recal
 
 Two forms, one computation:
 
-* :func:`evaluate` (the public contract of DESIGN.md section 2) takes whole lists of images;
+* :func:`evaluate` (the public API of docs/architecture.md) takes whole lists of images;
 * :class:`OBBEvaluator` streams: ``reset()``, ``process(gts, preds)`` per batch of images (the
   polygon IoU work happens here, batch by batch), ``evaluate()`` at the end (ranking and counting,
   cheap). This is detectron2's ``DatasetEvaluator`` shape.

@@ -1,6 +1,6 @@
 """Oriented-box geometry: the one place where LOOP's angle convention lives.
 
-Convention (DESIGN.md section 1), pinned here once:
+Convention (docs/architecture.md states it too), pinned here once:
 
 * An oriented box (OBB) is a float64 row ``(cx, cy, w, h, theta)``; many boxes are ``(N, 5)``.
 * Pixel coordinates, x to the right, y **down**.

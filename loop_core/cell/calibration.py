@@ -3,7 +3,7 @@ the table plane from one view of the board lying on the table; poses in table mi
 
 Frames and units
 ----------------
-* Image: LOOP's continuous pixel coordinates (DESIGN.md: the centre of the top-left pixel is
+* Image: LOOP's continuous pixel coordinates (docs/formats.md, "Pixel coordinates": the centre of the top-left pixel is
   ``(0.5, 0.5)``). ``K`` and ``dist`` are OpenCV's own (pixel centres at integers), so that any
   OpenCV program can use the file as it is; the half-pixel shift between the two is made here
   and nowhere else (:func:`Calibration.undistort`).
@@ -12,7 +12,7 @@ Frames and units
   board's side with an even number of squares, from the side whose two corner squares are black
   to the other; ``y`` runs along the other side, turned so that the frame has the image's
   handedness (a heading that turns clockwise on screen turns clockwise on the table seen from the
-  camera: the DESIGN.md angle convention holds in millimetres as in pixels); the origin is the
+  camera: LOOP's angle convention holds in millimetres as in pixels); the origin is the
   inner corner nearest the black side's corner at ``y`` = 0. Such a board must have an even
   number of squares along one side and an odd number along the other (:func:`board_grid`).
 * A pose on the table is ``(x_mm, y_mm, heading_deg)``, the heading in ``[0, 360)`` measured
@@ -146,7 +146,7 @@ class Calibration:
         return q / w[..., None]
 
     def poses(self, obbs: np.ndarray) -> np.ndarray:
-        """OBBs ``(N, 5)`` (pixels, DESIGN.md) -> ``(N, 5)`` table poses ``(x_mm, y_mm,
+        """OBBs ``(N, 5)`` (pixels, ``loop_core.geometry``) -> ``(N, 5)`` table poses ``(x_mm, y_mm,
         heading_deg, length_mm, width_mm)``: the centre, the heading of the box's first edge and
         the box's side lengths, each measured on the table (the lens and the perspective
         undone)."""

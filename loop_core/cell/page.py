@@ -1,7 +1,7 @@
 """The live page of ``loop serve`` (``GET /``): plain HTML and JavaScript, no build step. It opens
 ``/stream`` (the page's own ``?token=`` passed on), draws each frame with every part's box,
 heading arrow, name, score and table pose, lists the parts in a table and shows the latency.
-The box corners follow DESIGN.md: ``p_i = c + R(theta) d_i``, ``d = (-w/2,-h/2), (w/2,-h/2),
+The box corners follow LOOP's convention (loop_core.geometry): ``p_i = c + R(theta) d_i``, ``d = (-w/2,-h/2), (w/2,-h/2),
 (w/2,h/2), (-w/2,h/2)``, the heading along ``p0 -> p1``."""
 
 PAGE = """<!doctype html>

@@ -147,7 +147,7 @@ def frame_record(name: str, shape, obb, cls, score, names: list[str], calib=None
                  handeye=None) -> dict:
     """One image's line of ``predictions.jsonl`` (and ``loop serve``'s answer): ``{"image",
     "width", "height", "instances": [{"class", "obb", "score"[, "table"]}]}``; ``obb`` ``(N, 5)``
-    pixels (DESIGN.md), ``"table"`` with a calibration (:func:`add_table_poses`)."""
+    pixels (``loop_core.geometry``), ``"table"`` with a calibration (:func:`add_table_poses`)."""
     instances = [{"class": names[c], "obb": [float(v) for v in o], "score": round(float(s), 5)}
                  for o, c, s in zip(obb, [int(c) for c in cls], score)]
     if calib is not None:

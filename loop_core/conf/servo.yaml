@@ -41,12 +41,12 @@ servo:
   gate_mm: 40.0           # the tracker's gate (nearest detection in table coordinates)
   symmetric_parts: all    # parts that get e_theta_sym under law=symmetric: all (the paper's corrected
                           # model "treats objects as symmetric"; a parallel gripper grasps either end the
-                          # same), or a list, e.g. [artifact_orange, box_brown] (the default until 2026-12-19)
+                          # same), or a list, e.g. [artifact_orange, box_brown] (the paper's two flipping parts)
   acquire_score: 0.05     # least score of the first pick of the target; a LOOP model spreads a part's
                           # score over neighbouring bins and baselines score by inlier fraction, so
                           # true detections often score 0.05-0.3 (0.3 lost most targets); a LOOP
                           # model's detections have passed its pose stage's template fit (on_fail:
-                          # drop), so a weak one is still a confirmed one (0.1 until 2026-12-16)
+                          # drop), so a weak one is still a confirmed one
   confirm_below: 0.2      # a first pick scoring under this ...
   confirm_ncc: 0.42       # ... needs its pose-stage fit to correlate at least this (-1: off); the wrong
                           # parts the servo picked scored 0.05-0.12 and correlated 0.36-0.39, every weak

@@ -1,6 +1,6 @@
 """Video auto-labelling from one hand-labelled frame (paper section 3.C).
 
-``propagate(frames, obb0, cls0)`` (DESIGN.md section 2) moves the boxes of frame 0 through a video
+``propagate(frames, obb0, cls0)`` (public API, docs/architecture.md) moves the boxes of frame 0 through a video
 by the camera motion estimated with ORB features; ``propagate_with_quality`` also yields the
 per-frame :class:`QualityRecord`. ``loop label`` (``loop_core.commands.label``) runs it on video
 files and folders (``loop_core.labeling.runner``).

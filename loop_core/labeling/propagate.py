@@ -325,7 +325,7 @@ def propagate_with_quality(frames: Iterable[np.ndarray], obb0, cls0=None,
 
 def propagate(frames: Iterable[np.ndarray], obb0, cls0=None,
               **options) -> Iterator[np.ndarray | None]:
-    """Labels of every frame from the hand-made labels of frame 0 (DESIGN.md section 2).
+    """Labels of every frame from the hand-made labels of frame 0 (public API, docs/architecture.md).
 
     Yields, lazily and in order, one ``(N, 5)`` array per frame (the boxes of ``obb0`` in the same
     order, moved by the estimated camera motion; frame 0 yields ``obb0`` itself) or ``None`` where

@@ -89,7 +89,7 @@ class Template:
     :param top_w: top-face length along the heading, template pixels.
     :param top_h: top-face width, template pixels.
     :param length_px: the part's median top-face length in its training views, image pixels
-        (``None``: not known, e.g. a model saved before 2026-12-21); a camera that keeps its
+        (``None``: not known, e.g. a model whose checkpoint stores no length); a camera that keeps its
         height sees the part at this length.
     """
 

@@ -336,9 +336,8 @@ class PoseRefiner:
             # detection's own centre and size turned to that end: every end gets the same
             # starts, so the extra ones do not favour the detector's heading over the opposite
             # one. An end that the search scores end_margin below the best gets its search
-            # start only (until 2026-12-21 none: the half-resolution search once ruled out the
-            # right end of a battery found at score 0.79, which correlated 0.25 better at full
-            # resolution, and the flipped pose was kept)
+            # start only (the half-resolution search can rule out the right end: a battery found
+            # at score 0.79 correlated 0.25 better at full resolution at the end it ruled out)
             froms = [start.params]
             ruled_out = start.score < top - cfg.end_margin
             if not ruled_out:
