@@ -52,13 +52,13 @@ def _children_cpu_s() -> float:
     return use.ru_utime + use.ru_stime
 
 
-def run_logged(cmd: list[str], log: Path) -> dict:
-    """Run ``cmd``, its output into ``log``; ``{"wall_s", "cpu_s"}`` of the child (raises on
-    failure, naming the log)."""
+def run_logged(cmd: list[str], log: Path, cwd: Path = ROOT) -> dict:
+    """Run ``cmd`` in ``cwd``, its output into ``log``; ``{"wall_s", "cpu_s"}`` of the child
+    (raises on failure, naming the log)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     cpu0, wall0 = _children_cpu_s(), time.perf_counter()
     with log.open("w") as fh:
-        code = subprocess.call(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT)
+        code = subprocess.call(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=cwd)
     if code:
         raise RuntimeError(f"{' '.join(cmd)} failed ({code}); see {log}")
     return {"wall_s": round(time.perf_counter() - wall0, 1),

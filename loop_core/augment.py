@@ -55,6 +55,13 @@ class AugmentConfig:
         listed twice is drawn twice as often.
     :param background_px_per_mm: ``(low, high)`` uniform scale of a generated table (image
         pixels per millimetre of its planks, prints and drips; the demo camera's is 1.25).
+    :param cut: how a part is cut out of its frame when it is moved onto another table or
+        pasted: ``box`` (its OBB, with the table in the box's corners) or ``mask`` (its
+        silhouette inside the OBB, :func:`part_mask`; the OBB where that fails).
+    :param table_light: on a sample whose parts were moved onto another table
+        (``background_prob``), the probability of a room's light drawn over it
+        (:func:`table_light`): a soft shadow under each part cast away from a lamp, the lamp's
+        uneven light, a slight blur and sensor noise (0: off).
     """
 
     rotate: bool = True
@@ -73,6 +80,8 @@ class AugmentConfig:
     background_prob: float = 0.0
     background_tables: tuple = ("photo",)
     background_px_per_mm: tuple[float, float] = TABLE_PX_PER_MM
+    cut: str = "box"
+    table_light: float = 0.0
 
     def __post_init__(self):
         from loop_core.synth.backgrounds import FAMILIES
@@ -83,6 +92,10 @@ class AugmentConfig:
         if wrong or not self.background_tables:
             raise ValueError(f"train.augment.background_tables={list(self.background_tables)}: "
                              f"choose one or more of {list(kinds)}")
+        if self.cut not in ("box", "mask"):
+            raise ValueError(f"train.augment.cut={self.cut!r}: choose box or mask")
+        if not 0.0 <= float(self.table_light) <= 1.0:
+            raise ValueError(f"train.augment.table_light={self.table_light}: a probability in [0, 1]")
 
 
 def random_similarity(rng: np.random.Generator, width: int, height: int,
@@ -149,8 +162,8 @@ def photometric(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig)
 
 def paste_instances(image: np.ndarray, obb: np.ndarray, cls: np.ndarray,
                     donor_image: np.ndarray, donor_obb: np.ndarray, donor_cls: np.ndarray,
-                    rng: np.random.Generator, max_count: int, tries: int = 10
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    rng: np.random.Generator, max_count: int, tries: int = 10,
+                    mask_of=None, shadow=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Copy up to ``max_count`` of the donor's instances into ``image`` (copy-paste).
 
     Each pasted instance is the donor's pixels inside its OBB (edges feathered over ~1 px),
@@ -160,6 +173,11 @@ def paste_instances(image: np.ndarray, obb: np.ndarray, cls: np.ndarray,
 
     :param image: ``(H, W, 3)`` uint8, with ``obb`` ``(N, 5)`` px and ``cls`` ``(N,)``.
     :param donor_image, donor_obb, donor_cls: the frame the instances come from (any size).
+    :param mask_of: ``None`` (cut along the OBB) or ``mask_of(j) -> (x0, y0, roi) | None``: the
+        silhouette of donor instance ``j`` (:func:`part_mask`), cut along instead of its OBB
+        (``None``: its OBB).
+    :param shadow: ``None`` or ``(dx, dy, strength, blur_px)``: each pasted part first darkens
+        the image under its silhouette shifted by ``(dx, dy)`` px and blurred, by ``strength``.
     :returns: ``(image, obb (N + k, 5), cls (N + k,))``, the input arrays not modified.
     """
     h, w = image.shape[:2]
@@ -185,8 +203,13 @@ def paste_instances(image: np.ndarray, obb: np.ndarray, cls: np.ndarray,
             if len(others) and overlap_matrix(placed[None], others).any():
                 continue
             mask = np.zeros(donor_image.shape[:2], np.uint8)
-            cv2.fillPoly(mask, [np.round(obb_to_corners(src[None])[0] * 4).astype(np.int32)],
-                         255, lineType=cv2.LINE_AA, shift=2)
+            cut = mask_of(int(j)) if mask_of is not None else None
+            if cut is None:
+                cv2.fillPoly(mask, [np.round(obb_to_corners(src[None])[0] * 4).astype(np.int32)],
+                             255, lineType=cv2.LINE_AA, shift=2)
+            else:
+                mx, my, roi_mask = cut
+                mask[my:my + roi_mask.shape[0], mx:mx + roi_mask.shape[1]] = roi_mask
             # warp only the placed part's box (ROI), not the whole frame
             bx0, by0, bx1, by1 = obb_to_aabb(placed[None])[0]
             rx0, ry0 = max(int(np.floor(bx0)) - 1, 0), max(int(np.floor(by0)) - 1, 0)
@@ -197,6 +220,8 @@ def paste_instances(image: np.ndarray, obb: np.ndarray, cls: np.ndarray,
             patch = cv2.warpAffine(donor_image, local, size, flags=cv2.INTER_LINEAR)
             alpha = cv2.warpAffine(mask, local, size, flags=cv2.INTER_LINEAR)
             alpha = (alpha.astype(np.float32) / 255.0)[..., None]
+            if shadow is not None:
+                _cast_shadow(out, mask, matrix, shadow)
             roi = out[ry0:ry1, rx0:rx1]
             out[ry0:ry1, rx0:rx1] = (patch * alpha + roi * (1.0 - alpha) + 0.5).astype(np.uint8)
             added_obb.append(placed)
@@ -206,6 +231,117 @@ def paste_instances(image: np.ndarray, obb: np.ndarray, cls: np.ndarray,
         return out, obb, cls
     return (out, np.concatenate([obb, np.asarray(added_obb)]),
             np.concatenate([cls, np.asarray(added_cls, dtype=np.int64)]))
+
+
+def _cast_shadow(out: np.ndarray, mask: np.ndarray, matrix: np.ndarray, shadow) -> None:
+    """Darken ``out`` (in place) under ``mask`` warped by ``matrix`` then shifted and blurred
+    (``shadow = (dx, dy, strength, blur_px)``), within the shadow's bounding box."""
+    dx, dy, strength, blur = shadow
+    h, w = out.shape[:2]
+    m = matrix.copy()
+    m[:, 2] += (dx, dy)
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return
+    corners = np.array([[xs.min(), ys.min()], [xs.max() + 1, ys.min()], [xs.min(), ys.max() + 1],
+                        [xs.max() + 1, ys.max() + 1]], np.float64)
+    placed = corners @ m[:, :2].T + m[:, 2]
+    pad = int(np.ceil(3 * blur)) + 2
+    x0, y0 = np.maximum(np.floor(placed.min(0)).astype(int) - pad, 0)
+    x1, y1 = np.minimum(np.ceil(placed.max(0)).astype(int) + pad, [w, h])
+    if x1 <= x0 or y1 <= y0:
+        return
+    local = m.copy()
+    local[:, 2] -= (x0, y0)
+    shade = cv2.warpAffine(mask, local, (int(x1 - x0), int(y1 - y0)), flags=cv2.INTER_LINEAR)
+    if blur > 0:
+        shade = cv2.GaussianBlur(shade, (0, 0), float(blur))
+    gain = 1.0 - float(strength) * (shade.astype(np.float32) / 255.0)
+    roi = out[y0:y1, x0:x1]
+    out[y0:y1, x0:x1] = (roi * gain[..., None] + 0.5).astype(np.uint8)
+
+
+def part_mask(image: np.ndarray, obb: np.ndarray, index: int) -> tuple[int, int, np.ndarray] | None:
+    """The silhouette of part ``index`` of ``image`` inside its OBB, for cutting it out.
+
+    The table is what lies in a ring around the OBB (the other parts' boxes left out): its
+    colours (CIELAB) are summed up by up to four k-means centres. A pixel of the OBB belongs to
+    the part when its distance to the nearest table colour is over a threshold: Otsu's on the
+    OBB's distances, at least 1.2 times the ring's own 95th percentile and 8. Small specks (under
+    a twentieth of the largest piece) are dropped, gaps of a pixel closed, edges softened over
+    about a pixel. Costs about 20 ms for a part of 100 x 30 px.
+
+    :param image: ``(H, W, 3)`` uint8 BGR; ``obb`` ``(N, 5)`` px, the frame's parts.
+    :returns: ``(x0, y0, roi)``: ``roi`` uint8 ``(h, w)`` (255 inside) at ``(x0, y0)`` of the
+        image; ``None`` when the cut is implausible (under 15% or over 97% of the box: a part of
+        the table's colour, or a part that fills its box), and the OBB is the better cut.
+    """
+    obb = as_obbs(obb)
+    box = obb[index]
+    h, w = image.shape[:2]
+    grow = max(6.0, 0.3 * float(box[3]))
+    outer = box.copy()
+    outer[2:4] += 2 * grow
+    x0, y0, x1, y1 = obb_to_aabb(outer[None])[0]
+    x0, y0 = max(int(np.floor(x0)) - 2, 0), max(int(np.floor(y0)) - 2, 0)
+    x1, y1 = min(int(np.ceil(x1)) + 2, w), min(int(np.ceil(y1)) + 2, h)
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return None
+    shift = np.array([x0, y0], np.float64)
+    size = (y1 - y0, x1 - x0)
+
+    def filled(b) -> np.ndarray:
+        out = np.zeros(size, np.uint8)
+        cv2.fillPoly(out, [np.round((obb_to_corners(b[None])[0] - shift) * 4).astype(np.int32)],
+                     1, shift=2)
+        return out
+    inside = filled(box)
+    ring = filled(outer)
+    ring[inside > 0] = 0
+    for k, other in enumerate(obb):
+        if k != index:
+            ring[filled(other) > 0] = 0
+    lab = cv2.cvtColor(cv2.GaussianBlur(np.ascontiguousarray(image[y0:y1, x0:x1]), (3, 3), 0),
+                       cv2.COLOR_BGR2LAB).astype(np.float32)
+    table = lab[ring > 0]
+    if len(table) < 20 or inside.sum() < 30:
+        return None
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 10, 1.0)
+    cv2.setRNGSeed(0)  # k-means++ starts: the same cut every time
+    _, _, centres = cv2.kmeans(table, min(4, len(table) // 10), None, criteria, 1,
+                               cv2.KMEANS_PP_CENTERS)
+    dist = np.min(np.linalg.norm(lab[:, :, None, :] - centres[None, None], axis=-1), axis=-1)
+    within = np.clip(dist[inside > 0], 0, 255).astype(np.uint8).reshape(-1, 1)
+    otsu, _ = cv2.threshold(within, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    threshold = max(float(otsu), 1.2 * float(np.percentile(dist[ring > 0], 95)), 8.0)
+    fg = ((dist > threshold) & (inside > 0)).astype(np.uint8)
+    fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
+    if n <= 1:
+        return None
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    fg = np.isin(labels, np.flatnonzero(areas >= 0.05 * areas.max()) + 1).astype(np.uint8)
+    if not 0.15 <= fg.sum() / float(inside.sum()) <= 0.97:
+        return None
+    return x0, y0, cv2.GaussianBlur(fg * 255, (0, 0), 0.7)
+
+
+def table_light(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A room's light over a composite ``(H, W, 3)`` uint8: a lamp's uneven light (a smooth
+    gain of 0.75-1.15 peaking at a random place), a slight Gaussian blur (sigma up to 1 px, half
+    the samples) and sensor noise (sd up to 4 grey levels)."""
+    h, w = image.shape[:2]
+    out = image.astype(np.float32)
+    cx, cy = rng.uniform(-0.3, 1.3) * w, rng.uniform(-0.3, 1.3) * h
+    spread = rng.uniform(0.5, 1.5) * max(w, h)
+    low, high = rng.uniform(0.7, 0.9), rng.uniform(1.0, 1.15)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    gain = low + (high - low) * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * spread ** 2))
+    out *= gain[..., None]
+    if rng.random() < 0.5:
+        out = cv2.GaussianBlur(out, (0, 0), float(rng.uniform(0.3, 1.0)))
+    out += rng.normal(0.0, rng.uniform(0.0, 4.0), out.shape).astype(np.float32)
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
 
 def photo_canvas(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
@@ -236,29 +372,43 @@ def table_canvas(rng: np.random.Generator, shape: tuple[int, int], tables=("phot
 
 
 def on_table(image: np.ndarray, obb: np.ndarray, cls: np.ndarray, rng: np.random.Generator,
-             tables=("photo",), px_per_mm: tuple[float, float] = TABLE_PX_PER_MM
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+             tables=("photo",), px_per_mm: tuple[float, float] = TABLE_PX_PER_MM,
+             mask_of=None, light: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The parts ``obb`` ``(N, 5)`` / ``cls`` ``(N,)`` of ``image`` moved onto a new table
-    (:func:`table_canvas` of the same size), each cut along its OBB, turned and placed at random
-    where it overlaps no other (:func:`paste_instances`; a part that finds no place is left
-    out). Pass whole parts only: an occluded one would carry its occluder along."""
+    (:func:`table_canvas` of the same size), each cut along its OBB (or its silhouette,
+    ``mask_of`` as in :func:`paste_instances`), turned and placed at random where it overlaps no
+    other (:func:`paste_instances`; a part that finds no place is left out). With probability
+    ``light`` the room's light goes over the result: every part's shadow cast away from one lamp,
+    then :func:`table_light`. Pass whole parts only: an occluded one would carry its occluder
+    along."""
     canvas = table_canvas(rng, image.shape[:2], tables, px_per_mm)
-    return paste_instances(canvas, np.zeros((0, 5)), np.zeros(0, np.int64), image, obb, cls, rng,
-                           max_count=len(as_obbs(obb)))
+    lit = light > 0 and rng.random() < light
+    shadow = None
+    if lit:
+        a, d = rng.uniform(0, 2 * np.pi), rng.uniform(1.0, 6.0)
+        shadow = (d * np.cos(a), d * np.sin(a), rng.uniform(0.2, 0.55), rng.uniform(1.0, 4.0))
+    out = paste_instances(canvas, np.zeros((0, 5)), np.zeros(0, np.int64), image, obb, cls, rng,
+                          max_count=len(as_obbs(obb)), mask_of=mask_of, shadow=shadow)
+    if lit:
+        out = (table_light(out[0], rng), out[1], out[2])
+    return out
 
 
 def augment(image: np.ndarray, obb: np.ndarray, cls: np.ndarray, rng: np.random.Generator,
             cfg: AugmentConfig, donor=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One augmented sample: ``(HxWx3 uint8, (N,5), (N,))`` -> the same, instances filtered.
 
-    :param donor: ``None`` or ``(image, obb, cls)`` of another frame whose parts are pasted first
+    :param donor: ``None`` or ``(image, obb, cls)`` (or ``(image, obb, cls, mask_of)``, see
+        :func:`paste_instances`) of another frame whose parts are pasted first
         (:func:`paste_instances`, when ``rng`` draws under ``cfg.paste_prob``), or a
         zero-argument callable that returns that tuple: it is called only when a paste is drawn,
         so the donor frame is read from disk only for the samples that use it.
     """
     if donor is not None and cfg.paste_prob > 0 and rng.random() < cfg.paste_prob:
         donor = donor() if callable(donor) else donor
-        image, obb, cls = paste_instances(image, obb, cls, *donor, rng, cfg.paste_max)
+        donor_image, donor_obb, donor_cls, *mask_of = donor
+        image, obb, cls = paste_instances(image, obb, cls, donor_image, donor_obb, donor_cls, rng,
+                                          cfg.paste_max, mask_of=mask_of[0] if mask_of else None)
     h, w = image.shape[:2]
     matrix = random_similarity(rng, w, h, cfg)
     image, obb = warp_sample(image, obb, matrix)

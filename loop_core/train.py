@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from loop_core import device as devices
-from loop_core.augment import AugmentConfig, augment, on_table
+from loop_core.augment import AugmentConfig, augment, on_table, part_mask
 from loop_core.data.model import Dataset
 from loop_core.errors import CheckpointError, ConfigError, RecordError, UserError
 from loop_core.io import (atomic_save_torch, atomic_write_json, json_default, read_record,
@@ -237,6 +237,7 @@ class DetectionSamples(torch.utils.data.Dataset):
         self.dataset, self.items, self.wrapper = dataset, list(items), wrapper
         self.augment_cfg, self.seed, self.epoch = augment_cfg, seed, 0
         self.visibility_threshold = visibility_threshold
+        self._masks: dict = {}  # (index, part) -> part_mask(...) of a whole part, once computed
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -253,6 +254,20 @@ class DetectionSamples(torch.utils.data.Dataset):
         parts that may be cut out and moved (an occluded one would carry its occluder along)."""
         return self.frame(index).visible(max(self.visibility_threshold, DONOR_VISIBILITY))
 
+    def mask_of(self, index: int, image: np.ndarray, obb: np.ndarray):
+        """``None`` when parts are cut along their boxes (``train.augment.cut=box``), else
+        ``mask_of(j)``: the silhouette of whole part ``j`` of frame ``index``
+        (:func:`loop_core.augment.part_mask`, computed once per part and kept)."""
+        if self.augment_cfg is None or self.augment_cfg.cut != "mask":
+            return None
+
+        def mask_of(j: int):
+            key = (index, j)
+            if key not in self._masks:
+                self._masks[key] = part_mask(image, obb, j)
+            return self._masks[key]
+        return mask_of
+
     def __getitem__(self, index):
         epoch = self.epoch
         if isinstance(index, tuple):
@@ -268,13 +283,18 @@ class DetectionSamples(torch.utils.data.Dataset):
                 whole = self.whole_parts(index)
                 image, obb, cls = on_table(image, whole.obb, whole.cls, rng,
                                            self.augment_cfg.background_tables,
-                                           self.augment_cfg.background_px_per_mm)
+                                           self.augment_cfg.background_px_per_mm,
+                                           self.mask_of(index, image, whole.obb),
+                                           self.augment_cfg.table_light)
             donor = None
             if self.augment_cfg.paste_prob > 0 and len(self) > 1:
-                other = self.whole_parts(int(rng.integers(len(self))))
+                which = int(rng.integers(len(self)))
+                other = self.whole_parts(which)
 
-                def donor(other=other):  # read only when the sample's paste is drawn
-                    return read_image(self.dataset.image_path(other)), other.obb, other.cls
+                def donor(other=other, which=which):  # read only when the sample's paste is drawn
+                    donor_image = read_image(self.dataset.image_path(other))
+                    return (donor_image, other.obb, other.cls,
+                            self.mask_of(which, donor_image, other.obb))
             image, obb, cls = augment(image, obb, cls, rng, self.augment_cfg, donor)
         boxes, labels = self.wrapper.encode_targets(obb, cls)
         h, w = image.shape[:2]

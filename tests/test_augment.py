@@ -188,3 +188,73 @@ def test_table_canvas_draws_the_kind_and_a_new_table_each_time():
 def _after_scale(rng):
     rng.uniform(1.2, 1.2)  # the scale's draw comes first
     return rng
+
+
+def _tool(size=(120, 160)):
+    """A table of two colours' texture with one L-shaped part on it (its mask known): the part
+    fills about half of its box, the rest of the box is table."""
+    rng = np.random.default_rng(0)
+    table = np.clip(rng.normal(190, 6, (*size, 3)), 0, 255).astype(np.uint8)
+    table[:, ::7] = 170  # a plank pattern
+    part = np.zeros(size, np.uint8)
+    part[50:62, 40:120] = 1   # the handle
+    part[40:72, 100:120] = 1  # the head
+    image = table.copy()
+    image[part > 0] = (40, 60, 170)
+    obb = np.array([[80.0, 56.0, 80.0, 32.0, 0.0]])
+    return image, obb, part
+
+
+def test_part_mask_finds_the_silhouette_inside_the_box_not_the_table():
+    from loop_core.augment import part_mask
+
+    image, obb, part = _tool()
+    x0, y0, roi = part_mask(image, obb, 0)
+    mask = np.zeros(part.shape, np.uint8)
+    mask[y0:y0 + roi.shape[0], x0:x0 + roi.shape[1]] = roi
+    cut = mask > 127
+    inter, union = (cut & (part > 0)).sum(), (cut | (part > 0)).sum()
+    assert inter / union > 0.9  # the part, not its box (the box is twice the part's area)
+    assert cut.sum() < 0.7 * 80 * 32
+    # a part of the table's own colour cannot be told apart: no cut, the box instead
+    flat = np.full_like(image, 190)
+    assert part_mask(flat, obb, 0) is None
+
+
+def test_a_part_cut_by_its_mask_carries_none_of_its_old_table():
+    from loop_core.augment import on_table, part_mask
+
+    image, obb, part = _tool()
+    cut = part_mask(image, obb, 0)
+    rng = np.random.default_rng(2)
+    boxed = on_table(image, obb, np.array([1]), np.random.default_rng(2), ("black",))
+    masked = on_table(image, obb, np.array([1]), rng, ("black",), mask_of=lambda j: cut)
+    assert len(boxed[1]) == len(masked[1]) == 1
+    # the old table is pale (about 190): cut by its box, a pale rim comes along; by its mask, not
+    pale = [int(((out[0] > 150).all(-1)).sum()) for out in (boxed, masked)]
+    assert pale[0] > 500 and pale[1] < 60
+
+
+def test_shadow_and_light_darken_under_the_part_and_vary_the_table():
+    from loop_core.augment import on_table, table_light
+
+    image, obb, _ = _tool()
+    plain = on_table(image, obb, np.array([1]), np.random.default_rng(7), ("homogeneous",))
+    lit = on_table(image, obb, np.array([1]), np.random.default_rng(7), ("homogeneous",),
+                   light=1.0)
+    assert len(lit[1]) == 1 and lit[0].shape == image.shape and lit[0].dtype == np.uint8
+    assert not np.array_equal(plain[0], lit[0])
+    flat = np.full((60, 80, 3), 128, np.uint8)
+    out = table_light(flat, np.random.default_rng(1))
+    assert out.shape == flat.shape and out.std() > 1.0  # noise and the lamp's falloff
+    # light drawn only when asked: light=0 keeps the random stream of a run without it
+    again = on_table(image, obb, np.array([1]), np.random.default_rng(7), ("homogeneous",),
+                     light=0.0)
+    assert np.array_equal(plain[0], again[0])
+
+
+def test_cut_and_table_light_are_checked():
+    with pytest.raises(ValueError, match="cut"):
+        AugmentConfig(cut="silhouette")
+    with pytest.raises(ValueError, match="table_light"):
+        AugmentConfig(table_light=1.5)

@@ -37,3 +37,5 @@ augment:
   min_visibility: 0.6
   paste_prob: 0.0         # copy-paste: parts of another training frame pasted at free places
   paste_max: 4
+  cut: box                # how a moved or pasted part is cut out: box (its OBB) or mask (its silhouette)
+  table_light: 0.0        # on a sample moved onto another table: probability of a lamp's light, shadows, blur, noise
