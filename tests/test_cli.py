@@ -147,3 +147,27 @@ def test_unknown_detector_in_a_detectors_list_is_named():
     out = _loop("compare", "detectors=[yolov3_tiny,no_such_detector]")
     assert out.returncode == 2
     assert "unknown detector 'no_such_detector'" in out.stderr
+
+
+def test_predict_checks_images_first_with_one_line(tmp_path, capsys):
+    """`images=` is checked before the model is loaded or `out` made: a camera names
+    `loop serve source=`, a missing path or a folder without images names what images= takes;
+    one line, exit status 2, no traceback (the checkpoint does not exist: it is never read)."""
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    out = tmp_path / "out"
+    cases = {"0": "loop serve checkpoint=... source=0",
+             "/dev/video0": "source=/dev/video0",
+             "rtsp://cam/1": "source=rtsp://cam/1",
+             str(tmp_path / "missing.mp4"): "no such file or folder",
+             str(empty): "a folder without images"}
+    for images, fix in cases.items():
+        code = main(["predict", f"images={images}", f"checkpoint={tmp_path / 'none.ckpt'}",
+                     f"out={out}", f"runs_dir={tmp_path / 'runs'}"])
+        err = capsys.readouterr()
+        assert code == 2, (images, err)
+        lines = [ln for ln in err.err.splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith(f"loop predict: images={images}"), lines
+        assert fix in lines[0] and "Traceback" not in err.err + err.out
+        assert "none.ckpt" not in err.err and "device" not in err.out  # no model loaded
+        assert not out.exists()

@@ -40,6 +40,35 @@ def frames_of(path):
         yield name, frame
 
 
+def check_images(value) -> None:
+    """Refuse an ``images=`` value that ``loop predict`` cannot read, before the model is loaded
+    or ``out`` made: a :class:`~loop_core.errors.ConfigError` naming the value and the fix. A
+    camera (``0``, ``/dev/video0``, ``rtsp://...``) is ``loop serve``'s ``source=``; a path that
+    does not exist, or a folder without images, names what ``images=`` takes."""
+    import stat
+    from pathlib import Path
+
+    from loop_core.errors import ConfigError
+    from loop_core.labeling.video_io import IMAGE_EXTENSIONS, is_image_folder
+
+    takes = "an image file, a folder of images or a video file"
+    text = str(value).strip()
+    path = Path(text)
+    camera = (isinstance(value, int) or text.isdigit() or "://" in text
+              or text.startswith("/dev/video"))
+    if not camera and path.exists() and not path.is_dir() and not path.is_file():
+        camera = stat.S_ISCHR(path.stat().st_mode)  # a device node
+    if camera:
+        raise ConfigError(f"images={text} is a camera or stream: `loop predict` reads {takes}; "
+                          f"for a live camera run `loop serve checkpoint=... source={text}` "
+                          f"(docs/cell.md), or record a video and pass images=VIDEO")
+    if not text or not path.exists():
+        raise ConfigError(f"images={text}: no such file or folder (fix: pass images= {takes})")
+    if path.is_dir() and not is_image_folder(path):
+        raise ConfigError(f"images={text}: a folder without images ({', '.join(IMAGE_EXTENSIONS)}"
+                          f"); pass images= {takes} (one video at a time)")
+
+
 def resolve_threshold(value, meta: dict) -> tuple[float, str]:
     """``(threshold, where it comes from)`` for the ``score_threshold`` option (a number or
     ``auto``: the checkpoint's validation threshold, else :data:`FALLBACK_THRESHOLD`)."""
@@ -212,6 +241,7 @@ def main(cfg) -> int:
 
     from loop_core.device import announce
 
+    check_images(cfg.images)  # before the model is loaded and out made
     announce()
     predictor, meta = loop_predictor(cfg.checkpoint, batch_size=int(cfg.batch_size))
     names = [c.name for c in classes_of(meta)]
