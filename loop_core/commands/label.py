@@ -10,28 +10,36 @@ def _num(value, spec: str) -> str:
     return "-" if value is None else format(value, spec)
 
 
-def main(cfg) -> int:
-    import json
-
+def run(cfg) -> dict:
+    """Label as ``loop label`` does with the composed ``cfg``, holding ``out``'s lock; the
+    result of :func:`loop_core.labeling.runner.label_all` (``loop label`` and
+    ``loop_core.label(...)``, :mod:`loop_core.api`, both run this)."""
     from omegaconf import OmegaConf
 
-    from loop_core.data.errors import FormatError
     from loop_core.labeling.runner import label_all
-    from loop_core.labeling.video_io import VideoError
     from loop_core.processes import out_lock
 
     options = OmegaConf.to_container(cfg.propagate, resolve=True) if cfg.get("propagate") else {}
     classes = cfg.get("classes")
     if classes is not None and not isinstance(classes, str):
         classes = OmegaConf.to_container(classes, resolve=True)
+    with out_lock(cfg.out, "label"):  # one writer per dataset folder
+        return label_all(cfg.video, cfg.first, cfg.out,
+                         first_format=cfg.get("first_format"), classes=classes,
+                         workers=cfg.get("workers"), options=options,
+                         preview_every=int(cfg.preview_every),
+                         jpeg_quality=int(cfg.jpeg_quality), progress=bool(cfg.progress),
+                         force=bool(cfg.force), name=cfg.get("name"))
+
+
+def main(cfg) -> int:
+    import json
+
+    from loop_core.data.errors import FormatError
+    from loop_core.labeling.video_io import VideoError
+
     try:
-        with out_lock(cfg.out, "label"):  # one writer per dataset folder
-            result = label_all(cfg.video, cfg.first, cfg.out,
-                               first_format=cfg.get("first_format"), classes=classes,
-                               workers=cfg.get("workers"), options=options,
-                               preview_every=int(cfg.preview_every),
-                               jpeg_quality=int(cfg.jpeg_quality), progress=bool(cfg.progress),
-                               force=bool(cfg.force), name=cfg.get("name"))
+        result = run(cfg)
     except (VideoError, FormatError, FileNotFoundError, ValueError, TypeError) as exc:
         print(f"loop label: {exc}")
         return 2

@@ -11,6 +11,17 @@ def default_out(cfg, preset: str) -> str:
 
 
 def main(cfg) -> int:
+    return run(cfg)[0]
+
+
+def run(cfg, preset: str | None = None) -> tuple[int, str]:
+    """Train as ``loop train`` does with the composed ``cfg``; ``(exit status, out folder)``
+    (status 1: the safety cap stopped the run). ``loop train`` and ``loop_core.train(...)``
+    (:mod:`loop_core.api`) both run this.
+
+    :param preset: the detector preset's name (default: the one this Hydra run chose,
+        :func:`~loop_core.commands._common.detector_preset`).
+    """
     import contextlib
     import os
 
@@ -25,7 +36,7 @@ def main(cfg) -> int:
     if not names:
         raise SystemExit(f"no training scenes in {root} (no scene has split 'train'); "
                          f"pass scenes=[...]")
-    preset = detector_preset(cfg)
+    preset = preset or detector_preset(cfg)
     out = cfg.out if cfg.out is not None else default_out(cfg, preset)
     # one run at a time in a folder; under torchrun rank 0 holds it for all the ranks
     first = int(os.environ.get("RANK", "0")) == 0
@@ -40,10 +51,10 @@ def main(cfg) -> int:
     if state.capped:  # a fixed amount of work cut by its safety cap (the warning above says how)
         print(f"not done: the safety cap stopped it after {summary}; rerun with a larger "
               f"train.time_budget_min and resume=true to finish it")
-        return 1
+        return 1, str(out)
     print(f"done: {summary}")
     warn_if_weak(out)
-    return 0
+    return 0, str(out)
 
 
 def warn_if_weak(out) -> None:
