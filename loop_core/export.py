@@ -236,13 +236,49 @@ def load_sidecar(onnx_path: str | Path) -> dict:
     return meta
 
 
-def postprocess(boxes, labels, scores, meta: dict, image: np.ndarray | None = None) -> dict:
-    """Raw ONNX outputs of one image -> oriented predictions (the LOOP wrapper's decode, and
-    the pose stage when ``image`` is given and ``meta`` carries templates)."""
+def sidecar_wrapper(meta: dict, pose: bool = True):
+    """The LOOP wrapper a sidecar describes (with its pose stage when ``pose`` and the sidecar
+    carries templates)."""
     classes = [ClassInfo(**c) for c in meta["classes"]]
     codec = AngleCodec(len(classes), step_deg=meta["codec"]["step_deg"],
                        symmetry=meta["codec"]["symmetry"])
     wrapper = make_wrapper(classes, codec, meta["wrapper"])
-    if image is not None and meta.get("pose") is not None:
+    if pose and meta.get("pose") is not None:
         wrapper.attach_pose(meta["pose"])
+    return wrapper
+
+
+def postprocess(boxes, labels, scores, meta: dict, image: np.ndarray | None = None) -> dict:
+    """Raw ONNX outputs of one image -> oriented predictions (the LOOP wrapper's decode, and
+    the pose stage when ``image`` is given and ``meta`` carries templates)."""
+    wrapper = sidecar_wrapper(meta, pose=image is not None)
     return wrapper.decode(np.asarray(boxes), np.asarray(labels), np.asarray(scores), image=image)
+
+
+def onnx_predictor(onnx_path: str | Path):
+    """``(predictor, sidecar)`` of an exported model run by onnxruntime (CPU): the predictor
+    has :func:`loop_core.methods.loop_predictor`'s interface (a list of BGR uint8 images in, one
+    oriented prediction dict each out, ``pose_refiner`` the pose stage or ``None``), the graph
+    plus :func:`postprocess` with the image (the pose stage included)."""
+    from loop_core.errors import CheckpointError
+    from loop_core.inference import bgr_to_tensor
+
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        raise CheckpointError(f"{onnx_path}: running an ONNX model needs onnxruntime "
+                              f"(pip install onnxruntime), or load the checkpoint") from None
+    meta = load_sidecar(onnx_path)
+    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    wrapper = sidecar_wrapper(meta)
+
+    def predict(images):
+        out = []
+        for image in images:
+            tensor = bgr_to_tensor(image).numpy()
+            boxes, labels, scores = session.run(None, {"image": tensor})
+            out.append(wrapper.decode(boxes, labels, scores, image=image))
+        return out
+
+    predict.pose_refiner = wrapper.pose if wrapper.refines_poses else None
+    return predict, meta
