@@ -1,0 +1,227 @@
+"""The Python API (loop_core.api, issue 39): loop_core.train composes `loop train`'s configs,
+loop_core.load(...).predict gives the OBBs `loop predict` writes (checkpoint and ONNX),
+loop_core.label is `loop label`; `import loop_core` stays cheap; the README's block runs."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+cv2 = pytest.importorskip("cv2")
+
+import loop_core  # noqa: E402
+from loop_core.errors import UserError  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+#: what makes the training last seconds (tests/test_guide.py's SPEED), and a model that keeps
+#: every score (a 2-epoch model scores 1e-4) but few detections (the pose stage's cost), and
+#: keeps those the pose stage fails to fit (lowered, unrefined: both kinds in the output)
+FAST = ["train=smoke", "train.batch_size=4", "detector.input_size=128"]
+KEEP = {"codec.angle_step": 30, "detector.score_threshold": 0.0, "wrapper.score_threshold": 0.0,
+        "wrapper.max_detections": 6, "wrapper.pose.on_fail": "lower"}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """``(workspace, toy dataset, best.ckpt)``: a model trained through ``loop_core.train``."""
+    import torch
+
+    from toydata import make_toy_dataset
+
+    torch.set_num_threads(2)
+    work = tmp_path_factory.mktemp("api")
+    toy = make_toy_dataset(work / "toy")
+    best = loop_core.train(work / "toy", work / "model", "yolov3_tiny", FAST, progress=False,
+                           runs_dir=str(work / "runs"), **KEEP)
+    return work, toy, best
+
+
+def test_import_is_cheap_and_the_api_is_exported_lazily():
+    code = ("import sys, loop_core\n"
+            "assert 'torch' not in sys.modules and 'loop_core.api' not in sys.modules\n"
+            "assert {'load', 'train', 'label', 'Model', 'Pose'} <= set(loop_core.__all__)\n"
+            "assert {'load', 'train'} <= set(dir(loop_core))\n"
+            "loop_core.load, loop_core.label, loop_core.Pose\n"
+            "assert 'torch' not in sys.modules, 'the API module imports torch'\n"
+            "from loop_core import train\n"           # the training module, as before
+            "assert callable(train) and train.train_model and loop_core.train is train\n"
+            "import loop_core.train as t\n"
+            "assert t is train\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    with pytest.raises(AttributeError):
+        loop_core.no_such_name
+
+
+def test_train_composes_loop_trains_configs(trained):
+    from loop_core.model_io import read_checkpoint
+
+    work, _, best = trained
+    assert best == work / "model" / "best.ckpt" and best.is_file()
+    meta = read_checkpoint(best)["meta"]
+    assert meta["detector_preset"] == "yolov3_tiny"  # the preset, as `loop train` records it
+    assert meta["codec"]["step_deg"] == 30 and meta["wrapper"]["max_detections"] == 6
+    assert meta["detector"]["input_size"] == 128
+    from loop_core.api import overrides_list
+
+    assert overrides_list({"train.epochs": 2, "out": "a b", "resume": True}, seed=1) == [
+        "train.epochs=2", "out='a b'", "resume=true", "seed=1"]
+    assert overrides_list(["train.epochs=2"]) == ["train.epochs=2"]
+    # the command line's errors, as errors (never SystemExit)
+    with pytest.raises(UserError, match="unknown detector 'nope'"):
+        loop_core.train(work / "toy", work / "x", "nope")
+    with pytest.raises(UserError, match="dataset.root=.*does not exist"):
+        loop_core.train(work / "missing", work / "x", **{"train.epochs": 1})
+    assert not (work / "x").exists()
+
+
+def _cli_predictions(work, image, *options) -> list[dict]:
+    from loop_core.cli import main
+
+    out = work / "cli_predictions"
+    assert main(["predict", f"checkpoint={work / 'model' / 'best.ckpt'}", f"images={image}",
+                 f"out={out}", "render=false", "progress=false", f"runs_dir={work / 'runs'}",
+                 *options]) == 0
+    return [json.loads(line) for line in (out / "predictions.jsonl").read_text().splitlines()]
+
+
+def _check_against_cli(poses, record):
+    cli = record["instances"]
+    assert len(poses) == len(cli)
+    for pose, inst in zip(poses, cli):
+        assert pose.class_name == inst["class"]
+        np.testing.assert_allclose(pose.obb, inst["obb"], atol=1e-4)
+        assert pose.score == pytest.approx(inst["score"], abs=1e-5)
+
+
+def test_load_and_predict_give_what_loop_predict_writes(trained, capsys):
+    from loop_core.api import Model, Pose
+    from loop_core.commands.predict import resolve_threshold
+    from loop_core.model_io import read_checkpoint
+
+    work, toy, best = trained
+    model = loop_core.load(best)
+    assert isinstance(model, Model) and model.class_names == ["plate", "tile"]
+    meta = read_checkpoint(best)["meta"]
+    assert model.score_threshold == resolve_threshold("auto", meta)[0]
+    assert model.refines_poses  # the toy's templates are learnt in training
+    assert "weak" in model.warning  # what `loop predict` prints for a 2-epoch model
+    path = toy.image_path(toy.scenes[-1].frames[0])
+    from_path, from_array = model.predict(str(path)), model(cv2.imread(str(path)))
+    assert from_path == from_array and from_path, "the toy model finds nothing at score 0"
+    for pose in from_path:
+        assert isinstance(pose, Pose) and pose.class_name == model.class_names[pose.class_id]
+        assert len(pose.obb) == 5 and all(isinstance(v, float) for v in pose.obb)
+        assert 0 <= pose.obb[4] < 2 * np.pi and pose.heading_deg == pytest.approx(
+            np.degrees(pose.obb[4]) % 360)
+        assert 0 <= pose.score <= 1 and isinstance(pose.refined, bool)
+        assert pose.as_dict()["obb"] == list(pose.obb)
+    scores = [p.score for p in from_path]
+    assert scores == sorted(scores, reverse=True)
+    raw = model._predictor([cv2.imread(str(path))])[0]  # the pose stage's own record
+    assert [p.refined for p in from_path] == raw["pose_ok"].tolist()
+    _check_against_cli(from_path, _cli_predictions(work, path)[0])
+    # a per-call threshold: only what scores that much, as `loop predict score_threshold=`
+    cut = float(np.median(scores))
+    high = model.predict(path, score_threshold=cut)
+    assert high and all(p.score >= cut for p in high)
+    _check_against_cli(high, _cli_predictions(work, path, f"score_threshold={cut}")[0])
+    assert model.predict(path) == from_path  # the default is back
+    with pytest.raises(UserError, match="score_threshold"):
+        model.predict(path, score_threshold=2)
+    with pytest.raises(ValueError, match="BGR"):
+        model.predict(np.zeros((4, 4, 2), np.uint8))
+    with pytest.raises(UserError, match="cannot read image"):
+        model.predict(work / "missing.jpg")
+
+
+def test_an_exported_onnx_model_loads_and_predicts_as_its_runtime(trained):
+    """``load("model.onnx")``: the sidecar's classes and threshold, and the poses of the ONNX
+    recipe (onnxruntime + ``export.postprocess`` with the image, the pose stage included; a
+    2-epoch model's tied scores make it a poor match of PyTorch's, which tests/test_export.py
+    checks on trained ones)."""
+    ort = pytest.importorskip("onnxruntime")
+    from loop_core.export import export_onnx, load_sidecar, postprocess
+    from loop_core.model_io import load_model
+
+    work, toy, best = trained
+    onnx = work / "model.onnx"
+    model, wrapper, meta = load_model(best)
+    export_onnx(model, meta, onnx, height=96, width=128, pose=wrapper.pose.state())
+    exported, from_ckpt = loop_core.load(onnx), loop_core.load(best)
+    assert exported.class_names == from_ckpt.class_names and exported.refines_poses
+    assert exported.score_threshold == from_ckpt.score_threshold
+    bgr = cv2.imread(str(toy.image_path(toy.scenes[-1].frames[0])))
+    image = np.ascontiguousarray(bgr[:, :, ::-1].transpose(2, 0, 1), np.float32) / 255
+    session = ort.InferenceSession(str(onnx))
+    pred = postprocess(*session.run(None, {"image": image}), load_sidecar(onnx), image=bgr)
+    poses = exported.predict(bgr)
+    assert poses and len(poses) == len(pred["score"])
+    np.testing.assert_allclose([p.obb for p in poses], pred["obb"], atol=1e-6)
+    assert [p.refined for p in poses] == pred["pose_ok"].tolist()
+
+
+def test_label_is_loop_label(tmp_path):
+    from loop_core.data.formats import native
+    from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
+    from loop_core.labeling.synthetic import CameraPath, photo_table, warped_video
+
+    frames = list(warped_video(CameraPath(frames=6, turn=0.3, scale_end=0.95), frame_size=(320, 240),
+                               table=photo_table()))
+    video = tmp_path / "videos" / "clip"
+    video.mkdir(parents=True)
+    for i, (image, _) in enumerate(frames):
+        cv2.imwrite(str(video / f"frame_{i}.png"), image)
+    first = tmp_path / "first"
+    first.mkdir()
+    cv2.imwrite(str(first / "clip_000.png"), frames[0][0])
+    obb = frames[0][1]
+    scene = Scene("clip", [Frame("clip_000.png", 320, 240, obb, np.arange(len(obb)) % 2)])
+    native.write_dataset(Dataset([ClassInfo("glue", 2.0), ClassInfo("clip", 1.5)], [scene], first))
+    out = loop_core.label(video, first, tmp_path / "data", progress=False, preview_every=0,
+                          workers=1)
+    assert out == tmp_path / "data" and (out / "dataset.yaml").is_file()
+    labelled = native.read_dataset(out)
+    assert labelled.class_names == ["glue", "clip"] and len(labelled.scene("clip").frames) >= 2
+    with pytest.raises(UserError, match="no such file or folder"):
+        loop_core.label(tmp_path / "none", first, tmp_path / "data2")
+
+
+def test_the_readmes_python_block_runs(trained, monkeypatch, capsys):
+    """README.md's "In Python" block, as written, in a user's folder: load and predict run on
+    the trained model; the label and train lines are bound to the functions' signatures (the
+    test above and the fixture run them for real)."""
+    import inspect
+
+    from loop_core import api
+
+    work, toy, best = trained
+    readme = (ROOT / "README.md").read_text()
+    block = re.search(r"## In Python\n.*?```python\n(.*?)```", readme, re.S).group(1)
+    user = work / "user"
+    (user / "runs" / "mine").mkdir(parents=True)
+    (user / "runs" / "mine" / "best.ckpt").symlink_to(best)
+    (user / "frame.jpg").symlink_to(toy.image_path(toy.scenes[-1].frames[0]))
+    monkeypatch.chdir(user)
+    calls = {}
+
+    def bound(fn):
+        def check(*args, **kwargs):
+            calls[fn.__name__] = inspect.signature(fn).bind(*args, **kwargs)
+            return Path(args[1]) / "best.ckpt"
+        return check
+
+    monkeypatch.setattr(loop_core, "label", bound(api.label))
+    monkeypatch.setattr(loop_core, "train", bound(api.train))
+    exec(compile(block, "README.md", "exec"), {})
+    printed = capsys.readouterr().out
+    assert "['plate', 'tile']" in printed
+    assert re.search(r"^(plate|tile) \d+\.\d \d+\.\d \d+\.\d ", printed, re.M), printed
+    assert set(calls) == {"label", "train"}
+    assert "train.epochs" in calls["train"].arguments["options"]
