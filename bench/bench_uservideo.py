@@ -112,7 +112,10 @@ if (CHECKOUT / "Calibration&Yolo_v11").is_dir() or (CHECKOUT / "data.yaml").is_f
             figures.update({f"{name}.{k}": v for k, v in _round(scored).items()})
             figures[f"{name}.recall_per_part"] = ", ".join(f"{k} {v}" for k, v in per_part.items())
             figures[f"{name}.train_args"] = " ".join(extra) or "(loop train's defaults)"
-            figures[f"{name}.train_cpu_s"] = cost["cpu_s"]
+            # the run's own clock (a run trained before the benchmark's command is not timed
+            # by it): the last epoch's elapsed seconds
+            figures[f"{name}.train_wall_min"] = round(history[-1]["elapsed_s"] / 60.0, 1)
             figures[f"{name}.epochs"] = len(history)
+            figures[f"{name}.best_val_mAP"] = round(max(h.get("val_mAP", 0.0) for h in history), 4)
         figures["load_avg_1min_at_end"] = round(os.getloadavg()[0], 2)
         return figures
