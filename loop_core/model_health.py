@@ -33,7 +33,10 @@ def problems(meta: dict) -> list[str]:
         return ["its validation found no part right"]
     f = float(stored.get("fscore", 0.0))
     if f < WEAK_FSCORE:
-        found.append(f"its validation F-score is {f:.2f} (precision "
+        where = ("validation F-score on tables it never saw (its validation frames' parts moved "
+                 "onto new tables)" if stored.get("source") == "other tables"
+                 else "validation F-score")
+        found.append(f"its {where} is {f:.2f} (precision "
                      f"{float(stored.get('precision', 0.0)):.2f}, recall "
                      f"{float(stored.get('recall', 0.0)):.2f}; under {WEAK_FSCORE:g})")
     if float(stored["value"]) <= LOW_THRESHOLD:

@@ -94,6 +94,11 @@ class TrainConfig:
     :param visibility_threshold: instances less visible than this are not targets.
     :param pose_check: at the end, check the pose stage part by part on the validation frames
         and switch it off for the parts whose AP it costs (:func:`check_pose_stage`).
+    :param threshold: the score threshold a checkpoint stores for ``loop predict``:
+        ``validation`` (the F-best on the validation frames, the training tables') or
+        ``other_tables`` (at the end, the F-best on the validation frames' parts moved onto
+        tables the model never saw, :func:`threshold_on_other_tables`: a new table scores its
+        parts lower).
     :param augment: :class:`loop_core.augment.AugmentConfig` fields, or ``None`` for none.
     """
 
@@ -119,6 +124,7 @@ class TrainConfig:
     grad_clip: float = 10.0
     visibility_threshold: float = 0.5
     pose_check: bool = True
+    threshold: str = "validation"
     augment: dict | None = field(default_factory=dict)
 
     @classmethod
@@ -167,6 +173,8 @@ class TrainConfig:
             bad("lr", "a positive number, e.g. 1e-3")
         if not isinstance(self.pose_check, bool):
             bad("pose_check", "true or false")
+        if self.threshold not in ("validation", "other_tables"):
+            bad("threshold", "validation or other_tables")
         if self.batch_size % self.processes:
             bad("batch_size", f"a multiple of train.processes={self.processes} (each process "
                               f"loads an equal share of a batch)")
@@ -900,6 +908,8 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
                 progress=progress, log=log, extras=extras, device=device)
     if int(os.environ.get("RANK", "0")) == 0 and not state.capped:  # a capped run is not done
         check_pose_stage(out_dir, dataset, cfg, log, device=device)
+        if cfg.threshold == "other_tables":
+            threshold_on_other_tables(out_dir, dataset, cfg, seed, log, device=device)
         atomic_write_json(done, asdict(state))
     return state
 
@@ -932,6 +942,51 @@ def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
     ckpt["meta"] = {**ckpt["meta"], "pose_check": record}
     atomic_save_torch(ckpt, best)
     log(summary(record))
+    return record
+
+
+def threshold_on_other_tables(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
+                              seed: int = 0, log: Callable[[str], None] = print,
+                              device=None) -> dict | None:
+    """The score threshold of ``out_dir/best.ckpt`` chosen on the validation frames' whole
+    parts moved onto new tables (:mod:`loop_core.other_tables`, the training's own
+    ``train.augment`` tables, cut and light; two views a frame), the F-best there, as
+    ``meta["score_threshold"]`` (``source: other tables``; the training tables' threshold kept
+    as ``training_tables``). Returns that record; ``None`` without validation frames or a part
+    found right."""
+    from loop_core.evaluation import best_score_threshold
+    from loop_core.model_io import load_model, read_checkpoint
+    from loop_core.other_tables import moved_views, scored_views
+
+    best = Path(out_dir) / CHECKPOINT_BEST
+    _, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
+    if not best.is_file() or not val_items:
+        return None
+    augment = AugmentConfig(**(cfg.augment or {}))
+    views = moved_views(dataset, val_items, augment, read_image, seed)
+    if not views:
+        return None
+    model, wrapper, _ = load_model(best, device=device)
+    result = scored_views(lambda images: predict_oriented(model, wrapper, images, cfg.batch_size),
+                          views, dataset.num_classes, wrapper.codec.symmetry, dataset.class_names)
+    chosen = best_score_threshold(result)
+    if chosen is None:
+        log("threshold on other tables: no part found right on the validation frames moved onto "
+            "new tables; the training tables' threshold is kept")
+        return None
+    ckpt = read_checkpoint(best)
+    same = dict(ckpt["meta"].get("score_threshold") or {})
+    record = {"value": chosen["score_threshold"], "epoch": same.get("epoch"),
+              "source": "other tables", "views": len(views),
+              **{k: round(chosen[k], 4) for k in ("fscore", "precision", "recall")},
+              "training_tables": {k: same[k] for k in ("value", "fscore", "precision", "recall")
+                                  if k in same}}
+    ckpt["meta"] = {**ckpt["meta"], "score_threshold": record}
+    atomic_save_torch(ckpt, best)
+    log(f"threshold on other tables: score >= {record['value']:g} (F {record['fscore']:.3f} on "
+        f"{len(views)} views of the validation frames' parts on new tables; on the training "
+        f"tables score >= {same.get('value', float('nan')):g}, F "
+        f"{same.get('fscore', float('nan')):.3f})")
     return record
 
 

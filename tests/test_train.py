@@ -253,3 +253,59 @@ def test_a_truncated_or_mistyped_done_json_names_its_file_and_the_fix(tmp_path, 
     message = str(err.value)
     assert message.startswith(f"{tmp_path / 'done.json'}: ") and "\n" not in message
     assert "remove it (resume=true then continues from last.ckpt)" in message
+
+
+def test_moved_views_put_the_whole_parts_on_new_tables_the_same_way_every_time(toy):
+    from loop_core.augment import AugmentConfig
+    from loop_core.other_tables import moved_views
+
+    items = [(0, i) for i in range(3)]
+    aug = AugmentConfig(cut="mask", background_tables=("black", "wood"))
+    views = moved_views(toy, items, aug, read_image, seed=4)
+    again = moved_views(toy, items, aug, read_image, seed=4)
+    assert len(views) == 2 * len(items)  # two views a frame
+    for (image, obb, cls), (image2, obb2, cls2), k in zip(views, again, range(len(views))):
+        assert np.array_equal(image, image2) and np.allclose(obb, obb2)
+        frame = toy.scenes[0].frames[k // 2]
+        assert sorted(cls.tolist()) == sorted(np.asarray(frame.cls).tolist())
+        assert not np.array_equal(image, read_image(toy.image_path(frame)))  # another table
+    other = moved_views(toy, items, aug, read_image, seed=5)
+    assert not np.array_equal(other[0][0], views[0][0])
+
+
+def test_threshold_on_other_tables_stores_the_f_best_threshold_of_the_moved_views(toy, tmp_path,
+                                                                                 monkeypatch):
+    import loop_core.train as train_module
+    from loop_core.commands.predict import resolve_threshold
+    from loop_core.model_io import read_checkpoint
+    from loop_core.train import threshold_on_other_tables
+
+    _train(toy, tmp_path, epochs=1)
+
+    def scored(model, wrapper, images, batch_size=8, refine=False):
+        # a model that finds every part at score 0.3 and adds a wrong box at 0.6 on new tables
+        out = []
+        for image in images:
+            ok = found.pop(0)
+            obb = np.concatenate([ok[0], [[10.0, 10.0, 8.0, 4.0, 0.0]]])
+            out.append({"obb": obb, "cls": np.concatenate([ok[1], [0]]),
+                        "score": np.concatenate([np.full(len(ok[1]), 0.3), [0.6]])})
+        return out
+    from loop_core.augment import AugmentConfig
+    from loop_core.other_tables import moved_views
+    cfg = TrainConfig(val_fraction=0.5, val_max_frames=2, augment={"background_tables": ["black"]})
+    _, val_items = train_module.split_frames(toy.subset(["toy_00"]), 0.5, 2)
+    found = [(v[1], v[2]) for v in moved_views(toy.subset(["toy_00"]), val_items,
+                                               AugmentConfig(background_tables=("black",)),
+                                               read_image, 0)]
+    monkeypatch.setattr(train_module, "predict_oriented", scored)
+    record = threshold_on_other_tables(tmp_path, toy.subset(["toy_00"]), cfg, 0, lambda *_: None)
+    assert record["source"] == "other tables" and record["views"] == 2 * len(val_items)
+    # every part is kept at score <= 0.3 and lost above it: the middle of that run of thresholds
+    assert 0.0 < record["value"] <= 0.3 and record["recall"] == 1.0 and record["precision"] < 1
+    meta = read_checkpoint(tmp_path / "best.ckpt")["meta"]
+    assert meta["score_threshold"] == record
+    value, how = resolve_threshold("auto", meta)
+    assert value == record["value"] and "moved onto tables the model never saw" in how
+    with pytest.raises(Exception, match="threshold"):
+        TrainConfig(threshold="median").check()

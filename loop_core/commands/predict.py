@@ -75,8 +75,10 @@ def resolve_threshold(value, meta: dict) -> tuple[float, str]:
     if value is None or str(value).strip().lower() == "auto":
         stored = meta.get("score_threshold") or {}
         if "value" in stored:
+            where = ("the validation frames' parts moved onto tables the model never saw"
+                     if stored.get("source") == "other tables" else "the validation frames")
             how = (f"auto: it maximised the F-score ({stored.get('fscore', float('nan')):.3f}) on "
-                   f"the validation frames at epoch {stored.get('epoch', '?')} of training")
+                   f"{where} at epoch {stored.get('epoch', '?')} of training")
             return float(stored["value"]), how
         return FALLBACK_THRESHOLD, ("auto: this checkpoint stores no validation threshold (it "
                                     "predates them, or its validation found no part right), so "

@@ -25,6 +25,8 @@ grad_clip: 10.0
 visibility_threshold: ${oc.select:dataset.visibility_threshold,0.5}  # less visible instances are not targets
 pose_check: true          # at the end, the pose stage checked part by part on the validation frames: off for
                           # the parts whose validation AP it costs (loop_core.pose.check)
+threshold: validation     # the threshold loop predict uses: validation (the training tables') or other_tables
+                          # (the validation frames' parts moved onto new tables, loop_core.other_tables)
 augment:
   rotate: true            # random turn in [0, 360): every angle bin gets examples
   rotate_prob: 1.0
