@@ -1,11 +1,18 @@
-# `loop train`'s default: the CPU preset with a schedule that fits the data. As many epochs as make
-# auto_images augmented samples (12000: 100 epochs of a 150-frame video's 120 training frames, 25 of
-# 600), the cosine decay over those steps, so the model does not depend on how busy the machine is;
-# the clock is only a safety cap (a run it cuts keeps its last whole epoch; resume=true goes on).
-# On the 2-core VM a 150-frame video trains in about an hour; train.auto_images=6000 halves it.
+# `loop train`'s default: the CPU preset with a schedule that fits the data, and the user's parts
+# shown on tables they were never filmed on. As many epochs as make auto_images augmented samples
+# (12000: 100 epochs of a 150-frame video's 120 training frames, 25 of 600), the cosine decay over
+# those steps, so the model does not depend on how busy the machine is; the clock is only a safety
+# cap (a run it cuts keeps its last whole epoch; resume=true goes on). On the 2-core VM a 150-frame
+# video trains in about 45 minutes; train.auto_images=6000 halves it.
 defaults:
   - cpu
   - _self_
 epochs: auto
 schedule_on: steps
 time_budget_min: 180
+threshold: other_tables   # loop predict's threshold chosen on the validation frames' parts on new tables
+augment:
+  background_prob: 0.6    # most samples: the frame's whole parts moved onto a new table ...
+  background_tables: [photo, clutter, homogeneous, black, wood]   # ... of any kind
+  cut: mask               # ... cut along their silhouettes (no rim of the old table) ...
+  table_light: 0.7        # ... under a lamp: shadows, uneven light, blur, noise (BENCHMARKS.md, uservideo)
