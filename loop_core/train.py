@@ -833,8 +833,8 @@ def own_copy(model: torch.nn.Module) -> torch.nn.Module:
     A rank of :func:`_fit_processes` gets its arguments through ``torch.multiprocessing``, which
     moves every tensor into shared memory: all the ranks' models are then one copy of the
     weights, and every rank's optimizer applies its update to it, racing with the others (each
-    step applied up to ``processes`` times, differently from run to run). Until 2026-12-21
-    (20:55) the ranks trained that way."""
+    step applied up to ``processes`` times, differently from run to run). Each rank therefore
+    trains its own copy."""
     own = copy.deepcopy(model)
     shared = [name for name, t in [*own.named_parameters(), *own.named_buffers()] if t.is_shared()]
     if shared:
