@@ -16,6 +16,7 @@ import pytest
 cv2 = pytest.importorskip("cv2")
 pytest.importorskip("onnxruntime")
 
+from bench.uservideo import cvat_xml  # noqa: E402  (what CVAT exports for a video task)
 from loop_core.labeling.synthetic import CameraPath, default_parts, photo_table, warped_video  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,23 +38,6 @@ SPEED = {
 def guide_blocks() -> list[tuple[str, str]]:
     """``(language, body)`` of every block marked ``<!-- guide: run -->``, in order."""
     return re.findall(r"<!-- guide: run -->\n```(\w+)\n(.*?)```", GUIDE.read_text(), flags=re.S)
-
-
-def cvat_xml(task: str, obb: np.ndarray, cls: np.ndarray, width: int, height: int) -> str:
-    """What CVAT exports for a video task with frame 0 labelled (CVAT for images 1.1): frames
-    are named ``frame_000000``..., rotated boxes are ``xtl ytl xbr ybr`` before rotation."""
-    labels = "".join(f"<label><name>{n}</name><attributes></attributes></label>" for n in NAMES)
-    boxes = "".join(
-        f'<box label="{NAMES[c]}" occluded="0" source="manual" xtl="{x - w / 2:.2f}" '
-        f'ytl="{y - h / 2:.2f}" xbr="{x + w / 2:.2f}" ybr="{y + h / 2:.2f}" '
-        f'rotation="{np.degrees(t):.2f}" z_order="0"></box>\n'
-        for (x, y, w, h, t), c in zip(obb, cls))
-    empty = "".join(f'<image id="{i}" name="frame_{i:06d}" width="{width}" height="{height}"></image>\n'
-                    for i in range(1, 3))
-    return (f'<?xml version="1.0" encoding="utf-8"?>\n<annotations><version>1.1</version>'
-            f"<meta><task><name>{task}</name><mode>interpolation</mode><labels>{labels}</labels>"
-            f'</task></meta>\n<image id="0" name="frame_000000" width="{width}" height="{height}">\n'
-            f"{boxes}</image>\n{empty}</annotations>\n")
 
 
 def render_video(path: Path, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -79,7 +63,7 @@ def workspace(tmp_path_factory):
     for name, seed, xml in (("parts_a", 1, work / "labels" / "parts_a.xml"),
                             ("parts_b", 2, work / "labels" / "parts_b" / "annotations.xml")):
         obb, cls = render_video(work / "videos" / f"{name}.mp4", seed)
-        xml.write_text(cvat_xml(f"My task {name}", obb, cls, *SIZE))
+        xml.write_text(cvat_xml(f"My task {name}", NAMES, obb, cls, *SIZE, frames=3))
     return work
 
 

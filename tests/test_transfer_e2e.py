@@ -8,7 +8,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import torch
@@ -17,12 +16,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
-from toydata import CLASSES, COLOURS, fcos_tiny_setup, register_fcos_tiny  # noqa: E402
+from toydata import CLASSES, fcos_tiny_setup, register_fcos_tiny, toy_frame  # noqa: E402
 
 from loop_core.data.formats import native  # noqa: E402
-from loop_core.data.model import Dataset, Frame, Scene  # noqa: E402
+from loop_core.data.model import Dataset, Scene  # noqa: E402
 from loop_core.evaluation import evaluate  # noqa: E402
-from loop_core.geometry import obb_to_corners  # noqa: E402
 from loop_core.synth.backgrounds import make_background  # noqa: E402
 from loop_core.train import TrainConfig, fit, predict_oriented, read_image  # noqa: E402
 
@@ -43,18 +41,7 @@ def table_scene(root: Path, name: str, table: str, frames: int, seed: int) -> Sc
             image = np.clip(rng.normal(228, 4, (h, w, 3)), 0, 255).astype(np.uint8)
         else:
             image = make_background("wood", rng, (h, w), 1.0)
-        obb = np.array([[45 + rng.uniform(-8, 8), 60 + rng.uniform(-15, 15), 40, 20,
-                         rng.uniform(0, 2 * np.pi)],
-                        [115 + rng.uniform(-8, 8), 60 + rng.uniform(-15, 15), 24, 24,
-                         rng.uniform(0, 2 * np.pi)]])
-        for c, box in enumerate(obb):
-            cv2.fillPoly(image, [np.round(obb_to_corners(box)[0]).astype(np.int32)], COLOURS[c])
-            tip = np.round(box[:2] + 0.35 * box[2] * np.array([np.cos(box[4]), np.sin(box[4])]))
-            cv2.circle(image, tuple(int(v) for v in tip), 3, (255, 255, 255), -1)
-        rel = native.image_path(name, i)
-        (root / rel).parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(root / rel), image)
-        out.append(Frame(rel, w, h, obb, [0, 1]))
+        out.append(toy_frame(root, name, i, image, rng, (45, 60), (115, 60), (8, 15)))
     return Scene(name, out, {"split": "train"})
 
 
