@@ -17,7 +17,7 @@ CONFIG_GROUP = "detector"
 HOW_TO_INSTALL = (
     "A LOOP plugin is a Python distribution that declares an entry point in the group "
     "'loop.plugins'; install it into this environment (e.g. `.venv/bin/pip install -e "
-    "path/to/plugin`) and check it with `loop plugins`. See README, 'Write your own detector "
+    "path/to/plugin`) and check it with `loop plugins`. See docs/plugins.md, 'Write a detector "
     "plugin'."
 )
 

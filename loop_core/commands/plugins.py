@@ -45,7 +45,7 @@ def main(cfg) -> int:
 
     registry = default_registry()
     if not len(registry):
-        print("no plugins installed (see README, 'Write your own detector plugin')")
+        print("no plugins installed (see docs/plugins.md, 'Write a detector plugin')")
     else:
         print(table(registry))
     print()

@@ -95,7 +95,7 @@ def write_png(path: str | Path, img: np.ndarray, palette: bool = False) -> Path:
 
 def docs_sheets(root: str | Path, out_dir: str | Path, scenes: dict[str, str] | None = None,
                 cols: int = 3, rows: int = 2, tile_width: int = 232) -> list[Path]:
-    """One small contact sheet per background family (``synth_<family>.png``) for the README.
+    """One small contact sheet per background family (``synth_<family>.png``), shown in docs/synth.md.
 
     :param scenes: ``{family: scene name}`` (default: the first scene of each family).
     """
