@@ -70,7 +70,10 @@ def warning(meta: dict, epochs_done: int | None = None) -> str | None:
     found = problems(meta)
     if not found:
         return None
-    lines = ["WARNING: this model is weak: " + "; ".join(found) + ". The validation frames "
-             "come from the training videos, so on another table expect less. What helps:"]
+    other = (meta.get("score_threshold") or {}).get("source") == "other tables"
+    caveat = ("Those tables are made from the validation frames, so a real new table may differ"
+              if other else "The validation frames come from the training videos, so on another "
+              "table expect less")
+    lines = ["WARNING: this model is weak: " + "; ".join(found) + f". {caveat}. What helps:"]
     lines += [f"  - {a}" for a in advice(meta, epochs_done)]
     return "\n".join(lines)

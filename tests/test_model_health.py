@@ -93,3 +93,22 @@ def test_no_warning_without_a_checkpoint(tmp_path, capsys):
 
     warn_if_weak(tmp_path)
     assert capsys.readouterr().out == ""
+
+
+def test_a_finished_run_whose_best_epoch_is_not_its_last_is_not_told_to_train_longer(tmp_path,
+                                                                                     capsys):
+    import json
+
+    from loop_core.commands.train import warn_if_weak
+    from loop_core.io import atomic_save_torch
+
+    meta = _with(fscore=0.4, epoch=28, source="other tables")
+    atomic_save_torch({"model": {}, "meta": meta, "state": {"epoch": 28}}, tmp_path / "best.ckpt")
+    warn_if_weak(tmp_path)
+    cut = capsys.readouterr().out
+    assert "epoch 28 of the 30 planned" in cut  # not finished: it may be told to go on
+    (tmp_path / "done.json").write_text(json.dumps({"epoch": 30}))
+    warn_if_weak(tmp_path)
+    done = capsys.readouterr().out
+    assert "weak" in done and "train longer" not in done
+    assert "tables it never saw" in done and "a real new table may differ" in done

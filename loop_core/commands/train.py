@@ -70,6 +70,15 @@ def warn_if_weak(out) -> None:
 
     if best.is_file():
         ckpt = read_checkpoint(best, keys=("meta", "state"))
-        text = warning(ckpt["meta"], (ckpt.get("state") or {}).get("epoch"))
+        epochs_done = (ckpt.get("state") or {}).get("epoch")  # the best epoch's ...
+        done = Path(out) / "done.json"
+        if done.is_file():  # ... or, for a finished run, every epoch it planned
+            import json
+
+            try:
+                epochs_done = json.loads(done.read_text()).get("epoch", epochs_done)
+            except (OSError, ValueError, AttributeError):
+                pass
+        text = warning(ckpt["meta"], epochs_done)
         if text:
             print(text)
