@@ -326,6 +326,16 @@ def part_mask(image: np.ndarray, obb: np.ndarray, index: int) -> tuple[int, int,
     return x0, y0, cv2.GaussianBlur(fg * 255, (0, 0), 0.7)
 
 
+def mask_cutter(image: np.ndarray, obb: np.ndarray, cache: dict):
+    """``mask_of(j)`` for :func:`paste_instances`: :func:`part_mask` of part ``j`` of ``image``
+    (``obb`` ``(N, 5)``), computed once and kept in ``cache`` (keyed by ``j``)."""
+    def mask_of(j: int):
+        if j not in cache:
+            cache[j] = part_mask(image, obb, j)
+        return cache[j]
+    return mask_of
+
+
 def table_light(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A room's light over a composite ``(H, W, 3)`` uint8: a lamp's uneven light (a smooth
     gain of 0.75-1.15 peaking at a random place), a slight Gaussian blur (sigma up to 1 px, half

@@ -16,7 +16,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from loop_core.augment import AugmentConfig, on_table, part_mask
+from loop_core.augment import AugmentConfig, mask_cutter, on_table
 from loop_core.data.model import Dataset
 
 #: views per validation frame, each on its own new table
@@ -38,13 +38,7 @@ def moved_views(dataset: Dataset, items: Sequence[tuple[int, int]], augment: Aug
         if len(frame.obb) == 0:
             continue
         image = read_image(dataset.image_path(frame))
-        masks: dict = {}
-
-        def mask_of(j: int, image=image, obb=frame.obb, masks=masks):
-            if j not in masks:
-                masks[j] = part_mask(image, obb, j)
-            return masks[j]
-        cut = mask_of if augment.cut == "mask" else None
+        cut = mask_cutter(image, frame.obb, {}) if augment.cut == "mask" else None
         for v in range(views):
             rng = np.random.default_rng([int(seed), 7919, k, v])
             view = on_table(image, frame.obb, frame.cls, rng, augment.background_tables,

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from loop_core import device as devices
-from loop_core.augment import AugmentConfig, augment, on_table, part_mask
+from loop_core.augment import AugmentConfig, augment, mask_cutter, on_table
 from loop_core.data.model import Dataset
 from loop_core.errors import CheckpointError, ConfigError, RecordError, UserError
 from loop_core.io import (atomic_save_torch, atomic_write_json, json_default, read_record,
@@ -245,7 +245,7 @@ class DetectionSamples(torch.utils.data.Dataset):
         self.dataset, self.items, self.wrapper = dataset, list(items), wrapper
         self.augment_cfg, self.seed, self.epoch = augment_cfg, seed, 0
         self.visibility_threshold = visibility_threshold
-        self._masks: dict = {}  # (index, part) -> part_mask(...) of a whole part, once computed
+        self._masks: dict = {}  # index -> {part: part_mask(...)} of its whole parts, once computed
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -268,13 +268,7 @@ class DetectionSamples(torch.utils.data.Dataset):
         (:func:`loop_core.augment.part_mask`, computed once per part and kept)."""
         if self.augment_cfg is None or self.augment_cfg.cut != "mask":
             return None
-
-        def mask_of(j: int):
-            key = (index, j)
-            if key not in self._masks:
-                self._masks[key] = part_mask(image, obb, j)
-            return self._masks[key]
-        return mask_of
+        return mask_cutter(image, obb, self._masks.setdefault(index, {}))
 
     def __getitem__(self, index):
         epoch = self.epoch
