@@ -189,8 +189,74 @@ def _groups(name: str, user_dirs=()) -> list[tuple[str, str, list[str]]]:
     return rows
 
 
-def command_help(name: str, user_dirs=()) -> str:
-    """``loop <name> --help``: what the command does, its own options first, then the rest."""
+def _option_comments(group: str, option: str, user_dirs=()) -> dict[str, str]:
+    """``{key: comment}`` of the top-level keys of ``conf/<group>/<option>.yaml`` and of the
+    options of the same group it builds on (its ``defaults``), the most specific file first."""
+    import re
+
+    import yaml
+
+    from loop_core.config import find
+    from loop_core.errors import ConfigError
+
+    comments: dict[str, str] = {}
+    todo, seen = [option], set()
+    while todo:
+        current = todo.pop(0)
+        if current in seen:
+            continue
+        seen.add(current)
+        try:
+            text = find(f"{group}/{current}.yaml", user_dirs).read_text()
+        except ConfigError:
+            continue
+        for match in re.finditer(r"^(\w+):[^#\n]*#\s*(.+)$", text, flags=re.M):
+            comments.setdefault(match.group(1), match.group(2).strip())
+        for entry in (yaml.safe_load(text) or {}).get("defaults", []):
+            if isinstance(entry, str) and entry != "_self_":
+                todo.append(entry)
+    return comments
+
+
+def _group_keys(name: str, groups, user_dirs=(), overrides=()) -> list[str]:
+    """``group.key: value  # comment`` of the composed command's config groups (``train.epochs``,
+    ``dataset.root``) with the command line's ``overrides``: their top-level keys; a nested
+    block as one line with its size."""
+    from omegaconf import DictConfig, ListConfig, OmegaConf
+
+    from loop_core.config import compose
+
+    searchpath = [f"hydra.searchpath=[{','.join(map(str, user_dirs))}]"] if user_dirs else []
+    try:
+        cfg = compose(name, [*searchpath, *overrides])
+    except Exception:  # noqa: BLE001 - the help still lists the groups without their keys
+        return []
+    lines = []
+    for group, default, _ in groups:
+        node = cfg.get(group)
+        if not isinstance(node, DictConfig):
+            continue
+        comments = _option_comments(group, default, user_dirs)
+        for key in node:
+            try:
+                value = node[key]
+            except Exception:  # noqa: BLE001 - an interpolation that resolves only at run time
+                value = node._get_node(key)._value()
+            if isinstance(value, DictConfig):
+                text = f"{group}.{key}.*  ({len(value)} options; `--cfg job` prints them)"
+            else:
+                shown = (OmegaConf.to_container(value) if isinstance(value, ListConfig)
+                         else value)
+                text = f"{group}.{key}: {'null' if shown is None else shown}"
+            if key in comments:
+                text = f"{text:<40}  # {comments[key]}"
+            lines.append("  " + text)
+    return lines
+
+
+def command_help(name: str, user_dirs=(), overrides=()) -> str:
+    """``loop <name> --help``: what the command does, its own options first, then the rest; the
+    groups' options as the command line's ``overrides`` choose them (``detector=ssd --help``)."""
     from loop_core.config import find
 
     help_line = commands.available()[name]
@@ -207,6 +273,13 @@ def command_help(name: str, user_dirs=()) -> str:
         lines += ["", "config groups (choose with group=option; each option is conf/<group>/<option>.yaml):"]
         width = max(len(g) for g, _, _ in groups)
         lines += [f"  {g:<{width}}  default {d}; options: {', '.join(o)}" for g, d, o in groups]
+        chosen = dict(o.split("=", 1) for o in overrides if "=" in o and "." not in o.split("=")[0])
+        groups = [(g, chosen.get(g, d), o) for g, d, o in groups]
+        keys = _group_keys(name, groups, user_dirs, overrides)
+        if keys:
+            lines += ["", "options of the chosen groups (set any with group.key=value, e.g. "
+                          "dataset.root=PATH train.epochs=50):"]
+            lines += keys
     lines += ["", f"`loop {name} [overrides] --cfg job` prints the whole composed config, "
               f"`-m key=a,b` sweeps (each job in its own out folder), `--hydra-help` is Hydra's help."]
     return "\n".join(lines)
@@ -234,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if "--help" in flags or "-h" in flags:
         try:
-            print(command_help(name, user_dirs), flush=True)
+            print(command_help(name, user_dirs, overrides), flush=True)
         except BrokenPipeError:  # `loop label --help | head`
             import os
 

@@ -109,6 +109,16 @@ def test_train_help_lists_its_groups_with_the_plugins_detectors():
     detector = next(line for line in groups.splitlines() if line.strip().startswith("detector"))
     assert "default yolov3_tiny" in detector and "ssdlite" in detector and "yolov3" in detector
     assert "resume:" in out.stdout.split("options of every command")[0]
+    # the chosen groups' own options, with their values and comments: what a user sets most
+    keys = out.stdout.split("options of the chosen groups", 1)[1]
+    assert "dataset.root: data/demo" in keys and "train.epochs: auto" in keys
+    assert "train.augment.*" in keys and "detector.variant: tiny" in keys
+    threshold = next(line for line in keys.splitlines() if "train.threshold:" in line)
+    assert "#" in threshold  # its one-line comment from conf/train/auto.yaml
+    # ... as the command line chooses them
+    ssd = _loop("train", "detector=ssd", "train.epochs=7", "--help")
+    assert ssd.returncode == 0, ssd.stderr
+    assert "detector.variant: ssd300_vgg16" in ssd.stdout and "train.epochs: 7" in ssd.stdout
 
 
 def test_every_command_has_the_common_options():
