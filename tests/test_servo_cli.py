@@ -130,3 +130,29 @@ def test_checkpoint_detector_and_command_in_process(tiny_checkpoint, tmp_path, c
     assert all(r["steps"] <= 2 for r in data["runs"]["plain"])
     with pytest.raises(SystemExit, match="no such file"):
         checkpoint_detector(tmp_path / "missing.ckpt")
+
+
+def test_the_dataclass_defaults_are_what_loop_servo_runs(compose):
+    """One place for each default: ``ServoConfig()`` is conf/servo.yaml's servo block, and the
+    ``servo=paper`` preset is :meth:`ServoConfig.paper`; the cell and the gripper likewise."""
+    import dataclasses
+
+    from loop_core.model_io import to_plain
+    from loop_core.servo.episode import ServoConfig
+    from loop_core.servo.grasp import Gripper
+    from loop_core.servo.run import CellConfig
+
+    def tuples(d: dict) -> dict:
+        return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+    cfg = compose("servo", [])
+    assert ServoConfig(**tuples(to_plain(cfg.servo))) == ServoConfig()
+    assert set(to_plain(cfg.servo)) == {f.name for f in dataclasses.fields(ServoConfig)} - {"law"}
+    paper = compose("servo", ["servo=paper"])
+    assert ServoConfig(**tuples(to_plain(paper.servo))) == ServoConfig.paper()
+    assert ServoConfig.paper() != ServoConfig()
+    assert ServoConfig.paper().symmetric_parts == ("artifact_orange", "box_brown")
+    assert Gripper(**to_plain(cfg.gripper)) == Gripper()
+    cell = tuples(to_plain(cfg.cell))
+    cell.pop("realism")  # the dataset's own appearance effects, by design
+    assert dataclasses.replace(CellConfig(**cell), realism=None) == CellConfig()

@@ -40,14 +40,14 @@ def _start(sim, k, heading, offset=(25.0, -15.0)):
 def _run(sim, k, heading, law, noise, seed):
     sim.reset(_start(sim, k, heading))
     det = OracleDetector(noise, np.random.default_rng(seed))
-    return run_episode(sim, det, ServoConfig(law=law), int(sim.layout.parts[k]), k)
+    return run_episode(sim, det, ServoConfig.paper(law=law), int(sim.layout.parts[k]), k)
 
 
 @pytest.mark.parametrize("heading", HEADINGS, ids=[f"{np.degrees(h):.0f}deg" for h in HEADINGS])
 def test_plain_law_converges_from_any_start_heading(sim, heading):
     ep = _run(sim, 0, heading, "plain", NOISE, seed=int(10 * heading))
     assert ep.converged and ep.success and ep.right_heading, ep.summary()
-    assert ep.steps <= ServoConfig().max_steps
+    assert ep.steps <= ServoConfig.paper().max_steps
     assert ep.trace["true_heading_deg"][-1] < 6.0 and ep.trace["true_e_t_px"][-1] < 6.0
     assert ep.grasp.centre_error_mm < 4.0
 
@@ -60,7 +60,7 @@ def test_plain_law_fails_on_a_flipping_symmetric_part_where_the_symmetric_law_su
     assert np.mean([e.success for e in plain]) <= 0.25
     # it oscillates: the true heading error keeps swinging by large amounts until the budget ends
     failed = [e for e in plain if not e.converged]
-    assert failed and all(e.steps == ServoConfig().max_steps for e in failed)
+    assert failed and all(e.steps == ServoConfig.paper().max_steps for e in failed)
     swings = np.abs(np.diff(failed[0].trace["true_heading_deg"]))
     assert np.sum(swings > 60) >= 5
     # without flips the plain law does fine on the same part: the flips are the cause
@@ -95,9 +95,9 @@ def test_a_new_target_needs_acquire_score_a_tracked_one_track_score():
     near0 = image_to_table(cam, [102.0, 98.0])
     assert select_target(det, cam, GLUE, near0, 40.0, acquire_score=0.1, track_score=0.03) == 0
     assert select_target(det, cam, GLUE, near0, 40.0, acquire_score=0.1, track_score=0.06) is None
-    assert ServoConfig(acquire_score=0.1, track_score=0.03).score_floor == 0.03
+    assert ServoConfig.paper(acquire_score=0.1, track_score=0.03).score_floor == 0.03
     with pytest.raises(ValueError, match="track_score"):
-        ServoConfig(track_score=1.5)
+        ServoConfig.paper(track_score=1.5)
 
 
 def test_a_weak_first_pick_needs_a_good_template_fit():
@@ -124,7 +124,7 @@ def test_a_weak_first_pick_needs_a_good_template_fit():
     assert select_target({**det, "pose_ncc": np.array([0.3, 0.3])}, cam, GLUE, tracked, 40.0,
                          track_score=0.03, confirm_below=0.2, confirm_ncc=0.42) == 1
     with pytest.raises(ValueError, match="confirm_ncc"):
-        ServoConfig(confirm_ncc=1.5)
+        ServoConfig.paper(confirm_ncc=1.5)
 
 
 def test_weak_views_of_a_tracked_target_are_not_misses(sim):
@@ -143,7 +143,7 @@ def test_weak_views_of_a_tracked_target_are_not_misses(sim):
     eps = {}
     for track in (0.1, 0.03):
         sim.reset(_start(sim, 0, 0.3))
-        cfg = ServoConfig(acquire_score=0.1, track_score=track, max_steps=30)
+        cfg = ServoConfig.paper(acquire_score=0.1, track_score=track, max_steps=30)
         eps[track] = run_episode(sim, fading, cfg, GLUE, 0)
     assert not eps[0.1].converged and eps[0.1].misses > 10
     assert eps[0.03].success and eps[0.03].misses == 0
@@ -177,7 +177,7 @@ def test_a_view_missed_in_colour_is_looked_at_again_in_grey(sim):
     eps = {}
     for retry in (False, True):
         sim.reset(_start(sim, 0, 0.3))
-        eps[retry] = run_episode(sim, colour_blind, ServoConfig(max_steps=20, grey_retry=retry),
+        eps[retry] = run_episode(sim, colour_blind, ServoConfig.paper(max_steps=20, grey_retry=retry),
                                  GLUE, 0)
     assert not eps[False].converged and eps[False].misses == 21
     assert eps[True].success and eps[True].misses == 0
@@ -192,7 +192,7 @@ def test_a_view_missed_in_colour_is_looked_at_again_in_grey(sim):
     sim.reset(_start(sim, 0, 0.3))
     noisy = OracleNoise(position_px=1.0, angle_deg=1.0, miss_prob=0.3)
     ep = run_episode(sim, CountedOracle(noisy, np.random.default_rng(1)),
-                     ServoConfig(max_steps=20, grey_retry=True), GLUE, 0)
+                     ServoConfig.paper(max_steps=20, grey_retry=True), GLUE, 0)
     assert ep.misses > 0 and len(calls) == len(ep.trace["source"])  # a miss is not asked twice
     assert 4.0 not in set(ep.trace["source"])
 
@@ -210,7 +210,7 @@ def test_search_turns_the_camera_until_the_target_is_found(sim):
     eps = {}
     for search in (0.0, 30.0):
         sim.reset(_start(sim, 0, 0.3))
-        cfg = ServoConfig(search_deg=search, max_steps=40)
+        cfg = ServoConfig.paper(search_deg=search, max_steps=40)
         eps[search] = run_episode(sim, picky, cfg, GLUE, 0)
     assert not eps[0.0].converged and eps[0.0].misses == 41
     assert eps[30.0].misses >= 1 and eps[30.0].trace["pose"][1, 2] != eps[30.0].trace["pose"][0, 2]
@@ -226,20 +226,20 @@ def test_search_turns_the_camera_until_the_target_is_found(sim):
 def test_unknown_target_picks_the_most_confident_part_and_grasps_it(sim):
     sim.reset(_start(sim, 2, 0.5, offset=(0.0, 0.0)))
     det = OracleDetector(OracleNoise(position_px=0.5, angle_deg=0.5), np.random.default_rng(0))
-    ep = run_episode(sim, det, ServoConfig(), target_class=None)
+    ep = run_episode(sim, det, ServoConfig.paper(), target_class=None)
     assert ep.part is not None and ep.success
 
 
 def test_step_budget_and_bad_config(sim):
     sim.reset(_start(sim, 0, 2.5))
-    ep = run_episode(sim, OracleDetector(NOISE), ServoConfig(max_steps=3), GLUE, 0)
+    ep = run_episode(sim, OracleDetector(NOISE), ServoConfig.paper(max_steps=3), GLUE, 0)
     assert not ep.converged and not ep.success and ep.steps == 3 and ep.grasp is None
     with pytest.raises(ValueError, match="law"):
-        ServoConfig(law="nope")
+        ServoConfig.paper(law="nope")
     with pytest.raises(ValueError, match="unknown parts"):
-        ServoConfig(symmetric_parts=("nope",))
+        ServoConfig.paper(symmetric_parts=("nope",))
     with pytest.raises(ValueError, match="unknown parts"):
-        ServoConfig(symmetric_parts="nope")
+        ServoConfig.paper(symmetric_parts="nope")
 
 
 def test_symmetric_law_for_all_parts(sim):
@@ -247,7 +247,7 @@ def test_symmetric_law_for_all_parts(sim):
     glue too), and it settles at either end of the part."""
     from loop_core.synth.parts import PART_NAMES
 
-    cfg = ServoConfig(law="symmetric", symmetric_parts="all")
+    cfg = ServoConfig.paper(law="symmetric", symmetric_parts="all")
     assert cfg.symmetric_parts == PART_NAMES
     sim.reset(_start(sim, 0, 2.9))  # the glue seen nearly upside down
     ep = run_episode(sim, OracleDetector(NOISE), cfg, GLUE, 0)
@@ -257,7 +257,7 @@ def test_symmetric_law_for_all_parts(sim):
     last = ep.trace["theta_obs"][np.isfinite(ep.trace["theta_obs"])][-1]
     assert abs(last - np.pi) < np.radians(5.0) and ep.right_heading
     sim.reset(_start(sim, 0, 2.9))
-    default = run_episode(sim, OracleDetector(NOISE), ServoConfig(law="symmetric"), GLUE, 0)
+    default = run_episode(sim, OracleDetector(NOISE), ServoConfig.paper(law="symmetric"), GLUE, 0)
     assert not default.symmetric  # the default list has the two symmetric-looking parts only
 
 
@@ -300,10 +300,10 @@ def test_run_cell_summary_and_outputs(tmp_path):
                       targets=("glue", "box_brown"), region_mm=(300.0, 220.0),
                       backgrounds=("black",), noise_sigma=1.0)
     result = run_cell(lambda rng: OracleDetector(FLIPPY, rng), cell,
-                      ServoConfig(max_steps=25), scenes=2, seed=1, strip=(0, "box_brown"),
+                      ServoConfig.paper(max_steps=25), scenes=2, seed=1, strip=(0, "box_brown"),
                       progress=False)
     assert [len(v) for v in result.episodes.values()] == [4, 4]
-    summary = summarize(result, ServoConfig().symmetric_parts)
+    summary = summarize(result, ServoConfig.paper().symmetric_parts)
     assert set(summary) == {"plain", "symmetric"}
     assert summary["symmetric"]["parts"]["box_brown"]["symmetric_law"]
     assert summary["symmetric"]["parts"]["box_brown"]["success"] == 1.0
@@ -350,7 +350,7 @@ def test_run_cell_on_chosen_scenes_repeats_those_scenes_run_for_run(tmp_path):
     number (re-running the scenes of earlier failures alone)."""
     cell = CellConfig(width=320, height=240, parts=("glue", "box_brown"), region_mm=(300.0, 220.0),
                       backgrounds=("black", "homogeneous"), noise_sigma=1.0)
-    servo = ServoConfig(max_steps=12)
+    servo = ServoConfig.paper(max_steps=12)
     both = run_cell(lambda rng: OracleDetector(NOISE, rng), cell, servo, ("symmetric",), scenes=2,
                     seed=3, progress=False)
     alone = run_cell(lambda rng: OracleDetector(NOISE, rng), cell, servo, ("symmetric",),
@@ -378,7 +378,7 @@ def test_run_cell_simulates_a_non_symmetric_part_once_for_both_laws():
         calls.append(1)
         return OracleDetector(NOISE, rng)
 
-    result = run_cell(make, cell, ServoConfig(max_steps=15), scenes=1, seed=2, progress=False)
+    result = run_cell(make, cell, ServoConfig.paper(max_steps=15), scenes=1, seed=2, progress=False)
     assert len(calls) == 3  # glue once, box_brown (symmetric) once per law
     plain, sym = (result.episodes[k] for k in ("plain", "symmetric"))
     assert sym[0].law == "symmetric" and not sym[0].symmetric
@@ -452,7 +452,7 @@ def test_verify_recovers_a_tracked_target_the_detector_misses(sim):
                                 ("verify", True, True)):
         sim.reset(_start(sim, 0, 0.3))
         det = _shy_glue_detector(sim, refiner)
-        cfg = ServoConfig(max_steps=30, verify=verify, coast=coast, search_deg=30.0)
+        cfg = ServoConfig.paper(max_steps=30, verify=verify, coast=coast, search_deg=30.0)
         runs[name] = run_episode(sim, det, cfg, GLUE, 0)
     hold, coast, verify = runs["hold"], runs["coast"], runs["verify"]
     assert not hold.converged and hold.verified == 0
@@ -468,7 +468,7 @@ def test_verify_recovers_a_tracked_target_the_detector_misses(sim):
                   < 1.0)
     # without a pose stage `verify` is ignored (the baselines' case), not an error
     sim.reset(_start(sim, 0, 0.3))
-    bare = run_episode(sim, _shy_glue_detector(sim), ServoConfig(max_steps=10, verify=True),
+    bare = run_episode(sim, _shy_glue_detector(sim), ServoConfig.paper(max_steps=10, verify=True),
                        GLUE, 0)
     assert not bare.converged and bare.verified == 0
 
@@ -533,12 +533,12 @@ def test_find_acquires_a_target_the_detector_never_sees(sim):
     refiner = _glue_refiner(sim)
     sim.reset(_start(sim, 0, 1.2))
     blind = run_episode(sim, _blind_glue_detector(sim, refiner),
-                        ServoConfig(max_steps=12, verify=True, coast=True, search_deg=35.0),
+                        ServoConfig.paper(max_steps=12, verify=True, coast=True, search_deg=35.0),
                         GLUE, 0)
     assert not blind.converged and not blind.found
     assert np.all(blind.trace["source"] == 0)
     sim.reset(_start(sim, 0, 1.2))
-    cfg = ServoConfig(max_steps=30, verify=True, coast=True, search_deg=35.0, find_after=3)
+    cfg = ServoConfig.paper(max_steps=30, verify=True, coast=True, search_deg=35.0, find_after=3)
     ep = run_episode(sim, _blind_glue_detector(sim, refiner), cfg, GLUE, 0)
     src = ep.trace["source"]
     assert list(src[:3]) == [0.0, 0.0, 0.0] and src[3] == 3.0  # found on the 4th view
@@ -553,7 +553,7 @@ def test_find_acquires_a_target_the_detector_never_sees(sim):
     assert obb is not None and np.hypot(*(obb[:2] - gt[0, :2])) < 1.0
     assert det.find(image, CLIP, length, 0.6) is None
     with pytest.raises(ValueError, match="find_after"):
-        ServoConfig(find_after=-2)
+        ServoConfig.paper(find_after=-2)
 
 
 def test_find_records_score_the_target_above_every_wrong_place(sim):
@@ -673,7 +673,7 @@ def test_a_better_fit_from_the_track_replaces_a_detection_stuck_off(sim):
     runs = {}
     for track_fit in (False, True):
         sim.reset(_start(sim, 0, 0.3))
-        cfg = ServoConfig(max_steps=30, verify=True, track_fit=track_fit)
+        cfg = ServoConfig.paper(max_steps=30, verify=True, track_fit=track_fit)
         runs[track_fit] = run_episode(sim, _misfit_glue_detector(sim, refiner), cfg, GLUE, 0)
     assert not runs[False].converged and 5.0 not in runs[False].trace["source"]
     fitted = runs[True]
@@ -682,5 +682,5 @@ def test_a_better_fit_from_the_track_replaces_a_detection_stuck_off(sim):
     # a detector without correlations (the baselines, the oracle) keeps its detections
     sim.reset(_start(sim, 0, 0.3))
     plain = run_episode(sim, _shy_glue_detector(sim, refiner),
-                        ServoConfig(max_steps=30, verify=True, track_fit=True), GLUE, 0)
+                        ServoConfig.paper(max_steps=30, verify=True, track_fit=True), GLUE, 0)
     assert 5.0 not in plain.trace["source"]

@@ -5,6 +5,7 @@
 defaults:
   - config
   - _self_
+  - servo: null             # a preset over the servo block below: paper (conf/servo/paper.yaml)
 
 method: oracle            # oracle (noisy ground truth, see `oracle` below), or a baseline plugin name
                           # (`loop plugins`, fitted on the dataset's training scenes); ignored when
@@ -31,7 +32,7 @@ oracle:                   # the noisy oracle (method=oracle)
   min_visibility: 0.5     # parts less visible than this are never detected
   score_low: 0.6          # score = visibility * U(score_low, 1)
 
-servo:
+servo:                    # LOOP's loop: loop_core.servo.episode.ServoConfig's defaults; servo=paper: the paper's
   k_t: 0.7                # translational gain: v = k_t * e_t (pixels -> mm with the known height)
   k_theta: 1.0            # rotational gain: omega = k_theta * e_theta (rad per step)
   tol_px: 4.0             # aligned when |e_t| <= tol_px ...

@@ -66,9 +66,17 @@ SERVO_NOTES = {"k_t": "a proportional step converges only for a gain under 2",
                "settle": "consecutive aligned views", "find_after": "-1: never"}
 
 
+# The paper's loop: what :class:`ServoConfig` changes from it, each for a failure the servo
+# cells showed (conf/servo.yaml says which)
+PAPER_SERVO = {"symmetric_parts": DEFAULT_SYMMETRIC, "acquire_score": 0.0, "track_score": 0.0,
+               "search_deg": 0.0, "verify": False, "track_fit": False, "coast": False,
+               "find_after": -1, "find_ncc": 0.6, "confirm_ncc": -1.0, "grey_retry": False}
+
+
 @dataclass(frozen=True)
 class ServoConfig:
-    """The control loop's settings.
+    """The control loop's settings; the defaults are what ``loop servo`` runs (``conf/servo.yaml``
+    comments each one), :meth:`paper` the paper's loop.
 
     :param law: ``plain`` (the paper's first law for every part) or ``symmetric`` (the symmetric
         law for the parts in ``symmetric_parts``, the plain law for the others).
@@ -128,18 +136,25 @@ class ServoConfig:
     max_steps: int = 60
     gate_mm: float = 40.0
     settle: int = 2
-    symmetric_parts: tuple[str, ...] = DEFAULT_SYMMETRIC
-    acquire_score: float = 0.0
-    track_score: float = 0.0
-    search_deg: float = 0.0
-    verify: bool = False
-    track_fit: bool = False
-    coast: bool = False
-    find_after: int = -1
-    find_ncc: float = 0.6
+    symmetric_parts: tuple[str, ...] | str = "all"
+    acquire_score: float = 0.05
+    track_score: float = 0.03
+    search_deg: float = 35.0
+    verify: bool = True
+    track_fit: bool = True
+    coast: bool = True
+    find_after: int = 5
+    find_ncc: float = 0.72
     confirm_below: float = 0.2
-    confirm_ncc: float = -1.0
-    grey_retry: bool = False
+    confirm_ncc: float = 0.42
+    grey_retry: bool = True
+
+    @classmethod
+    def paper(cls, **overrides) -> ServoConfig:
+        """The paper's loop (section 4.E): the first law's symmetric variant for its two flipping
+        parts only, every detection taken, a camera that holds still after a miss, no pose-stage
+        fits, finds or grey retries; ``loop servo servo=paper`` (``conf/servo/paper.yaml``)."""
+        return cls(**{**PAPER_SERVO, **overrides})
 
     def __post_init__(self):
         if self.law not in LAWS:
