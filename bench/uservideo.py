@@ -338,8 +338,10 @@ def class_table(exemplars: list[Exemplar]) -> str:
     return f"format: loop-sidecar\nversion: 1\nclasses:\n{rows}"
 
 
-def make(checkout: str | Path, out: str | Path, frames: int = FRAMES) -> Path:
-    """Film both videos into ``out`` (see the module docstring); returns ``out``."""
+def make(checkout: str | Path, out: str | Path, frames: int = FRAMES,
+         test_frames: int | None = None) -> Path:
+    """Film both videos into ``out`` (see the module docstring), the first of ``frames`` frames,
+    the second of ``test_frames`` (default: as many); returns ``out``."""
     from loop_core.io import atomic_write_json, atomic_write_text
 
     out = Path(out)
@@ -358,7 +360,8 @@ def make(checkout: str | Path, out: str | Path, frames: int = FRAMES) -> Path:
         table = tiled(empty_table(checkout, TABLE_SHOOTS[video]), size)
         which, poses = layout(rng, exemplars, COPIES, centre, reach - 20, reach)
         scene = compose(table, exemplars, which, poses, np.array(lamp))
-        filming = Filming(frames=frames, phase=phase)
+        length = frames if video == "parts_a" or test_frames is None else test_frames
+        filming = Filming(frames=length, phase=phase)
         folder = "videos" if video == "parts_a" else "new_table"
         truths = film(out / folder / f"{video}.mp4", scene, filming, centre, seed, exemplars,
                       which, poses)

@@ -82,3 +82,37 @@ def test_the_scorer_gives_the_truth_full_marks_and_a_flip_counts(filmed, tmp_pat
     assert exact["median_centre_px"] == pytest.approx(0.0, abs=1e-6)
     flipped = uv.score_predictions(truth, write(lambda b: [*b[0][:4], b[0][4] + np.pi]))
     assert flipped["recall"] == 1.0 and flipped["flip_rate"] == 1.0
+
+
+def test_growth_subsets_spread_over_the_video_and_read_as_a_dataset(tmp_path):
+    """bench.bench_growth: N of a labelled video's frames, evenly spread over the whole turn,
+    read back by LOOP as a dataset whose images exist; the table and plot are written."""
+    from bench import bench_growth as growth
+    from loop_core.data.formats.native import read_dataset
+
+    data = tmp_path / "data"
+    images = data / "scenes" / "v" / "images"
+    images.mkdir(parents=True)
+    rows = []
+    for t in range(40):
+        cv2.imwrite(str(images / f"{t:06d}.jpg"), np.full((48, 64, 3), t, np.uint8))
+        rows.append(json.dumps({"image": f"scenes/v/images/{t:06d}.jpg", "width": 64,
+                                "height": 48, "instances": [
+                                    {"class": "bar", "obb": [30.0, 20.0, 20.0, 8.0, 0.1 * t]}]}))
+    (data / "scenes" / "v" / "labels.jsonl").write_text("\n".join(rows) + "\n")
+    (data / "dataset.yaml").write_text(
+        "format: loop-native\nversion: 1\nname: v\nclasses:\n- {name: bar, ratio: 2.5, "
+        "symmetry: 1}\nscenes:\n- name: v\n  labels: scenes/v/labels.jsonl\n")
+    ds = read_dataset(growth.subset(data, tmp_path / "n10", 10))
+    frames = ds.scenes[0].frames
+    assert len(frames) == 10
+    picked = [int(f.image.rsplit("/", 1)[1][:6]) for f in frames]
+    assert picked == list(range(0, 40, 4))  # the whole video, every 4th frame
+    assert all(ds.image_path(f).is_file() for f in frames)
+    with pytest.raises(ValueError, match="41 frames asked"):
+        growth.subset(data, tmp_path / "n41", 41)
+    row = {"frames": 10, "epochs": 3, "train_min": 1.0, "recall": 0.5, "precision": 0.75,
+           "F": 0.6, "flip_rate": 0.01, "median_heading_deg": 0.5, "median_centre_px": 1.2}
+    assert "| 10 | 3 | 1.0 | 0.500 | 0.750 | 0.600 | 1.0% | 0.50 | 1.20 |" in growth.table([row])
+    growth.plot([row, {**row, "frames": 40}], tmp_path / "g.png")
+    assert cv2.imread(str(tmp_path / "g.png")) is not None
