@@ -237,7 +237,7 @@ def make_app(service: PoseService, token: str | None = None, stream=None):
 
         if stream is None:
             raise ServiceError(404, "no live page: start loop serve with source=<camera index, "
-                                    "video file, folder or rtsp://...>")
+                                    "video file, folder, rtsp://... or genicam://...>")
         return HTMLResponse(PAGE)
 
     async def ws_stream(websocket):

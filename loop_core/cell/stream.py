@@ -11,8 +11,8 @@ import time
 
 
 class FrameStream:
-    """Frames of ``source`` (a camera index, a video file, an image folder or an ``rtsp://`` URL)
-    run through ``service`` (:class:`loop_core.cell.service.PoseService`).
+    """Frames of ``source`` (a camera index, a video file, an image folder, an ``rtsp://`` URL, or
+    a GenICam camera ``genicam://[DEVICE]``, :mod:`loop_core.cell.genicam`) run through ``service`` (:class:`loop_core.cell.service.PoseService`).
 
     :param fps: the rate the source is read at when it is a file or folder (a camera sets its
         own); frames arriving while the model is busy are dropped.
@@ -21,8 +21,9 @@ class FrameStream:
     """
 
     def __init__(self, source, service, fps: float = 15.0, loop_video: bool = False,
-                 jpeg_quality: int = 80):
+                 jpeg_quality: int = 80, genicam=None):
         self.source, self.service = source, service
+        self.genicam = genicam  # a GenICamSource for a genicam:// source (loop_core.cell.genicam)
         self.fps, self.loop_video, self.jpeg_quality = float(fps), bool(loop_video), int(jpeg_quality)
         self._latest = None          # (index, image) not yet taken by the model
         self._frame_ready = threading.Condition()
@@ -57,6 +58,13 @@ class FrameStream:
         src = self.source
         live = isinstance(src, int) or str(src).isdigit() or "://" in str(src)
         index = 0
+        if str(src).startswith("genicam://"):
+            from loop_core.cell import genicam
+
+            for frame in genicam.frames(self.genicam or str(src), self._stop):
+                yield index, frame
+                index += 1
+            return
         while not self._stop.is_set():
             if live:
                 cap = cv2.VideoCapture(int(src) if str(src).isdigit() else str(src))

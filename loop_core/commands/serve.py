@@ -27,6 +27,18 @@ def build(cfg):
             raise ConfigError(f"{key}={value!r}: a whole number >= 1")
     if not (isinstance(cfg.fps, (int, float)) and 0 < float(cfg.fps) <= 1000):
         raise ConfigError(f"fps={cfg.fps!r}: frames per second, a number in (0, 1000]")
+    camera = None
+    if str(cfg.source).startswith("genicam://"):  # its options checked before the model loads
+        from loop_core.cell.genicam import GenICamSource
+        from loop_core.model_io import to_plain
+
+        options = to_plain(cfg.genicam)
+        try:
+            camera = GenICamSource.parse(cfg.source, options.get("cti"),
+                                         options.get("pixel_format"), options.get("timeout_s", 10))
+            camera.producers()
+        except (ValueError, RuntimeError) as err:
+            raise ConfigError(str(err)) from None
     calib = None
     if cfg.calibration:
         from loop_core.cell.calibration import Calibration
@@ -46,7 +58,8 @@ def build(cfg):
     service.weak = warning(meta)  # printed by main, in /health
     stream = None
     if cfg.source is not None:
-        stream = FrameStream(cfg.source, service, float(cfg.fps), bool(cfg.loop_video))
+        stream = FrameStream(cfg.source, service, float(cfg.fps), bool(cfg.loop_video),
+                             genicam=camera)
     return make_app(service, cfg.token, stream), service
 
 

@@ -8,7 +8,11 @@ defaults:
 checkpoint: ???           # a checkpoint written by `loop train`
 handeye: null             # easy_handeye's YAML of the fixed camera (with calibration=): poses in the robot's base frame too
 calibration: null         # a file of `loop calibrate`: each part's table pose in mm too
-source: null              # camera index (0), video file, image folder or rtsp://...: the live page's frames
+source: null              # camera index (0), video file, image folder, rtsp://... or genicam://[DEVICE]: the live page's frames
+genicam:                  # a source=genicam://[DEVICE|SERIAL] industrial camera through harvesters (docs/cell.md)
+  cti: null               # its GenTL producer's .cti file, or a list (null: those in GENICAM_GENTL64_PATH's folders)
+  pixel_format: null      # the camera's PixelFormat set before it starts (e.g. Mono8, BayerRG8; null: as it is)
+  timeout_s: 10           # no frame for this long: the stream stops and says why
 fps: 15                   # the rate a file or folder source is read at (a camera sets its own)
 loop_video: false         # start a file source again at its end
 host: 127.0.0.1           # any other address needs a token
