@@ -7,6 +7,8 @@
     model = loop_core.load("runs/mine/best.ckpt")      # or an exported runs/mine/model.onnx
     for pose in model.predict("frame.jpg"):            # a path, or a BGR uint8 array (H, W, 3)
         print(pose.class_name, pose.obb, pose.heading_deg, pose.score, pose.refined)
+    cell = loop_core.load("best.ckpt", calibration="calib/calibration.yaml")  # + handeye=
+    cell.predict("frame.jpg")[0].table                 # {x_mm, y_mm, heading_deg, ...}
 
     loop_core.label("videos/", "labels/", "data/mine")                  # = loop label
     best = loop_core.train("data/mine", "runs/mine", **{"train.epochs": 30})  # = loop train
@@ -55,6 +57,11 @@ class Pose:
     :ivar score: the detector's score in ``[0, 1]``.
     :ivar refined: whether the pose stage aligned the part's template to it (``False`` for a
         model without a pose stage, a part whose stage is switched off, or a fit that failed).
+    :ivar table: with a calibration (:func:`load`'s ``calibration=``), the part's pose on the
+        table: ``{x_mm, y_mm, heading_deg, length_mm, width_mm}`` (``loop predict
+        calibration=``'s ``"table"``); else ``None``.
+    :ivar robot: with ``handeye=`` too, its pose in the robot's base frame: ``{x_m, y_m, z_m,
+        yaw_deg}`` (``"robot"``); else ``None``.
     """
 
     class_name: str
@@ -63,6 +70,8 @@ class Pose:
     heading_deg: float
     score: float
     refined: bool
+    table: dict | None = None
+    robot: dict | None = None
 
     @property
     def center(self) -> tuple[float, float]:
@@ -71,8 +80,11 @@ class Pose:
 
     def as_dict(self) -> dict:
         """Plain values (JSON-ready)."""
-        return {"class": self.class_name, "class_id": self.class_id, "obb": list(self.obb),
-                "heading_deg": self.heading_deg, "score": self.score, "refined": self.refined}
+        out = {"class": self.class_name, "class_id": self.class_id, "obb": list(self.obb),
+               "heading_deg": self.heading_deg, "score": self.score, "refined": self.refined}
+        out.update({k: v for k, v in (("table", self.table), ("robot", self.robot))
+                    if v is not None})
+        return out
 
 
 @contextmanager
@@ -104,11 +116,13 @@ class Model:
     :ivar path: the file loaded.
     """
 
-    def __init__(self, predictor, meta: dict, path: Path, score_threshold="auto"):
+    def __init__(self, predictor, meta: dict, path: Path, score_threshold="auto",
+                 calibration=None, handeye=None):
         from loop_core.commands.predict import resolve_threshold
         from loop_core.model_health import warning
 
         self._predictor, self.meta, self.path = predictor, meta, Path(path)
+        self.calibration, self.handeye = _cell_frames(calibration, handeye)
         self.warning = warning(meta)
         self.class_names = [str(c["name"]) for c in meta["classes"]]
         with _user_errors("predict"):
@@ -143,13 +157,21 @@ class Model:
             refine_only_output(self._predictor, threshold)
         pred = self._predictor([bgr])[0]
         refined = pred.get("pose_ok", np.zeros(len(pred["score"]), bool))
+        keep = np.flatnonzero(np.asarray(pred["score"]) >= threshold)
+        cell = [{} for _ in keep]
+        if self.calibration is not None and len(keep):
+            from loop_core.commands.predict import add_table_poses
+
+            name = str(image) if isinstance(image, (str, Path)) else "image"
+            add_table_poses(cell, np.asarray(pred["obb"])[keep], self.calibration, name,
+                            bgr.shape, self.handeye)
         poses = []
-        for obb, c, s, ok in zip(pred["obb"], pred["cls"], pred["score"], refined):
-            if s < threshold:
-                continue
-            obb = tuple(float(v) for v in obb)
-            poses.append(Pose(self.class_names[int(c)], int(c), obb,
-                              math.degrees(obb[4]) % 360.0, float(s), bool(ok)))
+        for k, frames in zip(keep, cell):
+            obb = tuple(float(v) for v in pred["obb"][k])
+            c = int(pred["cls"][k])
+            poses.append(Pose(self.class_names[c], c, obb, math.degrees(obb[4]) % 360.0,
+                              float(pred["score"][k]), bool(refined[k]), frames.get("table"),
+                              frames.get("robot")))
         return poses
 
     __call__ = predict
@@ -182,8 +204,32 @@ def _as_bgr(image) -> np.ndarray:
                      f"shape {array.shape}")
 
 
+def _cell_frames(calibration, handeye):
+    """``(Calibration or None, (R, t_m) or None)`` of :func:`load`'s arguments: a file of
+    ``loop calibrate`` or a :class:`~loop_core.cell.calibration.Calibration`; easy_handeye's YAML
+    or an ``(R, t_m)`` pair, which needs a calibration."""
+    from loop_core.errors import UserError
+
+    if calibration is not None and not hasattr(calibration, "poses"):
+        from loop_core.cell.calibration import Calibration
+
+        calibration = Calibration.load(calibration)
+    if handeye is None:
+        return calibration, None
+    if calibration is None:
+        shown = handeye if isinstance(handeye, (str, Path)) else "(R, t)"
+        raise UserError(f"handeye={shown} needs calibration=... too (the camera's pose over "
+                        f"the table comes from loop calibrate)")
+    if isinstance(handeye, (str, Path)):
+        from loop_core.cell.calibration import read_handeye
+
+        handeye = read_handeye(handeye)
+    R, t = handeye
+    return calibration, (np.asarray(R, float).reshape(3, 3), np.asarray(t, float).reshape(3))
+
+
 def load(path: str | Path, score_threshold: float | str = "auto", device=None,
-         batch_size: int = 1) -> Model:
+         batch_size: int = 1, calibration=None, handeye=None) -> Model:
     """A :class:`Model` from a checkpoint written by ``loop train`` (``best.ckpt``), or from an
     ONNX graph written by ``loop export`` (``model.onnx``, with its sidecar
     ``model.loop.json`` and pose templates beside it; needs ``onnxruntime``, runs on the CPU).
@@ -193,9 +239,16 @@ def load(path: str | Path, score_threshold: float | str = "auto", device=None,
         ``loop train``; every detection the wrapper keeps for a model that stores none).
     :param device: ``auto``, ``cpu``, ``cuda`` or ``cuda:N`` (default: the process's,
         ``$LOOP_DEVICE`` or auto); checkpoints only.
+    :param calibration: a file written by ``loop calibrate`` (or its
+        :class:`~loop_core.cell.calibration.Calibration`): each :class:`Pose` gets its ``table``
+        pose in mm, as ``loop predict calibration=`` writes it.
+    :param handeye: easy_handeye's YAML of the fixed camera (or an ``(R, t_m)`` pair, a camera
+        point ``p`` at ``R @ p + t`` in the base frame), with ``calibration``: each pose's
+        ``robot`` pose too.
     :raises loop_core.errors.CheckpointError: the file is not a LOOP model.
     """
     path = Path(path)
+    calibration, handeye = _cell_frames(calibration, handeye)  # a bad file before the model
     if path.suffix.lower() == ".onnx":
         from loop_core.export import onnx_predictor
 
@@ -204,7 +257,7 @@ def load(path: str | Path, score_threshold: float | str = "auto", device=None,
         from loop_core.methods import loop_predictor
 
         predictor, meta = loop_predictor(path, batch_size=int(batch_size), device=device)
-    return Model(predictor, meta, path, score_threshold)
+    return Model(predictor, meta, path, score_threshold, calibration, handeye)
 
 
 # -- commands --------------------------------------------------------------------------------

@@ -141,6 +141,42 @@ def test_load_and_predict_give_what_loop_predict_writes(trained, capsys):
         model.predict(work / "missing.jpg")
 
 
+def test_a_calibrated_model_gives_each_pose_in_table_mm_and_the_robots_frame(trained, tmp_path):
+    """``load(..., calibration=, handeye=)``: the poses ``loop predict calibration= handeye=``
+    writes (``"table"``, ``"robot"``), each from the part's own pixel box."""
+    from loop_core.cell.calibration import Board, Calibration, CalibrationError
+    from loop_core.commands.predict import add_table_poses
+
+    work, toy, best = trained
+    path = toy.image_path(toy.scenes[-1].frames[0])
+    h, w = cv2.imread(str(path)).shape[:2]
+    scale = np.diag([0.5, 0.5, 1.0])  # 0.5 mm a pixel, the table's origin at the top-left
+    calib = Calibration(np.array([[500.0, 0, w / 2], [0, 500.0, h / 2], [0, 0, 1]]),
+                        np.zeros(5), (w, h), scale, 0.1, 0.1, Board(9, 6, 25.0), 10,
+                        (np.eye(3), np.array([0.0, 0.0, 500.0])))
+    calib.save(tmp_path / "calibration.yaml")
+    handeye = (np.eye(3), np.array([0.2, -0.1, 0.9]))
+    model = loop_core.load(best, calibration=tmp_path / "calibration.yaml", handeye=handeye)
+    poses = model.predict(path)
+    plain = loop_core.load(best).predict(path)
+    assert poses and [p.obb for p in poses] == [p.obb for p in plain]
+    want = [{} for _ in poses]
+    add_table_poses(want, np.array([p.obb for p in poses]), Calibration.load(
+        tmp_path / "calibration.yaml"), "x", (h, w, 3), handeye)
+    for pose, expected in zip(poses, want):
+        assert pose.table == expected["table"] and pose.robot == expected["robot"]
+        assert pose.table["x_mm"] == pytest.approx(0.5 * pose.obb[0], abs=0.01)
+        assert pose.as_dict()["table"] == pose.table and "robot" in pose.as_dict()
+    assert plain[0].table is None and "table" not in plain[0].as_dict()
+    with pytest.raises(UserError, match="handeye=.*needs calibration"):
+        loop_core.load(best, handeye=handeye)
+    with pytest.raises(CalibrationError):
+        loop_core.load(best, calibration=tmp_path / "missing.yaml")
+    small = cv2.resize(cv2.imread(str(path)), (w // 2, h // 2))
+    with pytest.raises(CalibrationError, match="the calibration's camera"):
+        model.predict(small)
+
+
 def test_an_exported_onnx_model_loads_and_predicts_as_its_runtime(trained):
     """``load("model.onnx")``: the sidecar's classes and threshold, and the poses of the ONNX
     recipe (onnxruntime + ``export.postprocess`` with the image, the pose stage included; a
