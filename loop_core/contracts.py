@@ -69,11 +69,6 @@ def backbone_parameters(model) -> list:
     return list(fn()) if callable(fn) else []
 
 
-def has_backbone(model) -> bool:
-    """Whether the model declares ``backbone_parameters``."""
-    return callable(getattr(model, "backbone_parameters", None))
-
-
 def backbone_is_pretrained(model) -> bool:
     """The model's ``backbone_is_pretrained`` (default **False**: a backbone not declared
     pretrained is not frozen)."""
@@ -225,4 +220,4 @@ Factory = Callable[[int, Any], Any]
 __all__ = ["BASELINE_OPTIONAL", "Baseline", "DETECTOR_OPTIONAL", "DatasetFormat", "Detector",
            "FORMAT_OPTIONAL", "Factory", "backbone_is_pretrained", "backbone_parameters",
            "can_cache", "check_baseline", "check_detector", "check_format", "format_description",
-           "format_sniffs", "has_backbone", "has_prepare", "prepare", "reads_without_images"]
+           "format_sniffs", "has_prepare", "prepare", "reads_without_images"]

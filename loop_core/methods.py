@@ -155,14 +155,3 @@ def predictions_to_json(frames: Sequence[Frame], preds: Sequence[dict]) -> list[
             row["aabb"] = np.asarray(p["aabb"]).tolist()
         rows.append(row)
     return rows
-
-
-def predictions_from_json(rows: Sequence[dict]) -> list[dict]:
-    out = []
-    for r in rows:
-        p = {"obb": np.asarray(r["obb"], float).reshape(-1, 5),
-             "cls": np.asarray(r["cls"], np.int64), "score": np.asarray(r["score"], float)}
-        if "aabb" in r:
-            p["aabb"] = np.asarray(r["aabb"], float).reshape(-1, 4)
-        out.append(p)
-    return out

@@ -300,7 +300,7 @@ def test_detectors_compose_each_preset_with_the_runs_other_overrides():
 
 def test_cross_detector_report_has_a_column_per_model(tmp_path):
     from loop_core.compare import Plan
-    from loop_core.compare_report import main_loop_methods, models_rows, models_table, summary_table
+    from loop_core.compare.report import main_loop_methods, models_rows, models_table, summary_table
 
     def result(m):
         group = {k: m for k in ("precision", "recall", "fscore", "iou", "oiou")}
@@ -544,7 +544,7 @@ def test_gather_reads_each_method_from_the_gathered_folder_as_it_is_now(tmp_path
 
     import loop_core.cells
     import loop_core.compare as compare
-    import loop_core.compare_report
+    import loop_core.compare.report
 
     cfg = _compare_cfg(f"out={tmp_path / 'gathered'}")
     reference = compare.eval_inputs(cfg, {})
@@ -558,7 +558,7 @@ def test_gather_reads_each_method_from_the_gathered_folder_as_it_is_now(tmp_path
                         lambda cfg, log: SimpleNamespace(split=lambda: {}))
     monkeypatch.setattr(loop_core.cells, "dataset_fingerprint", lambda dataset, names: "held")
     seen = {}
-    monkeypatch.setattr(loop_core.compare_report, "write_compare_report",
+    monkeypatch.setattr(loop_core.compare.report, "write_compare_report",
                         lambda out, dataset, plan, labels, evals, cfg, log: seen.update(evals))
     cfg = _compare_cfg(f"out={tmp_path / 'gathered'}", f"gather=[{moved}]")
     compare.gather(cfg, log=_quiet)

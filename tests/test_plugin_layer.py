@@ -146,14 +146,10 @@ def test_kit_round_trips_a_core_format(tmp_path):
     check_format_round_trip(CORE_FORMATS["native"], toy, tmp_path / "native")
 
 
-def test_old_kit_names_still_import():
-    import loop_core.backbone_weights as old_weights
-    import loop_core.testing as old_testing
-    import loop_core.torchvision_support as old_tv
+def test_the_kit_is_the_formats_own_code():
     from loop_core.data.formats import _common
-    from loop_core.kit import backbone_weights, formats, testing, torchvision
+    from loop_core.kit import formats
 
-    assert old_testing is testing and old_weights is backbone_weights and old_tv is torchvision
     assert formats.WritePlan is _common.WritePlan and formats.Format is _common.Format
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from loop_core.testing import check_backbone_freezes, check_detections, rectangles
+from loop_core.kit.testing import check_backbone_freezes, check_detections, rectangles
 
 
 def _det(boxes, labels):
@@ -48,7 +48,7 @@ def test_check_backbone_freezes():
 
 
 def test_torch_threads_restores_the_count_even_after_an_error():
-    from loop_core.testing import torch_threads
+    from loop_core.kit.testing import torch_threads
 
     before = torch.get_num_threads()
     with pytest.raises(RuntimeError):
@@ -61,7 +61,7 @@ def test_torch_threads_restores_the_count_even_after_an_error():
 def test_registry_entry_registers_only_the_given_plugin_module():
     import loop_yolov3.plugin
 
-    from loop_core.testing import installed_entry, registry_entry
+    from loop_core.kit.testing import installed_entry, registry_entry
 
     entry = registry_entry(loop_yolov3.plugin, "yolov3")
     assert entry.kind == "detector" and entry.module == "loop_yolov3.plugin"

@@ -455,7 +455,7 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
             evals[name] = baseline_cell(cells, cfg, dataset, name, train_scenes, train_data,
                                         held_data)
     evals = {m.id: evals[m.id] for m in plan.typed()}
-    from loop_core.compare_report import write_compare_report
+    from loop_core.compare.report import write_compare_report
 
     return write_compare_report(out, dataset, plan, labels, evals, cfg, log)
 
@@ -561,7 +561,7 @@ def gather(cfg, log: Callable[[str], None] = print) -> dict:
     the baselines of the first. They must have evaluated the same held-out data with the same
     protocol (their cells say so); otherwise this stops and names the difference."""
     from loop_core.cells import differences, dataset_fingerprint
-    from loop_core.compare_report import write_compare_report
+    from loop_core.compare.report import write_compare_report
 
     sources = gathered_folders(cfg.gather)
     dataset = ensure_data(cfg, log)

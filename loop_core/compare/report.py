@@ -41,13 +41,6 @@ def _load(evals: dict) -> dict[str, dict]:
             for name, e in evals.items()}
 
 
-def main_loop_method(results: dict[str, dict]) -> str | None:
-    """The LOOP model of the tables 1-2: LOOP_10 if present, else the best overall mAP (the first
-    detector's, when several are compared)."""
-    mains = main_loop_methods(results)
-    return mains[0] if mains else None
-
-
 def main_loop_methods(results: dict[str, dict]) -> list[str]:
     """One LOOP model per detector (in the order of the results): its LOOP_10 if present, else
     its best overall mAP. Models ``loop_<step>@<detector>``; ``loop_<step>`` when one detector."""

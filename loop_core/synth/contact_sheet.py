@@ -91,22 +91,3 @@ def write_png(path: str | Path, img: np.ndarray, palette: bool = False) -> Path:
         raise RuntimeError(f"PNG encoding failed for {path}")
     atomic_write_bytes(path, enc.tobytes())
     return Path(path)
-
-
-def docs_sheets(root: str | Path, out_dir: str | Path, scenes: dict[str, str] | None = None,
-                cols: int = 3, rows: int = 2, tile_width: int = 232) -> list[Path]:
-    """One small contact sheet per background family (``synth_<family>.png``), shown in docs/synth.md.
-
-    :param scenes: ``{family: scene name}`` (default: the first scene of each family).
-    """
-    from loop_core.data.formats.native import read_dataset
-
-    ds = read_dataset(root)
-    if scenes is None:
-        scenes = {}
-        for s in ds.scenes:
-            scenes.setdefault(s.meta.get("background", "unknown"), s.name)
-    return [write_png(Path(out_dir) / f"synth_{fam}.png",
-                      contact_sheet(ds.root, ds.scene(name), ds.classes, cols, rows, tile_width),
-                      palette=True)
-            for fam, name in scenes.items()]

@@ -1,7 +1,0 @@
-"""Moved to :mod:`loop_core.kit.torchvision` (the public kit for plugin authors); this name stays importable."""
-
-import sys
-
-from loop_core.kit import torchvision as _moved
-
-sys.modules[__name__] = _moved
