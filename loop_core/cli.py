@@ -234,8 +234,8 @@ def _group_keys(name: str, groups, user_dirs=(), overrides=()) -> list[str]:
     lines = []
     for group, default, _ in groups:
         node = cfg.get(group)
-        if not isinstance(node, DictConfig):
-            continue
+        if not isinstance(node, DictConfig) or default in ("none", "null"):
+            continue  # no option chosen: its keys are the command's own (conf/servo.yaml's servo)
         comments = _option_comments(group, default, user_dirs)
         for key in node:
             try:
