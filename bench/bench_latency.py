@@ -12,10 +12,12 @@ wrapper's score floor keeps them in evaluation mode (``three_each``); the other 
 with ~2 px and ~5 degrees more error (``three_each_rough``). The templates are learnt
 from 16 views of each part, as ``loop train`` learns them from labelled frames. Both paths
 refine the same detections (:meth:`loop_core.pose.stage.PoseRefiner.refine`, one call per frame:
-the default path aligns the starts of all the detections of a part together and does not finish
-the starts that lose the coarse level, in ``align_many``'s compiled loop (``compiled``, numba)
-or its NumPy loop (``numpy``, ``loop_core.pose.align.COMPILED = False``);
-``PoseRefiner(reference=True)`` aligns them one by one), interleaved so that all see the same
+the default path searches coarse to fine (each end's headings ranked at quarter resolution, the
+best few searched whole, :func:`loop_core.pose.align.search_peaks`), aligns the starts of all
+the detections of a part together and does not finish the starts that lose the coarse level,
+in ``align_many``'s compiled loop (``compiled``, numba) or its NumPy loop (``numpy``,
+``loop_core.pose.align.COMPILED = False``); ``PoseRefiner(reference=True)`` searches every
+heading whole and aligns the starts one by one), interleaved so that all see the same
 load. The figures: the median over the frames of each
 call's time over its detections, on 1 and 2 OpenCV threads; the largest gap between the two
 paths' accepted fits; where each path's time goes, per phase (search, coarse level, finer
@@ -168,9 +170,9 @@ def rougher(pred: dict, rng) -> dict:
 
 
 def first_call() -> dict:
-    """Seconds of a fresh process's first ``align_many`` and ``score_maps`` (the compiled
-    loop's two entry points): with an empty numba cache (the compilation, paid once per
-    machine) and again with the cache it left."""
+    """Seconds of a fresh process's first ``align_many``, ``score_maps`` and ``search_peaks``
+    (the compiled loop's entry points): with an empty numba cache (the compilation, paid once
+    per machine) and again with the cache it left."""
     import os
     import subprocess
     import sys
@@ -185,6 +187,7 @@ def first_call() -> dict:
             "img = rng.uniform(0, 255, (240, 320)).astype(np.float32); t0 = time.perf_counter(); "
             "align.align_many(img, tmpl, [[1.0, 0.0, 160.0, 120.0]]); "
             "align.score_maps(img, tmpl, [[1.0, 0.0, 160.0, 120.0]], 8.0); "
+            "align.search_peaks(img, tmpl, [[1.0, 0.0, 160.0, 120.0]] * 9, 8.0); "
             "print(time.perf_counter() - t0, t0 - t, align.COMPILED)")
     out = {}
     with tempfile.TemporaryDirectory() as cache:
@@ -255,7 +258,8 @@ def profile_shares(refiner, frames, top: int = 5) -> dict:
     return out
 
 
-@benchmark("latency", "Pose stage latency: ms per refined detection, the default path (the starts "
+@benchmark("latency", "Pose stage latency: ms per refined detection, the default path (the search "
+                      "coarse to fine, search_peaks; the starts "
                       "of every detection of a part aligned together, align_many, in its "
                       "compiled loop and in its NumPy loop; starts that lose the coarse level "
                       "not finished) against the reference one-by-one path, synthetic 640x480 frames with five parts (orders 1, 1, 1, 0, 2), one "

@@ -341,8 +341,8 @@ def test_a_search_that_prefers_a_wrong_place_does_not_lose_a_good_detection(
     tex, template, _ = printed
     real_search = stage.search
 
-    def misled(image, tmpl, p0, headings, radius):
-        found = real_search(image, tmpl, p0, headings, radius)
+    def misled(image, tmpl, p0, headings, radius, **how):
+        found = real_search(image, tmpl, p0, headings, radius, **how)
         for f in found:
             f.params = f.params.copy()
             f.params[2:] += (95.0, -60.0)  # far from the part, on the background
@@ -489,8 +489,8 @@ def flipped_with_right_end_ruled_out(monkeypatch, tex):
 
     real_search = stage.search
 
-    def misled(image, tmpl, p0, headings, radius):
-        found = real_search(image, tmpl, p0, headings, radius)
+    def misled(image, tmpl, p0, headings, radius, **how):
+        found = real_search(image, tmpl, p0, headings, radius, **how)
         for f in found[len(found) // 2:]:
             f.score -= 0.5
         return found
@@ -590,6 +590,101 @@ def test_stacked_filters_are_the_per_patch_filters():
     for m, p in zip(maps, poses):
         ref, r_ref = score_map(image, template, p, 12.0)
         assert r == r_ref and np.allclose(m, ref, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["print", "plain", "square"])
+def test_the_coarse_to_fine_search_finds_the_exhaustive_peaks(kind, printed, plain, square, loop):
+    """:func:`search` coarse to fine (the default path: each end's headings ranked at quarter
+    resolution, the ``SEARCH_EXACT`` best searched whole at half resolution) chooses, at each
+    end that the search keeps (``end_margin``), the start of the exhaustive search (the same
+    heading, place and score) on the stage's views: offset, flipped, quarter-turned, scaled
+    detections; at an end it rules out, a start within 0.05 of that one's score. The headings
+    it did not search whole score ``-inf``, so they are never chosen."""
+    from loop_core.pose.align import SEARCH_EXACT, search
+    from loop_core.pose.stage import end_turns
+    from loop_core.pose.templates import antialias, scale_bucket
+    from loop_core.pose.warp import with_heading
+
+    tex, template = {"print": printed[:2], "plain": plain[:2], "square": square}[kind]
+    cfg = PoseConfig()
+    true = (np.array([160.0, 120.0, 64.0, 50.0, np.radians(21.0)]) if kind == "square" else TRUE)
+    img = gray(render(tex, true, np.random.default_rng(8)))
+    offsets = np.radians(np.asarray(cfg.search_deg))
+    prior = cfg.heading_prior * (np.abs(offsets) / np.abs(offsets).max()) ** 2
+    turns = end_turns(1, True, template.top_w / template.top_h < cfg.quarter_ratio)
+    headings = np.concatenate([offsets + t for t in turns])
+    chosen = 0
+    for case in ("exact", "offset", "flipped", "scaled", "all at once"):
+        det = true + CASES[case] * (np.array([1, 1, 0.7, 0.7, 1]) if kind == "square" else 1)
+        p0 = params_from_obb(det, template.top_w)
+        image = antialias(img, scale_bucket(float(np.hypot(*p0[:2]))))
+        radius = cfg.search_radius * template.top_h
+        every = search(image, template, p0, headings, radius)
+        fast = search(image, template, p0, headings, radius, exact=SEARCH_EXACT,
+                      prior=np.tile(prior, len(turns)), group=len(offsets))
+        def starts(found):
+            return [max(found[e * len(offsets):(e + 1) * len(offsets)],
+                        key=lambda f: f.score - prior[f.index % len(offsets)])
+                    for e in range(len(turns))]
+
+        wanted, got_all = starts(every), starts(fast)
+        top = max(f.score for f in wanted)
+        for e, (want, got) in enumerate(zip(wanted, got_all)):
+            block = slice(e * len(offsets), (e + 1) * len(offsets))
+            if want.score < top - cfg.end_margin:
+                # an end the search rules out (its start is aligned all the same): no part
+                # there, its peaks are noise; a neighbour of the best one will do
+                assert want.score - 0.05 <= got.score <= want.score + 1e-5, (case, e)
+                assert got.score < max(f.score for f in got_all) - cfg.end_margin
+            else:
+                assert got.index == want.index, (case, e)
+                assert abs(got.score - want.score) < 1e-5 and np.allclose(got.params, want.params)
+            searched = [f for f in fast[block] if np.isfinite(f.score)]
+            assert len(searched) == SEARCH_EXACT
+            for f in fast[block]:
+                assert f.score == -np.inf or abs(f.score - every[f.index].score) < 1e-5
+                if f.score == -np.inf:
+                    assert np.allclose(f.params, with_heading(p0, headings[f.index]))
+            chosen += 1
+    assert chosen == 5 * len(turns)
+
+
+def test_the_direct_correlation_is_opencvs():
+    """The search's small maps (:func:`loop_core.pose._compiled.match_stack`, and
+    ``align._matched`` whichever way it computes them) are ``cv2.matchTemplate``'s
+    ``TM_CCOEFF_NORMED`` to float32 rounding, flat windows (no variance) included; the 2 x 2
+    means and the interpolated peaks of the compiled loop are the NumPy ones."""
+    pytest.importorskip("numba")
+    from loop_core.pose import _compiled
+    from loop_core.pose import align as align_module
+
+    rng = np.random.default_rng(6)
+    for (k, h, w, th, tw) in ((5, 18, 27, 10, 19), (3, 9, 22, 5, 18), (4, 36, 55, 20, 39),
+                              (2, 7, 7, 7, 7), (3, 30, 12, 4, 12)):
+        stack = rng.uniform(0, 255, (k, h, w)).astype(np.float32)
+        stack[0, :th, :tw] = 17.0  # a flat window
+        templ = rng.uniform(0, 50, (th, tw)).astype(np.float32)
+        want = np.stack([cv2.matchTemplate(im, templ, cv2.TM_CCOEFF_NORMED) for im in stack])
+        out = np.empty_like(want)
+        _compiled.match_stack(stack, templ, out)
+        assert np.allclose(out, want, rtol=0, atol=1e-5), (h, w, th, tw)
+        assert out[0, 0, 0] == 0.0
+        assert np.allclose(align_module._matched(stack, templ), want, rtol=0, atol=1e-5)
+    maps = rng.uniform(-1, 1, (6, 9, 11)).astype(np.float32)
+    maps[1, 4, 5], maps[2, 0, 3], maps[3, 8, 10] = 2.0, 2.0, 2.0  # inside, on an edge, a corner
+    compiled = (align_module._interpolated_peak(maps), align_module._down2(maps))
+    try:
+        align_module.COMPILED = False
+        numpy = (align_module._interpolated_peak(maps), align_module._down2(maps))
+    finally:
+        align_module.COMPILED = align_module._compiled is not None
+    assert np.allclose(compiled[0], numpy[0], rtol=0, atol=1e-9)
+    assert np.allclose(compiled[1], numpy[1], rtol=0, atol=1e-6)
+    assert compiled[0][2] >= 2.0 and compiled[0][3] == 2.0
+    assert (compiled[0] >= maps.max(axis=(1, 2))).all()
+    y, x = np.mgrid[0:9, 0:9]
+    bowl = (1 - 0.01 * ((x - 4.3) ** 2 + (y - 3.6) ** 2)).astype(np.float32)[None]
+    assert abs(align_module._interpolated_peak(bowl)[0] - 1.0) < 1e-3 < 1.0 - bowl.max()
 
 
 def _pose_gap(a, b, period=2 * np.pi):

@@ -15,6 +15,10 @@ per step. Each piece gives what the OpenCV or NumPy function that :func:`align` 
   partial pivoting; a zero pivot is ``np.linalg.solve``'s singular matrix), the step limits,
   the composition and the convergence test are :func:`align`'s.
 
+:func:`match_stack` (``cv2.matchTemplate``'s ``TM_CCOEFF_NORMED``, directly), :func:`down2` and
+:func:`interpolated_peaks` are the pieces of the coarse-to-fine search
+(:func:`loop_core.pose.align.search_peaks`).
+
 Sums are in float64 (OpenCV and BLAS sum float32 in their own orders): the results are the
 NumPy path's to rounding. ``cache=True``: the compilation (seconds) is paid once per machine and
 kept beside this file in ``__pycache__``.
@@ -428,3 +432,113 @@ def search_patches(image, P, kernel, patches, edges):
         blur(raw, kernel, scratch, patches[k])
         sobel(patches[k], pad, gu, gv)
         magnitude(gu, gv, edges[k])
+
+
+@njit(cache=True, fastmath=True, error_model="numpy")
+def match_stack(images, templ, out):
+    """``cv2.matchTemplate(images[k], templ, TM_CCOEFF_NORMED)`` of each image of ``(K, H, W)``
+    into ``out`` ``(K, H - th + 1, W - tw + 1)``, directly: one loop per template pixel over the
+    image as one flat array (the map's rows at the image's stride, the entries past a row's end
+    computed and not kept), which LLVM vectorises, and the windows' sums from integral images;
+    for the small maps of :func:`loop_core.pose.align.search_peaks` (OpenCV's DFT costs by the
+    image's area whatever the map's). OpenCV's scores to float32 rounding (fastmath); a flat
+    window (a variance under 1e-9 of its sum of squares, the integral images' rounding) scores
+    0, and a correlation just past the window's norm +-1, as OpenCV's."""
+    k_all, h, w = images.shape
+    th, tw = templ.shape
+    oh, ow = out.shape[1], out.shape[2]
+    n = th * tw
+    mean = 0.0
+    for i in range(th):
+        for j in range(tw):
+            mean += templ[i, j]
+    mean /= n
+    tz = np.empty(n, np.float32)
+    norm = 0.0
+    for i in range(th):
+        for j in range(tw):
+            v = templ[i, j] - mean
+            tz[i * tw + j] = v
+            norm += v * v
+    norm = np.sqrt(norm)
+    span = (oh - 1) * w + ow  # the flat entries that hold the map (at the image's stride)
+    acc = np.empty(span, np.float32)
+    integral = np.zeros((h + 1, w + 1))
+    squares = np.zeros((h + 1, w + 1))
+    for k in range(k_all):
+        img = images[k].reshape(h * w)
+        acc[:] = 0.0
+        for i in range(th):
+            for j in range(tw):
+                t = tz[i * tw + j]
+                src = img[i * w + j:i * w + j + span]
+                for q in range(span):
+                    acc[q] += t * src[q]
+        for y in range(h):
+            row, row2 = 0.0, 0.0
+            for x in range(w):
+                v = np.float64(img[y * w + x])
+                row += v
+                row2 += v * v
+                integral[y + 1, x + 1] = integral[y, x + 1] + row
+                squares[y + 1, x + 1] = squares[y, x + 1] + row2
+        for y in range(oh):
+            for x in range(ow):
+                s = (integral[y + th, x + tw] - integral[y, x + tw] - integral[y + th, x]
+                     + integral[y, x])
+                s2 = (squares[y + th, x + tw] - squares[y, x + tw] - squares[y + th, x]
+                      + squares[y, x])
+                var = s2 - s * s / n
+                t = np.sqrt(max(var, 0.0)) * norm
+                c = np.float64(acc[y * w + x])
+                if var <= 1e-9 * s2:  # flat but for the integral images' rounding
+                    c = 0.0
+                elif abs(c) < t:
+                    c /= t
+                elif abs(c) < t * 1.125:
+                    c = 1.0 if c > 0 else -1.0
+                else:
+                    c = 0.0
+                out[k, y, x] = c
+
+
+@njit(cache=True, error_model="numpy")
+def down2(stack, out):
+    """The 2 x 2 means of each image of ``stack`` ``(K, H, W)`` into ``out`` ``(K, H // 2,
+    W // 2)`` (:func:`loop_core.pose.align._down2`)."""
+    k_all, h2, w2 = out.shape
+    quarter = np.float32(0.25)
+    for k in range(k_all):
+        for y in range(h2):
+            a, b = stack[k, 2 * y], stack[k, 2 * y + 1]
+            for x in range(w2):
+                out[k, y, x] = (((a[2 * x] + b[2 * x]) + a[2 * x + 1]) + b[2 * x + 1]) * quarter
+
+
+@njit(cache=True, error_model="numpy")
+def interpolated_peaks(maps, out):
+    """:func:`loop_core.pose.align._interpolated_peak` of each map of ``(K, h, w)`` into
+    ``out`` ``(K,)``."""
+    k_all, h, w = maps.shape
+    for k in range(k_all):
+        m = maps[k]
+        by, bx = 0, 0
+        best = m[0, 0]
+        for y in range(h):
+            for x in range(w):
+                if m[y, x] > best:
+                    best, by, bx = m[y, x], y, x
+        value = np.float64(best)
+        for axis in range(2):
+            if axis == 0:
+                if not 0 < bx < w - 1:
+                    continue
+                lo, hi = np.float64(m[by, bx - 1]), np.float64(m[by, bx + 1])
+            else:
+                if not 0 < by < h - 1:
+                    continue
+                lo, hi = np.float64(m[by - 1, bx]), np.float64(m[by + 1, bx])
+            curve = 2.0 * np.float64(best) - lo - hi
+            if curve > 1e-9:
+                value += (lo - hi) * (lo - hi) / (8.0 * curve)
+        out[k] = value

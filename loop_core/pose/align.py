@@ -14,7 +14,9 @@ Gaussian blur levels, with Huber weights so that an occluder or a highlight does
 pose. Pure NumPy + OpenCV on ``(Ht, Wt)`` patches: the cost per detection does not depend on the
 image size. :func:`align_many` runs :func:`align` from several starts at once on the stack of
 their patches (one OpenCV call or NumPy expression per step for all of them), the way the pose
-stage aligns a detection's starts; :func:`score_maps` does the same for :func:`search`. With
+stage aligns a detection's starts; :func:`score_maps` does the same for :func:`search`, and
+:func:`search_peaks` searches coarse to fine (every heading at quarter resolution, the best
+few of each end at half resolution), the pose stage's default. With
 numba installed (:data:`COMPILED`), :func:`align_many` runs its iterations in one compiled call
 (:mod:`loop_core.pose._compiled`: the same arithmetic, pixel loop by pixel loop).
 """
@@ -42,6 +44,13 @@ LEVELS = (3.0, 1.5, 0.0)
 ITERATIONS = (8, 6, 5)
 #: the level whose blur the exhaustive :func:`search` works at (at half resolution)
 SEARCH_LEVEL = 1
+#: :func:`search_peaks` (the pose stage's default search): of each group of headings (an end
+#: of a detection), the ``SEARCH_EXACT`` that score best at quarter resolution (less the
+#: heading prior) are searched at half resolution, the exhaustive search's maps. On the latency
+#: benchmark's frames (480 ends of 240 detections) the exhaustive search's best heading was
+#: among the 3 best at quarter resolution at 475 ends (2: 450, 4: 480); where it was not, the
+#: heading chosen scored at most 0.034 below it (a neighbour, from which the fit converges).
+SEARCH_EXACT = 3
 
 
 def blur(patch: np.ndarray, sigma: float) -> np.ndarray:
@@ -104,6 +113,7 @@ class Template:
     _coordinates: tuple | None = field(default=None, repr=False, compare=False)
     _parts: tuple | None = field(default=None, repr=False, compare=False)
     _packed: tuple | None = field(default=None, repr=False, compare=False)
+    _quarter: tuple | None = field(default=None, repr=False, compare=False)
 
     def search_templates(self) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
         """``(edges, face intensity, face offset)`` at half resolution for :func:`search` (made
@@ -123,6 +133,18 @@ class Template:
                 face_t, x0, y0 = None, 0, 0
             self._search = (np.ascontiguousarray(edges), face_t, (int(x0), int(y0)))
         return self._search
+
+    def quarter_templates(self) -> tuple[np.ndarray, np.ndarray | None, tuple[int, int]]:
+        """:meth:`search_templates` at quarter resolution (2 x 2 means; made once): what
+        :func:`search_peaks` finds each heading's peak with before it looks at half resolution.
+        The face is ``None`` when it would be less than 2 entries a side."""
+        if self._quarter is None:
+            edges_t, face_t, (fx, fy) = self.search_templates()
+            face4 = None
+            if face_t is not None and min(face_t.shape) >= 4:
+                face4 = _down2(face_t[None])[0]
+            self._quarter = (_down2(edges_t[None])[0], face4, (fx // 2, fy // 2))
+        return self._quarter
 
     @property
     def size(self) -> tuple[int, int]:
@@ -310,8 +332,25 @@ def score_maps(image: np.ndarray, template: Template, poses, radius: float
     filtered as one stack (in one compiled call with :data:`COMPILED`, else :func:`blur_many`,
     :func:`gradients_many`); the same maps."""
     edges_t, face_t, (fx, fy) = template.search_templates()
-    th, tw = edges_t.shape
     r = max(1, int(round(radius / 2.0)))
+    patches, magnitude = search_stack(image, template, poses, r)
+    out = []
+    for k in range(len(patches)):
+        score = cv2.matchTemplate(magnitude[k], edges_t, cv2.TM_CCOEFF_NORMED)
+        if face_t is not None:
+            inner = cv2.matchTemplate(patches[k], face_t, cv2.TM_CCOEFF_NORMED)
+            score = 0.5 * (score + inner[fy:fy + score.shape[0], fx:fx + score.shape[1]])
+        out.append(score)
+    return out, r
+
+
+def search_stack(image: np.ndarray, template: Template, poses, r: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The patches that :func:`score_map` correlates, for each pose of ``poses`` ``(K, 4)``
+    with radius ``r`` (search pixels): ``(patches, magnitude)``, ``(K, th + 2r, tw + 2r)``
+    float32 each, the blurred half-resolution samples and their gradients' magnitude."""
+    edges_t = template.search_templates()[0]
+    th, tw = edges_t.shape
     size = (tw + 2 * r, th + 2 * r)
     half = np.array(poses, dtype=np.float64).reshape(-1, 4)
     half[:, :2] *= 2.0  # two image pixels per search pixel along each template axis
@@ -324,45 +363,164 @@ def score_maps(image: np.ndarray, template: Template, poses, radius: float
         patches = blur_many(sample_many(image, half, size), LEVELS[SEARCH_LEVEL] / 2.0)
         gu, gv = gradients_many(patches)
         magnitude = cv2.magnitude(gu, gv)
-    out = []
-    for k in range(len(half)):
-        score = cv2.matchTemplate(magnitude[k], edges_t, cv2.TM_CCOEFF_NORMED)
-        if face_t is not None:
-            inner = cv2.matchTemplate(patches[k], face_t, cv2.TM_CCOEFF_NORMED)
-            score = 0.5 * (score + inner[fy:fy + score.shape[0], fx:fx + score.shape[1]])
-        out.append(score)
-    return out, r
+    return patches, magnitude
+
+
+def _down2(stack: np.ndarray) -> np.ndarray:
+    """The 2 x 2 means of each image of ``(K, H, W)`` (an odd last row or column dropped)."""
+    k, h, w = stack.shape
+    if COMPILED:
+        out = np.empty((k, h // 2, w // 2), np.float32)
+        _compiled.down2(stack, out)
+        return out
+    h2, w2 = 2 * (h // 2), 2 * (w // 2)
+    out = stack[:, 0:h2:2, 0:w2:2] + stack[:, 1:h2:2, 0:w2:2]
+    out += stack[:, 0:h2:2, 1:w2:2]
+    out += stack[:, 1:h2:2, 1:w2:2]
+    out *= np.float32(0.25)
+    return out
+
+
+def _matched(stack: np.ndarray, templ: np.ndarray) -> np.ndarray:
+    """``cv2.matchTemplate(stack[k], templ, TM_CCOEFF_NORMED)`` of each image of ``(K, H, W)``:
+    ``(K, H - th + 1, W - tw + 1)``. OpenCV correlates by DFT, at a cost by the image's area
+    (some 7 us a call and 17 ns a pixel here); with :data:`COMPILED`, maps whose products cost
+    less directly are computed so, all of them in one compiled call
+    (:func:`loop_core.pose._compiled.match_stack`, about 0.09 ns a product: OpenCV's scores to
+    float32 rounding)."""
+    k, h, w = stack.shape
+    th, tw = templ.shape
+    oh, ow = h - th + 1, w - tw + 1
+    if COMPILED and th * tw * ((oh - 1) * w + ow) <= 80000 + 190 * h * w:
+        out = np.empty((k, oh, ow), np.float32)
+        _compiled.match_stack(np.ascontiguousarray(stack, dtype=np.float32),
+                              np.ascontiguousarray(templ, dtype=np.float32), out)
+        return out
+    return np.stack([cv2.matchTemplate(np.ascontiguousarray(im), templ, cv2.TM_CCOEFF_NORMED)
+                     for im in stack])
+
+
+def _scores(edges: np.ndarray, edges_t: np.ndarray, faces: np.ndarray, face_t, fx: int, fy: int
+            ) -> np.ndarray:
+    """:func:`score_map`'s score of each image of the stacks ``edges`` (gradient magnitudes)
+    and ``faces`` (blurred samples): the edge channel's correlation, and its mean with the
+    face's where the face template lies at ``(fx, fy)`` in the edge template (the face's map
+    only where the edges' is)."""
+    score = _matched(edges, edges_t)
+    if face_t is not None:
+        _, oh, ow = score.shape
+        fh, fw = face_t.shape
+        score += _matched(faces[:, fy:fy + oh - 1 + fh, fx:fx + ow - 1 + fw], face_t)
+        score *= np.float32(0.5)
+    return score
+
+
+def _peak(maps: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(value, x, y)`` of the first largest entry (row-major, as ``cv2.minMaxLoc``) of each
+    map of ``(K, h, w)``."""
+    k, h, w = maps.shape
+    flat = maps.reshape(k, h * w)
+    at = np.argmax(flat, axis=1)
+    return flat[np.arange(k), at].astype(np.float64), at % w, at // w
+
+
+def _interpolated_peak(maps: np.ndarray) -> np.ndarray:
+    """The peak value of each map of ``(K, h, w)`` between its entries: its largest entry plus
+    what a parabola through it and its two neighbours adds, across and along (a coarse map's
+    largest entry falls short of its peak by how far the peak lies from it)."""
+    if COMPILED:
+        out = np.empty(len(maps))
+        _compiled.interpolated_peaks(np.ascontiguousarray(maps, dtype=np.float32), out)
+        return out
+    value, x, y = _peak(maps)
+    peak = value.copy()
+    k, h, w = maps.shape
+    rows = np.arange(k)
+    for inside, before, after in (((x > 0) & (x < w - 1), (y, x - 1), (y, x + 1)),
+                                  ((y > 0) & (y < h - 1), (y - 1, x), (y + 1, x))):
+        lo = maps[rows, np.clip(before[0], 0, h - 1), np.clip(before[1], 0, w - 1)]
+        hi = maps[rows, np.clip(after[0], 0, h - 1), np.clip(after[1], 0, w - 1)]
+        lo, hi = lo.astype(np.float64), hi.astype(np.float64)
+        curve = 2.0 * peak - lo - hi
+        fits = inside & (curve > 1e-9)
+        value = value + np.where(fits, (lo - hi) ** 2 / (8.0 * np.where(fits, curve, 1.0)), 0.0)
+    return value
+
+
+def search_peaks(image: np.ndarray, template: Template, poses, radius: float,
+                 exact: int = SEARCH_EXACT, prior=None, group: int | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The best entry of the :func:`score_map` of the poses that matter: ``(value, x, y, r)``,
+    ``(K,)`` each, the entries of maps of radius ``r``. Every pose's map is first made at
+    quarter resolution (:meth:`Template.quarter_templates` on the 2 x 2 means of its
+    half-resolution patches, :func:`_matched`), which ranks the poses: the ``exact`` best of each
+    ``group`` consecutive poses (by their quarter-resolution peak, :func:`_interpolated_peak`,
+    less ``prior``, ``(K,)``; default: one group, no prior) get their whole map at half
+    resolution, :func:`score_maps`'s map to float32 rounding (:func:`_scores`), and its best
+    entry; the others ``value`` ``-inf`` (at ``x = y = r``, no shift). All of them where the
+    quarter-resolution template would be under 4 entries a side."""
+    edges_t, face_t, (fx, fy) = template.search_templates()
+    r = max(1, int(round(radius / 2.0)))
+    patches, magnitude = search_stack(image, template, poses, r)
+    count = len(patches)
+    value = np.full(count, -np.inf)
+    x = np.full(count, r, dtype=np.int64)
+    y = np.full(count, r, dtype=np.int64)
+    e4, f4, (fx4, fy4) = template.quarter_templates()
+    size = count if not group else int(group)
+    whole = np.ones(count, dtype=bool)
+    if min(e4.shape) >= 4 and size > exact:
+        quarter = _interpolated_peak(_scores(_down2(magnitude), e4, _down2(patches), f4, fx4, fy4))
+        ranked = quarter - (0.0 if prior is None else np.asarray(prior, dtype=np.float64))
+        whole[:] = False
+        for g0 in range(0, count, size):
+            whole[g0 + np.argsort(-ranked[g0:g0 + size], kind="stable")[:exact]] = True
+    at = np.flatnonzero(whole)  # score_maps's maps (to float32 rounding)
+    value[at], x[at], y[at] = _peak(_scores(magnitude[at], edges_t, patches[at], face_t, fx, fy))
+    return value, x, y, r
 
 
 def search(image: np.ndarray, template: Template, p0: np.ndarray, headings, radius: float,
-           batched: bool = True) -> list[SearchResult]:
-    """Exhaustive search for a start that :func:`align` converges from: for each candidate
-    heading (radians added to ``p0``'s), every translation within ``radius`` template pixels
+           batched: bool = True, exact: int | None = None, prior=None, group: int | None = None
+           ) -> list[SearchResult]:
+    """Search for a start that :func:`align` converges from: for each candidate heading
+    (radians added to ``p0``'s), every translation within ``radius`` template pixels
     (:func:`score_map`, all headings at once: :func:`score_maps`).
 
     :param headings: heading offsets to try, e.g. ``[-0.17, 0, 0.17, pi - 0.17, pi, pi + 0.17]``.
     :param radius: translation search radius, template pixels.
     :param batched: one stack for all headings (:func:`score_maps`); ``False``: one
         :func:`score_map` after the other (the same maps, slower).
+    :param exact: ``None``: exhaustive, every heading's whole map. A number (with ``batched``):
+        coarse to fine (:func:`search_peaks`), the whole map of the ``exact`` best headings of
+        each ``group`` consecutive ones at quarter resolution (less ``prior``, per heading);
+        the others score ``-inf`` (and are not moved).
     :return: the best translation of each heading, in the order of ``headings``.
     """
     poses = [with_heading(np.asarray(p0, dtype=np.float64), float(delta)) for delta in headings]
     if not poses:
         return []
-    if batched:
-        maps, r = score_maps(image, template, np.array(poses), radius)
+    if batched and exact is not None:
+        values, x, y, r = search_peaks(image, template, np.array(poses), radius, exact, prior,
+                                       group)
     else:
-        pairs = [score_map(image, template, p, radius) for p in poses]
-        maps, r = [m for m, _ in pairs], pairs[0][1]
-    best = [cv2.minMaxLoc(score) for score in maps]
+        if batched:
+            maps, r = score_maps(image, template, np.array(poses), radius)
+        else:
+            pairs = [score_map(image, template, p, radius) for p in poses]
+            maps, r = [m for m, _ in pairs], pairs[0][1]
+        best = [cv2.minMaxLoc(score) for score in maps]
+        values = [value for _, value, _, _ in best]
+        x = np.array([loc[0] for _, _, _, loc in best], dtype=np.float64)
+        y = np.array([loc[1] for _, _, _, loc in best], dtype=np.float64)
     # shifted() of every heading's best entry at once: the same arithmetic, element by element
     P = np.array(poses, dtype=np.float64)
-    dx = np.array([loc[0] for _, _, _, loc in best], dtype=np.float64) - r
-    dy = np.array([loc[1] for _, _, _, loc in best], dtype=np.float64) - r
+    dx = np.asarray(x, dtype=np.float64) - r
+    dy = np.asarray(y, dtype=np.float64) - r
     a, b = P[:, 0], P[:, 1]
     P[:, 2] += 2.0 * (a * dx - b * dy)
     P[:, 3] += 2.0 * (b * dx + a * dy)
-    return [SearchResult(P[k], float(value), k) for k, (_, value, _, _) in enumerate(best)]
+    return [SearchResult(P[k], float(value), k) for k, value in enumerate(values)]
 
 
 # -- many starts at once ---------------------------------------------------------------------

@@ -3,10 +3,13 @@
 The detector finds a part and gives a coarse pose (its AABB, an angle bin, the class ratio);
 :class:`PoseRefiner` turns it into a precise one:
 
-1. an exhaustive search (:func:`loop_core.pose.align.search`, normalised cross-correlation at
-   half resolution) over headings within ``search_deg`` of the detector's and, for a part whose
+1. a search (:func:`loop_core.pose.align.search`, normalised cross-correlation at half
+   resolution) over headings within ``search_deg`` of the detector's and, for a part whose
    heading is meaningful (symmetry order 1), of the opposite one, so a heading cannot stay
-   flipped, and over translations within ``search_radius`` of its centre, picks a start;
+   flipped, and over translations within ``search_radius`` of its centre, picks a start at
+   each end: every heading is scored at quarter resolution, and the
+   :data:`~loop_core.pose.align.SEARCH_EXACT` best of each end are searched whole at half
+   resolution (:func:`loop_core.pose.align.search_peaks`; ``reference=True``: every heading);
 2. from it, and (``own_start``) from the detection's own centre and size turned to each end,
    :func:`loop_core.pose.align.align` fits centre, heading and scale to the template
    (Gauss-Newton, sub-pixel, sub-degree); the best-correlating fit wins. The starts of all
@@ -32,7 +35,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from loop_core.pose.align import Template, align, align_many, correlation, search
+from loop_core.pose.align import (SEARCH_EXACT, Template, align, align_many, correlation,
+                                  search)
 from loop_core.pose.options import check_pose_config
 from loop_core.pose.templates import TemplateConfig, antialias, gray, scale_bucket
 from loop_core.pose.warp import obb_from_params, params_from_obb, sample, with_heading
@@ -220,11 +224,13 @@ class PoseRefiner:
         whole labelled views) per class.
     :param symmetry: symmetry order per class (1, 2, 4 or 0).
     :param config: :class:`PoseConfig` or a mapping of its fields.
-    :param reference: align every start on its own (:func:`loop_core.pose.align.align`, one
-        start after the other) and finish every distinct one, instead of all the starts of a
-        detection at once (:func:`loop_core.pose.align.align_many`, the default) and only
-        those within :data:`LOSING` of the best after the coarse level: the same fits, slower;
-        kept for the tests and the latency benchmark that compare the two.
+    :param reference: search every heading's whole map, align every start on its own
+        (:func:`loop_core.pose.align.align`, one start after the other) and finish every
+        distinct one, instead of the coarse-to-fine search, all the starts of a detection at
+        once (:func:`loop_core.pose.align.align_many`, the default) and only those within
+        :data:`LOSING` of the best after the coarse level: the same fits (``SAME_FIT`` in
+        tests/test_pose.py), slower; kept for the tests and the latency benchmark that compare
+        the two.
     """
 
     def __init__(self, templates: list, symmetry, config: PoseConfig | dict | None = None,
@@ -317,12 +323,16 @@ class PoseRefiner:
         offsets = np.radians(np.asarray(cfg.search_deg, dtype=np.float64)) if order != 0 else np.zeros(1)
         turns = end_turns(order, cfg.flip, template.top_w / template.top_h < cfg.quarter_ratio)
         ends = [offsets + t for t in turns]
-        found = search(image, template, p0, np.concatenate(ends), cfg.search_radius * template.top_h,
-                       **({"batched": False} if self.reference else {}))
         # a mild prior for the detector's own heading: an offset of the full search range costs
         # `heading_prior` of correlation (a clutter edge that lines up far away loses to the part)
         span = max(float(np.abs(offsets).max()), 1e-9)
         prior = cfg.heading_prior * (np.abs(offsets) / span) ** 2
+        # the default path searches coarse to fine (each end's SEARCH_EXACT best headings with
+        # their whole maps, the exhaustive search's peaks); the reference every map whole
+        how = ({"batched": False} if self.reference else
+               {"exact": SEARCH_EXACT, "prior": np.tile(prior, len(ends)), "group": len(offsets)})
+        found = search(image, template, p0, np.concatenate(ends), cfg.search_radius * template.top_h,
+                       **how)
         starts = []
         for i in range(len(ends)):
             block = found[i * len(offsets):(i + 1) * len(offsets)]
@@ -488,12 +498,15 @@ def _oriented_nms(pred: dict, iou_threshold: float) -> dict:
     n = len(pred["score"])
     if n < 2:
         return pred
-    iou = iou_matrix(pred["obb"], pred["obb"])
-    same = pred["cls"][:, None] == pred["cls"][None, :]
     alive = np.ones(n, dtype=bool)
-    for i in range(n):
-        if alive[i]:
-            alive[(np.arange(n) > i) & same[i] & (iou[i] > iou_threshold)] = False
+    for c in np.unique(pred["cls"]):  # the IoU of a part's own detections only
+        members = np.flatnonzero(pred["cls"] == c)
+        if len(members) < 2:
+            continue
+        iou = iou_matrix(pred["obb"][members], pred["obb"][members])
+        for a in range(len(members)):
+            if alive[members[a]]:
+                alive[members[a + 1:][iou[a, a + 1:] > iou_threshold]] = False
     return {k: v[alive] for k, v in pred.items()}
 
 
