@@ -55,3 +55,21 @@ def test_the_defaults_and_sensible_values_pass():
     PoseConfig.from_mapping({"fail_score": 0, "max_scale": 1, "search_radius": 5, "enabled": False,
                              "min_ncc": -1, "quarter_ratio": 0, "search_deg": [-20, 0, 20],
                              "learn": {"max_len": 32, "congeal": 0}})
+
+
+def test_the_dataclasses_defaults_are_wrapper_default_yaml(compose):
+    """One place for each default: conf/wrapper/default.yaml's pose block lists every option of
+    :class:`PoseConfig` (and its ``learn`` block every :class:`TemplateConfig` field) with the
+    dataclasses' own values, so the YAML documents what runs and cannot drift from it."""
+    import dataclasses
+
+    from loop_core.model_io import to_plain
+    from loop_core.pose.templates import TemplateConfig
+
+    pose = to_plain(compose("train", []).wrapper.pose)
+    fields = {f.name for f in dataclasses.fields(PoseConfig)}
+    assert set(pose) == fields
+    learn = pose.pop("learn")
+    assert PoseConfig.from_mapping(pose) == PoseConfig()
+    assert TemplateConfig(**learn) == TemplateConfig()
+    assert set(learn) == {f.name for f in dataclasses.fields(TemplateConfig)}

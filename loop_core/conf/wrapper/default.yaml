@@ -13,6 +13,9 @@ pose:                    # the pose stage (loop_core/pose, docs/pose.md): each d
   flip: true             # order-1 parts: also try the opposite heading (no heading stays flipped)
   quarter_ratio: 1.5     # order-1/2 parts less elongated than this (top face length / width) also try
                          # the quarter turns (a near-square part's bin can be a quarter turn off); 0: never
+  search_deg: [-20.0, -15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0, 20.0]   # heading offsets (deg) searched around the detection's
+  search_radius: 0.6     # ... and translations within this many part widths of its centre
+  heading_prior: 0.1     # correlation a start at the edge of search_deg gives up (a far-off clutter edge loses to the part)
   own_start: true        # also align from the detection's own pose (the search can prefer a wrong place nearby)
   length_start: 0.05     # ... and from its centre at the part's labelled length when its box is off by more than this; 0: never
   end_margin: 0.2        # an end the search scores this much below the best gets its search start only ...
@@ -29,3 +32,4 @@ pose:                    # the pose stage (loop_core/pose, docs/pose.md): each d
     max_views: 48        # labelled views averaged per part
     congeal: 2           # align-and-average rounds (sharpen, remove label jitter)
     min_visibility: 0.95 # whole parts only
+    edge_weight: 1.0     # weight of the edge channel against the intensity channel
