@@ -394,3 +394,54 @@ def oiou_pairs(a, b, period=TWO_PI) -> np.ndarray:
     p = _checked_period(period, len(a), "oiou_pairs")
     iou = iou_pairs(a, b)
     return iou * np.maximum(np.cos(angle_difference(a[:, 4], b[:, 4], p)), 0.0)
+
+
+def aabb_iou_matrix(a, b) -> np.ndarray:
+    """IoU of axis-aligned boxes: ``(N, 4), (M, 4) -> (N, M)`` xyxy (0 where the union is empty)."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
+    area_a = np.prod(np.clip(a[:, 2:] - a[:, :2], 0, None), axis=1)
+    area_b = np.prod(np.clip(b[:, 2:] - b[:, :2], 0, None), axis=1)
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
+def greedy_nms(boxes, scores, iou_threshold: float, groups=None) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy non-maximum suppression, LOOP's one: the highest score first, each kept box
+    suppressing the boxes of its group that overlap it more than ``iou_threshold``.
+
+    :param boxes: ``(N, 5)`` OBBs (exact polygon IoU, :func:`iou_matrix`) or ``(N, 4)`` xyxy
+        AABBs (:func:`aabb_iou_matrix`).
+    :param scores: ``(N,)``; ties keep the input order.
+    :param groups: ``(N,)`` ints (e.g. the class): boxes of different groups never suppress each
+        other, and their overlaps are not computed; ``None``: one group.
+    :return: ``keep``: indices of the kept boxes in descending score; ``owner`` ``(N,)``: for each
+        box the index of the kept box that suppressed it (its own for a kept box).
+    """
+    boxes = np.asarray(boxes, dtype=np.float64)
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    n = len(scores)
+    if boxes.ndim != 2 or boxes.shape[1] not in (4, 5) or len(boxes) != n:
+        raise ValueError(f"greedy_nms: boxes (N, 5) OBBs or (N, 4) AABBs for {n} scores, "
+                         f"got shape {boxes.shape}")
+    overlap = iou_matrix if boxes.shape[1] == 5 else aabb_iou_matrix
+    order = np.argsort(-scores, kind="stable")
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n)
+    groups = np.zeros(n, np.int64) if groups is None else np.asarray(groups).reshape(-1)
+    owner = np.full(n, -1, dtype=np.int64)
+    for g in np.unique(groups):
+        members = np.flatnonzero(groups == g)
+        members = members[np.argsort(rank[members])]
+        iou = overlap(boxes[members], boxes[members])
+        for a, i in enumerate(members):
+            if owner[i] >= 0:
+                continue
+            owner[i] = i
+            victims = members[a + 1:][(iou[a, a + 1:] > iou_threshold) & (owner[members[a + 1:]] < 0)]
+            owner[victims] = i
+    keep = order[owner[order] == order]
+    return keep.astype(np.int64), owner

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from loop_core.codec import AngleCodec, fit_obbs, o2u
+from loop_core.geometry import greedy_nms
 
 NMS_MODES = ("per_base_class", "per_expanded_class")
 SCORE_MODES = ("max", "noisy_or")
@@ -62,44 +63,6 @@ class WrapperConfig:
 
         self.pose = dict(self.pose or {})
         PoseConfig.from_mapping(self.pose)  # a wrong pose option is an error that names it
-
-
-def aabb_iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of axis-aligned boxes: ``(N,4), (M,4) -> (N,M)`` (0 where the union is empty)."""
-    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
-    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
-    area_a = np.prod(np.clip(a[:, 2:] - a[:, :2], 0, None), axis=1)
-    area_b = np.prod(np.clip(b[:, 2:] - b[:, :2], 0, None), axis=1)
-    union = area_a[:, None] + area_b[None, :] - inter
-    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
-
-
-def greedy_nms(boxes: np.ndarray, scores: np.ndarray, groups: np.ndarray,
-               iou_threshold: float) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy NMS within groups.
-
-    :param boxes: ``(N, 4)`` xyxy. :param scores: ``(N,)``. :param groups: ``(N,)`` int; boxes of
-        different groups never suppress each other.
-    :return: ``keep`` indices in descending score, and ``owner`` ``(N,)``: for every box the index
-        of the kept box that suppressed it (itself for kept boxes).
-    """
-    n = len(scores)
-    order = np.argsort(-scores, kind="stable")
-    owner = np.full(n, -1, dtype=np.int64)
-    iou = aabb_iou_matrix(boxes, boxes)
-    same = groups[:, None] == groups[None, :]
-    keep = []
-    for i in order:
-        if owner[i] >= 0:
-            continue
-        owner[i] = i
-        keep.append(i)
-        victims = (owner < 0) & same[i] & (iou[i] > iou_threshold)
-        owner[victims] = i
-    return np.asarray(keep, dtype=np.int64), owner
 
 
 def circular_mean(angles: np.ndarray, weights: np.ndarray, period: float) -> float:
@@ -176,7 +139,7 @@ class LoopWrapper:
         base, bins = self.codec.split(labels)
         thetas = self.codec.decode(labels)[1]
         groups = base if cfg.nms == "per_base_class" else labels
-        keep, owner = greedy_nms(boxes, scores, groups, cfg.nms_iou)
+        keep, owner = greedy_nms(boxes, scores, cfg.nms_iou, groups)
         keep = keep[: cfg.max_detections]
         refined = thetas[keep].copy()
         kept_scores = scores[keep].copy()

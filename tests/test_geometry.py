@@ -328,3 +328,41 @@ def test_oiou_is_iou_times_cosine(a, turn):
     got = oiou_matrix(a, b)[0, 0]
     assert got == pytest.approx(iou * max(np.cos(turn), 0.0), abs=1e-9)
     assert 0.0 <= got <= iou + 1e-12
+
+
+def _reference_nms(iou, scores, groups, threshold):
+    """The textbook loop over the full matrix: the reference greedy_nms must equal."""
+    order = np.argsort(-scores, kind="stable")
+    owner = np.full(len(scores), -1)
+    keep = []
+    for i in order:
+        if owner[i] >= 0:
+            continue
+        owner[i] = i
+        keep.append(i)
+        owner[(owner < 0) & (groups == groups[i]) & (iou[i] > threshold)] = i
+    return np.array(keep, np.int64), owner
+
+
+def test_greedy_nms_is_the_textbook_loop_for_obbs_and_aabbs_with_groups():
+    from loop_core.geometry import aabb_iou_matrix, greedy_nms, iou_matrix, obb_to_aabb
+
+    rng = np.random.default_rng(3)
+    for trial in range(20):
+        n = int(rng.integers(1, 30))
+        obb = np.column_stack([rng.uniform(0, 80, n), rng.uniform(0, 60, n),
+                               rng.uniform(5, 40, n), rng.uniform(5, 20, n),
+                               rng.uniform(0, 2 * np.pi, n)])
+        scores = np.round(rng.uniform(0, 1, n), 1)  # ties: the input order decides
+        groups = rng.integers(0, 3, n)
+        for boxes, iou in ((obb, iou_matrix(obb, obb)),
+                           (obb_to_aabb(obb), aabb_iou_matrix(obb_to_aabb(obb), obb_to_aabb(obb)))):
+            keep, owner = greedy_nms(boxes, scores, 0.3, groups)
+            ref_keep, ref_owner = _reference_nms(iou, scores, groups, 0.3)
+            assert keep.tolist() == ref_keep.tolist() and owner.tolist() == ref_owner.tolist()
+            assert (groups[owner] == groups).all() and (owner[keep] == keep).all()
+    one, _ = greedy_nms(obb, scores, 0.3)  # no groups: one group
+    assert one.tolist() == _reference_nms(iou_matrix(obb, obb), scores, np.zeros(n), 0.3)[0].tolist()
+    assert greedy_nms(np.zeros((0, 4)), np.zeros(0), 0.5)[0].shape == (0,)
+    with pytest.raises(ValueError, match=r"\(N, 5\) OBBs or \(N, 4\) AABBs"):
+        greedy_nms(np.zeros((3, 3)), np.zeros(3), 0.5)

@@ -7,7 +7,8 @@ import pytest
 
 from loop_core.codec import AngleCodec, o2u
 from loop_core.geometry import iou_matrix
-from loop_core.wrapper import LoopWrapper, WrapperConfig, circular_mean, greedy_nms
+from loop_core.geometry import greedy_nms
+from loop_core.wrapper import LoopWrapper, WrapperConfig, circular_mean
 
 DEG = np.pi / 180.0
 
@@ -88,7 +89,7 @@ def test_empty_input():
 
 def test_greedy_nms_owner_and_order():
     boxes = np.array([[0, 0, 10, 10], [1, 1, 11, 11], [50, 50, 60, 60]], float)
-    keep, owner = greedy_nms(boxes, np.array([0.5, 0.9, 0.7]), np.zeros(3, int), 0.5)
+    keep, owner = greedy_nms(boxes, np.array([0.5, 0.9, 0.7]), 0.5, np.zeros(3, int))
     assert keep.tolist() == [1, 2]
     assert owner.tolist() == [1, 1, 2]
 

@@ -490,24 +490,11 @@ class _ScaledImages:
 
 def _oriented_nms(pred: dict, iou_threshold: float) -> dict:
     """Greedy NMS per part on the refined OBBs (two detections that converged onto one part
-    leave one), then sorted by descending score."""
-    from loop_core.geometry import iou_matrix
+    leave one), sorted by descending score (:func:`loop_core.geometry.greedy_nms`)."""
+    from loop_core.geometry import greedy_nms
 
-    order = np.argsort(-pred["score"], kind="stable")
-    pred = {k: v[order] for k, v in pred.items()}
-    n = len(pred["score"])
-    if n < 2:
-        return pred
-    alive = np.ones(n, dtype=bool)
-    for c in np.unique(pred["cls"]):  # the IoU of a part's own detections only
-        members = np.flatnonzero(pred["cls"] == c)
-        if len(members) < 2:
-            continue
-        iou = iou_matrix(pred["obb"][members], pred["obb"][members])
-        for a in range(len(members)):
-            if alive[members[a]]:
-                alive[members[a + 1:][iou[a, a + 1:] > iou_threshold]] = False
-    return {k: v[alive] for k, v in pred.items()}
+    keep, _ = greedy_nms(pred["obb"], pred["score"], iou_threshold, pred["cls"])
+    return {k: v[keep] for k, v in pred.items()}
 
 
 def templates_state(templates: list, off=()) -> dict:

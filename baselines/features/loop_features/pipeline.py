@@ -41,8 +41,8 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from loop_core.geometry import (TWO_PI, as_obbs, iou_matrix, normalize_angle, obb_to_corners,
-                                transform_obbs)
+from loop_core.geometry import (TWO_PI, as_obbs, greedy_nms, iou_matrix, normalize_angle,
+                                obb_to_corners, transform_obbs)
 from loop_core.io import atomic_write_bytes
 
 # --------------------------------------------------------------------------------------------
@@ -664,27 +664,6 @@ def refine_point_to_line(pose: np.ndarray, model_segments: np.ndarray,
 
 
 # --------------------------------------------------------------------------------------------
-# OBB overlap and NMS
-# --------------------------------------------------------------------------------------------
-
-
-def nms_obb(obb: np.ndarray, score: np.ndarray, iou_threshold: float) -> np.ndarray:
-    """Greedy NMS over OBBs of any class: indices kept, by descending score (exact IoU)."""
-    order = np.argsort(-np.asarray(score), kind="stable")
-    if len(order) == 0:
-        return order
-    iou = iou_matrix(obb[order], obb[order])
-    keep = []
-    suppressed = np.zeros(len(order), bool)
-    for r in range(len(order)):
-        if suppressed[r]:
-            continue
-        keep.append(order[r])
-        suppressed |= iou[r] > iou_threshold
-    return np.asarray(keep, np.int64)
-
-
-# --------------------------------------------------------------------------------------------
 # Detection
 # --------------------------------------------------------------------------------------------
 
@@ -869,7 +848,7 @@ def detect(scene: Features, templates: Templates, cfg: dict, image_shape: tuple[
     obb = np.array([k[2] for k in kept]).reshape(-1, 5)
     score = np.array([k[0] for k in kept], np.float64)
     cls = templates.template_cls[np.array([k[1] for k in kept], np.int64)]
-    keep = nms_obb(obb, score, float(cfg["nms_iou"]))
+    keep, _ = greedy_nms(obb, score, float(cfg["nms_iou"]))
     return {"obb": obb[keep], "cls": cls[keep].astype(np.int64), "score": score[keep]}
 
 

@@ -172,11 +172,13 @@ def test_refine_point_to_line_recovers_from_a_perturbed_pose():
     np.testing.assert_allclose(t, [40, 20], atol=0.5)
 
 
-def test_nms_obb_keeps_best_of_overlaps():
+def test_the_pipelines_nms_keeps_best_of_overlaps():
+    from loop_core.geometry import greedy_nms
+
     obb = np.array([[50, 50, 40, 20, 0], [52, 50, 40, 20, 0.1], [200, 50, 40, 20, 0]], float)
-    keep = fp.nms_obb(obb, np.array([0.5, 0.9, 0.1]), 0.3)
+    keep, _ = greedy_nms(obb, np.array([0.5, 0.9, 0.1]), 0.3)
     assert keep.tolist() == [1, 2]
-    assert fp.nms_obb(np.zeros((0, 5)), np.zeros(0), 0.3).shape == (0,)
+    assert greedy_nms(np.zeros((0, 5)), np.zeros(0), 0.3)[0].shape == (0,)
 
 
 class _CornerExtractor:
