@@ -264,14 +264,12 @@ def _cast_shadow(out: np.ndarray, mask: np.ndarray, matrix: np.ndarray, shadow) 
 def part_mask(image: np.ndarray, obb: np.ndarray, index: int) -> tuple[int, int, np.ndarray] | None:
     """The silhouette of part ``index`` of ``image`` inside its OBB, for cutting it out.
 
-    The table is what lies in a ring around the OBB, 3 px off its edge (the other parts' boxes
-    left out): its colours (CIELAB, after a 3 x 3 median) are summed up by up to four k-means
-    centres. A pixel of the OBB belongs to the part when its distance to the nearest table colour
-    is over a threshold: Otsu's on the OBB's distances, at least 1.2 times the ring's own 95th
-    percentile and 8; then grown, by hysteresis, into the pixels over the ring's 99.5th
-    percentile (at least 6) that touch it, so that a part's grey metal stays with its dark handle.
-    Small specks (under a twentieth of the largest piece) are dropped, gaps of a pixel closed,
-    edges softened over about a pixel. Costs about 20 ms for a part of 100 x 30 px.
+    The table is what lies in a ring around the OBB (the other parts' boxes left out): its
+    colours (CIELAB) are summed up by up to four k-means centres. A pixel of the OBB belongs to
+    the part when its distance to the nearest table colour is over a threshold: Otsu's on the
+    OBB's distances, at least 1.2 times the ring's own 95th percentile and 8. Small specks (under
+    a twentieth of the largest piece) are dropped, gaps of a pixel closed, edges softened over
+    about a pixel. Costs about 20 ms for a part of 100 x 30 px.
 
     :param image: ``(H, W, 3)`` uint8 BGR; ``obb`` ``(N, 5)`` px, the frame's parts.
     :returns: ``(x0, y0, roi)``: ``roi`` uint8 ``(h, w)`` (255 inside) at ``(x0, y0)`` of the
@@ -299,13 +297,11 @@ def part_mask(image: np.ndarray, obb: np.ndarray, index: int) -> tuple[int, int,
         return out
     inside = filled(box)
     ring = filled(outer)
-    guard = box.copy()
-    guard[2:4] += 6.0  # a 3 px gap: the box's edge pixels, blurred into by the part, are not table
-    ring[filled(guard) > 0] = 0
+    ring[inside > 0] = 0
     for k, other in enumerate(obb):
         if k != index:
             ring[filled(other) > 0] = 0
-    lab = cv2.cvtColor(cv2.medianBlur(np.ascontiguousarray(image[y0:y1, x0:x1]), 3),
+    lab = cv2.cvtColor(cv2.GaussianBlur(np.ascontiguousarray(image[y0:y1, x0:x1]), (3, 3), 0),
                        cv2.COLOR_BGR2LAB).astype(np.float32)
     table = lab[ring > 0]
     if len(table) < 20 or inside.sum() < 30:
@@ -318,15 +314,7 @@ def part_mask(image: np.ndarray, obb: np.ndarray, index: int) -> tuple[int, int,
     within = np.clip(dist[inside > 0], 0, 255).astype(np.uint8).reshape(-1, 1)
     otsu, _ = cv2.threshold(within, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
     threshold = max(float(otsu), 1.2 * float(np.percentile(dist[ring > 0], 95)), 8.0)
-    strong = ((dist > threshold) & (inside > 0)).astype(np.uint8)
-    # hysteresis: what stands out of the table's own spread and touches a strong piece is part
-    # too (a grey metal jaw or shaft on a light table is under Otsu's cut between the table and
-    # the dark handles, but well over the table's noise)
-    low = max(float(np.percentile(dist[ring > 0], 99.5)), 6.0)
-    _, weak = cv2.connectedComponents(((dist > low) & (inside > 0)).astype(np.uint8),
-                                      connectivity=8)
-    touched = np.unique(weak[strong > 0])
-    fg = np.isin(weak, touched[touched > 0]).astype(np.uint8)
+    fg = ((dist > threshold) & (inside > 0)).astype(np.uint8)
     fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
     if n <= 1:

@@ -221,27 +221,6 @@ def test_part_mask_finds_the_silhouette_inside_the_box_not_the_table():
     assert part_mask(flat, obb, 0) is None
 
 
-def test_part_mask_keeps_grey_metal_joined_to_a_dark_handle():
-    """A tool of a black handle and a grey steel head on a pale table: Otsu's cut falls between
-    the black and the grey; the head stands well out of the table's noise and touches the
-    handle, so it is part of the cut (the jaws of pliers, a screwdriver's shaft)."""
-    from loop_core.augment import part_mask
-
-    image, obb, part = _tool()
-    handle = np.zeros_like(part)
-    handle[50:62, 40:100] = 1
-    image[part > 0] = (145, 145, 145)  # the steel head
-    image[handle > 0] = (25, 25, 25)   # the black handle
-    x0, y0, roi = part_mask(image, obb, 0)
-    mask = np.zeros(part.shape, np.uint8)
-    mask[y0:y0 + roi.shape[0], x0:x0 + roi.shape[1]] = roi
-    cut = mask > 127
-    head = (part > 0) & (handle == 0)
-    assert cut[head].mean() > 0.9 and cut[handle > 0].mean() > 0.9
-    inter, union = (cut & (part > 0)).sum(), (cut | (part > 0)).sum()
-    assert inter / union > 0.85  # and still not the table around it
-
-
 def test_a_part_cut_by_its_mask_carries_none_of_its_old_table():
     from loop_core.augment import on_table, part_mask
 
