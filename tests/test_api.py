@@ -261,3 +261,21 @@ def test_the_readmes_python_block_runs(trained, monkeypatch, capsys):
     assert re.search(r"^(plate|tile) \d+\.\d \d+\.\d \d+\.\d ", printed, re.M), printed
     assert set(calls) == {"label", "train"}
     assert "train.epochs" in calls["train"].arguments["options"]
+
+
+def test_loop_eval_scores_a_users_own_held_out_dataset(trained, compose, tmp_path, capsys):
+    """A dataset of the user's own (``loop label`` of a video kept out of training: no simple or
+    hard split) is scored whole, and ``loop eval`` says it does so."""
+    from loop_core.commands import eval as command
+    from loop_core.data.formats import native
+    from loop_core.data.model import Dataset, Scene
+
+    work, toy, best = trained
+    held = Dataset(list(toy.classes), [Scene("held_out", toy.scenes[-1].frames[:3], {})], toy.root)
+    native.write(held, tmp_path / "held")
+    cfg = compose("eval", [f"checkpoint={best}", f"dataset.root={tmp_path / 'held'}",
+                           f"out={tmp_path / 'eval'}", "progress=false"])
+    assert command.main(cfg) == 0
+    said = capsys.readouterr().out
+    assert "scoring all its 1 scene(s) (held_out" in said and "## model on held_out" in said
+    assert (tmp_path / "eval" / "held_out").is_dir()

@@ -181,3 +181,64 @@ def test_loop_label_command(tmp_path, clip, compose, capsys):
                             f"out={tmp_path / 'out'}", "progress=false"])
     assert label.main(cfg) == 2
     assert "nolabels" in capsys.readouterr().out
+
+
+def test_the_review_loop_out_to_cvat_and_corrected_frames_back(tmp_path, clip, compose, capsys):
+    """``loop label`` writes each video's review.xml (CVAT for images 1.1, images by file name);
+    a person moves a box in one frame, deletes boxes in another and exports the task; ``loop label
+    corrections=`` puts exactly those two frames in the dataset, again after ``force=true``."""
+    from loop_core.commands import label as command
+    from loop_core.data.formats import cvat
+    from loop_core.data.errors import FormatError
+    from loop_core.labeling.review import CORRECTIONS_FILE, REVIEW_FILE
+
+    frames = [f for f, _ in clip]
+    video = _write_video(tmp_path / "scene_a.avi", frames)
+    first = _first_labels(tmp_path / "first", {"scene_a": clip[0]})
+    out = tmp_path / "out"
+    base = [f"video={video}", f"first={first}", f"out={out}", "progress=false",
+            "preview_every=0", "workers=1"]
+    assert command.main(compose("label", base)) == 0
+    review = out / "labeling" / "scene_a" / REVIEW_FILE
+    before = native.read_dataset(out)
+    exported = cvat.read(review, check_images=False)  # what CVAT is given, as it reads it
+    labelled = before.scenes[0].frames
+    assert [Path(f.image).name for f in exported.scenes[0].frames] == \
+        [Path(f.image).name for f in labelled]
+    for a, b in zip(exported.scenes[0].frames, labelled):
+        np.testing.assert_allclose(a.obb, b.obb, atol=1e-3)
+    # the person's corrections: frame 5's first box moved 6 px, frame 9's boxes but the first deleted
+    xml = review.read_text()
+    names = [Path(f.image).name for f in labelled]
+    fixed = cvat.read(review, check_images=False)
+    f5, f9 = fixed.scenes[0].frames[5], fixed.scenes[0].frames[9]
+    f5.obb[0, 0] += 6.0
+    f9.obb, f9.cls, f9.visibility = f9.obb[:1], f9.cls[:1], f9.visibility[:1]
+    xml = cvat.document(fixed, [names], scene_folders=False)
+    (tmp_path / "fixed").mkdir()
+    (tmp_path / "fixed" / "scene_a.xml").write_text(xml)
+    assert command.main(compose("label", [*base, f"corrections={tmp_path / 'fixed'}"])) == 0
+    said = capsys.readouterr().out
+    assert "corrections of scene_a" in said and "2 frames replaced" in said
+    after = native.read_dataset(out).scenes[0].frames
+    assert after[5].obb[0, 0] == pytest.approx(labelled[5].obb[0, 0] + 6.0, abs=1e-3)
+    assert len(after[9]) == 1 and len(labelled[9]) > 1
+    for k in set(range(len(after))) - {5, 9}:
+        np.testing.assert_array_equal(after[k].obb, labelled[k].obb)
+    record = json.loads((out / "labeling" / "scene_a" / CORRECTIONS_FILE).read_text())
+    assert record["corrected"] == sorted([names[5], names[9]])
+    assert record["unchanged"] == len(after) - 2
+    assert "6" in review.read_text() and cvat.read(review, check_images=False).scenes[0] \
+        .frames[9].obb.shape == (1, 5)  # review.xml now shows the corrected labels
+    # a relabelling from scratch keeps the person's corrections
+    assert command.main(compose("label", [*base, "force=true",
+                                          f"corrections={tmp_path / 'fixed'}"])) == 0
+    again = native.read_dataset(out).scenes[0].frames
+    assert again[5].obb[0, 0] == pytest.approx(after[5].obb[0, 0], abs=1e-3) and len(again[9]) == 1
+    # a label the dataset does not have: one line that names the file
+    (tmp_path / "fixed" / "scene_a.xml").write_text(xml.replace("glue", "hammer"))
+    assert command.main(compose("label", [*base, f"corrections={tmp_path / 'fixed'}"])) == 2
+    assert "scene_a.xml" in capsys.readouterr().out
+    with pytest.raises(FormatError, match="no <video>.xml"):
+        from loop_core.labeling.review import apply_corrections
+        apply_corrections(out, tmp_path)

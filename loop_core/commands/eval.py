@@ -22,8 +22,13 @@ def main(cfg) -> int:
     dataset = read_dataset(require_dataset(cfg, "eval"))
     split = dataset.split()
     scenes = list(cfg.scenes) if cfg.scenes else split.get("simple", []) + split.get("hard", [])
-    if not scenes:
-        raise SystemExit(f"no held-out scenes in {cfg.dataset.root}: pass scenes=[...]")
+    if not scenes:  # a user's own held-out dataset (`loop label` of videos kept out of training)
+        scenes = [s.name for s in dataset.scenes]
+        if not scenes:
+            raise SystemExit(f"{cfg.dataset.root} has no scenes to score")
+        print(f"no held-out (simple/hard) scenes in {cfg.dataset.root}: scoring all its "
+              f"{len(scenes)} scene(s) ({', '.join(scenes)}; scenes=[...] picks some). They must "
+              f"be videos the model was not trained on, or the figures are its training frames'.")
     if cfg.checkpoint is not None:
         from loop_core.device import announce
 

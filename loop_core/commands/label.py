@@ -29,7 +29,8 @@ def run(cfg) -> dict:
                          workers=cfg.get("workers"), options=options,
                          preview_every=int(cfg.preview_every),
                          jpeg_quality=int(cfg.jpeg_quality), progress=bool(cfg.progress),
-                         force=bool(cfg.force), name=cfg.get("name"))
+                         force=bool(cfg.force), name=cfg.get("name"),
+                         corrections=cfg.get("corrections"))
 
 
 def main(cfg) -> int:
@@ -58,6 +59,11 @@ def main(cfg) -> int:
         print("  ".join(c.ljust(w) for c, w in zip(r, widths)))
     if result["skipped"]:
         print(f"skipped (already finished; force=true redoes them): {', '.join(result['skipped'])}")
+    for video, c in result.get("corrections", {}).items():
+        extra = (f"; {len(c['not_in_dataset'])} not in the dataset (frames it rejected)"
+                 if c["not_in_dataset"] else "")
+        print(f"corrections of {video} ({c['file']}): {len(c['corrected'])} frames replaced, "
+              f"{c['unchanged']} unchanged{extra}")
     for w in result["warnings"]:
         print(f"WARNING {w}")
     print(f"dataset: {result['out']}  (summary: {result['out']}/labeling/summary.json)")

@@ -13,6 +13,8 @@ out: ???                  # the native dataset to write (plus labeling/ reports)
 name: null                # dataset name in dataset.yaml (default: the out folder's name)
 workers: null             # processes for a folder of videos (null: one per CPU)
 force: false              # redo videos already finished (default: a killed run resumes)
+corrections: null         # corrected frames exported from CVAT (an XML, or a folder of <video>.xml): they
+                          # replace the propagated labels; each video's labeling/<video>/review.xml is what to correct
 preview_every: 50         # a preview image with the boxes every N frames (0: none)
 jpeg_quality: 95
 

@@ -242,15 +242,23 @@ def write_dataset_meta(out: Path, classes: list[ClassInfo], name: str) -> Path:
 def label_all(video: str | Path, first: str | Path, out: str | Path, *,
               first_format: str | None = None, classes=None, workers: int | None = None,
               options: dict | None = None, preview_every: int = 50, jpeg_quality: int = 95,
-              progress: bool = True, force: bool = False, name: str | None = None) -> dict:
+              progress: bool = True, force: bool = False, name: str | None = None,
+              corrections: str | Path | None = None) -> dict:
     """Label a video, an image folder, or every video/image folder inside a folder.
 
     :param first: the frame-0 labels (a dataset in any supported format, see ``first_labels``).
     :param workers: processes for a folder of videos (default: one per CPU, at most one per
         video); 1 runs in this process.
     :param force: redo videos already finished (default: skip them, so a killed run resumes).
-    :returns: ``{"videos": [summaries], "skipped": [...], "failed": [...], "warnings": [...]}``.
+    :param corrections: a person's corrected frames, CVAT for images 1.1 (an XML, or a folder of
+        ``<video>.xml``), put in place of the propagated labels after labelling
+        (:func:`loop_core.labeling.review.apply_corrections`); every labelled or corrected video
+        gets ``labeling/<video>/review.xml`` to correct in CVAT.
+    :returns: ``{"videos": [summaries], "skipped": [...], "failed": [...], "warnings": [...],
+        "corrections": {video: {"corrected": [...], ...}}}``.
     """
+    from loop_core.labeling.review import REVIEW_FILE, apply_corrections, write_review
+
     out = Path(out)
     videos = find_videos(video)
     for v in videos:  # a video's name becomes a folder under out/scenes and out/labeling
@@ -302,11 +310,17 @@ def label_all(video: str | Path, first: str | Path, out: str | Path, *,
     write_dataset_meta(out, list(labels.classes), dataset_name)
     now = sorted((r for r in results if r.get("complete")), key=lambda r: r["name"])
     failed = [r for r in results if not r.get("complete")]
+    corrected = apply_corrections(out, corrections) if corrections else {}
+    for video in sorted({r["name"] for r in now} | set(corrected) | set(done)):
+        if video in corrected or video not in done or \
+                not (report_dir(out, video) / REVIEW_FILE).is_file():
+            write_review(out, video)
     overall = {
         "out": str(out), "videos": now, "skipped": done, "failed": failed,
         "warnings": first_labels.class_table_warnings(first, labels, first_format, classes)
                     + [f"{r['name']}: {w}" for r in now for w in r["warnings"]]
                     + [f"{r['name']}: FAILED {r['error']}" for r in failed],
+        "corrections": corrected,
     }
     # the file covers the whole output: the videos skipped as finished keep their summaries
     on_disk = {**overall, "videos": complete_summaries(out),

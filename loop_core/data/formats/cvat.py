@@ -244,8 +244,10 @@ def _int(text, default: int) -> int:
         return default
 
 
-def document(dataset: Dataset, image_names: list[list[str]]) -> str:
-    """The CVAT for images 1.1 XML of ``dataset``; ``image_names[s][i]`` names frame i of scene s."""
+def document(dataset: Dataset, image_names: list[list[str]], scene_folders: bool = True) -> str:
+    """The CVAT for images 1.1 XML of ``dataset``; ``image_names[s][i]`` names frame i of scene s,
+    as ``<scene>/<name>`` (``scene_folders``), or as ``<name>`` alone: the annotations of a CVAT
+    task made from one scene's images folder (:mod:`loop_core.labeling.review`)."""
     total = sum(len(s) for s in dataset.scenes)
     out = ['<?xml version="1.0" encoding="utf-8"?>', "<annotations>", "  <version>1.1</version>",
            "  <meta>", "    <task>", f"      <name>{escape(dataset.name)}</name>",
@@ -261,7 +263,8 @@ def document(dataset: Dataset, image_names: list[list[str]]) -> str:
     image_id = 0
     for s, names in zip(dataset.scenes, image_names):
         for f, name in zip(s.frames, names):
-            out.append(f"  <image id=\"{image_id}\" name={quoteattr(f'{s.name}/{name}')} "
+            shown = f"{s.name}/{name}" if scene_folders else name
+            out.append(f"  <image id=\"{image_id}\" name={quoteattr(shown)} "
                        f"width=\"{int(f.width)}\" height=\"{int(f.height)}\">")
             for (cx, cy, w, h, theta), c, vis in zip(f.obb, f.cls, f.visibility):
                 rot = math.degrees(float(normalize_angle(theta)))
