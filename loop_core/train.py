@@ -48,6 +48,10 @@ CHECKPOINT_BEST = "best.ckpt"
 SCHEDULE_ON = ("time", "steps")
 
 
+#: the pace check of a run (:func:`pace_warning`): steps skipped (start-up), then steps timed
+PACE_SKIP, PACE_STEPS = 2, 10
+
+
 @dataclass
 class TrainConfig:
     """The schedule (``conf/train/*.yaml``); defaults are the paper's (section 4.B).
@@ -594,6 +598,7 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
             find_unused_parameters=True)
     total_steps = cfg.epochs * len(loader)
     budget_s = 60.0 * cfg.time_budget_min if cfg.time_budget_min else math.inf
+    first_step, paced = state.step, None  # the pace check of pace_warning, once a run
 
     if rank == 0:
         log(f"device {devices.describe(device)}; precision "
@@ -629,6 +634,8 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
         started = time.perf_counter()
         out_of_time, seen = False, 0
         for images, targets in loader:
+            if paced is None and state.step - first_step == PACE_SKIP:
+                paced = (time.perf_counter(), state.step)  # the pace from here (warmed up)
             factor = _lr_factor(cfg, state, total_steps)
             for group in optimizer.param_groups:
                 group["lr"] = cfg.lr * factor
@@ -666,6 +673,15 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
                 sums[k] = sums.get(k, 0.0) + v
             bar.update(1)
             bar.set_postfix(loss=f"{values[0]:.3f}", lr=f"{cfg.lr * factor:.1e}")
+            if paced and paced[1] >= 0 and rank == 0:
+                timed, since = state.step - paced[1], time.perf_counter() - paced[0]
+                if timed >= PACE_STEPS or (timed >= 2 and since >= 0.2 * budget_s):
+                    elapsed = state.elapsed_s + time.perf_counter() - started
+                    warning = pace_warning(cfg, timed, since, total_steps, state.step, elapsed,
+                                           cfg.batch_size * world)
+                    if warning:
+                        log(warning)
+                    paced = (0.0, -1)  # once a run
             over = state.elapsed_s + time.perf_counter() - started > budget_s
             if world > 1:  # the ranks stop together, or one would wait for the other for ever
                 over = _any_rank(over, device)
@@ -723,6 +739,32 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
 
         dist.barrier()
     return state
+
+
+def pace_warning(cfg: TrainConfig, steps_timed: int, seconds: float, total_steps: int,
+                 steps_done: int, elapsed_s: float, images_per_step: float) -> str | None:
+    """The warning for a run that cannot do its work in its time (``None`` when it can): from
+    the pace of its first steps (``steps_timed`` steps in ``seconds``), the time the rest of
+    its ``total_steps`` needs, against ``cfg.time_budget_min`` (the budget it is given, or the
+    safety cap of a fixed amount of work). Says at which epoch it will stop and what helps."""
+    if not cfg.time_budget_min or steps_timed <= 0 or seconds <= 0:
+        return None
+    per_step = seconds / steps_timed
+    need_s = elapsed_s + per_step * max(0, total_steps - steps_done)
+    budget_s = 60.0 * cfg.time_budget_min
+    if need_s <= 1.5 * budget_s:
+        return None
+    steps_per_epoch = max(1, total_steps // max(1, cfg.epochs))
+    reach = min(cfg.epochs,
+                (steps_done + max(0.0, budget_s - elapsed_s) / per_step) / steps_per_epoch)
+    cut = ("the schedule follows the clock, so it ends as a model trained on"
+           if cfg.schedule_on == "time" else "its safety cap stops it at")
+    return (f"WARNING: at {images_per_step / per_step:.1f} images/s, this run's {cfg.epochs} "
+            f"epochs need about {need_s / 60:.0f} min, {need_s / budget_s:.1f}x its "
+            f"train.time_budget_min of {cfg.time_budget_min:g}: {cut} about {reach:.1f} of "
+            f"{cfg.epochs} epochs, and the model will be weak. This detector is too slow for "
+            f"this device at this size: on a CPU train yolov3_tiny (the CPU detector), on a GPU "
+            f"train=gpu, or give it the time (train.time_budget_min={need_s / 60 * 1.1:.0f}).")
 
 
 def _any_rank(flag: bool, device: torch.device) -> bool:

@@ -309,3 +309,27 @@ def test_threshold_on_other_tables_stores_the_f_best_threshold_of_the_moved_view
     assert value == record["value"] and "moved onto tables the model never saw" in how
     with pytest.raises(Exception, match="threshold"):
         TrainConfig(threshold="median").check()
+
+
+def test_a_run_too_slow_for_its_budget_is_told_so_from_its_first_steps(toy, tmp_path):
+    """The pace of the first steps against the time given: a run that would need far more says
+    so at once (at which epoch it will stop, what helps); a run that fits says nothing."""
+    from loop_core.train import pace_warning
+
+    cfg = TrainConfig(epochs=30, time_budget_min=12, batch_size=8)
+    # 1 s a step, 100 steps an epoch: 3000 steps need 50 min, 4.2x the 12 minutes
+    warning = pace_warning(cfg, 10, 10.0, 3000, 12, 12.0, 8)
+    assert warning and "8.0 images/s" in warning and "4.2x" in warning
+    assert "about 7.2 of 30 epochs" in warning and "yolov3_tiny" in warning
+    assert pace_warning(cfg, 10, 1.0, 3000, 12, 1.2, 8) is None  # 5 min: it fits
+    assert pace_warning(TrainConfig(epochs=30, time_budget_min=None), 10, 10.0, 3000, 12, 12.0,
+                        8) is None  # no budget: nothing to warn of
+    said = []
+    codec, wrapper, meta = _setup(toy)
+    model = build_fcos_tiny(codec.num_expanded, CONFIG)
+    # thousands of epochs in 6 s: far too slow however fast the machine (the check needs 4 steps)
+    cfg = TrainConfig(epochs=5000, freeze_backbone_epochs=0, batch_size=2, val_fraction=0.5,
+                      val_max_frames=2, time_budget_min=0.1)
+    fit(model, wrapper, toy.subset(["toy_00"]), cfg, tmp_path, meta, progress=False,
+        log=said.append)
+    assert sum("WARNING: at" in s and "train.time_budget_min of 0.1" in s for s in said) == 1
