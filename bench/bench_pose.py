@@ -61,7 +61,7 @@ def ensure_pose_stage(checkpoint: Path, labels_root: Path) -> Path:
     if "pose" in read_checkpoint(checkpoint):
         return checkpoint
     from loop_core.data.formats.native import read_dataset
-    from loop_core.pose.stage import add_to_checkpoint
+    from loop_core.train import add_to_checkpoint
 
     out = checkpoint.with_name(checkpoint.stem + ".pose.ckpt")
     if not out.is_file():

@@ -160,7 +160,7 @@ class Model:
         keep = np.flatnonzero(np.asarray(pred["score"]) >= threshold)
         cell = [{} for _ in keep]
         if self.calibration is not None and len(keep):
-            from loop_core.commands.predict import add_table_poses
+            from loop_core.cell.records import add_table_poses
 
             name = str(image) if isinstance(image, (str, Path)) else "image"
             add_table_poses(cell, np.asarray(pred["obb"])[keep], self.calibration, name,

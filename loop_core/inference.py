@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from loop_core import device as devices
+from loop_core.data import read_image  # noqa: F401  (the image reader of every command)
 from loop_core.wrapper import LoopWrapper
 
 
@@ -29,20 +30,6 @@ def bgr_to_tensor(image: np.ndarray, device=None) -> torch.Tensor:
     if device is not None and torch.device(device).type != "cpu":
         tensor = tensor.to(device)
     return tensor.permute(2, 0, 1).float().div_(255.0)
-
-
-def read_image(path: Path) -> np.ndarray:
-    """The BGR image at ``path``; a :class:`~loop_core.data.errors.FormatError` when it cannot
-    be read or is over ``MAX_IMAGE_PIXELS`` (``loop_core.data.formats._common``)."""
-    from loop_core.data.formats._common import read_color_image
-
-    image = read_color_image(path)
-    if image is None:
-        from loop_core.data.errors import FormatError
-
-        raise FormatError(path, None, "cannot read image (missing, empty or not an image)",
-                          "restore the image, or remove its frame from the labels")
-    return image
 
 
 @torch.no_grad()

@@ -1044,6 +1044,34 @@ def learn_pose_stage(dataset: Dataset, wrapper: LoopWrapper, cfg: TrainConfig,
     return refiner.state()
 
 
+def add_to_checkpoint(checkpoint, dataset, out=None, config=None, log=print):
+    """Learn the pose stage for a checkpoint trained without one (an older LOOP, or
+    ``wrapper.pose.enabled=false`` at training) from ``dataset`` (its training data: the
+    frames of its training split, as ``loop train`` uses them), and write the checkpoint with it
+    to ``out`` (default: in place, atomically). Returns the output path.
+
+    :param config: pose options over the checkpoint's own ``wrapper.pose``.
+    """
+    from loop_core.model_io import read_checkpoint
+    from loop_core.pose.stage import learn_refiner
+
+    checkpoint = Path(checkpoint)
+    ckpt = read_checkpoint(checkpoint)
+    meta = ckpt["meta"]
+    names = [c["name"] for c in meta["classes"]]
+    if names != dataset.class_names:
+        raise ValueError(f"{checkpoint}: its class table {names} is not the dataset's "
+                         f"{dataset.class_names}")
+    cfg = {**dict(meta["wrapper"].get("pose") or {}), **dict(config or {}), "enabled": True}
+    train = TrainConfig()
+    items, _ = split_frames(dataset, train.val_fraction, train.val_max_frames)
+    ckpt["pose"] = learn_refiner(dataset, items, cfg, log=log).state()
+    meta["wrapper"]["pose"] = cfg
+    out = Path(out) if out is not None else checkpoint
+    atomic_save_torch(ckpt, out)
+    return out
+
+
 def _store_score_threshold(meta: dict, record: dict, result: dict) -> None:
     """The validation's F-maximising score threshold, into the epoch's record and ``meta``
     (so every checkpoint carries the threshold of its own epoch: ``loop predict``'s default)."""

@@ -145,7 +145,7 @@ def test_a_calibrated_model_gives_each_pose_in_table_mm_and_the_robots_frame(tra
     """``load(..., calibration=, handeye=)``: the poses ``loop predict calibration= handeye=``
     writes (``"table"``, ``"robot"``), each from the part's own pixel box."""
     from loop_core.cell.calibration import Board, Calibration, CalibrationError
-    from loop_core.commands.predict import add_table_poses
+    from loop_core.cell.records import add_table_poses
 
     work, toy, best = trained
     path = toy.image_path(toy.scenes[-1].frames[0])

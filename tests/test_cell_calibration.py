@@ -150,7 +150,7 @@ def test_bad_boards_and_folders_are_refused_with_the_fix(cell, tmp_path):
 
 def test_loop_calibrate_writes_the_file_predict_reads(cell, camera, compose, tmp_path, capsys):
     from loop_core.commands import calibrate as command
-    from loop_core.commands.predict import add_table_poses
+    from loop_core.cell.records import add_table_poses
 
     views, table, table_cam, calib = cell
     out = tmp_path / "calibration.yaml"

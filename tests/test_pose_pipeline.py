@@ -78,7 +78,7 @@ def test_the_ablation_switch_turns_it_off(trained, toy):
 
 
 def test_training_without_the_stage_and_adding_it_later(toy, tmp_path):
-    from loop_core.pose.stage import add_to_checkpoint
+    from loop_core.train import add_to_checkpoint
 
     _train(toy, tmp_path, {"pose": {"enabled": False}})
     assert "pose" not in torch.load(tmp_path / "last.ckpt", weights_only=True)

@@ -5,7 +5,7 @@ toolkit) and served by uvicorn.
 Routes
 ------
 * ``POST /predict``: the body is one image's bytes (JPEG, PNG, anything OpenCV decodes); the
-  answer is the image's line of ``predictions.jsonl`` (:func:`loop_core.commands.predict.frame_record`:
+  answer is the image's line of ``predictions.jsonl`` (:func:`loop_core.cell.records.frame_record`:
   pixels, and the table pose in mm with a calibration) plus ``sha256`` of the body received and
   ``ms`` (the model's time). ``?name=`` names the image in the answer.
 * ``GET /health``: the model, its classes and threshold.
@@ -116,7 +116,7 @@ class PoseService:
 
     def poses(self, image: np.ndarray, name: str) -> dict:
         """The record of one image (runs the model; call it off the event loop)."""
-        from loop_core.commands.predict import frame_record
+        from loop_core.cell.records import frame_record
 
         with self.lock:
             started = time.perf_counter()

@@ -7,6 +7,7 @@ view is ``loop_core.data.torch_dataset.OBBDataset`` (imported on demand: it need
 from loop_core.data.errors import FormatError
 from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
 from loop_core.data.formats import CORE_FORMATS, load_labels, sniff_format  # noqa: E402
+from loop_core.data.formats._common import read_image  # noqa: E402
 
 __all__ = ["CORE_FORMATS", "ClassInfo", "Dataset", "FormatError", "Frame", "Scene", "load_labels",
-           "sniff_format"]
+           "read_image", "sniff_format"]

@@ -538,7 +538,7 @@ def learn_refiner(dataset, items, config=None, log=print) -> PoseRefiner:
     """A :class:`PoseRefiner` learnt from frames ``items`` (``(scene_index, frame_index)``) of a
     LOOP dataset: the detector's training frames, with their (propagated) labels."""
     from loop_core.pose.templates import collect_views, learn_part_template
-    from loop_core.inference import read_image
+    from loop_core.data import read_image
 
     cfg = config if isinstance(config, PoseConfig) else PoseConfig.from_mapping(config)
     tcfg = TemplateConfig(**cfg.learn)
@@ -581,35 +581,3 @@ def _spread(items, max_frames: int = 160) -> list:
 
 __all__ = ["PoseConfig", "PoseRefiner", "Fit", "learn_refiner", "templates_state",
            "templates_from_state"]
-
-
-def add_to_checkpoint(checkpoint, dataset, out=None, config=None, log=print):
-    """Learn the pose stage for a checkpoint trained without one (an older LOOP, or
-    ``wrapper.pose.enabled=false`` at training) from ``dataset`` (its training data: the
-    frames of its training split, as ``loop train`` uses them), and write the checkpoint with it
-    to ``out`` (default: in place, atomically). Returns the output path.
-
-    :param config: pose options over the checkpoint's own ``wrapper.pose``.
-    """
-    from pathlib import Path
-
-    from loop_core.io import atomic_save_torch
-    from loop_core.train import TrainConfig, split_frames
-
-    from loop_core.model_io import read_checkpoint
-
-    checkpoint = Path(checkpoint)
-    ckpt = read_checkpoint(checkpoint)
-    meta = ckpt["meta"]
-    names = [c["name"] for c in meta["classes"]]
-    if names != dataset.class_names:
-        raise ValueError(f"{checkpoint}: its class table {names} is not the dataset's "
-                         f"{dataset.class_names}")
-    cfg = {**dict(meta["wrapper"].get("pose") or {}), **dict(config or {}), "enabled": True}
-    train = TrainConfig()
-    items, _ = split_frames(dataset, train.val_fraction, train.val_max_frames)
-    ckpt["pose"] = learn_refiner(dataset, items, cfg, log=log).state()
-    meta["wrapper"]["pose"] = cfg
-    out = Path(out) if out is not None else checkpoint
-    atomic_save_torch(ckpt, out)
-    return out

@@ -625,6 +625,16 @@ def read_color_image(path: Path):
     return image
 
 
+def read_image(path: Path):
+    """The BGR image ``(H, W, 3)`` uint8 at ``path``; a :class:`FormatError` when it cannot be
+    read or is over :data:`MAX_IMAGE_PIXELS` (:func:`read_color_image`)."""
+    image = read_color_image(path)
+    if image is None:
+        raise FormatError(path, None, "cannot read image (missing, empty or not an image)",
+                          "restore the image, or remove its frame from the labels")
+    return image
+
+
 def image_size(path: Path) -> tuple[int, int] | None:
     """``(width, height)`` of an image file from its header, or ``None`` if it cannot be read."""
     try:
