@@ -12,7 +12,7 @@ CONF = conf_dir()
 PRIMARY = sorted(p.stem for p in CONF.glob("*.yaml"))
 # The primary config that pulls in each group (groups a command uses).
 GROUP_HOST = {"detector": "train", "train": "train", "wrapper": "train", "dataset": "config",
-              "codec": "config"}
+              "codec": "config", "servo": "servo"}
 
 
 def group_options():
