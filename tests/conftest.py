@@ -1,4 +1,4 @@
-"""Shared fixtures: Hydra compose on LOOP's search path, plugin registries built by hand."""
+"""Shared fixtures: Hydra compose on LOOP's search path, the toy datasets, a live server."""
 
 from __future__ import annotations
 
@@ -10,6 +10,31 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # The suite trains on the CPU wherever it runs (its exactness tests are CPU facts: a GPU's sums are
 # not bit-reproducible); tests/test_device.py names `cuda` where it means the GPU.
 os.environ.setdefault("LOOP_DEVICE", "cpu")
+
+
+@pytest.fixture
+def toy(request, tmp_path):
+    """A fresh toy dataset for each test (tests edit its files): ``make_toy_dataset``'s
+    ``random`` layout (loop_core.kit.testing: glue, clip and nut, every symmetry), 2 scenes
+    (``toy_00`` train, ``toy_01`` simple) of 3 frames of 64x48 px, 3 parts a frame, under
+    ``tmp_path / "src"``. A test module changes the arguments with ``TOY = {...}``
+    (tests/test_torch_dataset.py: 40x30 px)."""
+    from loop_core.kit.testing import make_toy_dataset
+
+    return make_toy_dataset(tmp_path / "src", **getattr(request.module, "TOY", {}))
+
+
+@pytest.fixture(scope="module")
+def training_toy(request, tmp_path_factory):
+    """The toy dataset that the training tests train on, one per test module (nothing edits
+    it): ``make_toy_dataset``'s ``pair`` layout (a plate and a tile a frame, a heading notch
+    each: what a tiny detector learns in a few epochs), 2 scenes (``toy_00`` train, ``toy_01``
+    simple) of 6 frames of 128x96 px. A test module changes the arguments with
+    ``TRAINING_TOY = {...}`` (tests/test_device.py: 8 frames a scene)."""
+    from loop_core.kit.testing import make_toy_dataset
+
+    args = {"frames": 6, **getattr(request.module, "TRAINING_TOY", {})}
+    return make_toy_dataset(tmp_path_factory.mktemp("toy"), layout="pair", **args)
 
 
 @pytest.fixture

@@ -1,5 +1,5 @@
 """Processes seen through Linux's ``/proc``, for the tests that kill a parent and look for its
-children (tests/test_distributed.py, tests/test_hostile_labeling.py)."""
+children (tests/test_distributed.py, tests/test_labeling_runner.py)."""
 
 from __future__ import annotations
 

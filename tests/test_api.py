@@ -32,11 +32,11 @@ def trained(tmp_path_factory):
     """``(workspace, toy dataset, best.ckpt)``: a model trained through ``loop_core.train``."""
     import torch
 
-    from toydata import make_toy_dataset
+    from loop_core.kit.testing import make_toy_dataset
 
     torch.set_num_threads(2)
     work = tmp_path_factory.mktemp("api")
-    toy = make_toy_dataset(work / "toy")
+    toy = make_toy_dataset(work / "toy", frames=6, layout="pair")
     best = loop_core.train(work / "toy", work / "model", "yolov3_tiny", FAST, progress=False,
                            runs_dir=str(work / "runs"), **KEEP)
     return work, toy, best

@@ -204,17 +204,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
+def trained(training_toy, tmp_path_factory):
     """A small real checkpoint (the fixture plugin, one epoch on the toy data)."""
     import torch
 
     from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny
-    from toydata import fcos_tiny_setup, make_toy_dataset, register_fcos_tiny
+    from fcos_tiny import fcos_tiny_setup, register_fcos_tiny
 
     from loop_core.train import TrainConfig, fit
 
     register_fcos_tiny("fcos_tiny_serve")
-    toy = make_toy_dataset(tmp_path_factory.mktemp("toy"))
+    toy = training_toy
     codec, wrapper, meta = fcos_tiny_setup(toy, "fcos_tiny_serve", 30.0)
     torch.manual_seed(0)
     model = build_fcos_tiny(codec.num_expanded, CONFIG)
@@ -247,4 +247,3 @@ def test_loop_serve_serves_a_trained_model_as_loop_predict_writes_it(trained, co
 
         with pytest.raises(ConfigError):
             serve.build(compose("serve", [f"checkpoint={ckpt}", *bad]))
-

@@ -1,13 +1,21 @@
-"""The `loop` console script."""
+"""The `loop` console script and what its commands share (loop_core.cli, loop_core.commands): the
+commands and their help, Hydra's flags anywhere, the common options (progress=false reaching
+what draws the bars), dataset.root, user errors as one line."""
 
 from __future__ import annotations
 
+import importlib
 import subprocess
 import sys
 from pathlib import Path
 
+import cv2
+import numpy as np
+import pytest
+
 from loop_core import commands
 from loop_core.cli import main
+from loop_core.errors import CheckpointError, UserError
 
 LOOP = Path(sys.executable).parent / "loop"
 
@@ -142,15 +150,56 @@ def test_progress_is_accepted_by_predict_and_plus_progress_is_refused():
         assert "write progress=false (without the +)" in out.stderr
 
 
-def test_commands_that_draw_progress_bars_read_the_common_option():
-    """A command module that draws a bar (tqdm, or a helper's progress argument) reads
-    cfg.progress, so `progress=false` is never ignored."""
-    import inspect
+class _Drawn(Exception):
+    """What a spy raises in place of the work that would draw a command's bars."""
 
-    for name in commands.available():
-        source = inspect.getsource(commands.load(name))
-        if "tqdm" in source or "progress=" in source:
-            assert "cfg.progress" in source, name
+
+#: command -> (its overrides, ``module:function`` that draws its bars: told ``progress`` or, for
+#: tqdm itself, ``disable``); {toy} is a toy dataset, {tmp} a folder with one image
+DRAWS_BARS = {
+    "calibrate": (["images={tmp}", "table_image={tmp}/im.jpg"],
+                  "loop_core.cell.calibration:calibrate"),
+    "compare": (["out={tmp}/compare"], "loop_core.synth.generate:generate"),
+    "eval": (["dataset.root={toy}", "method=sift"], "loop_core.methods:evaluate_scenes"),
+    "label": (["video={tmp}", "first={toy}", "out={tmp}/label"],
+              "loop_core.labeling.runner:label_all"),
+    "predict": (["checkpoint={tmp}/x.ckpt", "images={tmp}", "out={tmp}/predict",
+                 "list_images=false"], "tqdm.auto:tqdm"),
+    "servo": (["scenes=1", "out={tmp}/servo"], "loop_core.servo.run:run_cell"),
+    "synth": (["out={tmp}/synth"], "loop_core.synth.generate:generate"),
+    "train": (["dataset.root={toy}", "out={tmp}/train"], "loop_core.train:train_model"),
+}
+NO_BARS = {"export", "plugins", "serve"}
+
+
+def test_every_command_is_known_to_draw_bars_or_not():
+    assert set(DRAWS_BARS) | NO_BARS == set(commands.available())
+
+
+@pytest.mark.parametrize("command", sorted(DRAWS_BARS))
+def test_progress_false_reaches_what_draws_the_bars(command, toy, tmp_path, compose, monkeypatch):
+    """`progress=false` is never ignored: each command that draws bars (tqdm, or a helper's
+    progress argument) hands it on (the work itself is a spy here: nothing runs)."""
+    from loop_core import methods
+
+    overrides, target = DRAWS_BARS[command]
+    module, function = target.split(":")
+    cv2.imwrite(str(tmp_path / "im.jpg"), np.full((48, 64, 3), 120, np.uint8))
+    told = []
+
+    def spy(*args, **kwargs):
+        told.append(not kwargs["disable"] if "disable" in kwargs else kwargs["progress"])
+        raise _Drawn
+
+    monkeypatch.setattr(importlib.import_module(module), function, spy)
+    meta = {"classes": [{"name": "part", "ratio": 1.0}]}
+    monkeypatch.setattr(methods, "loop_predictor", lambda *a, **k: (lambda images: [], meta))
+    monkeypatch.setattr(methods, "baseline_predictor", lambda *a, **k: lambda images: [])
+    cfg = compose(command, [o.format(toy=toy.root, tmp=tmp_path) for o in overrides]
+                  + ["progress=false"])
+    with pytest.raises(_Drawn):
+        commands.load(command).main(cfg)
+    assert told == [False]
 
 
 def test_unknown_detector_in_a_detectors_list_is_named():
@@ -181,3 +230,28 @@ def test_predict_checks_images_first_with_one_line(tmp_path, capsys):
         assert fix in lines[0] and "Traceback" not in err.err + err.out
         assert "none.ckpt" not in err.err and "device" not in err.out  # no model loaded
         assert not out.exists()
+
+
+def test_train_without_a_dataset_names_dataset_root(tmp_path, compose):
+    from loop_core.commands import train
+
+    cfg = compose("train", [f"dataset.root={tmp_path / 'nothing'}"])
+    with pytest.raises(SystemExit) as exc:
+        train.main(cfg)
+    message = str(exc.value.code)
+    assert f"dataset.root={tmp_path / 'nothing'} does not exist" in message
+    assert "loop train dataset.root=" in message and "loop label" in message
+    from loop_core.commands import eval as eval_command
+
+    (tmp_path / "empty").mkdir()
+    cfg = compose("eval", [f"dataset.root={tmp_path / 'empty'}", "method=sift"])
+    with pytest.raises(SystemExit, match=r"dataset.root=.*empty holds no dataset.yaml"):
+        eval_command.main(cfg)
+
+
+def test_user_errors_are_one_class():
+    from loop_core.data.errors import FormatError
+    from loop_core.labeling.video_io import VideoError
+
+    assert issubclass(FormatError, UserError) and issubclass(VideoError, UserError)
+    assert issubclass(CheckpointError, ValueError)

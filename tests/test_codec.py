@@ -260,3 +260,9 @@ def test_fit_obbs_is_exact_for_any_known_angle(method):
     assert iou_pairs(got, obbs).min() > 0.999999
     with pytest.raises(ValueError, match="one per AABB row"):
         fit_obbs(obb_to_aabb(obbs), obbs[:5, 4], ratio, method=method)
+
+
+def test_angle_codec_refuses_a_step_that_makes_too_many_bins():
+    with pytest.raises(ValueError, match="step_deg"):
+        AngleCodec(3, step_deg=1e-3)
+    assert AngleCodec(1, step_deg=0.5).num_expanded == 720

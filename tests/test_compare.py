@@ -1,4 +1,5 @@
-"""`loop compare` end to end on a reduced protocol (slow: a few minutes)."""
+"""loop_core.compare and `loop compare`: the plan, the cells, links and recorded paths refused,
+one evaluation loop with `loop eval`, and end to end on a reduced protocol (slow: a few minutes)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 LOOP = Path(sys.executable).parent / "loop"
@@ -579,3 +581,35 @@ def test_a_link_is_found_whether_out_and_outputs_are_spelt_relative_or_absolute(
         cells.run("loop_30", dict, {}, kind="train",
                   outputs=[tmp_path / "run" / "methods" / "loop_30"])
     _untouched(other)
+
+
+def test_eval_and_compare_share_one_evaluation_loop(toy, tmp_path, compose, monkeypatch):
+    """`loop eval` and a comparison's evaluation cell score a method through one evaluation loop
+    (``methods.evaluate_scenes``): the same predictions on the same held-out scene give the same
+    result, every figure of it."""
+    from loop_core import methods
+    from loop_core.commands import eval as eval_command
+    from loop_core.compare import eval_cell
+    from loop_core.inference import read_image
+
+    truth = {read_image(toy.image_path(f)).tobytes(): f for _, f in toy.frames()}
+
+    def predictor(images):
+        """Each frame's parts but its first, scored in order, and a box on nothing."""
+        out = []
+        for image in images:
+            frame = truth[image.tobytes()]
+            out.append({"obb": np.concatenate([frame.obb[1:], [[5.0, 5.0, 6.0, 3.0, 0.0]]]),
+                        "cls": np.concatenate([frame.cls[1:], [0]]),
+                        "score": np.linspace(0.9, 0.2, len(frame.cls))})
+        return out
+
+    monkeypatch.setattr(methods, "baseline_predictor", lambda *a, **k: predictor)
+    cfg = compose("eval", [f"dataset.root={toy.root}", "method=fake", f"out={tmp_path / 'eval'}",
+                           "progress=false"])
+    assert eval_command.main(cfg) == 0
+    evaluated = json.loads((tmp_path / "eval" / "toy_01" / "toy_01.json").read_text())["fake"]
+    cell = eval_cell(predictor, toy, tmp_path / "cell", "fake", cfg)
+    compared = json.loads(Path(cell["results"]).read_text())["Simple"]  # toy_01: split simple
+    assert 0 < evaluated["mAP"] < 1
+    assert json.dumps(evaluated, sort_keys=True) == json.dumps(compared, sort_keys=True)

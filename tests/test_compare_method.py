@@ -47,15 +47,3 @@ def test_plan_lists_typed_methods():
     assert [m.id for m in plan.typed()] == plan.methods()
     assert plan.methods()[:3] == ["loop_5@a", "loop_10@a", "loop_10_S@a"]
     assert plan.typed()[-1] == Method.baseline("sift")
-
-
-def test_eval_and_compare_share_one_evaluation_loop():
-    import inspect
-
-    from loop_core import methods
-    from loop_core.commands import eval as eval_command
-    from loop_core.compare import eval_cell
-
-    assert "evaluate_scenes" in inspect.getsource(eval_command.main)
-    assert "evaluate_scenes" in inspect.getsource(eval_cell)
-    assert callable(methods.evaluate_scenes)

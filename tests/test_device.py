@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
-from toydata import fcos_tiny_setup, make_toy_dataset, register_fcos_tiny  # noqa: E402
+from fcos_tiny import fcos_tiny_setup, register_fcos_tiny  # noqa: E402
 
 from loop_core import device as devices  # noqa: E402
 from loop_core.augment import AugmentConfig  # noqa: E402
@@ -31,6 +31,8 @@ HAS_CUDA = torch.cuda.is_available()
 cuda = pytest.mark.skipif(not HAS_CUDA, reason="needs a CUDA device (bench/device_check.sh)")
 no_cuda = pytest.mark.skipif(HAS_CUDA, reason="checks the behaviour without a CUDA device")
 
+TRAINING_TOY = {"frames": 8}
+
 
 @pytest.fixture(scope="module", autouse=True)
 def registered():
@@ -42,11 +44,6 @@ def default_device():
     devices.set_default(None)
     yield
     devices.set_default(None)
-
-
-@pytest.fixture(scope="module")
-def toy(tmp_path_factory):
-    return make_toy_dataset(tmp_path_factory.mktemp("toy"), frames=8)
 
 
 def _setup(toy, step=30.0):
@@ -235,10 +232,10 @@ def _assert_same_batches(a, b):
                        for x, y in zip(ta, tb))
 
 
-def test_same_seed_same_batches_with_0_and_2_workers(toy):
-    zero = _batches(toy, 0)
-    _assert_same_batches(zero, _batches(toy, 2))
-    _assert_same_batches(zero, _batches(toy, 2, persistent=False))
+def test_same_seed_same_batches_with_0_and_2_workers(training_toy):
+    zero = _batches(training_toy, 0)
+    _assert_same_batches(zero, _batches(training_toy, 2))
+    _assert_same_batches(zero, _batches(training_toy, 2, persistent=False))
     # and the epochs differ from each other (augmentation and order follow the epoch)
     assert not all(torch.equal(x, y) for x, y in zip(zero[0][0][0], zero[1][0][0]))
 
@@ -266,7 +263,7 @@ if __name__ == "__main__":
 """
 
 
-def test_a_worker_starts_after_this_process_ran_parallel_opencv(toy, tmp_path):
+def test_a_worker_starts_after_this_process_ran_parallel_opencv(training_toy, tmp_path):
     """A forked worker inherits OpenCV's thread pool without its threads and waits for them for
     ever at its first OpenCV call (``loop train`` hung so with ``train.num_workers=1``, the pose
     templates having been learnt with parallel OpenCV before): workers are spawned."""
@@ -274,23 +271,24 @@ def test_a_worker_starts_after_this_process_ran_parallel_opencv(toy, tmp_path):
     import sys
 
     script = tmp_path / "worker_after_opencv.py"
-    script.write_text(WORKER_AFTER_OPENCV.format(root=str(toy.root)))
+    script.write_text(WORKER_AFTER_OPENCV.format(root=str(training_toy.root)))
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
                           timeout=180)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.split()[:2] == ["batches", "1"] and int(done.stdout.split()[2]) > 0
 
 
-def test_resume_with_workers_continues_exactly_as_without(toy, tmp_path):
+def test_resume_with_workers_continues_exactly_as_without(training_toy, tmp_path):
     """Killed after epoch 1 and resumed, with 2 workers: the weights of one uninterrupted run
     with none (workers change neither the batches nor a resume)."""
-    full, _ = _train(toy, tmp_path / "full", epochs=2, num_workers=0)
-    _train(toy, tmp_path / "killed", epochs=1, num_workers=2)          # "killed" after epoch 1
-    resumed, state = _train(toy, tmp_path / "killed", epochs=2, resume=True, num_workers=2)
+    full, _ = _train(training_toy, tmp_path / "full", epochs=2, num_workers=0)
+    _train(training_toy, tmp_path / "killed", epochs=1, num_workers=2)  # "killed" after epoch 1
+    resumed, state = _train(training_toy, tmp_path / "killed", epochs=2, resume=True,
+                            num_workers=2)
     assert state.epoch == 2 and _same_weights(full, resumed)
 
 
-def test_a_non_finite_loss_names_its_step(toy, tmp_path):
+def test_a_non_finite_loss_names_its_step(training_toy, tmp_path):
     class Diverged(torch.nn.Module):
         def __init__(self):
             super().__init__()
@@ -299,19 +297,19 @@ def test_a_non_finite_loss_names_its_step(toy, tmp_path):
         def forward(self, images, targets=None):
             return {"loss_a": self.w * 1.0, "loss_b": self.w * float("nan")}
 
-    _, wrapper, meta = _setup(toy)
+    _, wrapper, meta = _setup(training_toy)
     cfg = TrainConfig(epochs=1, batch_size=2, val_fraction=0)
     with pytest.raises(FloatingPointError, match=r"epoch 1, step 0.*loss_b"):
-        fit(Diverged(), wrapper, toy.subset(["toy_00"]), cfg, tmp_path, meta, progress=False,
-            log=lambda *_: None, device="cpu")
+        fit(Diverged(), wrapper, training_toy.subset(["toy_00"]), cfg, tmp_path, meta,
+            progress=False, log=lambda *_: None, device="cpu")
 
 
 # -- checkpoints ------------------------------------------------------------------------------
 
-def test_a_checkpoint_trained_on_cuda_loads_on_the_cpu(toy, tmp_path):
+def test_a_checkpoint_trained_on_cuda_loads_on_the_cpu(training_toy, tmp_path):
     """What a GPU run writes (CPU tensors, cuda metadata, the CUDA generator's state, an fp16
     scaler's state) loads for prediction and resumes on a machine without CUDA."""
-    model, _ = _train(toy, tmp_path, epochs=1)
+    model, _ = _train(training_toy, tmp_path, epochs=1)
     trained_on = read_checkpoint(tmp_path / "last.ckpt")["meta"]["trained_on"]
     assert trained_on["device"] == "cpu" and trained_on["amp"] == "off"
     assert trained_on["processes"] == 1 and trained_on["num_workers"] == 0
@@ -328,10 +326,10 @@ def test_a_checkpoint_trained_on_cuda_loads_on_the_cpu(toy, tmp_path):
                                        else "cpu")
     assert meta["trained_on"]["device"] == "cuda:0"
     assert devices.model_device(loaded) == torch.device("cpu")
-    image = read_image(toy.image_path(toy.scene("toy_01").frames[0]))
+    image = read_image(training_toy.image_path(training_toy.scene("toy_01").frames[0]))
     a, b = (predict_oriented(m, wrapper, [image])[0] for m in (model, loaded))
     assert np.allclose(a["obb"], b["obb"])
-    _, state = _train(toy, tmp_path, epochs=2, resume=True)  # on the CPU
+    _, state = _train(training_toy, tmp_path, epochs=2, resume=True)  # on the CPU
     assert state.epoch == 2
 
 
@@ -339,8 +337,8 @@ def test_a_checkpoint_trained_on_cuda_loads_on_the_cpu(toy, tmp_path):
 
 @cuda
 @pytest.mark.parametrize("amp", ["auto", "fp16", "off"])
-def test_training_on_cuda(toy, tmp_path, amp):
-    model, state = _train(toy, tmp_path, epochs=2, device="cuda", amp=amp)
+def test_training_on_cuda(training_toy, tmp_path, amp):
+    model, state = _train(training_toy, tmp_path, epochs=2, device="cuda", amp=amp)
     assert devices.model_device(model).type == "cuda"
     assert state.epoch == 2
     assert all(np.isfinite(v) for h in state.history for v in h["losses"].values())
@@ -353,31 +351,31 @@ def test_training_on_cuda(toy, tmp_path, amp):
     assert trained_on["amp"] == devices.resolve_amp(amp, torch.device("cuda"))
     cpu_model, wrapper, _ = load_model(tmp_path / "last.ckpt", device="cpu")
     gpu_model, _, _ = load_model(tmp_path / "last.ckpt", device="cuda")
-    image = read_image(toy.image_path(toy.scene("toy_01").frames[0]))
+    image = read_image(training_toy.image_path(training_toy.scene("toy_01").frames[0]))
     a, b = (predict_oriented(m, wrapper, [image])[0] for m in (cpu_model, gpu_model))
     assert len(a["obb"]) == len(b["obb"])
     assert np.allclose(a["obb"], b["obb"], atol=1e-2)
 
 
 @cuda
-def test_resume_on_cuda(toy, tmp_path):
-    _train(toy, tmp_path, epochs=1, device="cuda")
-    _, state = _train(toy, tmp_path, epochs=2, device="cuda", resume=True)
+def test_resume_on_cuda(training_toy, tmp_path):
+    _train(training_toy, tmp_path, epochs=1, device="cuda")
+    _, state = _train(training_toy, tmp_path, epochs=2, device="cuda", resume=True)
     assert state.epoch == 2 and [h["epoch"] for h in state.history] == [1, 2]
 
 
 @cuda
-def test_yolov3_trains_under_mixed_precision(toy, tmp_path):
+def test_yolov3_trains_under_mixed_precision(training_toy, tmp_path):
     """The default detector's own loss (float32 inside autocast) on the GPU, one short run."""
     from loop_core.model_io import build_detector, training_boxes_wh
 
-    codec, wrapper, _ = _setup(toy)
+    codec, wrapper, _ = _setup(training_toy)
     detector = {"name": "yolov3", "variant": "tiny", "width_multiple": 0.25, "strides": [8, 16],
                 "input_size": 128, "class_head": "shared", "class_groups": "loop"}
     model = build_detector(detector, codec)
     cfg = TrainConfig(epochs=1, batch_size=2, val_fraction=0.5, val_max_frames=2, amp="auto")
-    model.prepare(training_boxes_wh(toy, wrapper, cfg.visibility_threshold))
-    meta = make_meta(detector, codec, toy.classes, wrapper)
-    state = fit(model, wrapper, toy.subset(["toy_00"]), cfg, tmp_path, meta, progress=False,
-                log=lambda *_: None, device="cuda")
+    model.prepare(training_boxes_wh(training_toy, wrapper, cfg.visibility_threshold))
+    meta = make_meta(detector, codec, training_toy.classes, wrapper)
+    state = fit(model, wrapper, training_toy.subset(["toy_00"]), cfg, tmp_path, meta,
+                progress=False, log=lambda *_: None, device="cuda")
     assert all(np.isfinite(v) for v in state.history[0]["losses"].values())

@@ -14,14 +14,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from procs import children, kill_all, wait_gone  # noqa: E402
 
-from toydata import make_toy_dataset  # noqa: E402
+from loop_core.kit.testing import make_toy_dataset  # noqa: E402
 
 BIN = Path(sys.executable).parent
 
 
 @pytest.mark.slow
 def test_torchrun_two_processes_train_and_checkpoint(tmp_path):
-    make_toy_dataset(tmp_path / "toy", scenes=3, frames=8)
+    make_toy_dataset(tmp_path / "toy", scenes=3, frames=8, layout="pair", train_scenes=2)
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     run = subprocess.run(
@@ -40,7 +40,7 @@ def test_torchrun_two_processes_train_and_checkpoint(tmp_path):
 
 
 def _toy_train(tmp_path, *extra):
-    make_toy_dataset(tmp_path / "toy", scenes=3, frames=8)
+    make_toy_dataset(tmp_path / "toy", scenes=3, frames=8, layout="pair", train_scenes=2)
     out = tmp_path / "out"
     run = subprocess.run(
         [str(BIN / "loop"), "train", f"dataset.root={tmp_path / 'toy'}", "detector=yolov3_tiny",
@@ -209,7 +209,7 @@ def test_validation_split_over_ranks_scores_as_one_process(tmp_path):
 
     from loop_core.train import _free_port, validate
 
-    make_toy_dataset(tmp_path / "toy", scenes=3, frames=8)
+    make_toy_dataset(tmp_path / "toy", scenes=3, frames=8, layout="pair", train_scenes=2)
     dataset, wrapper, val, model = _oracle_setup(tmp_path / "toy")
     assert len(val) >= 4
     alone = validate(model, wrapper, dataset, val, 0.5, batch_size=3)
@@ -237,7 +237,7 @@ def test_train_ranks_die_with_a_killed_parent(tmp_path):
     import signal
     import time
 
-    make_toy_dataset(tmp_path / "toy", scenes=3, frames=8)
+    make_toy_dataset(tmp_path / "toy", scenes=3, frames=8, layout="pair", train_scenes=2)
     out = tmp_path / "out"
     parent = subprocess.Popen(
         _two_rank_train(tmp_path, out, epochs=500),
@@ -272,7 +272,7 @@ def test_train_ranks_die_with_a_killed_parent(tmp_path):
 def _limited_train(tmp_path, limit: int) -> tuple[subprocess.CompletedProcess, Path, str]:
     import resource
 
-    make_toy_dataset(tmp_path / "toy", scenes=3, frames=8)
+    make_toy_dataset(tmp_path / "toy", scenes=3, frames=8, layout="pair", train_scenes=2)
     out = tmp_path / "out"
     run = subprocess.run(
         _two_rank_train(tmp_path, out, epochs=1),

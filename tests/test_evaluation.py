@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from scored import one_image_result
 
 from loop_core.evaluation import (
     PR_THRESHOLDS,
@@ -435,3 +436,27 @@ def test_pose_errors_of_true_positives():
     assert p0["flip_rate"] == 0.0 and p0["flip_rate_raw"] == 1.0
     assert np.isclose(p0["median_heading_deg"], np.degrees(0.02))
     assert res2["pose"]["per_class"][1]["tp"] == 1
+
+
+# -- the score threshold that maximises the F-score (loop train stores it) ------------------------
+
+def test_best_score_threshold_maximises_pooled_f():
+    from loop_core.evaluation import best_score_threshold
+
+    # 4 right detections scored 0.12-0.3, 6 wrong ones under 0.06: keep score >= 0.1
+    best = best_score_threshold(one_image_result([0.3, 0.2, 0.15, 0.12],
+                                                 [0.05, 0.04, 0.03, 0.02, 0.02, 0.02]))
+    assert best["score_threshold"] == pytest.approx(0.1)
+    assert best["fscore"] == pytest.approx(1.0) and best["recall"] == pytest.approx(1.0)
+    # a threshold of 0.3 (the old default) would have kept one of the four
+    assert best_score_threshold(one_image_result([], [0.5])) is None  # no ground truth
+    assert best_score_threshold(one_image_result([0.0], [])) is not None
+
+
+def test_best_score_threshold_is_none_without_a_true_positive():
+    from loop_core.evaluation import best_score_threshold, evaluate
+
+    gts = [{"obb": np.array([[20.0, 20, 20, 10, 0]]), "cls": np.array([0])}]
+    preds = [{"obb": np.array([[200.0, 200, 20, 10, 0]]), "cls": np.array([0]),
+              "score": np.array([0.9])}]
+    assert best_score_threshold(evaluate(gts, preds, 1)) is None

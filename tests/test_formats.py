@@ -1,4 +1,7 @@
-"""Foreign dataset formats: round trips, conventions against hand-computed cases, bad input."""
+"""Foreign dataset formats and what the formats share (loop_core.data.formats): round trips,
+conventions against hand-computed cases, bad input (paths that leave the folder, undecodable text,
+duplicates, quiet coercions), the YOLO-OBB export against Ultralytics' label rule, atomic
+writes."""
 
 from __future__ import annotations
 
@@ -15,17 +18,13 @@ from loop_core.data import ClassInfo, Dataset, Frame, Scene
 from loop_core.data.errors import FormatError
 from loop_core.data.formats import (CORE_FORMATS, _common, cvat, dota, get_format, load_labels,
                                     loop_original, native, sniff_format, yolo_obb)
-from loop_core.data.toy import make_toy_dataset
-from loop_core.geometry import angle_difference, obb_to_corners
+from loop_core.data.formats._common import load_class_file
+from loop_core.geometry import angle_difference, corners_to_obb, iou_matrix, obb_to_corners
+from loop_core.kit.testing import make_toy_dataset
 
 DATA = Path(__file__).parent / "data"
 FOREIGN = ["loop_original", "dota", "yolo_obb", "cvat"]
 ALL = ["native"] + FOREIGN
-
-
-@pytest.fixture
-def toy(tmp_path) -> Dataset:
-    return make_toy_dataset(tmp_path / "src", scenes=2, frames=3, size=(64, 48), instances=3)
 
 
 def write_image(path: Path, width: int, height: int, bgr=(90, 120, 150)) -> None:
@@ -660,3 +659,222 @@ def test_edge_angles_and_border_boxes_round_trip(tmp_path, name):
     back = CORE_FORMATS[name].read(tmp_path / name)
     assert_same(as_yolo_sees(ds) if name == "yolo_obb" else ds, back, visibility=False)
     assert ((back.scenes[0].frames[0].obb[:, 4] >= 0) & (back.scenes[0].frames[0].obb[:, 4] < 2 * math.pi)).all()
+
+
+# -- nothing leaves its folder --------------------------------------------------------------------
+
+def _files(root: Path) -> set[Path]:
+    return {p for p in root.rglob("*")}
+
+
+@pytest.mark.parametrize("name", FOREIGN + ["native"])
+def test_writers_never_write_outside_their_folder(toy, tmp_path, name):
+    evil = Dataset(toy.classes, [Scene("../../escaped", toy.scenes[0].frames)], toy.root)
+    out = tmp_path / "deep" / "er" / "out"
+    before = _files(tmp_path)
+    with pytest.raises(ValueError, match="scene name"):
+        CORE_FORMATS[name].write(evil, out)
+    assert _files(tmp_path) == before  # nothing written, inside or out
+    assert not (tmp_path / "escaped").exists() and not (tmp_path / "deep" / "escaped").exists()
+
+
+def test_write_plan_refuses_paths_outside_its_root(tmp_path):
+    from loop_core.data.formats._common import WritePlan
+
+    plan = WritePlan(tmp_path / "out")
+    plan.text(tmp_path / "out" / ".." / "x.txt", "no")
+    with pytest.raises(ValueError, match="outside"):
+        plan.commit()
+    assert not (tmp_path / "x.txt").exists()
+
+
+@pytest.mark.parametrize("bad", ["../../x.jpg", "/abs/x.jpg", "a/../../x.jpg"])
+def test_cvat_refuses_image_names_that_leave_the_root(toy, tmp_path, bad):
+    xml = cvat.write(toy, tmp_path / "c")
+    text = xml.read_text()
+    first = text.split('name="', 1)[1].split('"', 1)[0]
+    xml.write_text(text.replace(f'name="{first}"', f'name="{bad}"', 1))
+    with pytest.raises(FormatError, match="leaves the dataset folder") as err:
+        cvat.read(xml)
+    assert err.value.line is not None
+
+
+def test_original_loop_refuses_parent_and_absolute_paths(toy, tmp_path):
+    root = loop_original.write(toy, tmp_path / "o")
+    scan = root / "toy_00.txt"
+    rows = scan.read_text().splitlines()
+    for bad in ("../x.png", "/nowhere/at/all/x.png"):
+        scan.write_text("\n".join([bad + " " + rows[0].split(" ", 1)[1]] + rows[1:]) + "\n")
+        with pytest.raises(FormatError, match="dataset folder") as err:
+            loop_original.read(root)
+        assert err.value.line == 1
+    # the 2018 release's absolute paths still read when the file sits in the scene's images/
+    name = rows[0].split(" ", 1)[0].rsplit("/", 1)[1]
+    scan.write_text("\n".join([f"/home/someone/loop/toy_00/images/{name} "
+                               + rows[0].split(" ", 1)[1]] + rows[1:]) + "\n")
+    back = loop_original.read(root)
+    assert back.scenes[0].frames[0].image == f"toy_00/images/{name}"
+
+
+# -- undecodable text is a FormatError with file and line -----------------------------------------
+
+LATIN1 = "name: caf\xe9\n".encode("latin-1")
+UTF16 = "format: loop-native\n".encode("utf-16")
+BINARY = b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR"
+
+
+@pytest.mark.parametrize("data", [LATIN1, UTF16, BINARY], ids=["latin1", "utf16", "binary"])
+def test_undecodable_text_files_are_format_errors(toy, tmp_path, data):
+    def check(call, path):
+        with pytest.raises(FormatError) as err:
+            call()
+        assert err.value.path == path and "UTF-8" in str(err.value) or "binary" in str(err.value)
+        assert err.value.line is not None
+
+    # native dataset.yaml and labels.jsonl
+    (toy.root / "dataset.yaml").write_bytes(data)
+    check(lambda: native.read(toy.root), toy.root / "dataset.yaml")
+    toy2 = make_toy_dataset(tmp_path / "n2", scenes=1, frames=2)
+    labels = toy2.root / native.labels_path("toy_00")
+    labels.write_bytes(labels.read_bytes() + data)
+    check(lambda: native.read(toy2.root), labels)
+    # sidecar loop.yaml, data.yaml, class_map.txt, models_ratios.txt, a class list
+    out = yolo_obb.write(toy2, tmp_path / "y")
+    for name in ("loop.yaml", "data.yaml"):
+        keep = (out / name).read_bytes()
+        (out / name).write_bytes(data)
+        check(lambda: yolo_obb.read(out), out / name)
+        (out / name).write_bytes(keep)
+    orig = loop_original.write(toy2, tmp_path / "o")
+    for name in ("class_map.txt", "models_ratios.txt", "toy_00.txt"):
+        keep = (orig / name).read_bytes()
+        (orig / name).write_bytes(data)
+        check(lambda: loop_original.read(orig), orig / name)
+        (orig / name).write_bytes(keep)
+    classes = tmp_path / "classes.txt"
+    classes.write_bytes(data)
+    check(lambda: load_class_file(classes), classes)
+
+
+# -- the YOLO-OBB export obeys Ultralytics' label rule --------------------------------------------
+
+def ultralytics_rejects(label_file: Path, num_classes: int) -> str | None:
+    """Ultralytics' ``verify_image_label`` rule for a detect/OBB label file, as its code states it
+    (``ultralytics/data/utils.py``): rows of ``class`` + points, a segment's points reduced to
+    their hull box ``xywh``; then ``points.max() <= 1``, ``lb.min() >= 0`` and class ids below
+    ``nc``. This test holds the writer to the stricter rule the issue asks for: every written
+    normalised value in ``[0, 1]``. Returns why the file would be dropped, or None."""
+    rows = [r.split() for r in label_file.read_text().strip().splitlines() if r]
+    if not rows:
+        return None
+    values = np.array(rows, dtype=np.float32)
+    if values.shape[1] != 9:
+        return f"{values.shape[1]} columns"
+    if values.min() < 0 or values[:, 1:].max() > 1:
+        return f"value outside [0, 1]: {values[(values < 0) | (values > 1)]}"
+    xy = values[:, 1:].reshape(-1, 4, 2)
+    lo, hi = xy.min(axis=1), xy.max(axis=1)
+    xywh = np.concatenate([(lo + hi) / 2, hi - lo], axis=1)
+    if xywh.max() > 1 or xywh.min() < 0:
+        return "hull box outside [0, 1]"
+    if values[:, 0].max() >= num_classes:
+        return "class id"
+    return None
+
+
+def _border_dataset(root: Path) -> Dataset:
+    w, h = 120, 90
+    img = np.full((h, w, 3), 100, np.uint8)
+    (root / "a").mkdir(parents=True)
+    cv2.imwrite(str(root / "a" / "0.png"), img)
+    boxes = [[2, 3, 20, 10, 0.3], [118, 45, 30, 12, math.radians(45)],    # left/top, right
+             [60, 89, 40, 10, math.radians(170)], [0, 0, 16, 16, math.radians(30)],  # corner
+             [-3, 45, 20, 10, math.radians(90)],                            # mostly outside
+             [60, 45, 200, 20, 0.1],                                        # wider than the image
+             [-50, -50, 10, 10, 0.0],                                       # wholly outside
+             [60, 45, 20, 10, 1.0]]                                         # inside
+    obb = np.array(boxes, float)
+    return Dataset([ClassInfo("part", 2.0)],
+                   [Scene("s", [Frame("a/0.png", w, h, obb, [0] * len(obb))])], root)
+
+
+def test_yolo_obb_export_passes_ultralytics_label_check(tmp_path, toy):
+    for ds, out in ((_border_dataset(tmp_path / "src"), tmp_path / "y1"), (toy, tmp_path / "y2")):
+        yolo_obb.write(ds, out)
+        files = list((out / "labels").rglob("*.txt"))
+        assert files
+        for f in files:
+            assert ultralytics_rejects(f, ds.num_classes) is None, f
+
+
+def test_yolo_obb_clips_the_polygon_not_the_coordinates(tmp_path):
+    ds = _border_dataset(tmp_path / "src")
+    frame = ds.scenes[0].frames[0]
+    out = tmp_path / "y"
+    yolo_obb.write(ds, out)
+    rows = [r.split() for r in (out / "labels" / "s" / "0.txt").read_text().splitlines()]
+    quads = np.array(rows, float)[:, 1:].reshape(-1, 4, 2) * [frame.width, frame.height]
+    assert len(quads) == len(frame.obb) - 1  # the box wholly outside is not written
+    image = np.array([[frame.width / 2, frame.height / 2, frame.width, frame.height, 0.0]])
+    kept = [b for b in frame.obb if not (b[0] < -20 and b[1] < -20)]
+    for box, quad in zip(kept, quads):
+        # every written point lies inside the original box (clamping x or y alone leaves it)
+        local = (quad - box[:2]) @ np.array([[math.cos(box[4]), -math.sin(box[4])],
+                                             [math.sin(box[4]), math.cos(box[4])]])
+        assert (np.abs(local) <= box[2:4] / 2 + 1e-6).all(), (box, quad)
+        # and the quad covers most of the box's visible part (exact polygon areas)
+        x, y = quad[:, 0], quad[:, 1]
+        area = 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+        iou = iou_matrix(box[None], image)[0, 0]
+        visible = iou * (box[2] * box[3] + image[0, 2] * image[0, 3]) / (1 + iou)
+        assert area <= visible + 1e-6 and area >= 0.75 * visible, (box, area, visible)
+    inside = frame.obb[-1]
+    assert np.allclose(corners_to_obb(quads[-1][None])[0, :4], inside[:4])  # exact inside
+
+
+# -- nothing is accepted silently -----------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["native", "loop_original", "cvat"])
+def test_duplicate_frame_entries_are_refused(toy, tmp_path, name):
+    out = tmp_path / name
+    CORE_FORMATS[name].write(toy, out)
+    if name == "native":
+        path = out / native.labels_path("toy_00")
+        lines = path.read_text().splitlines()
+        path.write_text("\n".join(lines + [lines[0]]) + "\n")
+    elif name == "loop_original":
+        path = out / "toy_00.txt"
+        lines = path.read_text().splitlines()
+        path.write_text("\n".join(lines + [lines[1]]) + "\n")
+    else:
+        path = out / "annotations.xml"
+        text = path.read_text()
+        first = text[text.index("  <image "):text.index("</image>") + len("</image>")]
+        path.write_text(text.replace("</annotations>", first + "\n</annotations>"))
+    with pytest.raises(FormatError, match="listed twice"):
+        CORE_FORMATS[name].read(out)
+
+
+def test_yolo_images_sharing_a_name_are_refused(toy, tmp_path):
+    out = yolo_obb.write(toy, tmp_path / "y")
+    img = next((out / "images" / "toy_00").iterdir())
+    cv2.imwrite(str(img.with_suffix(".jpg")), cv2.imread(str(img)))
+    with pytest.raises(FormatError, match="share a name"):
+        yolo_obb.read(out)
+
+
+def test_classes_argument_mappings_are_not_coerced_either():
+    from loop_core.data.formats._common import coerce_classes
+
+    for row in ({"name": "a", "ratio": 1.0, "symmetry": 1.9},
+                {"name": "a", "ratio": 1.0, "textured": "false"}):
+        with pytest.raises(ValueError, match="symmetry|textured"):
+            coerce_classes([row])
+    assert coerce_classes([{"name": "a", "ratio": 2, "symmetry": 2}])[0] == ClassInfo("a", 2.0, 2)
+
+
+def test_cvat_size_must_match_the_image(toy, tmp_path):
+    xml = cvat.write(toy, tmp_path / "c")
+    xml.write_text(xml.read_text().replace('width="64"', 'width="65"', 1))
+    with pytest.raises(FormatError, match="65x48"):
+        cvat.read(xml)

@@ -15,11 +15,13 @@ from loop_core.geometry import (
     corners_to_obb,
     iou_matrix,
     iou_pairs,
+    normalize_angle,
     obb_to_aabb,
     obb_to_corners,
     oiou_matrix,
     oiou_pairs,
     overlap_matrix,
+    transform_obbs,
 )
 
 TOL = 1e-7
@@ -366,3 +368,25 @@ def test_greedy_nms_is_the_textbook_loop_for_obbs_and_aabbs_with_groups():
     assert greedy_nms(np.zeros((0, 4)), np.zeros(0), 0.5)[0].shape == (0,)
     with pytest.raises(ValueError, match=r"\(N, 5\) OBBs or \(N, 4\) AABBs"):
         greedy_nms(np.zeros((3, 3)), np.zeros(3), 0.5)
+
+
+# -- non-finite and huge boxes --------------------------------------------------------------------
+
+def test_nan_is_refused_by_the_metrics_and_propagated_row_wise_by_the_primitives():
+    """Documented in loop_core.geometry: the elementwise primitives keep IEEE semantics (a NaN
+    row stays a NaN row, other rows are untouched); the metrics refuse non-finite boxes."""
+    obb = np.array([[10.0, 10.0, 4.0, 2.0, 0.3], [np.nan, 1.0, 1.0, 1.0, 0.0]])
+    for out in (obb_to_corners(obb), obb_to_aabb(obb), transform_obbs(obb, np.eye(2, 3)),
+                corners_to_obb(obb_to_corners(obb))):
+        out = out.reshape(2, -1)
+        assert np.isfinite(out[0]).all() and np.isnan(out[1]).any()
+    assert np.isnan(normalize_angle([0.5, np.nan])[1])
+    for f in (iou_matrix, oiou_matrix):
+        with pytest.raises(ValueError, match="not finite"):
+            f(obb, obb[:1])
+
+
+def test_huge_boxes_are_refused_by_the_metrics():
+    huge = np.array([[1e155, 1e155, 1e155, 1e155, 0.0]])
+    with pytest.raises(ValueError, match="too large"):
+        iou_matrix(huge, huge)

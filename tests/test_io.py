@@ -1,18 +1,24 @@
 """loop_core.io: a write that finds no room (a full disk, a quota, ``ulimit -f``) is one error
 naming the file and the fix, in the library and in ``loop label/train/predict`` (issue 38, item
-8); LOOP's own JSON records that are cut short name their file (``io.read_record``)."""
+8); LOOP's own JSON records that are cut short name their file (``io.read_record``); atomic
+writes honour the umask (issue 17, item 7)."""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
+from loop_core import io as loop_io
 from loop_core.errors import RecordError, UserError
 from loop_core.io import read_record
+from loop_core.kit.testing import make_toy_dataset
 
 TESTS = Path(__file__).resolve().parent
 sys.path[:0] = [str(TESTS), str(TESTS / "fixture_plugin")]
@@ -77,9 +83,7 @@ QUIET = ["progress=false", "hydra.output_subdir=null", "hydra/job_logging=disabl
 
 
 def test_loop_train_on_a_full_disk_is_one_line(tmp_path):
-    from toydata import make_toy_dataset
-
-    make_toy_dataset(tmp_path / "toy", scenes=2, frames=4)
+    make_toy_dataset(tmp_path / "toy", scenes=2, frames=4, layout="pair")
     out = tmp_path / "run"
     run = _limited(_main("train", f"dataset.root={tmp_path / 'toy'}", "detector=yolov3_tiny",
                          "detector.input_size=128", "train=smoke", "train.epochs=1",
@@ -93,11 +97,11 @@ def test_loop_train_on_a_full_disk_is_one_line(tmp_path):
 def test_loop_predict_on_a_full_disk_is_one_line(tmp_path):
     import torch
     from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny
-    from toydata import fcos_tiny_setup, make_toy_dataset, register_fcos_tiny
+    from fcos_tiny import fcos_tiny_setup, register_fcos_tiny
 
     from loop_core.io import atomic_save_torch
 
-    toy = make_toy_dataset(tmp_path / "toy", scenes=1, frames=3)
+    toy = make_toy_dataset(tmp_path / "toy", scenes=1, frames=3, layout="pair", train_scenes=0)
     register_fcos_tiny(NAME)
     codec, _, meta = fcos_tiny_setup(toy, NAME)
     torch.manual_seed(0)
@@ -105,7 +109,7 @@ def test_loop_predict_on_a_full_disk_is_one_line(tmp_path):
     atomic_save_torch({"meta": meta, "model": build_fcos_tiny(codec.num_expanded, CONFIG)
                        .state_dict()}, ckpt)
     out = tmp_path / "pred"
-    run = _limited(f"from toydata import register_fcos_tiny\nregister_fcos_tiny({NAME!r})\n"
+    run = _limited(f"from fcos_tiny import register_fcos_tiny\nregister_fcos_tiny({NAME!r})\n"
                    + _main("predict", f"checkpoint={ckpt}", f"images={toy.image_path(toy.scenes[0].frames[0]).parent}",
                            f"out={out}", f"runs_dir={tmp_path / 'runs'}", *QUIET),
                    1500, tmp_path)
@@ -115,14 +119,14 @@ def test_loop_predict_on_a_full_disk_is_one_line(tmp_path):
 
 def test_loop_label_on_a_full_disk_is_one_line(tmp_path):
     """The labelling pool's worker stops the run on it (not a failed video among others)."""
-    from test_hostile_labeling import _first_labels, _videos
+    from labelled_videos import first_labels, video_folders
 
     from loop_core.labeling.synthetic import CameraPath, photo_table, warped_video
 
     clip = list(warped_video(CameraPath(frames=3, turn=0.1, scale_end=0.95), (320, 240),
                              table=photo_table(800)))
-    videos = _videos(tmp_path / "videos", ["v1", "v2"], clip)
-    first = _first_labels(tmp_path / "first", ["v1", "v2"], clip)
+    videos = video_folders(tmp_path / "videos", ["v1", "v2"], clip)
+    first = first_labels(tmp_path / "first", ["v1", "v2"], clip)
     out = tmp_path / "out"
     run = _limited(_main("label", f"video={videos}", f"first={first}", f"out={out}",
                          "workers=2", "preview_every=0", "propagate.nfeatures=500",
@@ -148,3 +152,31 @@ def test_a_record_cut_short_or_mistyped_names_its_file_and_the_fix(tmp_path, con
     assert str(err.value).startswith(f"{path}: {why}") and str(err.value).endswith(": remove it")
     path.write_text('{"a": 1}')
     assert read_record(path, "remove it") == {"a": 1}
+
+
+# -- files honour the umask -----------------------------------------------------------------------
+
+def test_atomic_files_honour_the_umask(tmp_path):
+    old = os.umask(0o022)
+    try:
+        loop_io.atomic_write_text(tmp_path / "a.txt", "x")
+        loop_io.atomic_save_torch({"a": torch.zeros(1)}, tmp_path / "b.ckpt")
+        assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+        assert (tmp_path / "b.ckpt").stat().st_mode & 0o777 == 0o644
+        os.umask(0o027)
+        loop_io.atomic_write_bytes(tmp_path / "c.bin", b"x")
+        assert (tmp_path / "c.bin").stat().st_mode & 0o777 == 0o640
+    finally:
+        os.umask(old)
+    assert loop_io.current_umask() == old
+
+
+def test_a_written_dataset_is_world_readable_under_umask_022(tmp_path):
+    old = os.umask(0o022)
+    try:
+        ds = make_toy_dataset(tmp_path, scenes=1, frames=1, layout="pair", train_scenes=0)
+    finally:
+        os.umask(old)
+    for p in [tmp_path / "dataset.yaml", ds.root / "scenes" / "toy_00" / "labels.jsonl"]:
+        assert p.stat().st_mode & 0o777 == 0o644, p
+    assert np.all([p.stat().st_mode & 0o004 for p in tmp_path.rglob("*") if p.is_file()])

@@ -1,13 +1,18 @@
 """Video auto-labelling (loop_core.labeling): accuracy on a video with exact ground truth, bad
-frames rejected and recovered from, the motion pieces, the quality records and warnings."""
+frames rejected and recovered from, the motion pieces, the quality records and warnings, the
+summary's counts; the first frames' labels (labeling.first_labels): one CVAT export per video,
+the class tables of several exports, the warning of a table of names only."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 cv2 = pytest.importorskip("cv2")
 
+from loop_core.data.model import ClassInfo  # noqa: E402
 from loop_core.geometry import iou_pairs, obb_to_corners, transform_obbs  # noqa: E402
 from loop_core.labeling import (  # noqa: E402
     Options, Rules, propagate, propagate_with_quality, summarize)
@@ -339,3 +344,89 @@ def test_records_to_csv_has_one_row_per_frame(video):
 def test_options_split():
     opts, rules = Options.from_kwargs(nfeatures=500, min_inliers=30)
     assert opts.nfeatures == 500 and rules.min_inliers == 30
+
+
+# -- the summary's counts add up ------------------------------------------------------------------
+
+def test_label_summary_counts_add_up():
+    from loop_core.labeling.quality import ACCEPTED, LABELLED, REJECTED, QualityRecord, summarize
+
+    records = [QualityRecord(0, LABELLED)] + [QualityRecord(i, ACCEPTED) for i in range(1, 8)]
+    records += [QualityRecord(8, REJECTED, reason="blurred")]
+    s = summarize(records)
+    assert (s["frames"], s["labelled"], s["accepted"], s["rejected"]) == (9, 1, 7, 1)
+    assert s["frames"] == s["labelled"] + s["accepted"] + s["rejected"]
+    assert s["accepted_fraction"] == pytest.approx(8 / 9)
+
+
+# -- first labels: one CVAT export per video, matched by name; their class tables -----------------
+
+def _cvat(path: Path, task: str, boxes: list[tuple[str, float, float]], labels: list[str]):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    body = "".join(f'<box label="{n}" xtl="{x - 20}" ytl="{y - 10}" xbr="{x + 20}" ybr="{y + 10}" '
+                   f'rotation="30"></box>' for n, x, y in boxes)
+    lab = "".join(f"<label><name>{n}</name></label>" for n in labels)
+    path.write_text(f'<?xml version="1.0"?><annotations><meta><task><name>{task}</name>'
+                    f'<labels>{lab}</labels></task></meta><image id="0" name="frame_000000" '
+                    f'width="320" height="240">{body}</image></annotations>')
+
+
+def test_one_cvat_export_per_video_matched_by_name(tmp_path):
+    from loop_core.labeling import first_labels
+
+    labels = tmp_path / "labels"
+    _cvat(labels / "wood_00.xml", "task one", [("glue", 50, 60), ("clip", 150, 60)], ["glue", "clip"])
+    # another task lists its labels in another order, and comes as an unzipped folder
+    _cvat(labels / "wood_01" / "annotations.xml", "task two", [("clip", 70, 80)], ["clip", "glue"])
+    _cvat(labels / "wood_02.xml", "task three", [("glue", 90, 100)], ["glue", "clip"])
+    ds = first_labels.load_dataset(labels)
+    assert [c.name for c in ds.classes] == ["glue", "clip"]
+    picked = first_labels.pick(ds, ["wood_00", "wood_01", "wood_02"])
+    assert picked["wood_00"].cls.tolist() == [0, 1]
+    assert picked["wood_01"].cls.tolist() == [1]       # "clip" in the merged table
+    assert picked["wood_02"].obb[0, :2].tolist() == [90.0, 100.0]
+    assert picked["wood_00"].obb[0, 4] == pytest.approx(np.radians(30))
+    with pytest.raises(ValueError, match="one export per video"):
+        first_labels.pick(ds, ["wood_03"])
+
+
+def test_a_single_cvat_export_still_reads_as_before(tmp_path):
+    from loop_core.labeling import first_labels
+
+    _cvat(tmp_path / "one" / "annotations.xml", "wood_00", [("glue", 50, 60)], ["glue"])
+    assert first_labels.find_exports(tmp_path / "one") == []
+    picked = first_labels.pick(first_labels.load_dataset(tmp_path / "one"), ["anything"])
+    assert len(picked["anything"].obb) == 1
+
+
+def test_exports_with_conflicting_class_tables_name_the_fix(tmp_path):
+    from loop_core.data.formats._common import sidecar_text
+    from loop_core.data.model import Dataset
+    from loop_core.labeling import first_labels
+
+    for name, textured in (("a", True), ("b", False)):
+        _cvat(tmp_path / name / "annotations.xml", name, [("glue", 50, 60)], ["glue"])
+        (tmp_path / name / "loop.yaml").write_text(sidecar_text(
+            Dataset([ClassInfo("glue", 2.0, 1, textured)], [], tmp_path, name)))
+    with pytest.raises(ValueError, match="classes=loop.yaml"):
+        first_labels.load_dataset(tmp_path)
+
+
+def test_names_only_class_table_warns_and_names_the_option(tmp_path):
+    from loop_core.data.formats._common import sidecar_text
+    from loop_core.data.model import Dataset
+    from loop_core.labeling import first_labels
+
+    xml = tmp_path / "labels" / "wood_00.xml"
+    _cvat(xml, "t", [("glue", 50, 60)], ["glue"])
+    ds = first_labels.load_dataset(xml)
+    assert not ds.classes[0].textured
+    (warning,) = first_labels.class_table_warnings(xml, ds)
+    assert "untextured" in warning and "classes=loop.yaml" in warning
+    # a class table with rows (given, or beside the labels) says it: no warning
+    table = tmp_path / "table.yaml"
+    table.write_text(sidecar_text(Dataset([ClassInfo("glue", 2.0, 1, False)], [], tmp_path, "x")))
+    assert first_labels.class_table_warnings(xml, ds, classes=str(table)) == []
+    assert first_labels.class_table_warnings(xml, ds, classes=["glue"]) != []
+    (xml.parent / "loop.yaml").write_text(table.read_text())
+    assert first_labels.class_table_warnings(xml, ds) == []

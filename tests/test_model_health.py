@@ -13,7 +13,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
-from toydata import fcos_tiny_setup, make_toy_dataset, register_fcos_tiny  # noqa: E402
+from fcos_tiny import fcos_tiny_setup, register_fcos_tiny  # noqa: E402
 
 from loop_core.model_health import LOW_THRESHOLD, WEAK_FSCORE, problems, warning  # noqa: E402
 
@@ -50,12 +50,12 @@ def test_the_advice_says_when_training_was_cut_short():
 
 
 @pytest.fixture(scope="module")
-def one_step_model(tmp_path_factory):
+def one_step_model(training_toy, tmp_path_factory):
     """A model trained for one epoch (two steps) on the toy data: weak by any measure."""
     from loop_core.train import TrainConfig, fit
 
     register_fcos_tiny(NAME)
-    toy = make_toy_dataset(tmp_path_factory.mktemp("toy"))
+    toy = training_toy
     codec, wrapper, meta = fcos_tiny_setup(toy, NAME, 30.0)
     torch.manual_seed(0)
     model = build_fcos_tiny(codec.num_expanded, CONFIG)

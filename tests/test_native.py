@@ -1,22 +1,20 @@
-"""LOOP's native format: round trip, the ways to point at it, every bad input, atomic writes."""
+"""LOOP's native format: round trip, the ways to point at it, every bad input (paths that leave
+the dataset, undecodable text, quiet coercions, YAML bombs, images over the pixel limit), atomic
+writes."""
 
 from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from loop_core.data import ClassInfo, Dataset, Frame, Scene
 from loop_core.data.errors import FormatError
 from loop_core.data.formats import native
-from loop_core.data.toy import make_toy_dataset
-
-
-@pytest.fixture
-def toy(tmp_path) -> Dataset:
-    return make_toy_dataset(tmp_path / "ds", scenes=2, frames=3, size=(48, 32))
 
 
 def _files(root):
@@ -205,3 +203,188 @@ def test_class_without_ratio_is_an_error(toy):
     with pytest.raises(FormatError, match="'clip' has no ratio") as err:
         native.read_dataset(toy.root)
     assert err.value.line == 6
+
+
+# -- paths never leave the dataset folder ---------------------------------------------------------
+
+def _edit_meta(root: Path, edit) -> None:
+    meta = yaml.safe_load((root / "dataset.yaml").read_text())
+    edit(meta)
+    (root / "dataset.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+
+
+def _edit_line(path: Path, index: int, edit) -> None:
+    lines = path.read_text().splitlines()
+    rec = json.loads(lines[index])
+    edit(rec)
+    lines[index] = json.dumps(rec)
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize("bad", ["../../x", "..", "a/b", "/tmp/x"])
+def test_native_refuses_a_scene_name_that_leaves_the_root(toy, bad):
+    _edit_meta(toy.root, lambda m: m["scenes"][0].update({"name": bad}))
+    with pytest.raises(FormatError, match="leave the dataset folder") as err:
+        native.read(toy.root)
+    assert err.value.path == toy.root / "dataset.yaml" and err.value.line is not None
+
+
+@pytest.mark.parametrize("bad", ["../outside.png", "/etc/passwd", "scenes/../../x.png"])
+def test_native_refuses_image_and_label_paths_outside_the_root(toy, bad):
+    labels = toy.root / native.labels_path("toy_00")
+    _edit_line(labels, 1, lambda r: r.update({"image": bad}))
+    with pytest.raises(FormatError, match="leaves the dataset folder") as err:
+        native.read(toy.root)
+    assert err.value.line == 2
+    _edit_line(labels, 1, lambda r: r.update({"image": toy.scenes[0].frames[1].image}))
+    _edit_meta(toy.root, lambda m: m["scenes"][0].update({"labels": "../labels.jsonl"}))
+    with pytest.raises(FormatError, match="leaves the dataset folder"):
+        native.read(toy.root)
+
+
+# -- undecodable text and quiet coercions are refused at their line -------------------------------
+
+def test_the_line_of_the_bad_byte_is_named(toy):
+    labels = toy.root / native.labels_path("toy_00")
+    lines = labels.read_bytes().split(b"\n")
+    lines[2] = lines[2].replace(b"glue", b"gl\xfce", 1) if b"glue" in lines[2] else lines[2] + b"\xfc"
+    labels.write_bytes(b"\n".join(lines))
+    with pytest.raises(FormatError) as err:
+        native.read(toy.root)
+    assert err.value.line == 3
+
+
+@pytest.mark.parametrize("edit,message", [
+    (lambda r: r["instances"][0]["obb"].__setitem__(0, True), "non-number"),
+    (lambda r: r.update({"width": 64.7}), "not a whole number"),
+    (lambda r: r.update({"width": True}), "not a whole number"),
+    (lambda r: r.update({"width": 65}), "is 64x48"),
+    (lambda r: r["instances"][0].update({"visibility": True}), "visibility"),
+])
+def test_native_quiet_coercions_are_refused(toy, edit, message):
+    _edit_line(toy.root / native.labels_path("toy_00"), 0, edit)
+    with pytest.raises(FormatError, match=message) as err:
+        native.read(toy.root)
+    assert err.value.line == 1
+
+
+@pytest.mark.parametrize("field,value,message", [("symmetry", 1.9, "symmetry"),
+                                                 ("textured", "false", "textured"),
+                                                 ("ratio", True, "ratio"),
+                                                 ("ratio", "2.5", "ratio")])
+def test_class_table_coercions_are_refused(toy, field, value, message):
+    _edit_meta(toy.root, lambda m: m["classes"][0].update({field: value}))
+    with pytest.raises(FormatError, match=message) as err:
+        native.read(toy.root)
+    assert err.value.line is not None
+
+
+@pytest.mark.parametrize("content", [b"", b"not an image at all"])
+def test_empty_or_garbage_images_are_refused_when_read(toy, content):
+    toy.image_path(toy.scenes[0].frames[1]).write_bytes(content)
+    with pytest.raises(FormatError, match="not a readable image") as err:
+        native.read(toy.root)
+    assert err.value.line == 2
+
+
+# -- bombs and oversize inputs are refused with their limit (issue 38, item 4) --------------------
+
+def _write_alias_bomb(root: Path) -> None:
+    text = (root / "dataset.yaml").read_text()
+    lines = ["  meta:", "    level_0: &level_0 [lol, lol, lol, lol, lol, lol, lol, lol, lol]"]
+    for i in range(1, 9):
+        lines.append(f"    level_{i}: &level_{i} [" + ", ".join([f"*level_{i - 1}"] * 9) + "]")
+    # the first scene's meta replaced by the bomb
+    head, rest = text.split("  meta:", 1)
+    rest = rest.split("\n", 1)[1]
+    (root / "dataset.yaml").write_text(head + "\n".join(lines) + "\n" + rest)
+
+
+def test_a_yaml_alias_bomb_in_a_scenes_meta_is_refused_with_its_limit(toy):
+    """9 levels of 9 aliases: 387 million strings once expanded (``loop compare`` hung at
+    11.4 GB in the cells' scene fingerprint); refused at once, the limit stated."""
+    import time
+
+    from loop_core.data.formats._common import YAML_ALIAS_LIMIT
+
+    native.write_dataset(toy)
+    _write_alias_bomb(toy.root)
+    start = time.perf_counter()
+    with pytest.raises(FormatError, match=f"aliases expand it .* over the limit of "
+                                          f"{YAML_ALIAS_LIMIT}") as err:
+        native.read_dataset(toy.root)
+    assert time.perf_counter() - start < 2.0
+    assert str(err.value).startswith(f"{toy.root / 'dataset.yaml'}: ")
+
+
+def test_a_recursive_yaml_alias_is_refused_and_plain_aliases_still_read(toy):
+    native.write_dataset(toy)
+    path = toy.root / "dataset.yaml"
+    text = path.read_text()
+    path.write_text(text.replace("format: loop-native", "format: loop-native\nloop: &loop [1, *loop]", 1))
+    with pytest.raises(FormatError, match="refers to a node that holds it"):
+        native.read_dataset(toy.root)
+    head, rest = text.split("  meta:", 1)
+    rest = rest.split("\n", 1)[1]
+    path.write_text(head + "  meta: &shared {split: train, light: dim}\n" + rest.replace(
+        "  meta:", "  meta: *shared\n  old_meta:", 1))
+    data = native.read_dataset(toy.root)
+    assert data.scenes[0].meta["light"] == "dim"
+
+
+def _png(path: Path, width: int, height: int) -> Path:
+    """A black grey PNG of ``width`` x ``height``: a few kB for tens of megapixels."""
+    import struct
+    import zlib
+
+    def chunk(kind, data):
+        return (struct.pack(">I", len(data)) + kind + data
+                + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+
+    raw = zlib.compress(b"\0" * ((width + 1) * height), 9)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height,
+                                                                      8, 0, 0, 0, 0))
+                     + chunk(b"IDAT", raw) + chunk(b"IEND", b""))
+    return path
+
+
+def test_an_image_over_the_pixel_limit_is_refused_before_it_is_decoded(tmp_path, toy):
+    """An image of 48 MP (a 47 kB PNG) or 200 MP is a FormatError stating the limit wherever
+    LOOP reads images: training and evaluation (``read_image``), ``loop predict`` (a file, a
+    folder), ``loop label``'s image folders, the torch dataset (``load_image``), and a
+    dataset's frame declaring such a size
+    (108 MP took 6 GB: about 48 bytes a pixel)."""
+    import time
+
+    from loop_core.commands.predict import frames_of
+    from loop_core.data.formats._common import MAX_IMAGE_PIXELS
+    from loop_core.inference import read_image
+    from loop_core.labeling.video_io import VideoSource
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    big = _png(folder / "000000.png", 8000, 6000)
+    huge = _png(tmp_path / "huge.png", 20000, 10000)
+    limit = f"over the limit of {MAX_IMAGE_PIXELS} "
+    start = time.perf_counter()
+    for path in (big, huge):
+        with pytest.raises(FormatError, match=limit):
+            read_image(path)
+        with pytest.raises(FormatError, match=limit):
+            list(frames_of(path))
+    with pytest.raises(FormatError, match=limit):
+        list(frames_of(folder))
+    with pytest.raises(FormatError, match=limit):
+        list(VideoSource.of(folder).frames())
+    from loop_core.data.torch_dataset import load_image
+
+    with pytest.raises(FormatError, match=limit):
+        load_image(big)
+    assert time.perf_counter() - start < 10.0
+    native.write_dataset(toy)
+    labels = toy.root / "scenes" / toy.scenes[0].name / "labels.jsonl"
+    _edit_line(labels, 0, lambda rec: rec.update(width=10000, height=10000))
+    with pytest.raises(FormatError, match=f"10000x10000 = 100000000 pixels, over the limit of "
+                                          f"{MAX_IMAGE_PIXELS}") as err:
+        native.read_dataset(toy.root, check_images=False)
+    assert str(err.value).startswith(f"{labels}:1: ")

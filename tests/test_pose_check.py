@@ -82,10 +82,12 @@ def test_check_pose_stage_switches_off_what_costs_ap(tmp_path, monkeypatch):
 
     sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
     from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny
-    from toydata import fcos_tiny_setup, make_toy_dataset, register_fcos_tiny
+    from fcos_tiny import fcos_tiny_setup, register_fcos_tiny
+
+    from loop_core.kit.testing import make_toy_dataset
 
     register_fcos_tiny("fcos_tiny_check")
-    toy = make_toy_dataset(tmp_path / "toy")
+    toy = make_toy_dataset(tmp_path / "toy", frames=6, layout="pair")
     codec, wrapper, meta = fcos_tiny_setup(toy, "fcos_tiny_check", 30.0)
     cfg = train.TrainConfig(epochs=1, batch_size=2, val_fraction=0.5, val_max_frames=2)
     pose = train.learn_pose_stage(toy, wrapper, cfg, log=lambda *_: None)

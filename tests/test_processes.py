@@ -1,5 +1,5 @@
 """loop_core.processes: one writer per output folder (issue 38, item 6; the parent watch of item 2
-is tested end to end in test_distributed.py and test_hostile_labeling.py)."""
+is tested end to end in test_distributed.py and test_labeling_runner.py)."""
 
 from __future__ import annotations
 
@@ -14,9 +14,7 @@ import pytest
 from loop_core.errors import PathError, UserError
 from loop_core.processes import LOCK_NAME, FolderBusy, out_lock
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from toydata import make_toy_dataset  # noqa: E402
+from loop_core.kit.testing import make_toy_dataset
 
 LOOP = Path(sys.executable).parent / "loop"
 
@@ -78,7 +76,7 @@ def test_a_linked_lock_file_is_refused_and_not_written_through(tmp_path):
 def test_label_train_and_compare_refuse_a_folder_another_command_writes(tmp_path):
     """Two commands on one ``out``: the second is one line naming the folder, the first one's
     pid and the fix, exit status 2, and writes nothing there."""
-    make_toy_dataset(tmp_path / "toy", scenes=2, frames=4)
+    make_toy_dataset(tmp_path / "toy", scenes=2, frames=4, layout="pair")
     out = tmp_path / "out"
     holder = _holder(out)
     try:

@@ -1,15 +1,20 @@
-"""The README and the plugin page cannot rot: the README is a newcomer's page (short, its links
-resolve, every command named), and docs/plugins.md's plugin example is the fixture plugin the
-suite installs and runs."""
+"""The README and the pages it sends a newcomer to cannot rot: the README is a newcomer's page
+(short, its links resolve, every command named, the guide linked, the ONNX usage shown),
+docs/plugins.md's plugin example is the fixture plugin the suite installs and runs, the pixel
+convention is stated where label writers look, and docs/formats.md's OpenCV recipe gives LOOP's
+boxes."""
 
 from __future__ import annotations
 
 import re
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 PLUGINS = ROOT / "docs" / "plugins.md"
+FORMATS = (ROOT / "docs" / "formats.md").read_text()
 
 
 def test_readme_gives_the_two_commands():
@@ -43,3 +48,42 @@ def test_readme_lists_every_command():
 
     for name in commands.available():
         assert f"`loop {name}" in README, f"README's command tour lacks `loop {name}`"
+
+
+def test_readme_links_the_guide_and_shows_onnx_usage():
+    assert "(docs/guide.md)" in README
+    block = re.search(r"\*\*Running the ONNX model\*\*.*?```python\n(.*?)```", README, re.S)
+    assert block, "the README's ONNX example is missing"
+    code = block.group(1)
+    assert len(code.strip().splitlines()) <= 12
+    assert "postprocess" in code and "load_sidecar" in code and "InferenceSession" in code
+
+
+def test_pixel_convention_is_stated_where_label_writers_look():
+    readme, formats = (" ".join(t.split()) for t in (README, FORMATS))
+    assert "the top-left pixel's centre is `(0.5, 0.5)`" in readme and "add 0.5 to x and y" in readme
+    assert "the top-left pixel's centre is `(0.5, 0.5)`" in formats and "at +0.5" in formats
+
+
+def test_the_documented_opencv_recipe_gives_loop_boxes():
+    """The formats doc's recipe (OpenCV pixel centres at whole numbers -> +0.5) on masks whose
+    pixels are exactly those of a known part: the shifted box is the closer one."""
+    import math
+
+    import cv2
+
+    from loop_core.geometry import iou_matrix
+
+    recipe = re.search(r"# from OpenCV.*?\n```", FORMATS, re.S).group(0).rstrip("`")
+    for truth in ([100.3, 80.7, 60, 24, 0.4], [100, 80, 40, 20, 1.2], [101, 79, 30, 30, 2.5]):
+        cx, cy, w, h, t = truth
+        xs, ys = np.meshgrid(np.arange(200) + 0.5, np.arange(160) + 0.5)  # LOOP pixel centres
+        u = (xs - cx) * np.cos(t) + (ys - cy) * np.sin(t)
+        v = -(xs - cx) * np.sin(t) + (ys - cy) * np.cos(t)
+        mask = ((np.abs(u) <= w / 2) & (np.abs(v) <= h / 2)).astype(np.uint8)
+        scope = {"cv2": cv2, "math": math, "mask": mask}
+        exec(recipe, scope)
+        shifted = iou_matrix(np.array([scope["obb"]]), np.array([truth]))[0, 0]
+        raw = iou_matrix(np.array([[scope["cx"], scope["cy"], scope["w"], scope["h"],
+                                    math.radians(scope["angle"])]]), np.array([truth]))[0, 0]
+        assert shifted > 0.98 and shifted > raw + 0.02

@@ -10,15 +10,10 @@ from torch.utils.data import DataLoader
 
 from loop_core.data import ClassInfo, Dataset, Frame, Scene
 from loop_core.data.errors import FormatError
-from loop_core.data.toy import make_toy_dataset
 from loop_core.data.torch_dataset import OBBDataset, collate, load_image
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture
-def toy(tmp_path) -> Dataset:
-    return make_toy_dataset(tmp_path / "ds", scenes=2, frames=3, size=(40, 30), instances=3)
+TOY = {"size": (40, 30)}  # the conftest's toy dataset at 40x30 px
 
 
 def test_items_have_the_documented_types(toy):

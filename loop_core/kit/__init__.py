@@ -4,7 +4,8 @@
   tables, the LOOP sidecar, located errors, path checks, safe writes) and :class:`Format`, a
   ready :class:`~loop_core.contracts.DatasetFormat` for the hook ``loop_dataset_formats``;
 * :mod:`loop_core.kit.testing`: test helpers (a plugin's registry entry without the other
-  installed plugins, tiny detection data, contract checks, one-thread torch);
+  installed plugins, tiny detection data, a toy dataset on disk, contract checks, one-thread
+  torch);
 * :mod:`loop_core.kit.torchvision`: adapters for plugins that wrap a torchvision detector (its
   background class 0 in and out);
 * :mod:`loop_core.kit.backbone_weights`: loading a local ImageNet state dict into a backbone.

@@ -1,7 +1,10 @@
-"""The plugin-testing helpers catch what they are meant to catch."""
+"""loop_core.kit, the plugin author's kit: the testing helpers catch what they are meant to catch,
+round-trip a format and write a toy dataset in either layout; the formats kit is the formats'
+own code."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -68,3 +71,38 @@ def test_registry_entry_registers_only_the_given_plugin_module():
     with pytest.raises(Exception, match="ssd"):
         registry_entry(loop_yolov3.plugin, "ssd")  # the other plugins were not loaded
     assert installed_entry("ssd").distribution == "loop-ssd"
+
+
+def test_kit_round_trips_a_core_format(tmp_path):
+    from loop_core.data.formats import CORE_FORMATS
+    from loop_core.kit.testing import check_format_round_trip, make_toy_dataset
+
+    toy = make_toy_dataset(tmp_path / "src", scenes=1, frames=2, size=(64, 48), instances=2)
+    check_format_round_trip(CORE_FORMATS["native"], toy, tmp_path / "native")
+
+
+def test_the_kit_is_the_formats_own_code():
+    from loop_core.data.formats import _common
+    from loop_core.kit import formats
+
+    assert formats.WritePlan is _common.WritePlan and formats.Format is _common.Format
+
+
+def test_make_toy_dataset_writes_what_it_returns_in_either_layout(tmp_path):
+    from loop_core.data.formats import native
+    from loop_core.kit.testing import make_toy_dataset, toy_classes
+
+    for layout, size, ext in (("random", (64, 48), "png"), ("pair", (128, 96), "jpg")):
+        toy = make_toy_dataset(tmp_path / layout, scenes=3, frames=2, layout=layout,
+                               train_scenes=2)
+        back = native.read_dataset(tmp_path / layout)
+        assert back.classes == toy.classes == toy_classes(layout)
+        assert back.split() == {"train": ["toy_00", "toy_01"], "simple": ["toy_02"]}
+        for (_, a), (_, b) in zip(toy.frames(), back.frames()):
+            assert (b.width, b.height) == size and b.image.endswith(f".{ext}")
+            assert np.array_equal(a.obb, b.obb) and np.array_equal(a.cls, b.cls)
+        again = make_toy_dataset(tmp_path / f"{layout}_again", scenes=3, frames=2, layout=layout)
+        assert all(np.array_equal(a.obb, b.obb) for (_, a), (_, b) in zip(toy.frames(),
+                                                                          again.frames()))
+    with pytest.raises(ValueError, match="layout"):
+        make_toy_dataset(tmp_path / "other", layout="grid")

@@ -1,0 +1,129 @@
+"""`loop predict` (loop_core.commands.predict): the score threshold from validation (auto, the
+default) or given, the parts counted per image and in a summary, the hint when most detections
+sit under the threshold, the pose stage refining only what is written, and a file that is no
+video."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from loop_core.errors import UserError
+from loop_core.paths import conf_dir
+
+
+def test_resolve_threshold():
+    from loop_core.commands.predict import FALLBACK_THRESHOLD, resolve_threshold
+
+    stored = {"score_threshold": {"value": 0.15, "fscore": 0.8, "epoch": 7}}
+    assert resolve_threshold("auto", stored)[0] == 0.15
+    assert "epoch 7" in resolve_threshold("auto", stored)[1]
+    assert resolve_threshold("auto", {})[0] == FALLBACK_THRESHOLD
+    assert "predates" in resolve_threshold(None, {})[1]
+    assert resolve_threshold(0.3, stored) == (0.3, "given")
+    for bad in ("high", 1.5, -0.1):
+        with pytest.raises(SystemExit, match="score_threshold"):
+            resolve_threshold(bad, stored)
+
+
+class _FakePredictor:
+    """Three images: scores given per image, all of class 0 or 1."""
+
+    SCORES = [[0.9, 0.25, 0.2, 0.1], [0.15, 0.12], []]
+
+    def __call__(self, images):
+        out = []
+        for _ in images:
+            s = np.array(self.SCORES[len(self.seen)] if len(self.seen) < 3 else [], float)
+            self.seen.append(len(s))
+            out.append({"obb": np.tile([50.0, 40, 20, 10, 0.5], (len(s), 1)),
+                        "cls": np.arange(len(s)) % 2, "score": s})
+        return out
+
+    def __init__(self):
+        self.seen = []
+
+
+def _run_predict(tmp_path, compose, monkeypatch, capsys, threshold, meta, predictor=None):
+    import cv2
+
+    from loop_core import methods
+    from loop_core.commands import predict
+
+    images = tmp_path / "images"
+    images.mkdir(exist_ok=True)
+    for i in range(3):
+        cv2.imwrite(str(images / f"im_{i}.jpg"), np.full((80, 100, 3), 120, np.uint8))
+    predictor = predictor or _FakePredictor()
+    monkeypatch.setattr(methods, "loop_predictor", lambda *a, **k: (predictor, meta))
+    cfg = compose("predict", [f"checkpoint={tmp_path / 'x.ckpt'}", f"images={images}",
+                              f"out={tmp_path / 'out'}", f"score_threshold={threshold}",
+                              "batch_size=2"])
+    assert predict.main(cfg) == 0
+    return capsys.readouterr().out, json.loads((tmp_path / "out" / "summary.json").read_text())
+
+
+META = {"classes": [{"name": "glue", "ratio": 2.0}, {"name": "clip", "ratio": 1.0}],
+        "score_threshold": {"value": 0.1, "fscore": 0.9, "epoch": 4}}
+
+
+def test_predict_prints_counts_per_image_a_summary_and_uses_the_stored_threshold(
+        tmp_path, compose, monkeypatch, capsys):
+    out, summary = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto", META)
+    assert "score_threshold 0.1 (auto: it maximised the F-score (0.900)" in out
+    assert "im_0.jpg: 4 parts (clip 2, glue 2)" in out
+    assert "im_1.jpg: 2 parts (clip 1, glue 1)" in out and "im_2.jpg: 0 parts" in out
+    assert summary["images"] == 3 and summary["parts"] == 6
+    assert summary["per_class"] == {"glue": 3, "clip": 3}
+    assert summary["parts_per_image"] == {"mean": 2.0, "min": 0, "max": 4}
+    assert "3 images, 6 parts" in out and "\nhint:" not in out
+    lines = (tmp_path / "out" / "predictions.jsonl").read_text().splitlines()
+    assert [len(json.loads(x)["instances"]) for x in lines] == [4, 2, 0]
+
+
+def test_predict_hints_when_most_scores_sit_under_the_threshold(tmp_path, compose, monkeypatch,
+                                                                capsys):
+    out, summary = _run_predict(tmp_path, compose, monkeypatch, capsys, 0.3, META)
+    assert summary["parts"] == 1 and summary["under_threshold"] == 5
+    assert "im_0.jpg: 1 part (glue 1); 3 under the threshold" in out
+    hint = next(line for line in out.splitlines() if line.startswith("hint:"))
+    assert "5 of 6 detections" in hint and "score_threshold=auto (0.1," in hint
+    # the validation's own threshold gets no hint, even with most detections under it
+    stored_high = {**META, "score_threshold": {"value": 0.3, "fscore": 0.9, "epoch": 4}}
+    out, summary = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto", stored_high)
+    assert summary["under_threshold"] == 5 and "\nhint:" not in out
+    # without a stored threshold the hint proposes the hidden detections' median score
+    out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, 0.3, {"classes": META["classes"]})
+    assert "try score_threshold=0.15," in out
+
+
+def test_predict_refines_only_what_it_outputs(tmp_path, compose, monkeypatch, capsys):
+    """The pose stage's ``min_score`` is raised to predict's threshold (the same poses written,
+    tests/test_pose.py), never lowered."""
+    from loop_core.pose.stage import PoseConfig, PoseRefiner
+
+    predictor = _FakePredictor()
+    predictor.pose_refiner = PoseRefiner([], [], PoseConfig(min_score=0.0))
+    _run_predict(tmp_path, compose, monkeypatch, capsys, 0.3, META, predictor)
+    assert predictor.pose_refiner.config.min_score == 0.3
+    predictor = _FakePredictor()
+    predictor.pose_refiner = PoseRefiner([], [], PoseConfig(min_score=0.5))
+    _run_predict(tmp_path, compose, monkeypatch, capsys, 0.3, META, predictor)
+    assert predictor.pose_refiner.config.min_score == 0.5
+
+
+def test_predict_default_threshold_is_auto():
+    from omegaconf import OmegaConf
+
+    assert OmegaConf.load(conf_dir() / "predict.yaml").score_threshold == "auto"
+
+
+def test_a_file_that_is_no_video_is_a_user_error(tmp_path):
+    from loop_core.commands.predict import frames_of
+
+    not_video = tmp_path / "notes.mp4"
+    not_video.write_bytes(b"hello")
+    with pytest.raises(UserError, match="notes.mp4"):
+        list(frames_of(not_video))
