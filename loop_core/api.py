@@ -229,7 +229,7 @@ def _cell_frames(calibration, handeye):
 
 
 def load(path: str | Path, score_threshold: float | str = "auto", device=None,
-         batch_size: int = 1, calibration=None, handeye=None) -> Model:
+         batch_size: int = 1, calibration=None, handeye=None, wrapper=None) -> Model:
     """A :class:`Model` from a checkpoint written by ``loop train`` (``best.ckpt``), or from an
     ONNX graph written by ``loop export`` (``model.onnx``, with its sidecar
     ``model.loop.json`` and pose templates beside it; needs ``onnxruntime``, runs on the CPU).
@@ -245,6 +245,8 @@ def load(path: str | Path, score_threshold: float | str = "auto", device=None,
     :param handeye: easy_handeye's YAML of the fixed camera (or an ``(R, t_m)`` pair, a camera
         point ``p`` at ``R @ p + t`` in the base frame), with ``calibration``: each pose's
         ``robot`` pose too.
+    :param wrapper: wrapper options over the checkpoint's (as ``loop predict +wrapper...``), e.g.
+        ``{"pose": {"on_fail": "keep"}}``; checkpoints only.
     :raises loop_core.errors.CheckpointError: the file is not a LOOP model.
     """
     path = Path(path)
@@ -252,11 +254,16 @@ def load(path: str | Path, score_threshold: float | str = "auto", device=None,
     if path.suffix.lower() == ".onnx":
         from loop_core.export import onnx_predictor
 
+        if wrapper:
+            raise ValueError(f"{path}: wrapper= options apply to a checkpoint; an ONNX graph's "
+                             f"wrapper is fixed when it is exported (loop export)")
+
         predictor, meta = onnx_predictor(path)
     else:
         from loop_core.methods import loop_predictor
 
-        predictor, meta = loop_predictor(path, batch_size=int(batch_size), device=device)
+        predictor, meta = loop_predictor(path, batch_size=int(batch_size), device=device,
+                                         wrapper_overrides=wrapper or None)
     return Model(predictor, meta, path, score_threshold, calibration, handeye)
 
 

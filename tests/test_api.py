@@ -141,6 +141,20 @@ def test_load_and_predict_give_what_loop_predict_writes(trained, capsys):
         model.predict(work / "missing.jpg")
 
 
+def test_load_takes_wrapper_options_as_loop_predict_does(trained):
+    """``load(..., wrapper={"pose": {"enabled": False}})``: the detector's own poses, the ones
+    ``loop predict +wrapper.pose.enabled=false`` writes."""
+    work, toy, best = trained
+    model = loop_core.load(best, wrapper={"pose": {"enabled": False}})
+    assert not model.refines_poses
+    path = toy.image_path(toy.scenes[-1].frames[0])
+    poses = model.predict(path)
+    assert poses and not any(p.refined for p in poses)
+    _check_against_cli(poses, _cli_predictions(work, path, "+wrapper.pose.enabled=false")[0])
+    with pytest.raises(UserError, match="nonsense"):
+        loop_core.load(best, wrapper={"pose": {"nonsense": 1}})
+
+
 def test_a_calibrated_model_gives_each_pose_in_table_mm_and_the_robots_frame(trained, tmp_path):
     """``load(..., calibration=, handeye=)``: the poses ``loop predict calibration= handeye=``
     writes (``"table"``, ``"robot"``), each from the part's own pixel box."""

@@ -127,3 +127,29 @@ def test_a_file_that_is_no_video_is_a_user_error(tmp_path):
     not_video.write_bytes(b"hello")
     with pytest.raises(UserError, match="notes.mp4"):
         list(frames_of(not_video))
+
+
+def test_predict_passes_wrapper_options_over_the_checkpoints(tmp_path, compose, monkeypatch):
+    """``+wrapper.pose.enabled=false`` (as ``loop eval``'s): the checkpoint's wrapper with that
+    option changed; without one, the checkpoint's own wrapper."""
+    import cv2
+
+    from loop_core import methods
+    from loop_core.commands import predict
+
+    cv2.imwrite(str(tmp_path / "im.jpg"), np.full((80, 100, 3), 120, np.uint8))
+    seen = []
+
+    def loop_predictor(checkpoint, batch_size=8, wrapper_overrides=None, device=None):
+        seen.append(wrapper_overrides)
+        return _FakePredictor(), META
+
+    monkeypatch.setattr(methods, "loop_predictor", loop_predictor)
+    base = [f"checkpoint={tmp_path / 'x.ckpt'}", f"images={tmp_path / 'im.jpg'}", "render=false"]
+    assert predict.main(compose("predict", base + [f"out={tmp_path / 'a'}"])) == 0
+    assert predict.main(compose("predict", base + [f"out={tmp_path / 'b'}",
+                                                   "+wrapper.pose.enabled=false",
+                                                   "+wrapper.pose.on_fail=keep"])) == 0
+    assert seen[0] is None
+    assert {k: dict(v) for k, v in dict(seen[1]).items()} == {"pose": {"enabled": False,
+                                                                      "on_fail": "keep"}}

@@ -211,7 +211,8 @@ def main(cfg) -> int:
 
     check_images(cfg.images)  # before the model is loaded and out made
     announce()
-    predictor, meta = loop_predictor(cfg.checkpoint, batch_size=int(cfg.batch_size))
+    predictor, meta = loop_predictor(cfg.checkpoint, batch_size=int(cfg.batch_size),
+                                     wrapper_overrides=cfg.get("wrapper") or None)
     names = [c.name for c in classes_of(meta)]
     threshold, how = resolve_threshold(cfg.score_threshold, meta)
     print(f"score_threshold {threshold:g} ({how})")

@@ -14,3 +14,5 @@ calibration: null         # a file of `loop calibrate`: each part's pose on the 
 render: true              # draw OBB, heading arrow, name and score on each image
 list_images: true         # print each image's count of parts
 batch_size: 4
+wrapper: {}               # override the checkpoint's wrapper options, e.g. +wrapper.pose.enabled=false or
+                          # +wrapper.pose.on_fail=keep (docs/pose.md); as loop eval's
