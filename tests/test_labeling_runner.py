@@ -323,13 +323,18 @@ def _shape(out: Path) -> dict:
     return {s.name: [f.image for f in s.frames] for s in ds.scenes}
 
 
+def _labelled_once(tmp_path: Path, names: list, clip) -> tuple:
+    """``(videos, first labels, the labelled dataset's shape)`` of a clean, uninterrupted run."""
+    videos = video_folders(tmp_path / "videos", names, clip)
+    first = first_labels(tmp_path / "first", names, clip)
+    _label(videos, first, tmp_path / "clean")
+    return videos, first, _shape(tmp_path / "clean")
+
+
 def test_a_kill_at_every_write_leaves_a_readable_dataset_that_resumes(tmp_path, small_clip,
                                                                       monkeypatch, cheap_plots):
     names = ["v1", "v2"]
-    videos = video_folders(tmp_path / "videos", names, small_clip)
-    first = first_labels(tmp_path / "first", names, small_clip)
-    _label(videos, first, tmp_path / "clean")
-    clean = _shape(tmp_path / "clean")
+    videos, first, clean = _labelled_once(tmp_path, names, small_clip)
     n = 0
     while True:
         n += 1
@@ -348,10 +353,7 @@ def test_a_kill_at_every_write_leaves_a_readable_dataset_that_resumes(tmp_path, 
 def test_a_killed_forced_relabel_never_lists_a_half_written_scene(tmp_path, small_clip, monkeypatch,
                                                                   cheap_plots):
     names = ["v1"]
-    videos = video_folders(tmp_path / "videos", names, small_clip)
-    first = first_labels(tmp_path / "first", names, small_clip)
-    _label(videos, first, tmp_path / "clean")
-    clean = _shape(tmp_path / "clean")
+    videos, first, clean = _labelled_once(tmp_path, names, small_clip)
     n = 0
     while True:
         n += 1
