@@ -46,7 +46,9 @@ class AugmentConfig:
     :param background_prob: probability that a sample's whole parts (visibility >= 0.95) are
         moved onto another table instead of their own (:func:`on_table`), each part turned and
         placed at random. A training video shows a handful of tables; this shows the parts on
-        surfaces they were never filmed on (0: off, the default).
+        surfaces they were never filmed on (0: off, the default). ``auto`` (in a mapping given
+        to :func:`augment_config`): by the number of scenes the training frames come from,
+        :data:`AUTO_BACKGROUND_PROB`.
     :param background_tables: the kinds of table drawn from (uniformly) with
         ``background_prob``: ``photo`` (a random crop of one of the packaged photographs,
         :data:`loop_core.synth.textures.PHOTOS`) or one of the generator's background families
@@ -92,10 +94,31 @@ class AugmentConfig:
         if wrong or not self.background_tables:
             raise ValueError(f"train.augment.background_tables={list(self.background_tables)}: "
                              f"choose one or more of {list(kinds)}")
+        if isinstance(self.background_prob, str) or not 0.0 <= float(self.background_prob) <= 1.0:
+            raise ValueError(f"train.augment.background_prob={self.background_prob!r}: a "
+                             f"probability in [0, 1], or auto (by the training data's scenes)")
         if self.cut not in ("box", "mask"):
             raise ValueError(f"train.augment.cut={self.cut!r}: choose box or mask")
         if not 0.0 <= float(self.table_light) <= 1.0:
             raise ValueError(f"train.augment.table_light={self.table_light}: a probability in [0, 1]")
+
+
+#: ``background_prob: auto`` (``loop train``'s default): with the training frames from one
+#: scene (one video of one table) most samples are moved onto drawn tables, the only other
+#: tables the model sees; from several scenes (videos or shoots, on other tables) fewer, so
+#: that the real tables' samples keep most of the work. Measured: one video, 0.6 against 0.3
+#: and 0.8; real photographs of two shoots, 0.3 against 0.6 (BENCHMARKS.md, issue 36).
+AUTO_BACKGROUND_PROB = {"one scene": 0.6, "several scenes": 0.3}
+
+
+def augment_config(mapping, scenes: int) -> AugmentConfig:
+    """The :class:`AugmentConfig` of ``train.augment`` (a mapping), its ``background_prob:
+    auto`` resolved for training frames from ``scenes`` scenes (:data:`AUTO_BACKGROUND_PROB`)."""
+    options = dict(mapping or {})
+    if options.get("background_prob") == "auto":
+        key = "one scene" if scenes <= 1 else "several scenes"
+        options["background_prob"] = AUTO_BACKGROUND_PROB[key]
+    return AugmentConfig(**options)
 
 
 def random_similarity(rng: np.random.Generator, width: int, height: int,

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from loop_core import device as devices
-from loop_core.augment import AugmentConfig, augment, mask_cutter, on_table
+from loop_core.augment import AugmentConfig, augment, augment_config, mask_cutter, on_table
 from loop_core.data.model import Dataset
 from loop_core.errors import CheckpointError, ConfigError, RecordError, UserError
 from loop_core.io import (atomic_save_torch, atomic_write_json, json_default, read_record,
@@ -586,7 +586,11 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
     # what a weak model's warning needs to advise (loop_core.model_health)
     meta["schedule"] = {"epochs": cfg.epochs, "train_frames": len(train_items),
                         "val_frames": len(val_items)}
-    aug = AugmentConfig(**cfg.augment) if cfg.augment is not None else None
+    aug = (augment_config(cfg.augment, len({si for si, _ in train_items}))
+           if cfg.augment is not None else None)
+    if rank == 0 and aug is not None and (cfg.augment or {}).get("background_prob") == "auto":
+        log(f"train.augment.background_prob auto: {aug.background_prob} (training frames of "
+            f"{len({si for si, _ in train_items})} scene(s))")
     samples = DetectionSamples(dataset, train_items, wrapper, aug, seed, cfg.visibility_threshold)
     loader, workers, pinned = make_loader(samples, cfg, seed, device, rank, world)
     meta["trained_on"] = {**devices.info(device), "amp": amp, "processes": world,
@@ -998,7 +1002,8 @@ def threshold_on_other_tables(out_dir: str | Path, dataset: Dataset, cfg: TrainC
     _, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
     if not best.is_file() or not val_items:
         return None
-    augment = AugmentConfig(**(cfg.augment or {}))
+    train_items, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
+    augment = augment_config(cfg.augment, len({si for si, _ in train_items}))
     views = moved_views(dataset, val_items, augment, read_image, seed)
     if not views:
         return None

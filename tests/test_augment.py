@@ -339,3 +339,20 @@ def test_a_model_trained_on_one_table_finds_the_parts_on_another(two_tables, tmp
     alone = recall_on_the_other_table(two_tables, tmp_path / "alone", {})
     assert moved >= 0.8, f"recall on the unseen table {moved:.2f}"
     assert moved >= alone + 0.15, f"moved onto other tables {moved:.2f}, the one table {alone:.2f}"
+
+
+def test_background_prob_auto_follows_the_training_scenes():
+    """``auto``: most samples moved with one scene (one video of one table), fewer with several
+    (real tables of their own); a number is kept as given, and checked."""
+    from loop_core.augment import AUTO_BACKGROUND_PROB, augment_config
+
+    one = augment_config({"background_prob": "auto", "cut": "mask"}, scenes=1)
+    several = augment_config({"background_prob": "auto"}, scenes=3)
+    assert one.background_prob == AUTO_BACKGROUND_PROB["one scene"] == 0.6 and one.cut == "mask"
+    assert several.background_prob == AUTO_BACKGROUND_PROB["several scenes"] == 0.3
+    assert augment_config({"background_prob": 0.45}, scenes=1).background_prob == 0.45
+    assert augment_config(None, scenes=2) == AugmentConfig()
+    with pytest.raises(ValueError, match="background_prob"):
+        AugmentConfig(background_prob="auto")  # resolved by augment_config, never stored
+    with pytest.raises(ValueError, match="background_prob"):
+        augment_config({"background_prob": 1.2}, scenes=1)

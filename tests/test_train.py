@@ -266,6 +266,22 @@ def test_a_truncated_or_mistyped_done_json_names_its_file_and_the_fix(tmp_path, 
     assert "remove it (resume=true then continues from last.ckpt)" in message
 
 
+@pytest.mark.parametrize("scenes,prob", [(["toy_00"], 0.6), (["toy_00", "toy_01"], 0.3)])
+def test_background_prob_auto_is_resolved_by_the_training_scenes(training_toy, tmp_path, scenes,
+                                                                 prob):
+    """``train.augment.background_prob: auto`` (``loop train``'s default) trains with 0.6 on
+    one scene's frames and 0.3 on several (``loop_core.augment.AUTO_BACKGROUND_PROB``)."""
+    codec, wrapper, meta = _setup(training_toy)
+    model = build_fcos_tiny(codec.num_expanded, CONFIG)
+    cfg = TrainConfig(epochs=1, batch_size=2, val_fraction=0.5, val_max_frames=2,
+                      augment={"background_prob": "auto", "background_tables": ["black"]})
+    lines = []
+    fit(model, wrapper, training_toy.subset(scenes), cfg, tmp_path, meta, progress=False,
+        log=lines.append)
+    assert (f"train.augment.background_prob auto: {prob} (training frames of {len(scenes)} "
+            f"scene(s))") in lines
+
+
 def test_moved_views_put_the_whole_parts_on_new_tables_the_same_way_every_time(training_toy):
     from loop_core.augment import AugmentConfig
     from loop_core.other_tables import moved_views

@@ -12,7 +12,8 @@ schedule_on: steps
 time_budget_min: 180
 threshold: other_tables   # loop predict's threshold chosen on the validation frames' parts on new tables
 augment:
-  background_prob: 0.6    # most samples: the frame's whole parts moved onto a new table ...
+  background_prob: auto   # the frame's whole parts moved onto a new table: in 60% of the samples
+                          # when the training frames come from one scene, 30% from several ...
   background_tables: [photo, clutter, homogeneous, black, wood]   # ... of any kind
   cut: mask               # ... cut along their silhouettes (no rim of the old table) ...
   table_light: 0.7        # ... under a lamp: shadows, uneven light, blur, noise (BENCHMARKS.md, uservideo)
