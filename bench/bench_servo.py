@@ -40,6 +40,9 @@ def _settings():
     from loop_core.servo.oracle import OracleNoise
     from loop_core.servo.run import CellConfig
 
+    from loop_core.config import activate
+
+    activate()  # LOOP's search path (the plugins' config folders) for Hydra
     with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         raw = OmegaConf.to_container(compose(config_name="servo"), resolve=True)
 

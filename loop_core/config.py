@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 from loop_core.errors import ConfigError
+from loop_core.paths import as_entry, resolve_dir  # noqa: F401  (the search path's entries)
 
 #: The core's configs (Hydra's package search path).
 CORE_CONF = "pkg://loop_core.conf"
@@ -63,15 +64,6 @@ def env_dirs() -> list[str]:
                               f"drop it from LOOP_CONF)")
         out.append(f"file://{path}")
     return out
-
-
-def as_entry(path: str | Path) -> str:
-    """A search-path entry: ``pkg://...`` and ``file://...`` as they are, a plain path as
-    ``file://<absolute path>``."""
-    text = str(path)
-    if "://" in text:
-        return text
-    return f"file://{Path(text).expanduser().resolve()}"
 
 
 def plugin_dirs() -> list[str]:
@@ -179,21 +171,6 @@ def activate() -> None:
 
     Plugins.instance().register(LoopSearchPath)
     _State.active = True
-
-
-def resolve_dir(entry: str) -> Path | None:
-    """The local folder of a search-path entry (``pkg://a.b`` through importlib), or None."""
-    if entry.startswith("file://"):
-        return Path(entry[len("file://"):])
-    if entry.startswith("pkg://"):
-        import importlib.resources
-
-        module = entry[len("pkg://"):].strip("/").replace("/", ".")
-        try:
-            return Path(str(importlib.resources.files(module)))
-        except (ModuleNotFoundError, TypeError):
-            return None
-    return Path(entry)
 
 
 def config_dirs(user: Sequence[str] = ()) -> list[Path]:

@@ -25,3 +25,27 @@ def conf_dir() -> Path:
             f"LOOP's config folder {CORE_CONF_DIR} has no config.yaml: the installation is "
             f"incomplete (reinstall loop-core; its configs are package data)")
     return CORE_CONF_DIR
+
+
+def as_entry(path: str | Path) -> str:
+    """A search-path entry: ``pkg://...`` and ``file://...`` as they are, a plain path as
+    ``file://<absolute path>``."""
+    text = str(path)
+    if "://" in text:
+        return text
+    return f"file://{Path(text).expanduser().resolve()}"
+
+
+def resolve_dir(entry: str) -> Path | None:
+    """The local folder of a search-path entry (``pkg://a.b`` through importlib), or None."""
+    if entry.startswith("file://"):
+        return Path(entry[len("file://"):])
+    if entry.startswith("pkg://"):
+        import importlib.resources
+
+        module = entry[len("pkg://"):].strip("/").replace("/", ".")
+        try:
+            return Path(str(importlib.resources.files(module)))
+        except (ModuleNotFoundError, TypeError):
+            return None
+    return Path(entry)

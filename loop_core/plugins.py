@@ -63,13 +63,11 @@ def default_plugin_manager() -> pluggy.PluginManager:
 
 @functools.lru_cache(maxsize=1)
 def default_registry() -> Registry:
-    """The registry of the installed plugins (built once per process; Hydra's ConfigStore filled,
-    and LOOP's search path registered with Hydra: ``loop_core.config.activate``)."""
-    from loop_core.config import activate
-
-    registry = build_registry(default_plugin_manager())
-    activate()
-    return registry
+    """The registry of the installed plugins (built once per process; Hydra's ConfigStore
+    filled). A Hydra app of one's own also needs LOOP's search path registered with Hydra:
+    :func:`loop_core.config.activate` (which :func:`loop_core.config.compose` and the ``loop``
+    command call)."""
+    return build_registry(default_plugin_manager())
 
 
 def dataset_formats(pm: pluggy.PluginManager | None = None) -> dict:

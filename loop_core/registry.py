@@ -141,7 +141,7 @@ class Registry:
         :raises RegistryError: a preset whose group and name another folder already ships, or a
             detector preset named like a registered plugin (naming both and the fix).
         """
-        from loop_core.config import as_entry, resolve_dir
+        from loop_core.paths import as_entry, resolve_dir
 
         entry = as_entry(path)
         folder = resolve_dir(entry)

@@ -333,10 +333,12 @@ def test_old_style_compose_against_conf_dir_sees_the_plugins():
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
 
+    from loop_core.config import activate
     from loop_core.paths import conf_dir
     from loop_core.plugins import default_registry
 
     default_registry()
+    activate()
     with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         cfg = hydra_compose("train", ["detector=ssdlite"])
     assert cfg.detector.name == "ssd" and cfg.detector.variant.startswith("ssdlite")
