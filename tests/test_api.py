@@ -217,6 +217,37 @@ def test_an_exported_onnx_model_loads_and_predicts_as_its_runtime(trained):
     assert [p.refined for p in poses] == pred["pose_ok"].tolist()
 
 
+def test_the_readmes_onnx_recipe_prints_the_poses_that_load_gives(trained, capsys):
+    """The README's "Running the ONNX model" block, run as written on an exported model and a
+    frame: it prints each kept part's name, centre and heading, the refined poses of
+    ``loop_core.load("model.onnx")`` at its threshold."""
+    import re
+
+    pytest.importorskip("onnxruntime")
+    from loop_core.export import export_onnx
+    from loop_core.model_io import load_model
+
+    work, toy, best = trained
+    onnx = work / "readme" / "model.onnx"
+    onnx.parent.mkdir(exist_ok=True)
+    model, wrapper, meta = load_model(best)
+    export_onnx(model, meta, onnx, height=96, width=128, pose=wrapper.pose.state())
+    frame = toy.image_path(toy.scenes[-1].frames[0])
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    code = re.search(r"\*\*Running the ONNX model\*\*.*?```python\n(.*?)```", readme, re.S).group(1)
+    code = code.replace("runs/mine/model.onnx", str(onnx)).replace('"frame.jpg"', repr(str(frame)))
+    capsys.readouterr()
+    exec(compile(code, "README.md", "exec"), {})
+    printed = [line.split() for line in capsys.readouterr().out.splitlines()]
+    poses = loop_core.load(onnx).predict(frame)
+    assert poses and len(printed) == len(poses)
+    printed.sort(key=lambda words: (words[0], float(words[1])))
+    for words, pose in zip(printed, sorted(poses, key=lambda p: (p.class_name, p.obb[0]))):
+        assert words[0] == pose.class_name
+        np.testing.assert_allclose([float(w) for w in words[1:]],
+                                   [pose.obb[0], pose.obb[1], pose.heading_deg], atol=1e-3)
+
+
 def test_label_is_loop_label(tmp_path):
     from loop_core.data.formats import native
     from loop_core.data.model import ClassInfo, Dataset, Frame, Scene

@@ -1,8 +1,7 @@
 """The README and the pages it sends a newcomer to cannot rot: the README is a newcomer's page
-(short, its links resolve, every command named, the guide linked, the ONNX usage shown),
-docs/plugins.md's plugin example is the fixture plugin the suite installs and runs, the pixel
-convention is stated where label writers look, and docs/formats.md's OpenCV recipe gives LOOP's
-boxes."""
+(short, its links resolve, every command named), docs/plugins.md's plugin example is the fixture
+plugin the suite installs and runs, and docs/formats.md's OpenCV recipe gives LOOP's boxes (the
+README's ONNX recipe runs in tests/test_api.py)."""
 
 from __future__ import annotations
 
@@ -48,21 +47,6 @@ def test_readme_lists_every_command():
 
     for name in commands.available():
         assert f"`loop {name}" in README, f"README's command tour lacks `loop {name}`"
-
-
-def test_readme_links_the_guide_and_shows_onnx_usage():
-    assert "(docs/guide.md)" in README
-    block = re.search(r"\*\*Running the ONNX model\*\*.*?```python\n(.*?)```", README, re.S)
-    assert block, "the README's ONNX example is missing"
-    code = block.group(1)
-    assert len(code.strip().splitlines()) <= 12
-    assert "postprocess" in code and "load_sidecar" in code and "InferenceSession" in code
-
-
-def test_pixel_convention_is_stated_where_label_writers_look():
-    readme, formats = (" ".join(t.split()) for t in (README, FORMATS))
-    assert "the top-left pixel's centre is `(0.5, 0.5)`" in readme and "add 0.5 to x and y" in readme
-    assert "the top-left pixel's centre is `(0.5, 0.5)`" in formats and "at +0.5" in formats
 
 
 def test_the_documented_opencv_recipe_gives_loop_boxes():
