@@ -6,6 +6,8 @@
 * :mod:`loop_core.kit.testing`: test helpers (a plugin's registry entry without the other
   installed plugins, tiny detection data, a toy dataset on disk, contract checks, one-thread
   torch);
+* :mod:`loop_core.kit.plugin_tests`: the tests every bundled detector plugin passes, a class to
+  subclass in a plugin's own tests (needs pytest);
 * :mod:`loop_core.kit.torchvision`: adapters for plugins that wrap a torchvision detector (its
   background class 0 in and out);
 * :mod:`loop_core.kit.backbone_weights`: loading a local ImageNet state dict into a backbone.

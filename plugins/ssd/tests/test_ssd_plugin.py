@@ -1,35 +1,17 @@
 """The ssd plugin through the registry: both torchvision models, training, contract, weights."""
 
-import numpy as np
 import pytest
 import torch
 
-from loop_ssd.plugin import CONFIG
 from loop_core.kit.backbone_weights import BackboneWeightsError
-from loop_core.kit.testing import (check_backbone_freezes, check_detections, installed_entry,
-                               registry_entry, torch_threads)
+from loop_core.kit.plugin_tests import (TorchvisionDetectorTests, entry_fixture,  # noqa: F401
+                                        one_thread)
 from loop_core.kit.testing import rectangles as _rectangles
 
 LITE = "ssdlite320_mobilenet_v3_large"
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    with torch_threads(1):
-        yield
-
-
-@pytest.fixture(scope="module")
-def entry():
-    """The registry entry, through the hook, without importing the other installed plugins."""
-    import loop_ssd.plugin
-
-    return registry_entry(loop_ssd.plugin, "ssd")
-
-
-def test_the_entry_point_registers_it():
-    entry = installed_entry("ssd")
-    assert entry.module == "loop_ssd.plugin" and entry.distribution == "loop-ssd"
+entry = entry_fixture("loop_ssd.plugin", "ssd")
 
 
 def rectangles(n, h=96, w=128, num_classes=3, seed=0):
@@ -41,11 +23,21 @@ def lite(entry, num_classes=3, **over):
     return entry.factory(num_classes, {**entry.config, "variant": LITE, "input_size": 128, **over})
 
 
-def test_registered_with_every_option(entry):
-    assert entry.kind == "detector" and set(CONFIG) <= set(entry.config)
-    assert entry.config["pretrained"] is False and entry.config["backbone_weights"] is None
-    with pytest.raises(ValueError, match="unknown detector option"):
-        entry.factory(3, {**entry.config, "size": 3})
+class TestDetectorContract(TorchvisionDetectorTests):
+    """The tests every detector plugin passes (``loop_core.kit.plugin_tests``)."""
+
+    name, module, distribution = "ssd", "loop_ssd.plugin", "loop-ssd"
+    loss_keys = frozenset({"bbox_regression", "classification"})
+    train_steps = 12
+
+    def build(self, entry, num_classes=3, **options):
+        return lite(entry, num_classes, **options)
+
+    def samples(self, n, num_classes=3, seed=0):
+        return rectangles(n, num_classes=num_classes, seed=seed)
+
+
+def test_an_unknown_variant_is_refused(entry):
     with pytest.raises(ValueError, match="choose one of"):
         entry.factory(3, {**entry.config, "variant": "ssd512"})
 
@@ -59,24 +51,6 @@ def test_ssd300_vgg16_builds_and_predicts(entry):
     assert out[0]["boxes"].shape[1] == 4
     with pytest.raises(ValueError, match="300 px"):
         entry.factory(4, {**entry.config, "input_size": 320})
-
-
-def test_ssdlite_training_steps_lower_the_loss(entry):
-    torch.manual_seed(0)
-    model = lite(entry).train()
-    images, targets = rectangles(2)
-    opt = torch.optim.SGD(model.parameters(), lr=0.02, momentum=0.9)
-    totals = []
-    for _ in range(12):
-        losses = model(images, targets)
-        assert set(losses) == {"bbox_regression", "classification"}
-        total = sum(losses.values())
-        assert torch.isfinite(total)
-        opt.zero_grad()
-        total.backward()
-        opt.step()
-        totals.append(total.item())
-    assert np.mean(totals[-3:]) < 0.7 * np.mean(totals[:3])
 
 
 def test_ssdlite_trains_on_a_batch_of_one(entry):
@@ -98,37 +72,6 @@ def test_ssdlite_trains_on_a_batch_of_one(entry):
     assert all(m.training for m in model.modules())
     model(*rectangles(2))  # a batch of two still updates the statistics
     assert not all(torch.equal(m.running_mean, b) for m, b in zip(norms, before))
-
-
-def test_eval_output_follows_the_contract(entry):
-    torch.manual_seed(0)
-    model = lite(entry, num_classes=4, score_threshold=0.0, max_detections=9).eval()
-    images = [torch.rand(3, 96, 128), torch.rand(3, 150, 70)]
-    with torch.no_grad():
-        out = model(images)
-    check_detections(out, images, num_classes=4, max_detections=9, require_detections=True)
-
-
-def test_labels_are_shifted_past_the_background(entry):
-    model = lite(entry, num_classes=2).train()
-    seen = {}
-    inner = model.model.forward
-
-    def spy(images, targets=None):
-        seen["labels"] = [t["labels"].tolist() for t in targets]
-        return inner(images, targets)
-
-    model.model.forward = spy
-    images, targets = rectangles(2, num_classes=2, seed=4)
-    model(images, targets)
-    assert seen["labels"] == [[v + 1 for v in t["labels"].tolist()] for t in targets]
-    with pytest.raises(ValueError, match="0..1"):
-        model(images, [{"boxes": t["boxes"], "labels": t["labels"] + 2} for t in targets])
-
-
-def test_frozen_backbone_does_not_move(entry):
-    torch.manual_seed(0)
-    check_backbone_freezes(lite(entry).train(), *rectangles(2))
 
 
 def test_vgg16_backbone_weights_load_in_order(entry, tmp_path):

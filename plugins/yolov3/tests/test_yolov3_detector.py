@@ -5,33 +5,15 @@ import pytest
 import torch
 
 from loop_yolov3.model import GroupedLogits
-from loop_yolov3.plugin import CONFIG
 from loop_core.kit.backbone_weights import BackboneWeightsError
-from loop_core.kit.testing import (check_backbone_freezes, check_detections, installed_entry,
-                               registry_entry, torch_threads)
+from loop_core.kit.plugin_tests import DetectorPluginTests, entry_fixture, one_thread  # noqa: F401
 from loop_core.kit.testing import rectangles as _rectangles
 
 TINY = {"variant": "tiny", "width_multiple": 0.25, "strides": [8, 16], "input_size": 64,
         "class_head": "shared"}
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    with torch_threads(1):
-        yield
-
-
-@pytest.fixture(scope="module")
-def entry():
-    """The registry entry, through the hook, without importing the other installed plugins."""
-    import loop_yolov3.plugin
-
-    return registry_entry(loop_yolov3.plugin, "yolov3")
-
-
-def test_the_entry_point_registers_it():
-    entry = installed_entry("yolov3")
-    assert entry.module == "loop_yolov3.plugin" and entry.distribution == "loop-yolov3"
+entry = entry_fixture("loop_yolov3.plugin", "yolov3")
 
 
 def rectangles(n, h=48, w=64, num_classes=3, seed=0):
@@ -47,11 +29,23 @@ def prepared(entry, num_classes=3, **over):
     return model
 
 
-def test_registered_with_every_option(entry):
-    assert entry.kind == "detector"
-    assert set(CONFIG) <= set(entry.config)
-    assert entry.config["pretrained"] is False and entry.config["backbone_weights"] is None
-    assert entry.config["anchors"] is None
+class TestDetectorContract(DetectorPluginTests):
+    """The tests every detector plugin passes (``loop_core.kit.plugin_tests``)."""
+
+    name, module, distribution = "yolov3", "loop_yolov3.plugin", "loop-yolov3"
+    loss_keys = frozenset({"loss_box", "loss_obj", "loss_cls"})
+    train_steps, train_images, optimizer, lr, loss_drop = 20, 4, "adam", 3e-3, 0.5
+    eval_sizes = ((48, 64), (100, 40))
+
+    def build(self, entry, num_classes=3, **options):
+        return prepared(entry, num_classes, **options)
+
+    def samples(self, n, num_classes=3, seed=0):
+        return rectangles(n, num_classes=num_classes, seed=seed)
+
+
+def test_anchors_are_fitted_unless_given(entry):
+    assert entry.config["anchors"] is None  # k-means on the training boxes (prepare)
 
 
 def test_unknown_option_is_an_error(entry):
@@ -66,34 +60,6 @@ def test_full_darknet53_builds_with_its_three_scales(entry):
     assert model.strides == (8, 16, 32) and model.anchors.shape == (9, 2)
     with pytest.raises(RuntimeError, match="prepare"):
         model.eval()([torch.rand(3, 64, 64)])
-
-
-def test_training_steps_lower_the_loss(entry):
-    torch.manual_seed(0)
-    model = prepared(entry)
-    images, targets = rectangles(4)
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    model.train()
-    totals = []
-    for _ in range(20):
-        losses = model(images, targets)
-        assert set(losses) == {"loss_box", "loss_obj", "loss_cls"}
-        total = sum(losses.values())
-        assert torch.isfinite(total)
-        opt.zero_grad()
-        total.backward()
-        opt.step()
-        totals.append(total.item())
-    assert np.mean(totals[-3:]) < 0.5 * np.mean(totals[:3])
-
-
-def test_eval_output_follows_the_contract(entry):
-    torch.manual_seed(0)
-    model = prepared(entry, num_classes=5, score_threshold=0.0, max_detections=7).eval()
-    images = [torch.rand(3, 48, 64), torch.rand(3, 100, 40)]  # different sizes, one batch
-    with torch.no_grad():
-        out = model(images)
-    check_detections(out, images, num_classes=5, max_detections=7, require_detections=True)
 
 
 def test_boxes_come_back_in_input_pixels(entry):
@@ -143,11 +109,6 @@ def test_prepare_without_image_size_fits_at_the_first_batch(entry):
     images, targets = rectangles(2)  # 48 x 64 frames
     waiting.train()(images, targets)
     np.testing.assert_allclose(waiting.anchors.numpy(), expected, rtol=1e-6)
-
-
-def test_frozen_backbone_does_not_move(entry):
-    torch.manual_seed(0)
-    check_backbone_freezes(prepared(entry).train(), *rectangles(4))
 
 
 def test_backbone_weights_load_and_mismatch(entry, tmp_path):
