@@ -230,6 +230,11 @@ def split_frames(dataset: Dataset, val_fraction: float, val_max_frames: int):
     return train, val
 
 
+def scene_count(items) -> int:
+    """The number of scenes that frames ``items`` (``(scene_index, frame_index)``) come from."""
+    return len({si for si, _ in items})
+
+
 #: instances of a copy-paste donor frame must be at least this visible (whole parts)
 DONOR_VISIBILITY = 0.95
 
@@ -586,11 +591,11 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
     # what a weak model's warning needs to advise (loop_core.model_health)
     meta["schedule"] = {"epochs": cfg.epochs, "train_frames": len(train_items),
                         "val_frames": len(val_items)}
-    aug = (augment_config(cfg.augment, len({si for si, _ in train_items}))
-           if cfg.augment is not None else None)
-    if rank == 0 and aug is not None and (cfg.augment or {}).get("background_prob") == "auto":
+    scenes = scene_count(train_items)
+    aug = augment_config(cfg.augment, scenes) if cfg.augment is not None else None
+    if rank == 0 and aug is not None and cfg.augment.get("background_prob") == "auto":
         log(f"train.augment.background_prob auto: {aug.background_prob} (training frames of "
-            f"{len({si for si, _ in train_items})} scene(s))")
+            f"{scenes} scene(s))")
     samples = DetectionSamples(dataset, train_items, wrapper, aug, seed, cfg.visibility_threshold)
     loader, workers, pinned = make_loader(samples, cfg, seed, device, rank, world)
     meta["trained_on"] = {**devices.info(device), "amp": amp, "processes": world,
@@ -999,11 +1004,10 @@ def threshold_on_other_tables(out_dir: str | Path, dataset: Dataset, cfg: TrainC
     from loop_core.other_tables import moved_views, scored_views
 
     best = Path(out_dir) / CHECKPOINT_BEST
-    _, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
+    train_items, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
     if not best.is_file() or not val_items:
         return None
-    train_items, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
-    augment = augment_config(cfg.augment, len({si for si, _ in train_items}))
+    augment = augment_config(cfg.augment, scene_count(train_items))
     views = moved_views(dataset, val_items, augment, read_image, seed)
     if not views:
         return None

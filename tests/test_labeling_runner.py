@@ -21,6 +21,7 @@ cv2 = pytest.importorskip("cv2")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from kills import killed_at  # noqa: E402
 from labelled_videos import CLASSES, first_labels, video_folders  # noqa: E402
 from procs import children, kill_all, wait_gone  # noqa: E402
 
@@ -278,34 +279,9 @@ def cheap_plots(monkeypatch):
                         lambda records, path, title="": loop_io.atomic_write_text(path, title))
 
 
-class _Killed(BaseException):
-    """A kill: not an Exception, so the runner's per-video error handler does not catch it."""
-
-
 def _label(videos, first, out, **kw):
     return runner.label_all(videos, first, out, workers=1, progress=False, preview_every=0,
                             options=OPTIONS, **kw)
-
-
-def _killed_at(monkeypatch, n: int, call) -> bool:
-    """Run ``call`` with the n-th atomic rename raising :class:`_Killed`; True if it was."""
-    real = loop_io._commit
-    count = {"n": 0}
-
-    def commit(tmp, path):
-        count["n"] += 1
-        if count["n"] == n:
-            raise _Killed()
-        real(tmp, path)
-
-    monkeypatch.setattr(loop_io, "_commit", commit)
-    try:
-        call()
-        return False
-    except _Killed:
-        return True
-    finally:
-        monkeypatch.setattr(loop_io, "_commit", real)
 
 
 def _readable(out: Path) -> list[str]:
@@ -339,7 +315,7 @@ def test_a_kill_at_every_write_leaves_a_readable_dataset_that_resumes(tmp_path, 
     while True:
         n += 1
         out = tmp_path / f"kill_{n}"
-        if not _killed_at(monkeypatch, n, lambda: _label(videos, first, out)):
+        if not killed_at(monkeypatch, n, lambda: _label(videos, first, out)):
             break
         listed = _readable(out)
         assert set(listed) <= set(names)
@@ -359,7 +335,7 @@ def test_a_killed_forced_relabel_never_lists_a_half_written_scene(tmp_path, smal
         n += 1
         out = tmp_path / f"force_{n}"
         _label(videos, first, out)
-        if not _killed_at(monkeypatch, n, lambda: _label(videos, first, out, force=True)):
+        if not killed_at(monkeypatch, n, lambda: _label(videos, first, out, force=True)):
             break
         _readable(out)  # raises if dataset.yaml lists a scene whose folder is gone or partial
         _label(videos, first, out)

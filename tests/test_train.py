@@ -18,9 +18,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
 from fcos_tiny import fcos_tiny_setup, register_fcos_tiny  # noqa: E402
+from kills import killed_at  # noqa: E402
 from scored import one_image_result  # noqa: E402
 
-from loop_core import io as loop_io  # noqa: E402
 from loop_core.data.errors import FormatError  # noqa: E402
 from loop_core.data.formats.native import read_dataset  # noqa: E402
 from loop_core.errors import CheckpointError, ConfigError  # noqa: E402
@@ -407,33 +407,13 @@ def test_temporaries_of_a_kill_9_are_removed_by_the_resume(training_toy, tmp_pat
     assert not any(p.exists() for p in stale) and keep.exists()
 
 
-class _Killed(BaseException):
-    """A kill: not an Exception, so no handler of LOOP's swallows it."""
-
-
 def test_a_kill_at_every_checkpoint_write_resumes(training_toy, tmp_path, monkeypatch):
     _, clean = _train(training_toy, tmp_path / "clean", epochs=2)
-    real = loop_io._commit
     n = 0
     while True:
         n += 1
         out = tmp_path / f"kill_{n}"
-        calls = {"n": 0}
-
-        def commit(tmp, path, calls=calls, limit=n):
-            calls["n"] += 1
-            if calls["n"] == limit:
-                raise _Killed()
-            real(tmp, path)
-
-        monkeypatch.setattr(loop_io, "_commit", commit)
-        try:
-            _train(training_toy, out, epochs=2)
-            killed = False
-        except _Killed:
-            killed = True
-        monkeypatch.setattr(loop_io, "_commit", real)
-        if not killed:
+        if not killed_at(monkeypatch, n, lambda: _train(training_toy, out, epochs=2)):
             break  # n is past the last write of a whole run
         for name in ("last.ckpt", "best.ckpt"):  # whatever is on disk is whole
             if (out / name).exists():
