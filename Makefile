@@ -8,7 +8,7 @@ PIP := $(PY) -m pip --disable-pip-version-check
 PLUGINS := plugins/yolov3 plugins/ssd plugins/fasterrcnn baselines/features baselines/sift baselines/bold
 PYTEST_ARGS ?=
 
-.PHONY: install demo test test-slow bench ultralytics-venv wheels clean-venv
+.PHONY: install demo test test-slow pretrained-weights bench ultralytics-venv wheels clean-venv
 
 install: $(VENV)/.loop-installed
 
@@ -38,6 +38,11 @@ test: install
 # Slow end-to-end tests only; exit 5 (nothing collected) is not a failure here.
 test-slow: install
 	$(PY) -m pytest -m slow $(PYTEST_ARGS) || [ $$? -eq 5 ]
+
+# Rebuild yolov3_tiny's shipped starting point (plugins/yolov3/loop_yolov3/weights/): the
+# pretraining corpus, the training on it, the export. Resumable: run it again to go on.
+pretrained-weights: install
+	$(PY) -m bench.pretrain $(PRETRAIN_ARGS)
 
 bench: install
 	$(PY) -m bench $(BENCH_ARGS)

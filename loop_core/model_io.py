@@ -157,7 +157,10 @@ def load_model(checkpoint: str | Path, wrapper_overrides=None, device=None):
                                   f"`loop train` writes; train the model again, or use another "
                                   f"checkpoint")
     wrapper.attach_pose(pose)
-    model = build_detector(meta["detector"], codec)
+    # the starting weights a detector was trained from (``init_weights``) are replaced by the
+    # checkpoint's: not read again (the file may be gone)
+    model = build_detector({k: v for k, v in meta["detector"].items() if k != "init_weights"},
+                           codec)
     model.load_state_dict(ckpt["model"])
     model.to(devices.resolve(device))
     model.eval()

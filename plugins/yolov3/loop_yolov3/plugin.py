@@ -16,6 +16,7 @@ CONFIG = {
     "input_size": 416,            # long side of the network input (multiple of 32)
     "pretrained": False,          # mobilenet_v2 only: torchvision's ImageNet weights (downloads)
     "backbone_weights": None,     # PATH of a local state dict for the backbone
+    "init_weights": None,         # synthetic (the shipped pretraining, loop_yolov3/init_weights.py) | PATH | null
     "score_threshold": 0.01,
     "nms_iou": 0.45,
     "max_detections": 100,
@@ -37,8 +38,13 @@ def build_yolov3(num_classes: int, cfg=None):
 
     opts = plugin_options(cfg, CONFIG, "yolov3")
     path = opts.pop("backbone_weights")
+    init = opts.pop("init_weights")
     model = YOLOv3Detector(num_classes, **opts)
     model.backbone_is_pretrained = bool(opts["pretrained"] or path)
+    if init:
+        from loop_yolov3.init_weights import SYNTHETIC, load, synthetic_path
+
+        load(model, synthetic_path(opts["variant"]) if init == SYNTHETIC else init)
     if path:
         if opts["backbone"] == "mobilenet_v2":
             load_backbone_weights(model.backbone.features, path, "mobilenet_v2 features")

@@ -4,7 +4,10 @@
 # would make a per-anchor head ~3x wider). Anchors: k-means on the training AABBs at fit time.
 # 416 rather than 320: in 6-minute demo runs it scored 0.865 / 0.614 mAP on the held-out
 # Simple / Hard scenes against 0.807 / 0.538 at 320 (docs/detectors.md).
-# The backbone starts from random weights: train it with train.freeze_backbone_epochs=0.
+# It starts from the shipped pretraining on LOOP's corpus of procedural parts on every table kind
+# (init_weights: synthetic, loop_yolov3/init_weights.py; rebuilt by `make pretrained-weights`):
+# the backbone, the neck and the box/objectness rows; the class rows start fresh, nothing is
+# frozen. init_weights=null starts from random weights.
 defaults:
   - yolov3
   - _self_
@@ -14,4 +17,5 @@ width_multiple: 0.5
 strides: [8, 16]
 input_size: 416
 class_head: shared
+init_weights: synthetic
 class_groups: loop   # logits shared by a part's bins and by a bin's parts: faster early epochs
