@@ -1,5 +1,5 @@
 """Rebuild ``loop_yolov3``'s shipped starting point, ``weights/yolov3_tiny_synthetic.pt``:
-``yolov3_tiny`` trained on LOOP's pretraining corpus (:mod:`loop_core.synth.pretrain_corpus`:
+``yolov3_tiny`` trained on LOOP's pretraining corpus (:mod:`loop_core.pretraining`:
 procedural parts of eight families on every table kind, under a room's light), then its
 class-free tensors exported (:mod:`loop_yolov3.init_weights`).
 
@@ -51,7 +51,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     from loop_core.errors import UserError
-    from loop_core.synth.pretrain_corpus import write_corpus
+    from loop_core.pretraining import write_corpus
     import loop_core
     from loop_yolov3.init_weights import export
 

@@ -1,10 +1,10 @@
-"""The pretraining corpus (loop_core.synth.random_parts, loop_core.synth.pretrain_corpus): exact
+"""The pretraining corpus (loop_core.synth.random_parts, loop_core.pretraining): exact
 boxes, a head/tail cue in every family, frames that depend on (seed, index) only, a resumable write."""
 
 import numpy as np
 import pytest
 
-from loop_core.synth.pretrain_corpus import classes, corpus_frame, write_corpus
+from loop_core.pretraining import classes, corpus_frame, write_corpus
 from loop_core.synth.random_parts import FAMILIES, random_sprite
 
 

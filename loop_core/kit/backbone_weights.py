@@ -22,11 +22,14 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from loop_core.errors import UserError
+
 HEAD_PREFIXES = ("classifier.", "fc.")
 
 
-class BackboneWeightsError(ValueError):
-    """A ``backbone_weights`` file that does not fit the backbone it is loaded into."""
+class BackboneWeightsError(UserError, ValueError):
+    """A ``backbone_weights`` file that does not fit the backbone it is loaded into (one line
+    from ``loop train``, no traceback)."""
 
 
 def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:

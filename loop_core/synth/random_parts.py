@@ -7,7 +7,7 @@ the box ``(cx, cy, w, h, theta)`` of the placed sprite is the exact oriented box
 head's size and kind) and a random surface: a plain, metallic or coloured body, a cylinder's
 shading across it, a print cut from a packaged photograph, printed text, grain.
 
-The corpus (:mod:`loop_core.synth.pretrain_corpus`) pastes them onto every table kind the
+The corpus (:mod:`loop_core.pretraining`) pastes them onto every table kind the
 augmentation knows; the detector pretrained on it is a starting point for a user's own parts
 (``detector.init_weights``), not a model of them, so the families are made to be many things,
 not any real tool.

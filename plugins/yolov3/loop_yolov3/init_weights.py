@@ -3,7 +3,7 @@
 ``init_weights: synthetic`` (the ``yolov3_tiny`` preset's default) starts the detector from the
 weights shipped in this package, ``weights/yolov3_<variant>_synthetic.pt``: a ``yolov3_tiny``
 trained on LOOP's pretraining corpus of procedural parts on every table kind
-(:mod:`loop_core.synth.pretrain_corpus`, rebuilt by ``make pretrained-weights``). A PATH starts it
+(:mod:`loop_core.pretraining`, rebuilt by ``make pretrained-weights``). A PATH starts it
 from any file :func:`export` wrote. The file holds the backbone, the neck and the prediction
 convs' box and objectness rows: what does not depend on the user's classes. The class rows start
 fresh (the user's parts are not the corpus's), and nothing is frozen.
@@ -19,6 +19,8 @@ from pathlib import Path
 
 import torch
 
+from loop_core.errors import UserError
+
 log = logging.getLogger(__name__)
 
 FORMAT = "loop-yolov3-init/1"
@@ -26,8 +28,9 @@ SYNTHETIC = "synthetic"
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 
-class InitWeightsError(ValueError):
-    """An ``init_weights`` file that is missing, unreadable or does not fit the detector."""
+class InitWeightsError(UserError, ValueError):
+    """An ``init_weights`` file that is missing, unreadable or does not fit the detector (one
+    line from ``loop train``, no traceback)."""
 
 
 def synthetic_path(variant: str) -> Path:

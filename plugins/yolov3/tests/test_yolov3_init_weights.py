@@ -106,3 +106,15 @@ def test_the_shipped_pretraining_loads_and_trains(entry, shipped, one_thread):  
         opt.step()
         losses.append(float(loss))
     assert np.isfinite(losses).all() and losses[-1] < 0.6 * losses[0]
+
+
+def test_loop_train_says_in_one_line_when_init_weights_are_missing(tmp_path, capsys):
+    from loop_core.cli import main
+    from loop_core.kit.testing import make_toy_dataset
+
+    make_toy_dataset(tmp_path / "toy", layout="pair")
+    code = main(["train", f"dataset.root={tmp_path / 'toy'}", f"out={tmp_path / 'run'}",
+                 "train=smoke", f"detector.init_weights={tmp_path / 'gone.pt'}", "progress=false"])
+    err = capsys.readouterr().err
+    assert code == 2 and "init_weights=" in err and "no such file" in err
+    assert "Traceback" not in err

@@ -104,7 +104,7 @@ def write_corpus(root: str | Path, frames: int = 3000, seed: int = 0, scene_size
                 tmp.replace(cache)
             made.append(Frame(rel, size[0], size[1], obb, cls))
             bar.update(1)
-        scenes.append(Scene(name, made, {"split": "train", "source": "loop_core.synth.pretrain_corpus",
+        scenes.append(Scene(name, made, {"split": "train", "source": "loop_core.pretraining",
                                          "seed": int(seed)}))
     bar.close()
     return write(Dataset(classes(), scenes, root, "loop_pretrain"), root, copy_images=False)
