@@ -18,7 +18,7 @@ def toy(request, tmp_path):
     ``random`` layout (loop_core.kit.testing: glue, clip and nut, every symmetry), 2 scenes
     (``toy_00`` train, ``toy_01`` simple) of 3 frames of 64x48 px, 3 parts a frame, under
     ``tmp_path / "src"``. A test module changes the arguments with ``TOY = {...}``
-    (tests/test_torch_dataset.py: 40x30 px)."""
+    (tests/data/test_torch_dataset.py: 40x30 px)."""
     from loop_core.kit.testing import make_toy_dataset
 
     return make_toy_dataset(tmp_path / "src", **getattr(request.module, "TOY", {}))
@@ -59,7 +59,7 @@ def _free_port() -> int:
 @pytest.fixture
 def live_server():
     """A real uvicorn server on loopback in a thread: ``start(app) -> base url``
-    (tests/test_cell_service.py, tests/test_cell_page.py)."""
+    (tests/cell/test_service.py, tests/cell/test_page.py)."""
     import threading
     import time
 

@@ -1,5 +1,5 @@
 """A kill at a chosen write, for the tests that a killed run leaves whole files and resumes
-(tests/test_train.py, tests/test_labeling_runner.py)."""
+(tests/test_train.py, tests/labeling/test_runner.py)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Small labelled videos for the tests of `loop label` (tests/test_labeling_runner.py,
+"""Small labelled videos for the tests of `loop label` (tests/labeling/test_runner.py,
 tests/test_io.py): a clip's frames as an image folder per video, and its frame 0's labels as the
 first labels of each."""
 

@@ -1,5 +1,5 @@
 """Processes seen through Linux's ``/proc``, for the tests that kill a parent and look for its
-children (tests/test_distributed.py, tests/test_labeling_runner.py)."""
+children (tests/test_train_distributed.py, tests/labeling/test_runner.py)."""
 
 from __future__ import annotations
 

@@ -17,9 +17,9 @@ cv2 = pytest.importorskip("cv2")
 
 import loop_core  # noqa: E402
 from loop_core.errors import UserError  # noqa: E402
+from tests import ROOT  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-#: what makes the training last seconds (tests/test_guide.py's SPEED), and a model that keeps
+#: what makes the training last seconds (tests/docs/test_guide.py's SPEED), and a model that keeps
 #: every score (a 2-epoch model scores 1e-4) but few detections (the pose stage's cost), and
 #: keeps those the pose stage fails to fit (lowered, unrefined: both kinds in the output)
 FAST = ["train=smoke", "train.batch_size=4", "detector.input_size=128"]
@@ -233,7 +233,7 @@ def test_the_readmes_onnx_recipe_prints_the_poses_that_load_gives(trained, capsy
     model, wrapper, meta = load_model(best)
     export_onnx(model, meta, onnx, height=96, width=128, pose=wrapper.pose.state())
     frame = toy.image_path(toy.scenes[-1].frames[0])
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    readme = (ROOT / "README.md").read_text()
     code = re.search(r"\*\*Running the ONNX model\*\*.*?```python\n(.*?)```", readme, re.S).group(1)
     code = code.replace("runs/mine/model.onnx", str(onnx)).replace('"frame.jpg"', repr(str(frame)))
     capsys.readouterr()

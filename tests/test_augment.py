@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tests import FIXTURE_PLUGIN
 
-from fcos_tiny import fcos_tiny_setup, register_fcos_tiny  # noqa: E402
+sys.path.insert(0, str(FIXTURE_PLUGIN))
+
 from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
+from tests.fcos_tiny import fcos_tiny_setup, register_fcos_tiny  # noqa: E402
 
 from loop_core.augment import (AugmentConfig, augment, paste_instances, photometric,  # noqa: E402
                                random_similarity, visible_fraction, warp_sample)

@@ -7,17 +7,17 @@ file on a GPU machine) and skip cleanly elsewhere; the rest run on the CPU every
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tests import FIXTURE_PLUGIN
+
+sys.path.insert(0, str(FIXTURE_PLUGIN))
 
 from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
-from fcos_tiny import fcos_tiny_setup, register_fcos_tiny  # noqa: E402
+from tests.fcos_tiny import fcos_tiny_setup, register_fcos_tiny  # noqa: E402
 
 from loop_core import device as devices  # noqa: E402
 from loop_core.augment import AugmentConfig  # noqa: E402

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from scored import one_image_result
+from tests.scored import one_image_result
 
 from loop_core.evaluation import (
     PR_THRESHOLDS,

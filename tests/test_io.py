@@ -19,9 +19,9 @@ from loop_core import io as loop_io
 from loop_core.errors import RecordError, UserError
 from loop_core.io import read_record
 from loop_core.kit.testing import make_toy_dataset
+from tests import FIXTURE_PLUGIN, ROOT
 
-TESTS = Path(__file__).resolve().parent
-sys.path[:0] = [str(TESTS), str(TESTS / "fixture_plugin")]
+sys.path.insert(0, str(FIXTURE_PLUGIN))
 NAME = "fcos_tiny_io"
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="resource.RLIMIT_FSIZE (POSIX)")
@@ -31,7 +31,7 @@ def _limited(script: str, limit: int, cwd: Path) -> subprocess.CompletedProcess:
     """``script`` in a fresh Python whose files may grow to ``limit`` bytes (``ulimit -f``:
     a write beyond fails with ``EFBIG``, Python ignores ``SIGXFSZ``)."""
     head = ("import resource, sys\n"
-            f"sys.path[:0] = [{str(TESTS)!r}, {str(TESTS / 'fixture_plugin')!r}]\n"
+            f"sys.path[:0] = [{str(ROOT)!r}, {str(FIXTURE_PLUGIN)!r}]\n"
             f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit}))\n")
     return subprocess.run([sys.executable, "-c", head + script], capture_output=True, text=True,
                           timeout=600, cwd=cwd)
@@ -97,7 +97,7 @@ def test_loop_train_on_a_full_disk_is_one_line(tmp_path):
 def test_loop_predict_on_a_full_disk_is_one_line(tmp_path):
     import torch
     from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny
-    from fcos_tiny import fcos_tiny_setup, register_fcos_tiny
+    from tests.fcos_tiny import fcos_tiny_setup, register_fcos_tiny
 
     from loop_core.io import atomic_save_torch
 
@@ -109,7 +109,7 @@ def test_loop_predict_on_a_full_disk_is_one_line(tmp_path):
     atomic_save_torch({"meta": meta, "model": build_fcos_tiny(codec.num_expanded, CONFIG)
                        .state_dict()}, ckpt)
     out = tmp_path / "pred"
-    run = _limited(f"from fcos_tiny import register_fcos_tiny\nregister_fcos_tiny({NAME!r})\n"
+    run = _limited(f"from tests.fcos_tiny import register_fcos_tiny\nregister_fcos_tiny({NAME!r})\n"
                    + _main("predict", f"checkpoint={ckpt}", f"images={toy.image_path(toy.scenes[0].frames[0]).parent}",
                            f"out={out}", f"runs_dir={tmp_path / 'runs'}", *QUIET),
                    1500, tmp_path)
@@ -119,7 +119,7 @@ def test_loop_predict_on_a_full_disk_is_one_line(tmp_path):
 
 def test_loop_label_on_a_full_disk_is_one_line(tmp_path):
     """The labelling pool's worker stops the run on it (not a failed video among others)."""
-    from labelled_videos import first_labels, video_folders
+    from tests.labelled_videos import first_labels, video_folders
 
     from loop_core.labeling.synthetic import CameraPath, photo_table, warped_video
 

@@ -4,16 +4,16 @@ say about it (on a real model trained for one epoch of two steps)."""
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tests import FIXTURE_PLUGIN
+
+sys.path.insert(0, str(FIXTURE_PLUGIN))
 
 from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
-from fcos_tiny import fcos_tiny_setup, register_fcos_tiny  # noqa: E402
+from tests.fcos_tiny import fcos_tiny_setup, register_fcos_tiny  # noqa: E402
 
 from loop_core.model_health import LOW_THRESHOLD, WEAK_FSCORE, problems, warning  # noqa: E402
 

@@ -15,11 +15,12 @@ from pathlib import Path
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tests import FIXTURE_PLUGIN
 
-from fcos_tiny import fcos_tiny_setup, register_fcos_tiny  # noqa: E402
+sys.path.insert(0, str(FIXTURE_PLUGIN))
+
 from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
+from tests.fcos_tiny import fcos_tiny_setup, register_fcos_tiny  # noqa: E402
 
 from loop_core.errors import CheckpointError, ConfigError  # noqa: E402
 from loop_core.model_io import load_model, read_checkpoint  # noqa: E402

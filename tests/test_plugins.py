@@ -19,9 +19,8 @@ from loop_core.config import compose, search_path
 from loop_core.hookspecs import hookimpl
 from loop_core.plugins import build_registry, dataset_formats, make_plugin_manager
 from loop_core.registry import HOW_TO_INSTALL, Registry, RegistryError
+from tests import FIXTURE_PLUGIN, TESTS
 
-TESTS = Path(__file__).resolve().parent
-FIXTURE_PLUGIN = TESTS / "fixture_plugin"
 VENV_BIN = Path(sys.executable).parent
 LOOP = VENV_BIN / "loop"
 

@@ -1,5 +1,5 @@
 """loop_core.processes: one writer per output folder (issue 38, item 6; the parent watch of item 2
-is tested end to end in test_distributed.py and test_labeling_runner.py)."""
+is tested end to end in tests/test_train_distributed.py and tests/labeling/test_runner.py)."""
 
 from __future__ import annotations
 

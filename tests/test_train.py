@@ -13,13 +13,14 @@ import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tests import FIXTURE_PLUGIN
+
+sys.path.insert(0, str(FIXTURE_PLUGIN))
 
 from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny  # noqa: E402
-from fcos_tiny import fcos_tiny_setup, register_fcos_tiny  # noqa: E402
-from kills import killed_at  # noqa: E402
-from scored import one_image_result  # noqa: E402
+from tests.fcos_tiny import fcos_tiny_setup, register_fcos_tiny  # noqa: E402
+from tests.kills import killed_at  # noqa: E402
+from tests.scored import one_image_result  # noqa: E402
 
 from loop_core.data.errors import FormatError  # noqa: E402
 from loop_core.data.formats.native import read_dataset  # noqa: E402

@@ -166,7 +166,7 @@ def image_line(name: str, cls, keep, names: list[str]) -> str:
 def refine_only_output(predictor, threshold: float) -> None:
     """Let the model's pose stage refine only the detections that can be output: its
     ``min_score`` raised to ``threshold``. The poses written are the same (the stage never
-    raises a score, and its suppression removes only lower-scoring detections: tests/test_pose.py);
+    raises a score, and its suppression removes only lower-scoring detections: tests/pose/test_pose.py);
     detections under the threshold go unrefined, so a few that the stage would have dropped are
     counted in the summary's detections under the threshold."""
     from dataclasses import replace

@@ -17,7 +17,7 @@ The detector finds a part and gives a coarse pose (its AABB, an angle bin, the c
    one stack of patches per level), and a start that correlates :data:`LOSING` below its
    detection's best one after the coarse level is not finished (``PoseRefiner(reference=True)``:
    every start of every detection, one after the other; the same fits to rounding:
-   ``SAME_FIT`` in tests/test_pose.py);
+   ``SAME_FIT`` in tests/pose/test_pose.py);
 3. the fit is accepted when its correlation
    reaches ``min_ncc`` and beats the detector's own pose's, and it stayed near the detection
    (``max_shift``, ``max_scale``),
@@ -229,7 +229,7 @@ class PoseRefiner:
         distinct one, instead of the coarse-to-fine search, all the starts of a detection at
         once (:func:`loop_core.pose.align.align_many`, the default) and only those within
         :data:`LOSING` of the best after the coarse level: the same fits (``SAME_FIT`` in
-        tests/test_pose.py), slower; kept for the tests and the latency benchmark that compare
+        tests/pose/test_pose.py), slower; kept for the tests and the latency benchmark that compare
         the two.
     """
 

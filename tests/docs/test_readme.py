@@ -6,11 +6,11 @@ README's ONNX recipe runs in tests/test_api.py)."""
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests import ROOT
+
 README = (ROOT / "README.md").read_text()
 PLUGINS = ROOT / "docs" / "plugins.md"
 FORMATS = (ROOT / "docs" / "formats.md").read_text()

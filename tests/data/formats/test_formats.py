@@ -22,7 +22,7 @@ from loop_core.data.formats._common import load_class_file
 from loop_core.geometry import angle_difference, corners_to_obb, iou_matrix, obb_to_corners
 from loop_core.kit.testing import make_toy_dataset
 
-DATA = Path(__file__).parent / "data"
+SAMPLES = Path(__file__).resolve().parent / "samples"
 FOREIGN = ["loop_original", "dota", "yolo_obb", "cvat"]
 ALL = ["native"] + FOREIGN
 
@@ -177,7 +177,7 @@ def test_classes_argument_missing_a_class_is_an_error_at_its_line(toy, tmp_path,
 # -- CVAT: the rotation convention against hand-computed corners -----------------------------------
 
 def _cvat_fixture(tmp_path) -> Path:
-    shutil.copy(DATA / "cvat_rotated.xml", tmp_path / "annotations.xml")
+    shutil.copy(SAMPLES / "cvat_rotated.xml", tmp_path / "annotations.xml")
     for i in range(2):
         write_image(tmp_path / "images" / f"frame_{i:06d}.jpg", 80, 60)
     return tmp_path / "annotations.xml"
@@ -229,7 +229,7 @@ def test_cvat_writes_what_cvat_draws(tmp_path):
 
 
 def test_cvat_without_images(tmp_path):
-    shutil.copy(DATA / "cvat_rotated.xml", tmp_path / "annotations.xml")
+    shutil.copy(SAMPLES / "cvat_rotated.xml", tmp_path / "annotations.xml")
     with pytest.raises(FormatError, match="image 'frame_000000.jpg' is missing") as err:
         cvat.read(tmp_path)
     assert err.value.line == 27
@@ -250,7 +250,7 @@ def test_cvat_for_video_is_refused(tmp_path):
 
 def _loop_original_fixture(tmp_path) -> Path:
     root = tmp_path / "loop"
-    shutil.copytree(DATA / "loop_original", root)
+    shutil.copytree(SAMPLES / "loop_original", root)
     for i in range(3):
         write_image(root / "scan_01" / "images" / f"{i:07d}.jpg", 640, 480)
     return root
@@ -284,7 +284,7 @@ def test_loop_original_moved_absolute_paths(tmp_path):
 
 def test_dota_fixture_with_header_and_class_file(tmp_path):
     root = tmp_path / "dota"
-    shutil.copytree(DATA / "dota", root)
+    shutil.copytree(SAMPLES / "dota", root)
     write_image(root / "images" / "P0001.png", 100, 100)
     ds = dota.read(root, classes=root / "classes.txt")
     assert ds.class_names == ["plane", "small-vehicle", "ship"]
@@ -300,7 +300,7 @@ def test_dota_fixture_with_header_and_class_file(tmp_path):
 
 def test_yolo_fixture_from_ultralytics_docs(tmp_path):
     root = tmp_path / "yolo"
-    shutil.copytree(DATA / "yolo_obb", root)
+    shutil.copytree(SAMPLES / "yolo_obb", root)
     write_image(root / "images" / "train" / "img0.jpg", 200, 100)
     write_image(root / "images" / "train" / "img1.jpg", 200, 100)  # no label file: no objects
     ds = yolo_obb.read(root)

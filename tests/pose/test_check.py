@@ -5,17 +5,14 @@ travels with the checkpoint and its ONNX export."""
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tests.pose.test_pose import learnt, part_texture, render
 
-from test_pose import learnt, part_texture, render  # noqa: E402
-
-from loop_core.pose.check import TOLERANCE, parts_off, report, summary  # noqa: E402
-from loop_core.pose.stage import PoseConfig, PoseRefiner  # noqa: E402
+from loop_core.pose.check import TOLERANCE, parts_off, report, summary
+from loop_core.pose.stage import PoseConfig, PoseRefiner
 
 
 def _result(aps, m):
@@ -80,9 +77,11 @@ def test_check_pose_stage_switches_off_what_costs_ap(tmp_path, monkeypatch):
     from loop_core import train
     from loop_core.model_io import load_model, read_checkpoint
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
+    from tests import FIXTURE_PLUGIN
+
+    sys.path.insert(0, str(FIXTURE_PLUGIN))
     from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny
-    from fcos_tiny import fcos_tiny_setup, register_fcos_tiny
+    from tests.fcos_tiny import fcos_tiny_setup, register_fcos_tiny
 
     from loop_core.kit.testing import make_toy_dataset
 

@@ -8,14 +8,10 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
-import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no chromium on this machine: "
@@ -26,7 +22,7 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--window-size=800,700",
 
 
 def test_the_page_shows_the_parts_and_their_millimetres(tmp_path, live_server):
-    from test_cell_service import BrightnessModel
+    from tests.cell.test_service import BrightnessModel
 
     from loop_core.cell.calibration import Board, Calibration
     from loop_core.cell.service import PoseService, make_app

@@ -18,8 +18,8 @@ pytest.importorskip("onnxruntime")
 
 from bench.uservideo import cvat_xml  # noqa: E402  (what CVAT exports for a video task)
 from loop_core.labeling.synthetic import CameraPath, default_parts, photo_table, warped_video  # noqa: E402
+from tests import ROOT  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 GUIDE = ROOT / "docs" / "guide.md"
 NAMES = ["bracket", "lid", "washer"]
 SIZE = (320, 240)

@@ -11,8 +11,7 @@ from pathlib import Path
 import pytest
 
 from bench import harness
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests import ROOT
 
 
 def test_every_benchmark_is_discovered_with_a_description():

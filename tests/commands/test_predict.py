@@ -101,7 +101,7 @@ def test_predict_hints_when_most_scores_sit_under_the_threshold(tmp_path, compos
 
 def test_predict_refines_only_what_it_outputs(tmp_path, compose, monkeypatch, capsys):
     """The pose stage's ``min_score`` is raised to predict's threshold (the same poses written,
-    tests/test_pose.py), never lowered."""
+    tests/pose/test_pose.py), never lowered."""
     from loop_core.pose.stage import PoseConfig, PoseRefiner
 
     predictor = _FakePredictor()

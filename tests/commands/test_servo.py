@@ -81,7 +81,9 @@ def tiny_checkpoint(tmp_path):
     is not a simulator part)."""
     import torch
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
+    from tests import FIXTURE_PLUGIN
+
+    sys.path.insert(0, str(FIXTURE_PLUGIN))
     from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny
 
     from loop_core.codec import AngleCodec

@@ -6,17 +6,17 @@ model for loop_core.export.postprocess."""
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tests import FIXTURE_PLUGIN
+
+sys.path.insert(0, str(FIXTURE_PLUGIN))
 
 from loop_fcos_tiny.plugin import CONFIG  # noqa: E402
-from fcos_tiny import register_fcos_tiny  # noqa: E402
+from tests.fcos_tiny import register_fcos_tiny  # noqa: E402
 
 from loop_core.model_io import load_model  # noqa: E402
 from loop_core.train import predict_oriented, read_image, train_model  # noqa: E402

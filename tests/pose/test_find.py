@@ -8,7 +8,7 @@ from loop_core.geometry import angle_difference
 from loop_core.pose.find import find_part
 from loop_core.pose.stage import PoseConfig, PoseRefiner
 
-from test_pose import clutter, errors, plain, printed, render  # noqa: F401  (fixtures)
+from tests.pose.test_pose import clutter, errors, plain, printed, render  # noqa: F401  (fixtures)
 
 
 def _anywhere(seed):

@@ -10,7 +10,6 @@ import json
 import sys
 import threading
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -199,8 +198,9 @@ def test_no_page_without_a_source():
 
 # -- loop serve with a real model ---------------------------------------------------------------
 
-sys.path.insert(0, str(Path(__file__).resolve().parent / "fixture_plugin"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tests import FIXTURE_PLUGIN  # noqa: E402
+
+sys.path.insert(0, str(FIXTURE_PLUGIN))
 
 
 @pytest.fixture(scope="module")
@@ -209,7 +209,7 @@ def trained(training_toy, tmp_path_factory):
     import torch
 
     from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny
-    from fcos_tiny import fcos_tiny_setup, register_fcos_tiny
+    from tests.fcos_tiny import fcos_tiny_setup, register_fcos_tiny
 
     from loop_core.train import TrainConfig, fit
 

@@ -10,11 +10,9 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tests.procs import children, kill_all, wait_gone
 
-from procs import children, kill_all, wait_gone  # noqa: E402
-
-from loop_core.kit.testing import make_toy_dataset  # noqa: E402
+from loop_core.kit.testing import make_toy_dataset
 
 BIN = Path(sys.executable).parent
 

@@ -19,11 +19,9 @@ import pytest
 
 cv2 = pytest.importorskip("cv2")
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from kills import killed_at  # noqa: E402
-from labelled_videos import CLASSES, first_labels, video_folders  # noqa: E402
-from procs import children, kill_all, wait_gone  # noqa: E402
+from tests.kills import killed_at  # noqa: E402
+from tests.labelled_videos import CLASSES, first_labels, video_folders  # noqa: E402
+from tests.procs import children, kill_all, wait_gone  # noqa: E402
 
 from loop_core import io as loop_io  # noqa: E402
 from loop_core.data.errors import FormatError  # noqa: E402

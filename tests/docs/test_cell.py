@@ -6,9 +6,10 @@ from __future__ import annotations
 
 import re
 import shlex
-from pathlib import Path
 
-DOC = Path(__file__).resolve().parents[1] / "docs" / "cell.md"
+from tests import ROOT
+
+DOC = ROOT / "docs" / "cell.md"
 
 
 def blocks() -> list[tuple[str, str]]:

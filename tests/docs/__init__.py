@@ -1,0 +1,1 @@
+"""Tests of the pages that run (README.md and docs/)."""
