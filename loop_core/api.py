@@ -306,10 +306,8 @@ def overrides_list(overrides=None, **kwargs) -> list[str]:
 def _compose(command: str, overrides: Sequence[str]):
     """``(config, Hydra's choices)`` of ``loop <command> overrides``: the command line's checks
     (an unknown detector, ``+progress``, ``experiment=``) and the same composition."""
-    from omegaconf import open_dict
-
     from loop_core import cli
-    from loop_core.config import compose, split_searchpath_override
+    from loop_core.config import compose, split_searchpath_override, unlocked
     from loop_core.errors import ConfigError
 
     user_dirs, rest = split_searchpath_override(list(overrides))
@@ -319,7 +317,7 @@ def _compose(command: str, overrides: Sequence[str]):
         raise ConfigError(f"loop {command}: {error}")
     cfg = compose(command, list(overrides), return_hydra_config=True)
     choices = dict(cfg.hydra.runtime.choices)
-    with open_dict(cfg):
+    with unlocked(cfg):
         del cfg["hydra"]
     return cfg, choices
 

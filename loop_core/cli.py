@@ -62,12 +62,9 @@ def split_hydra_args(args: list[str]) -> tuple[list[str], list[str]]:
     A flag with an optional value (``--info [all|config|...]``) takes the next word only when it
     is one of its choices.
     """
-    from hydra._internal.utils import get_args_parser
+    from loop_core.config import hydra_flags
 
-    takes: dict[str, tuple] = {}  # option string -> (nargs, choices)
-    for action in get_args_parser()._actions:
-        for option in action.option_strings:
-            takes[option] = (action.nargs, action.choices)
+    takes = hydra_flags()  # option string -> (nargs, choices)
     flags, overrides = [], []
     i = 0
     while i < len(args):
@@ -92,11 +89,11 @@ def split_hydra_args(args: list[str]) -> tuple[list[str], list[str]]:
 def sweep_keys(overrides: list[str]) -> tuple[list[str], list[str]]:
     """``(swept keys, other keys)`` of the overrides; the others are left out of a multirun job's
     folder name (``hydra.job.override_dirname``)."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from loop_core.config import override_keys
 
-    parsed = OverridesParser.create().parse_overrides(overrides)
-    swept = sorted({o.key_or_group for o in parsed if o.is_sweep_override()})
-    return swept, sorted({o.key_or_group for o in parsed} - set(swept))
+    parsed = override_keys(overrides)
+    swept = sorted({key for key, sweeps in parsed if sweeps})
+    return swept, sorted({key for key, _ in parsed} - set(swept))
 
 
 def experiment_hosts(user_dirs=()) -> list[str]:
@@ -222,9 +219,7 @@ def _group_keys(name: str, groups, user_dirs=(), overrides=()) -> list[str]:
     """``group.key: value  # comment`` of the composed command's config groups (``train.epochs``,
     ``dataset.root``) with the command line's ``overrides``: their top-level keys; a nested
     block as one line with its size."""
-    from omegaconf import DictConfig, ListConfig, OmegaConf
-
-    from loop_core.config import compose
+    from loop_core.config import compose, is_dict_node, is_list_node, raw_value, to_container
 
     searchpath = [f"hydra.searchpath=[{','.join(map(str, user_dirs))}]"] if user_dirs else []
     try:
@@ -234,19 +229,18 @@ def _group_keys(name: str, groups, user_dirs=(), overrides=()) -> list[str]:
     lines = []
     for group, default, _ in groups:
         node = cfg.get(group)
-        if not isinstance(node, DictConfig) or default in ("none", "null"):
+        if not is_dict_node(node) or default in ("none", "null"):
             continue  # no option chosen: its keys are the command's own (conf/servo.yaml's servo)
         comments = _option_comments(group, default, user_dirs)
         for key in node:
             try:
                 value = node[key]
             except Exception:  # noqa: BLE001 - an interpolation that resolves only at run time
-                value = node._get_node(key)._value()
-            if isinstance(value, DictConfig):
+                value = raw_value(node, key)
+            if is_dict_node(value):
                 text = f"{group}.{key}.*  ({len(value)} options; `--cfg job` prints them)"
             else:
-                shown = (OmegaConf.to_container(value) if isinstance(value, ListConfig)
-                         else value)
+                shown = to_container(value, resolve=False) if is_list_node(value) else value
                 text = f"{group}.{key}: {'null' if shown is None else shown}"
             if key in comments:
                 text = f"{text:<40}  # {comments[key]}"
@@ -338,19 +332,16 @@ def _config_dir_flag(flags: list[str]) -> list[str]:
 
 def _job_out(cfg) -> None:
     """In a multirun job, ``cfg.out`` gets the job's own sub-folder (named by its swept keys)."""
-    from hydra.core.hydra_config import HydraConfig
-    from hydra.types import RunMode
-    from omegaconf import open_dict
+    from loop_core.config import multirun_job, unlocked
 
-    if not HydraConfig.initialized() or HydraConfig.get().mode != RunMode.MULTIRUN:
+    job = multirun_job()
+    if job is None or cfg.get("out") is None:
         return
-    if cfg.get("out") is None:
-        return
-    hc = HydraConfig.get()
-    sub = hc.job.override_dirname or f"job{hc.job.num}"
-    with open_dict(cfg):
+    dirname, num = job
+    sub = dirname or f"job{num}"
+    with unlocked(cfg):
         cfg.out = f"{cfg.out}/{sub}"
-    print(f"[multirun] job {hc.job.num}: out={cfg.out}")
+    print(f"[multirun] job {num}: out={cfg.out}")
 
 
 def run_hydra(name: str, args: list[str], flags: list[str] = (), user_dirs=()) -> int:
@@ -360,9 +351,7 @@ def run_hydra(name: str, args: list[str], flags: list[str] = (), user_dirs=()) -
     the user's folders, the checkout's ``conf/``, the core's ``pkg://loop_core.conf``, the
     plugins' folders), given to Hydra as its ``hydra.searchpath``.
     """
-    import hydra
-
-    from loop_core.config import activate, set_user_dirs
+    from loop_core.config import activate, run_main, set_user_dirs
     from loop_core.plugins import default_registry
 
     module = commands.load(name)
@@ -405,8 +394,7 @@ def run_hydra(name: str, args: list[str], flags: list[str] = (), user_dirs=()) -
     saved = sys.argv
     sys.argv = [f"loop {name}", *flags, *extra, *args]
     try:
-        hydra.main(version_base="1.3", config_path="pkg://loop_core.conf",
-                   config_name=name)(task)()
+        run_main(name, task)
     except SystemExit as exc:  # Hydra exits on composition errors (after printing them)
         return exc.code if isinstance(exc.code, int) else 1
     finally:

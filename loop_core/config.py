@@ -20,16 +20,27 @@ entry, the core's folder):
 
 A file of the same group and name found earlier wins, so a user folder overrides any shipped
 preset; a new file simply adds an option.
+
+The modules above this one reach Hydra and OmegaConf through it only: composition
+(:func:`compose`, :func:`load_option`), the ``loop`` command's Hydra app (:func:`run_main`,
+:func:`hydra_flags`, :func:`override_keys`) and what a running one chose (:func:`run_choice`,
+:func:`run_overrides`, :func:`multirun_job`), and config nodes (:func:`to_container`,
+:func:`to_node`, :func:`unlocked`, :func:`is_dict_node`, :func:`is_list_node`,
+:func:`raw_value`). The layers below it (the registry's ConfigStore, the structured-config
+checks) have :mod:`loop_core.schema`; the two are LOOP's config layer, the only modules that
+import Hydra and OmegaConf (docs/architecture.md, "Layers").
 """
 
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 from loop_core.errors import ConfigError
 from loop_core.paths import as_entry, resolve_dir  # noqa: F401  (the search path's entries)
+from loop_core.schema import to_container  # noqa: F401  (a node as plain dicts and lists)
 
 #: The core's configs (Hydra's package search path).
 CORE_CONF = "pkg://loop_core.conf"
@@ -237,3 +248,123 @@ def compose(config_name: str = "config", overrides: Sequence[str] = (),
                                  return_hydra_config=return_hydra_config)
     finally:
         set_user_dirs(())
+
+
+def load_option(group: str, name: str):
+    """The node of ``<group>/<name>.yaml`` (the first on the search path) with the options of its
+    ``defaults`` list, of the same group, merged first, as Hydra does; no interpolation
+    resolved (``load_option("dataset", "demo").synth``)."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(find(f"{group}/{name}.yaml"))
+    base = OmegaConf.create()
+    for d in cfg.get("defaults", []) or []:
+        if isinstance(d, str) and d != "_self_":
+            base = OmegaConf.merge(base, load_option(group, d))
+    return OmegaConf.merge(base, {k: v for k, v in cfg.items() if k != "defaults"})
+
+
+# -- the loop command's Hydra app ----------------------------------------------------------------
+
+def run_main(config_name: str, task: Callable[[Any], Any]) -> None:
+    """Run ``task(cfg)`` as Hydra's app (``hydra.main``) of the core's ``<config_name>.yaml``, on
+    the command line of ``sys.argv``: once, or once a job of a multirun (``-m``).
+
+    :raises SystemExit: Hydra's, on a composition error (after printing it) and after ``--help``
+        or ``--cfg``.
+    """
+    import hydra
+
+    hydra.main(version_base="1.3", config_path=CORE_CONF, config_name=config_name)(task)()
+
+
+def hydra_flags() -> dict[str, tuple]:
+    """Hydra's command-line flags (``-m``, ``--cfg``, ``--config-dir``, ...): option string ->
+    ``(nargs, choices)`` of its argparse action."""
+    from hydra._internal.utils import get_args_parser
+
+    takes: dict[str, tuple] = {}
+    for action in get_args_parser()._actions:
+        for option in action.option_strings:
+            takes[option] = (action.nargs, action.choices)
+    return takes
+
+
+def override_keys(overrides: Sequence[str]) -> list[tuple[str, bool]]:
+    """``(key or group, whether it sweeps)`` of each override, as Hydra parses it (``a=1,2``
+    sweeps ``a``)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides(list(overrides))
+    return [(o.key_or_group, o.is_sweep_override()) for o in parsed]
+
+
+def run_choice(group: str) -> str | None:
+    """The option the running Hydra app picked for a config group (``detector=yolov3_tiny`` ->
+    ``"yolov3_tiny"``); ``None`` outside one (a config made with :func:`compose`)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return HydraConfig.get().runtime.choices.get(group)
+    except (ValueError, ImportError):  # "HydraConfig was not set"
+        return None
+
+
+def run_overrides() -> list[str]:
+    """The command line's overrides of the running Hydra app (its task overrides); none outside
+    one."""
+    from hydra.core.hydra_config import HydraConfig
+
+    return list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
+
+
+def multirun_job() -> tuple[str, int] | None:
+    """``(override_dirname, job number)`` of the running Hydra job when it is a job of a multirun
+    (``-m``); ``None`` otherwise."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    if not HydraConfig.initialized() or HydraConfig.get().mode != RunMode.MULTIRUN:
+        return None
+    job = HydraConfig.get().job
+    return job.override_dirname, job.num
+
+
+# -- config nodes ----------------------------------------------------------------------------------
+
+def to_node(data):
+    """Plain dicts and lists (or a node) as an OmegaConf node, read as a composed config is
+    (``cfg.key``, ``cfg.get(key)``)."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.create(data)
+
+
+@contextmanager
+def unlocked(cfg) -> Iterator[Any]:
+    """``cfg`` (a composed config, struct mode on) open to new and deleted keys inside the
+    block (``open_dict``)."""
+    from omegaconf import open_dict
+
+    with open_dict(cfg):
+        yield cfg
+
+
+def is_dict_node(value) -> bool:
+    """Whether ``value`` is a mapping node of a config (``DictConfig``)."""
+    from omegaconf import DictConfig
+
+    return isinstance(value, DictConfig)
+
+
+def is_list_node(value) -> bool:
+    """Whether ``value`` is a list node of a config (``ListConfig``)."""
+    from omegaconf import ListConfig
+
+    return isinstance(value, ListConfig)
+
+
+def raw_value(node, key):
+    """``node[key]`` as written, its interpolation not resolved (``${oc.env:HOME}``): for a value
+    that resolves only in a running app."""
+    return node._get_node(key)._value()

@@ -61,9 +61,9 @@ def config_dict(config: Any, resolve: bool = False) -> dict:
     if isinstance(config, dict):
         return dict(config)
     try:  # an OmegaConf node
-        from omegaconf import OmegaConf
+        from loop_core.schema import to_container
 
-        return OmegaConf.to_container(config, resolve=resolve)  # type: ignore[return-value]
+        return to_container(config, resolve=resolve)  # type: ignore[return-value]
     except Exception as exc:  # pragma: no cover - defensive
         raise TypeError(f"plugin config must be a dict or dataclass, got {type(config)}") from exc
 
@@ -127,10 +127,9 @@ class Registry:
         entry = PluginEntry(name, kind, factory, node, module, dist, version)
         self._entries[name] = entry
         if self._store_configs:
-            from hydra.core.config_store import ConfigStore
+            from loop_core.schema import store_node
 
-            ConfigStore.instance().store(group=CONFIG_GROUP, name=name, node=node,
-                                         provider=dist)
+            store_node(CONFIG_GROUP, name, node, provider=dist)
         return entry
 
     def add_config_dir(self, path, module: str = "?") -> list[PresetEntry]:

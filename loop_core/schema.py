@@ -1,4 +1,8 @@
-"""Typed option checking through Hydra's structured configs (OmegaConf dataclass schemas).
+"""Typed option checking through Hydra's structured configs (OmegaConf dataclass schemas), and
+for the registry, which is below :mod:`loop_core.config`, an OmegaConf node as plain containers
+(:func:`to_container`) and Hydra's ConfigStore (:func:`store_node`). With :mod:`loop_core.config`
+it is the config layer, the only modules of LOOP that import Hydra and OmegaConf
+(docs/architecture.md, "Layers").
 
 Every options object of LOOP (the training schedule, the generator's recipe, the labeller's
 options, a plugin's options, the baselines' pipeline) is checked the same way: its dataclass (or,
@@ -113,19 +117,36 @@ def check(schema: type, data: Mapping[str, Any] | None, where: str,
 
 
 def _plain(node, key):
-    from omegaconf import DictConfig, ListConfig, OmegaConf
+    from omegaconf import DictConfig, ListConfig
 
     value = node[key]
     if isinstance(value, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(value, resolve=True)
+        return to_container(value)
     return value
+
+
+def to_container(node, resolve: bool = True):
+    """An OmegaConf node (a composed config or a part of it) as plain dicts and lists, its
+    interpolations resolved unless ``resolve=False`` (``OmegaConf.to_container``).
+
+    :raises ValueError: ``node`` is not an OmegaConf node.
+    """
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(node, resolve=resolve)
+
+
+def store_node(group: str, name: str, node, provider: str) -> None:
+    """Put ``node`` (a dict or a dataclass) in Hydra's ConfigStore as ``<group>/<name>``, so that
+    ``<group>=<name>`` composes it; ``provider`` names who put it there."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(group=group, name=name, node=node, provider=provider)
 
 
 def store(name: str, schema: type) -> None:
     """Put ``schema`` in Hydra's ConfigStore as ``schema/<name>``."""
-    from hydra.core.config_store import ConfigStore
-
-    ConfigStore.instance().store(group=SCHEMA_GROUP, name=name, node=schema, provider="loop-core")
+    store_node(SCHEMA_GROUP, name, schema, "loop-core")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,4 +240,4 @@ def check_values(values, where: str, rules: Mapping[str, Any],
 
 
 __all__ = ["SCHEMA_GROUP", "Each", "Flag", "Num", "check", "check_values", "schema_from_defaults",
-           "schema_of", "store"]
+           "schema_of", "store", "store_node", "to_container"]

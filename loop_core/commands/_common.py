@@ -9,12 +9,9 @@ from pathlib import Path
 def config_choice(group: str) -> str | None:
     """The option picked for a config group in this run (``detector=yolov3_tiny`` ->
     ``"yolov3_tiny"``), or ``None`` outside a Hydra run (e.g. a config made with ``compose``)."""
-    try:
-        from hydra.core.hydra_config import HydraConfig
+    from loop_core.config import run_choice
 
-        return HydraConfig.get().runtime.choices.get(group)
-    except (ValueError, ImportError):  # "HydraConfig was not set"
-        return None
+    return run_choice(group)
 
 
 def detector_preset(cfg) -> str:

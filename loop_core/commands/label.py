@@ -14,15 +14,14 @@ def run(cfg) -> dict:
     """Label as ``loop label`` does with the composed ``cfg``, holding ``out``'s lock; the
     result of :func:`loop_core.labeling.runner.label_all` (``loop label`` and
     ``loop_core.label(...)``, :mod:`loop_core.api`, both run this)."""
-    from omegaconf import OmegaConf
-
+    from loop_core.config import to_container
     from loop_core.labeling.runner import label_all
     from loop_core.processes import out_lock
 
-    options = OmegaConf.to_container(cfg.propagate, resolve=True) if cfg.get("propagate") else {}
+    options = to_container(cfg.propagate, resolve=True) if cfg.get("propagate") else {}
     classes = cfg.get("classes")
     if classes is not None and not isinstance(classes, str):
-        classes = OmegaConf.to_container(classes, resolve=True)
+        classes = to_container(classes, resolve=True)
     with out_lock(cfg.out, "label"):  # one writer per dataset folder
         return label_all(cfg.video, cfg.first, cfg.out,
                          first_format=cfg.get("first_format"), classes=classes,

@@ -23,8 +23,7 @@ class UsageError(Exception):
 
 
 def _params(cfg):
-    from omegaconf import OmegaConf
-
+    from loop_core.config import to_container
     from loop_core.synth.presets import SynthParams
 
     node = cfg.dataset.get("synth")
@@ -33,7 +32,7 @@ def _params(cfg):
                          f"generated preset (dataset=demo or dataset=paper) or add one "
                          f"(see conf/dataset/demo.yaml)")
     try:
-        return SynthParams.from_dict(OmegaConf.to_container(node, resolve=True))
+        return SynthParams.from_dict(to_container(node, resolve=True))
     except (TypeError, ValueError) as exc:
         raise UsageError(f"dataset.synth: {exc}") from None
 

@@ -320,14 +320,10 @@ def detector_choices(cfg) -> list[tuple[str | None, object]]:
 
 def compose_detector(name: str):
     """The ``detector`` node of ``loop compare detector=<name>`` with this run's other overrides."""
-    from hydra.core.hydra_config import HydraConfig
+    from loop_core.config import compose, run_overrides
 
-    from loop_core.config import compose
-
-    overrides = []
-    if HydraConfig.initialized():
-        overrides = [o for o in HydraConfig.get().overrides.task
-                     if o.split("=", 1)[0].lstrip("+~") not in ("detector", "detectors")]
+    overrides = [o for o in run_overrides()
+                 if o.split("=", 1)[0].lstrip("+~") not in ("detector", "detectors")]
     overrides.append(f"detector={name}")
     return compose("compare", overrides).detector
 
@@ -503,11 +499,11 @@ def start_beside(cfg, names, dataset, train_scenes, train_data, held_data, log):
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    from omegaconf import OmegaConf
+    from loop_core.config import to_container
 
     log(f"evaluating {', '.join(names)} in a second process beside the LOOP models' evaluation "
         f"(baselines_beside; one thread: its ms/frame are those of one core)")
-    plain_cfg = OmegaConf.to_container(cfg, resolve=True)  # the worker has no Hydra resolvers
+    plain_cfg = to_container(cfg, resolve=True)  # the worker has no Hydra resolvers
     pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
     return pool, pool.submit(_beside_worker, plain_cfg, list(names), dataset, list(train_scenes),
                              train_data, held_data)
@@ -516,12 +512,13 @@ def start_beside(cfg, names, dataset, train_scenes, train_data, held_data, log):
 def _beside_worker(plain_cfg: dict, names, dataset, train_scenes, train_data, held_data) -> dict:
     import cv2
     import torch
-    from omegaconf import OmegaConf
+
+    from loop_core.config import to_node
 
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
     # one progress bar on the terminal: the LOOP models'
-    cfg = OmegaConf.create({**plain_cfg, "progress": False})
+    cfg = to_node({**plain_cfg, "progress": False})
     cells = comparison_cells(cfg, print)
     return {name: baseline_cell(cells, cfg, dataset, name, train_scenes, train_data, held_data)
             for name in names}
@@ -529,12 +526,11 @@ def _beside_worker(plain_cfg: dict, names, dataset, train_scenes, train_data, he
 
 def _detector_label(detector) -> str:
     """The preset's name when Hydra knows it (``detector=ssdlite``), else the plugin's."""
-    from hydra.core.hydra_config import HydraConfig
+    from loop_core.config import run_choice
 
-    if HydraConfig.initialized():
-        choice = HydraConfig.get().runtime.choices.get("detector")
-        if choice:
-            return str(choice)
+    choice = run_choice("detector")
+    if choice:
+        return str(choice)
     return str(detector.get("name"))
 
 

@@ -193,9 +193,8 @@ def qualitative(dataset: Dataset, prediction_file: Path, out: Path, scene: str, 
 
 def write_compare_report(out: Path, dataset: Dataset, plan, labels: dict, evals: dict, cfg,
                          log: Callable[[str], None] = print) -> dict:
-    from omegaconf import OmegaConf
-
     from loop_core.compare import latex_label, method_label
+    from loop_core.config import to_container
 
     rdir = Path(out) / "report"
     results = _load(evals)
@@ -254,7 +253,7 @@ def write_compare_report(out: Path, dataset: Dataset, plan, labels: dict, evals:
         "methods": {m: {"results": results[m], **{k: v for k, v in evals[m].items() if k != "results"}}
                     for m in results},
         "main_loop_model": main, "main_loop_models": mains, "models": rows, "labels": labels,
-        "config": OmegaConf.to_container(cfg, resolve=True),
+        "config": to_container(cfg, resolve=True),
         "files": {"figures": figures, "qualitative": images},
     }
     atomic_write_json(rdir / "results.json", everything)

@@ -51,13 +51,13 @@ def ensure_dataset(dataset_cfg, progress: bool = True, workers: int = 0):
     returns the root as a ``Path``. A preset without ``synth:`` is a user's dataset: left as is."""
     from pathlib import Path
 
-    from omegaconf import OmegaConf
+    from loop_core.config import to_container
 
     root = Path(dataset_cfg.root)
     node = dataset_cfg.get("synth") if hasattr(dataset_cfg, "get") else None
     if node is None:
         return root
-    params = SynthParams.from_dict(OmegaConf.to_container(node, resolve=True))
+    params = SynthParams.from_dict(to_container(node, resolve=True))
     generate(params, root, str(dataset_cfg.name), workers=workers, progress=progress,
              visibility_threshold=float(dataset_cfg.get("visibility_threshold", 0.5)))
     return root

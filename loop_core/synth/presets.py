@@ -67,8 +67,8 @@ class SynthParams:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "SynthParams":
-        """Build from a plain dict (e.g. ``OmegaConf.to_container(cfg.dataset.synth)``); unknown
-        keys are an error that lists the valid ones."""
+        """Build from a plain dict (e.g. ``loop_core.config.to_container(cfg.dataset.synth)``);
+        unknown keys are an error that lists the valid ones."""
         from loop_core.schema import check
 
         sub = {"path": PathConfig, "nuisance": NuisanceConfig, "breaks": BreakConfig,
@@ -137,20 +137,9 @@ def synth_schema(cls) -> type:
 def preset_params(name: str = "demo", **realism) -> SynthParams:
     """The recipe of the dataset preset ``conf/dataset/<name>.yaml`` (its ``defaults`` merged
     first, as Hydra does), with ``realism`` keys overridden (benchmarks and tests)."""
-    from omegaconf import OmegaConf
+    from loop_core.config import load_option, to_container
 
-    from loop_core.config import find
-
-    def node(preset: str):
-        cfg = OmegaConf.load(find(f"dataset/{preset}.yaml"))
-        base = OmegaConf.create()
-        for d in cfg.get("defaults", []) or []:
-            if isinstance(d, str) and d != "_self_":
-                base = OmegaConf.merge(base, node(d))
-        cfg = OmegaConf.merge(base, {k: v for k, v in cfg.items() if k != "defaults"})
-        return cfg
-
-    synth = OmegaConf.to_container(node(name).synth, resolve=True)
+    synth = to_container(load_option("dataset", name).synth, resolve=True)
     synth["realism"] = {**(synth.get("realism") or {}), **realism}
     return SynthParams.from_dict(synth)
 
