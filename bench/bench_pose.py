@@ -29,10 +29,9 @@ VARIANTS = {
     "keep": {"pose": {"enabled": True, "on_fail": "keep"}},
     "lower": {"pose": {"enabled": True, "on_fail": "lower"}},
     "drop": {"pose": {"enabled": True, "on_fail": "drop"}},
-    # the ablation of ``own_start``: drop, aligned from the search's starts only (until 2026-12-20)
+    # the ablation of ``own_start``: drop, aligned from the search's starts only
     "search_only": {"pose": {"enabled": True, "on_fail": "drop", "own_start": False}},
-    # the ablation of ``length_start``: drop, no start at the part's labelled length (until
-    # 2026-12-21)
+    # the ablation of ``length_start``: drop, no start at the part's labelled length
     "no_length_start": {"pose": {"enabled": True, "on_fail": "drop", "length_start": 0.0}},
 }
 POSE_FIGURES = ("flip_rate", "median_heading_deg", "median_centre_px", "mean_iou")

@@ -72,9 +72,9 @@ def test_train_processes_split_each_batch_over_cpu_processes(tmp_path):
 
 
 def test_train_processes_reproducible(tmp_path):
-    """A fixed amount of work in two processes gives the same weights twice. Until 2026-12-21 it
-    did not: the ranks' models came through ``torch.multiprocessing`` in one shared copy, and
-    both optimizers updated it, racing (:func:`loop_core.train.own_copy`)."""
+    """A fixed amount of work in two processes gives the same weights twice: each rank trains its
+    own copy of the model (:func:`loop_core.train.own_copy`), not one shared copy that both
+    optimizers would update, racing."""
     import torch
 
     weights = []

@@ -262,7 +262,7 @@ def test_state_round_trip_is_weights_only_loadable(printed, tmp_path):
     assert back[0].length_px == template.length_px
     old = {**state, "templates": [{k: v for k, v in state["templates"][0].items()
                                    if k != "length_px"}, None]}
-    assert templates_from_state(old)[0].length_px is None  # a model saved before 2026-12-21
+    assert templates_from_state(old)[0].length_px is None  # a model saved without lengths
     with pytest.raises(ValueError, match="pose-template state"):
         templates_from_state({"version": 99})
 
@@ -519,8 +519,8 @@ def test_a_box_found_too_narrow_may_move_by_the_parts_own_width(printed):
     """``max_shift`` is a fraction of the part's width, the larger of the detection's and the
     fit's (the demo's battery box, 0.8 of its width and 21 px off, was refused with the
     detection's width). Here a box at 0.8 of the part's size, 0.25 of its own width off: with
-    ``max_shift`` 0.22 the right fit moved more than 0.22 of the box's width (refused until
-    2026-12-21) and less than 0.22 of the part's."""
+    ``max_shift`` 0.22 the right fit moved more than 0.22 of the box's width (which a limit on
+    the detection's width would refuse) and less than 0.22 of the part's."""
     tex, template, _ = printed
     true = np.array([160.0, 120.0, 90.0, 36.0, np.radians(-20.0)])
     img = render(tex, true, np.random.default_rng(7))

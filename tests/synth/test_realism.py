@@ -150,8 +150,8 @@ def test_relief_top_face_stays_at_its_label_and_side_faces_show_towards_the_cent
     import cv2
 
     core = cv2.erode(top.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0  # the AA rim: 2 px
-    # (within the rounding of the two renders' resampling: with the packages a fresh venv took on
-    # 2026-12-21, 16 of 12634 core pixels differ by 3-6 levels, the rest by <= 2 (the cause not
+    # (within the rounding of the two renders' resampling: with some package versions a fresh
+    # venv takes, 16 of 12634 core pixels differ by 3-6 levels, the rest by <= 2 (the cause not
     # isolated: not OpenCV 4.12-4.14, numpy 2.3/2.4 or scikit-image 0.25/0.26);
     # a top face moved by one pixel leaves 58% within 2 levels, and differs by up to 185)
     diff = np.abs(img.astype(int) - ref.astype(int)).max(2)[core]
