@@ -104,7 +104,7 @@ def test_the_shipped_pretraining_loads_and_trains(entry, shipped, one_thread):  
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     assert np.isfinite(losses).all() and losses[-1] < 0.6 * losses[0]
 
 
