@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=int, default=3000, help="frames in the corpus")
     parser.add_argument("--seed", type=int, default=0, help="the corpus's seed")
     parser.add_argument("--run", default="runs/pretrain", help="the training run's folder")
-    parser.add_argument("--samples", type=int, default=48000,
+    parser.add_argument("--samples", type=int, default=36000,
                         help="augmented training samples in all (sets the epochs)")
     parser.add_argument("--minutes", type=float, default=90.0,
                         help="the training's safety cap per call (rerun to go on)")
