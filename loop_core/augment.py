@@ -404,6 +404,15 @@ def table_canvas(rng: np.random.Generator, shape: tuple[int, int], tables=("phot
     return make_background(kind, rng, shape, float(rng.uniform(*px_per_mm)))
 
 
+def lamp_shadow(rng: np.random.Generator, reach_px: tuple[float, float] = (1.0, 6.0)
+                ) -> tuple[float, float, float, float]:
+    """One lamp's shadow for every part of a composite, as :func:`paste_instances` takes it:
+    ``(dx, dy, strength, blur_px)``, cast a uniform distance in ``reach_px`` (px) in a uniform
+    direction, darkening by 0.2-0.55 and blurred by 1-4 px."""
+    a, d = rng.uniform(0, 2 * np.pi), rng.uniform(*reach_px)
+    return d * np.cos(a), d * np.sin(a), rng.uniform(0.2, 0.55), rng.uniform(1.0, 4.0)
+
+
 def on_table(image: np.ndarray, obb: np.ndarray, cls: np.ndarray, rng: np.random.Generator,
              tables=("photo",), px_per_mm: tuple[float, float] = TABLE_PX_PER_MM,
              mask_of=None, light: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -416,10 +425,7 @@ def on_table(image: np.ndarray, obb: np.ndarray, cls: np.ndarray, rng: np.random
     along."""
     canvas = table_canvas(rng, image.shape[:2], tables, px_per_mm)
     lit = light > 0 and rng.random() < light
-    shadow = None
-    if lit:
-        a, d = rng.uniform(0, 2 * np.pi), rng.uniform(1.0, 6.0)
-        shadow = (d * np.cos(a), d * np.sin(a), rng.uniform(0.2, 0.55), rng.uniform(1.0, 4.0))
+    shadow = lamp_shadow(rng) if lit else None
     out = paste_instances(canvas, np.zeros((0, 5)), np.zeros(0, np.int64), image, obb, cls, rng,
                           max_count=len(as_obbs(obb)), mask_of=mask_of, shadow=shadow)
     if lit:

@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
 from loop_core.errors import ConfigError
-from loop_core.paths import as_entry, resolve_dir  # noqa: F401  (the search path's entries)
+from loop_core.paths import as_entry, resolve_dir
 from loop_core.schema import to_container  # noqa: F401  (a node as plain dicts and lists)
 
 #: The core's configs (Hydra's package search path).

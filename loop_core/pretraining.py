@@ -32,16 +32,13 @@ def corpus_frame(seed: int, index: int, size: tuple[int, int] = (640, 480)
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Frame ``index`` of the corpus of ``seed``: ``(image (H, W, 3) uint8 BGR, obb (N, 5) px,
     cls (N,) family indices)``."""
-    from loop_core.augment import paste_instances, table_canvas, table_light
+    from loop_core.augment import lamp_shadow, paste_instances, table_canvas, table_light
 
     rng = np.random.default_rng([int(seed), int(index)])
     w, h = size
     image = table_canvas(rng, (h, w), TABLES)
     lit = rng.random() < 0.7
-    shadow = None
-    if lit:
-        a, d = rng.uniform(0, 2 * np.pi), rng.uniform(1.0, 7.0)
-        shadow = (d * np.cos(a), d * np.sin(a), rng.uniform(0.2, 0.55), rng.uniform(1.0, 4.0))
+    shadow = lamp_shadow(rng, (1.0, 7.0)) if lit else None
     obb, cls = np.zeros((0, 5)), np.zeros(0, np.int64)
     for _ in range(int(rng.integers(PARTS[0], PARTS[1] + 1))):
         family = int(rng.integers(len(FAMILIES)))
@@ -77,18 +74,17 @@ def write_corpus(root: str | Path, frames: int = 3000, seed: int = 0, scene_size
     from loop_core.data.model import Dataset, Frame, Scene
     from tqdm import tqdm
 
-    from loop_core.io import atomic_write_bytes
+    from loop_core.io import atomic_open, atomic_write_bytes
 
     root = Path(root)
     scenes = []
     bar = tqdm(total=frames, desc="pretraining corpus", unit="frame", disable=not progress)
-    labels = root / "labels"
     for s0 in range(0, frames, scene_size):
         name = f"corpus_{s0 // scene_size:03d}"
         made = []
         for i in range(s0, min(frames, s0 + scene_size)):
             rel = f"scenes/{name}/images/{i:06d}.jpg"
-            cache = labels / f"{i:06d}.npz"
+            cache = root / "labels" / f"{i:06d}.npz"
             if (root / rel).is_file() and cache.is_file():
                 with np.load(cache) as z:
                     obb, cls = z["obb"], z["cls"]
@@ -96,12 +92,9 @@ def write_corpus(root: str | Path, frames: int = 3000, seed: int = 0, scene_size
                 image, obb, cls = corpus_frame(seed, i, size)
                 quality = int(np.random.default_rng([seed, i, 1]).integers(80, 96))
                 ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
-                (root / rel).parent.mkdir(parents=True, exist_ok=True)
                 atomic_write_bytes(root / rel, data.tobytes())
-                labels.mkdir(parents=True, exist_ok=True)
-                tmp = cache.with_suffix(".tmp.npz")
-                np.savez(tmp, obb=obb, cls=cls)
-                tmp.replace(cache)
+                with atomic_open(cache, "wb") as fh:
+                    np.savez(fh, obb=obb, cls=cls)
             made.append(Frame(rel, size[0], size[1], obb, cls))
             bar.update(1)
         scenes.append(Scene(name, made, {"split": "train", "source": "loop_core.pretraining",
