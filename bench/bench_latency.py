@@ -22,19 +22,43 @@ load. The figures: the median over the frames of each
 call's time over its detections, on 1 and 2 OpenCV threads; the largest gap between the two
 paths' accepted fits; where each path's time goes, per phase (search, coarse level, finer
 levels, the rest) and the functions with the most own time (cProfile; process time), on the
-``one_each`` frames. The demo model's per-frame figures (detector alone, with the stage) are
-those of ``python -m bench pose_stage`` when ``make demo`` has run.
+``one_each`` frames.
+
+**Whole frames** (``frames.*``, when the demo's model exists: ``runs/demo/methods/loop_10/
+best.ckpt`` after ``make demo``, or ``LOOP_LATENCY_CHECKPOINT`` with ``LOOP_LATENCY_DATASET``):
+ms per 640x480 frame, batch 1, on 1 and 2 threads (torch, OpenCV and onnxruntime alike), on 20
+held-out frames of each of the demo's Simple and Hard scenes, the median of two rounds (each
+method over all the frames in turn, as a stream runs it; the second round in the opposite
+order of methods): the detector alone
+(``wrapper.pose.enabled=false``), the detector + the pose stage, the model exported by
+``loop export`` run by onnxruntime + :func:`loop_core.export.postprocess`'s stage
+(:func:`loop_core.export.onnx_predictor`), and SIFT; in deployment
+mode (the checkpoint's threshold: the stage refines only what ``loop predict`` outputs,
+:func:`loop_core.commands.predict.refine_only_output`) and in evaluation mode (every detection
+over the wrapper's floor refined); the stage's ms per refined detection (the frames' time with
+the stage less without, over the detections it refined); where the stage's time goes on those
+frames.
 """
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from bench.harness import benchmark
 
+ROOT = Path(__file__).resolve().parents[1]
+FRAME_CHECKPOINT = Path(os.environ.get("LOOP_LATENCY_CHECKPOINT",
+                                       ROOT / "runs/demo/methods/loop_10/best.ckpt"))
+FRAME_DATASET = Path(os.environ.get("LOOP_LATENCY_DATASET", ROOT / "data/demo"))
+FRAMES_PER_SCENE = 20
 W, H = 640, 480
 PARTS = ("print", "plain", "square", "disc", "bar")
 SYMMETRY = {"print": 1, "plain": 1, "square": 1, "disc": 0, "bar": 2}
@@ -173,9 +197,6 @@ def first_call() -> dict:
     """Seconds of a fresh process's first ``align_many``, ``score_maps`` and ``search_peaks``
     (the compiled loop's entry points): with an empty numba cache (the compilation, paid once
     per machine) and again with the cache it left."""
-    import os
-    import subprocess
-    import sys
     import tempfile
 
     code = ("import time; t = time.perf_counter(); import numpy as np; "
@@ -349,4 +370,114 @@ def latency(quick: bool) -> dict:
             align_module.COMPILED = compiled
     if not quick:
         figures.update(first_call())
+    if FRAME_CHECKPOINT.is_file() and (FRAME_DATASET / "dataset.yaml").is_file():
+        figures.update(frame_latency(quick))
+    else:
+        figures["frames"] = f"not measured: no {FRAME_CHECKPOINT} (make demo)"
+    return figures
+
+
+def held_out_images(dataset, scene_names, count: int) -> list:
+    """``count`` frames spread over the named scenes, read into memory (BGR uint8)."""
+    from loop_core.inference import read_image
+    from loop_core.methods import scene_frames
+
+    frames = scene_frames(dataset, scene_names, 0.5)
+    picks = np.linspace(0, len(frames) - 1, count).round().astype(int)
+    return [read_image(dataset.image_path(frames[i])) for i in picks]
+
+
+def export_for_latency(checkpoint: Path, out: Path) -> Path:
+    """``loop export`` of ``checkpoint`` to ``out`` (once: a rerun reuses it)."""
+    if not (out.is_file() and out.with_name(out.stem + ".loop.json").is_file()):
+        out.parent.mkdir(parents=True, exist_ok=True)
+        loop = Path(sys.executable).with_name("loop")
+        subprocess.run([str(loop), "export", f"checkpoint={checkpoint}", f"out={out}",
+                        "check=false"], check=True, capture_output=True, cwd=ROOT)
+    return out
+
+
+def refined_count(refiner, pred: dict) -> int:
+    """The detections of ``pred`` (the detector's, without the stage) that ``refiner`` fits."""
+    return int((pred["score"] >= refiner.config.min_score).sum())
+
+
+def frame_latency(quick: bool) -> dict:
+    """The demo model's ms per whole frame (see the module's docstring)."""
+    import torch
+
+    from loop_core.commands.predict import refine_only_output
+    from loop_core.data.formats.native import read_dataset
+    from loop_core.export import onnx_predictor
+    from loop_core.methods import baseline_predictor, first_frames, loop_predictor
+
+    dataset = read_dataset(FRAME_DATASET)
+    split = dataset.split()
+    count = 4 if quick else FRAMES_PER_SCENE
+    scenes = {"Simple": held_out_images(dataset, split["simple"], count),
+              "Hard": held_out_images(dataset, split["hard"], count)}
+    onnx_path = export_for_latency(FRAME_CHECKPOINT, ROOT / "runs/latency/model.onnx")
+    sift = baseline_predictor("sift", None, first_frames(dataset, split.get("train", []), 0.5))
+    figures = {"frames.checkpoint": str(FRAME_CHECKPOINT), "frames.per_scene": count}
+    torch_threads, cv_threads = torch.get_num_threads(), cv2.getNumThreads()
+    try:
+        for threads in ((2,) if quick else (1, 2)):
+            torch.set_num_threads(threads)
+            cv2.setNumThreads(threads)
+            alone, meta = loop_predictor(FRAME_CHECKPOINT, batch_size=1,
+                                         wrapper_overrides={"pose": {"enabled": False}})
+            threshold = float((meta.get("score_threshold") or {}).get("value", 0.0))
+            methods = {"detector": alone}
+            for mode in ("deployment", "evaluation"):
+                staged, _ = loop_predictor(FRAME_CHECKPOINT, batch_size=1)
+                onnx, _ = onnx_predictor(onnx_path, threads=threads)
+                if mode == "deployment":
+                    refine_only_output(staged, threshold)
+                    refine_only_output(onnx, threshold)
+                methods[f"{mode}.stage"], methods[f"{mode}.onnx_stage"] = staged, onnx
+            onnx_alone, _ = onnx_predictor(onnx_path, threads=threads)
+            onnx_alone.pose_refiner.config = replace(onnx_alone.pose_refiner.config, enabled=False)
+            methods["onnx"] = onnx_alone
+            methods["sift"] = sift
+            for name, predict in methods.items():  # warm-up: the compiled loop, the graph
+                predict([scenes["Simple"][0]])
+            for label, images in scenes.items():
+                times = {name: [] for name in methods}
+                refined = {mode: sum(refined_count(methods[f"{mode}.stage"].pose_refiner,
+                                                   alone([image])[0]) for image in images)
+                           for mode in ("deployment", "evaluation")}
+                # each method over all the frames in turn, as a camera's stream runs it (its
+                # threads and caches warm), in two rounds of opposite order (a drift in the
+                # machine's speed falls on all alike)
+                for order in (list(methods), list(methods)[::-1]):
+                    for name in order:
+                        predict = methods[name]
+                        predict([images[0]])
+                        for image in images:
+                            start = time.perf_counter()
+                            predict([image])
+                            times[name].append(1000 * (time.perf_counter() - start))
+                refined = {mode: 2 * n for mode, n in refined.items()}  # two rounds
+                key = f"frames.{threads}_threads.{label}"
+                for name, ms in times.items():
+                    figures[f"{key}.{name}.ms_per_frame"] = round(float(np.median(ms)), 1)
+                for mode, n in refined.items():
+                    figures[f"frames.{label}.{mode}.refined_per_frame"] = round(
+                        n / len(times["detector"]), 1)
+                    for base, staged in (("detector", "stage"), ("onnx", "onnx_stage")):
+                        extra = sum(times[f"{mode}.{staged}"]) - sum(times[base])
+                        figures[f"{key}.{mode}.{staged}_ms_per_detection"] = round(
+                            extra / max(n, 1), 2)
+                figures[f"{key}.evaluation_over_sift"] = round(
+                    float(np.median(times["evaluation.stage"]) / np.median(times["sift"])), 3)
+            if threads == 2:
+                refiner = methods["evaluation.stage"].pose_refiner
+                coarse = [(image, alone([image])[0]) for image in scenes["Hard"][:8]]
+                for phase, share in phase_shares(refiner, coarse).items():
+                    figures[f"frames.time.{phase}"] = share
+                for where, share in profile_shares(refiner, coarse).items():
+                    figures[f"frames.profile.{where}"] = share
+    finally:
+        torch.set_num_threads(torch_threads)
+        cv2.setNumThreads(cv_threads)
     return figures

@@ -255,11 +255,12 @@ def postprocess(boxes, labels, scores, meta: dict, image: np.ndarray | None = No
     return wrapper.decode(np.asarray(boxes), np.asarray(labels), np.asarray(scores), image=image)
 
 
-def onnx_predictor(onnx_path: str | Path):
+def onnx_predictor(onnx_path: str | Path, threads: int | None = None):
     """``(predictor, sidecar)`` of an exported model run by onnxruntime (CPU): the predictor
     has :func:`loop_core.methods.loop_predictor`'s interface (a list of BGR uint8 images in, one
     oriented prediction dict each out, ``pose_refiner`` the pose stage or ``None``), the graph
-    plus :func:`postprocess` with the image (the pose stage included)."""
+    plus :func:`postprocess` with the image (the pose stage included). ``threads``: the
+    session's intra-op threads (``None``: onnxruntime's default, one per core)."""
     from loop_core.errors import CheckpointError
     from loop_core.inference import bgr_to_tensor
 
@@ -269,7 +270,10 @@ def onnx_predictor(onnx_path: str | Path):
         raise CheckpointError(f"{onnx_path}: running an ONNX model needs onnxruntime "
                               f"(pip install onnxruntime), or load the checkpoint") from None
     meta = load_sidecar(onnx_path)
-    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    options = ort.SessionOptions()
+    if threads is not None:
+        options.intra_op_num_threads = int(threads)
+    session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
     wrapper = sidecar_wrapper(meta)
 
     def predict(images):

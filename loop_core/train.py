@@ -626,8 +626,9 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
         log(f"fixed amount of work: {cfg.epochs} epochs of {len(loader)} batches{cap}")
     freeze = cfg.freeze_backbone_epochs if contracts.backbone_is_pretrained(model) else 0
     if freeze < cfg.freeze_backbone_epochs and rank == 0:
-        log("backbone starts from random weights: not frozen (freeze_backbone_epochs applies to "
-            "pretrained backbones)")
+        start = ("LOOP's own init_weights, trained on other parts" if init else "random weights")
+        log(f"backbone starts from {start}: not frozen (freeze_backbone_epochs applies to "
+            "ImageNet-pretrained backbones)")
     for epoch in range(state.epoch, cfg.epochs):
         frozen = epoch < freeze
         if world == 1:  # DDP needs a fixed set of trainable parameters: it drops their grads instead

@@ -21,7 +21,9 @@ per step. Each piece gives what the OpenCV or NumPy function that :func:`align` 
 
 Sums are in float64 (OpenCV and BLAS sum float32 in their own orders): the results are the
 NumPy path's to rounding. ``cache=True``: the compilation (seconds) is paid once per machine and
-kept beside this file in ``__pycache__``.
+kept beside this file in ``__pycache__``. The entry points release the GIL (``nogil``): the
+pose stage runs them in several threads (:mod:`loop_core.pose.threads`), :func:`align_stack`
+a share of the starts in each.
 """
 
 from __future__ import annotations
@@ -309,7 +311,7 @@ def _channels(patch, kernel, scratch, pad, inten, iu, iv, edges, eu, ev, with_ed
         sobel(edges, pad, eu, ev)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", nogil=True)
 def align_stack(images, which, P, steps, run, final, iterations, kernels, lengths, sigmas,
                 px_i, tmpl_i, wc_i, wn_i, X_i, Y_i, px_e, tmpl_e, wc_e, wn_e, X_e, Y_e, sums,
                 idx, L, huber, max_step_px, ht, wt, out):
@@ -416,7 +418,7 @@ def align_stack(images, which, P, steps, run, final, iterations, kernels, length
         out[s, 0] /= max(total, 1e-12)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", nogil=True)
 def search_patches(image, P, kernel, patches, edges):
     """For :func:`loop_core.pose.align.score_maps`: the image sampled at each pose ``P[k]``
     (``(K, 4)``) and blurred by ``kernel`` into ``patches[k]`` (``(K, Ht, Wt)``), and its
@@ -434,7 +436,7 @@ def search_patches(image, P, kernel, patches, edges):
         magnitude(gu, gv, edges[k])
 
 
-@njit(cache=True, fastmath=True, error_model="numpy")
+@njit(cache=True, fastmath=True, error_model="numpy", nogil=True)
 def match_stack(images, templ, out):
     """``cv2.matchTemplate(images[k], templ, TM_CCOEFF_NORMED)`` of each image of ``(K, H, W)``
     into ``out`` ``(K, H - th + 1, W - tw + 1)``, directly: one loop per template pixel over the
@@ -502,7 +504,7 @@ def match_stack(images, templ, out):
                 out[k, y, x] = c
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", nogil=True)
 def down2(stack, out):
     """The 2 x 2 means of each image of ``stack`` ``(K, H, W)`` into ``out`` ``(K, H // 2,
     W // 2)`` (:func:`loop_core.pose.align._down2`)."""
@@ -515,7 +517,7 @@ def down2(stack, out):
                 out[k, y, x] = (((a[2 * x] + b[2 * x]) + a[2 * x + 1]) + b[2 * x + 1]) * quarter
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", nogil=True)
 def interpolated_peaks(maps, out):
     """:func:`loop_core.pose.align._interpolated_peak` of each map of ``(K, h, w)`` into
     ``out`` ``(K,)``."""

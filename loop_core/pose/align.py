@@ -18,7 +18,9 @@ stage aligns a detection's starts; :func:`score_maps` does the same for :func:`s
 :func:`search_peaks` searches coarse to fine (every heading at quarter resolution, the best
 few of each end at half resolution), the pose stage's default. With
 numba installed (:data:`COMPILED`), :func:`align_many` runs its iterations in one compiled call
-(:mod:`loop_core.pose._compiled`: the same arithmetic, pixel loop by pixel loop).
+(:mod:`loop_core.pose._compiled`: the same arithmetic, pixel loop by pixel loop), its starts
+shared among OpenCV's number of threads (``cv2.setNumThreads``: the one knob of the stage's
+threads; each start's fit is the same in any share).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from loop_core.pose.threads import in_parallel
 from loop_core.pose.warp import compose, sample, with_heading
 
 try:  # the compiled inner loop of align_many (numba); without it, the NumPy path
@@ -900,8 +903,15 @@ def _align_compiled(images: list, which: list, P: np.ndarray, template: Template
     out = np.zeros((len(P), 3))
     _, _, L = template.coordinates()
     wt, ht = template.size
-    _compiled.align_stack(stack, np.asarray(which, dtype=np.int64), P, steps, run, final,
-                          iterations, bank, lengths, sigmas, *channels, sums, idx, float(L),
-                          float(huber), float(max_step_px), ht, wt, out)
+    which = np.asarray(which, dtype=np.int64)
+
+    def run_share(a: int, b: int) -> None:
+        """Starts ``a:b`` (row slices: views that the compiled loop updates in place)."""
+        _compiled.align_stack(stack, which[a:b], P[a:b], steps[a:b], run, final, iterations,
+                              bank, lengths, sigmas, *channels, sums, idx, float(L),
+                              float(huber), float(max_step_px), ht, wt, out[a:b])
+
+    in_parallel(run_share, len(P))
     return [AlignResult(P[k].copy(), float(out[k, 0]), float(out[k, 1]), float(out[k, 2]),
                         int(steps[k])) for k in back]
+

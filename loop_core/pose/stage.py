@@ -31,6 +31,7 @@ order-4 part by a quarter turn); round parts (order 0) get centre and scale only
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,6 +40,7 @@ from loop_core.pose.align import (SEARCH_EXACT, Template, align, align_many, cor
                                   search)
 from loop_core.pose.options import check_pose_config
 from loop_core.pose.templates import TemplateConfig, antialias, gray, scale_bucket
+from loop_core.pose.threads import parallel_map
 from loop_core.pose.warp import obb_from_params, params_from_obb, sample, with_heading
 
 ON_FAIL = ("keep", "lower", "drop")
@@ -263,8 +265,11 @@ class PoseRefiner:
         :class:`Fit` each, ``None`` where the part has no template. The starts of all the
         detections of a part are aligned together (one :func:`align_many` per part and level;
         ``reference``: each detection on its own, each start on its own)."""
-        plans = [self._plan(images, np.asarray(obb, dtype=np.float64), int(cls))
-                 for obb, cls in zip(obbs, classes)]
+        items = [(np.asarray(obb, dtype=np.float64), int(cls)) for obb, cls in zip(obbs, classes)]
+        if self.reference:
+            plans = [self._plan(images, obb, cls) for obb, cls in items]
+        else:  # the detections' searches shared among the stage's threads
+            plans = parallel_map(lambda item: self._plan(images, *item), items)
         if self.reference:
             return [None if plan is None else self._decide(plan, self._finish(plan, self._align(
                 plan.image, plan.template, plan.froms, plan.order != 0, COARSE))) for plan in plans]
@@ -480,12 +485,14 @@ class _ScaledImages:
     def __init__(self, image: np.ndarray):
         self.image = image
         self.copies: dict[float, np.ndarray] = {}
+        self._lock = threading.Lock()  # the searches of several threads ask for copies
 
     def for_scale(self, scale: float) -> np.ndarray:
         key = scale_bucket(scale)
-        if key not in self.copies:
-            self.copies[key] = antialias(self.image, key)
-        return self.copies[key]
+        with self._lock:
+            if key not in self.copies:
+                self.copies[key] = antialias(self.image, key)
+            return self.copies[key]
 
 
 def _oriented_nms(pred: dict, iou_threshold: float) -> dict:

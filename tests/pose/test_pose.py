@@ -777,12 +777,10 @@ def test_the_batched_path_gives_the_reference_fits(view, printed, plain, square,
     assert fast.start_ncc == ref.start_ncc
 
 
-def test_a_frame_of_parts_gives_the_reference_fits(printed, plain, square, loop):
-    """All the detections of a frame refined together (the starts of every detection of a part
-    in one :func:`loop_core.pose.align.align_many`, each in the copy of the frame for its scale)
-    give the fits of ``reference=True``: three parts (orders 1, 1 and 2), each detected several
-    times (flipped, quarter-turned, offset, at other scales, a duplicate), and a detection of a
-    part without a template."""
+def frame_of_parts(printed, plain, square):
+    """``(image, pred, templates, symmetry)``: three parts (orders 1, 1 and 2), each detected
+    several times (flipped, quarter-turned, offset, at other scales, a duplicate), and a
+    detection of a part without a template."""
     parts = [(printed[0], np.array([85.0, 70.0, 90.0, 36.0, np.radians(20.0)])),
              (plain[0], np.array([225.0, 170.0, 90.0, 36.0, np.radians(-35.0)])),
              (square[0], np.array([240.0, 65.0, 64.0, 50.0, np.radians(60.0)]))]
@@ -806,7 +804,14 @@ def test_a_frame_of_parts_gives_the_reference_fits(printed, plain, square, loop)
     classes += [0, 3]
     pred = {"obb": np.array(obbs), "cls": np.array(classes),
             "score": np.linspace(0.9, 0.3, len(obbs))}
-    templates, symmetry = [printed[1], plain[1], square[1], None], [1, 1, 2, 1]
+    return img, pred, [printed[1], plain[1], square[1], None], [1, 1, 2, 1]
+
+
+def test_a_frame_of_parts_gives_the_reference_fits(printed, plain, square, loop):
+    """All the detections of a frame refined together (the starts of every detection of a part
+    in one :func:`loop_core.pose.align.align_many`, each in the copy of the frame for its scale)
+    give the fits of ``reference=True`` (:func:`frame_of_parts`)."""
+    img, pred, templates, symmetry = frame_of_parts(printed, plain, square)
     ref, fast = (PoseRefiner(templates, symmetry, PoseConfig(nms_iou=1.0), reference=r
                              ).refine(img, pred) for r in (True, False))
     for k in ("cls", "score", "pose_ok"):
@@ -817,6 +822,35 @@ def test_a_frame_of_parts_gives_the_reference_fits(printed, plain, square, loop)
         centre, heading, size = _pose_gap(a, b, np.pi if c == 2 else 2 * np.pi)
         assert centre <= SAME_FIT["centre_px"] and heading <= SAME_FIT["heading_deg"], (centre, heading)
         assert size <= SAME_FIT["size"], size
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_the_stage_gives_the_same_fits_in_any_number_of_threads(threads, printed, plain, square,
+                                                                  loop):
+    """The default path with its searches and its starts shared among ``threads`` threads
+    (:mod:`loop_core.pose.threads`, OpenCV's number) gives the fits of one thread: the same
+    decisions, the poses to OpenCV's own rounding (its filters and ``matchTemplate`` sum in
+    another order on more threads: seen 3e-8 px on the NumPy loop; each start's and each
+    search's own arithmetic is that of one thread)."""
+    import cv2
+
+    from loop_core.pose import threads as stage_threads
+
+    img, pred, templates, symmetry = frame_of_parts(printed, plain, square)
+    refiner = PoseRefiner(templates, symmetry, PoseConfig(nms_iou=1.0))
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(1)
+        one = refiner.refine(img, pred)
+        cv2.setNumThreads(threads)
+        assert stage_threads.stage_threads() == threads
+        many = refiner.refine(img, pred)
+    finally:
+        cv2.setNumThreads(before)
+    for k in ("cls", "score", "pose_ok"):
+        assert np.array_equal(one[k], many[k]), k
+    assert np.allclose(one["obb"], many["obb"], rtol=0, atol=1e-6)
+    assert np.allclose(one["pose_ncc"], many["pose_ncc"], rtol=0, atol=1e-6, equal_nan=True)
 
 
 def test_align_many_is_align_from_each_start(printed, loop):
