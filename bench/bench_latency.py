@@ -21,8 +21,8 @@ heading whole and aligns the starts one by one), interleaved so that all see the
 load. The figures: the median over the frames of each
 call's time over its detections, on 1 and 2 OpenCV threads; the largest gap between the two
 paths' accepted fits; where each path's time goes, per phase (search, coarse level, finer
-levels, the rest) and the functions with the most own time (cProfile; process time), on the
-``one_each`` frames.
+levels, the rest) and the functions with the most own time (cProfile; process time, on one
+thread), on the ``one_each`` frames.
 
 **Whole frames** (``frames.*``, when the demo's model exists: ``runs/demo/methods/loop_10/
 best.ckpt`` after ``make demo``, or ``LOOP_LATENCY_CHECKPOINT`` with ``LOOP_LATENCY_DATASET``):
@@ -37,7 +37,7 @@ mode (the checkpoint's threshold: the stage refines only what ``loop predict`` o
 :func:`loop_core.commands.predict.refine_only_output`) and in evaluation mode (every detection
 over the wrapper's floor refined); the stage's ms per refined detection (the frames' time with
 the stage less without, over the detections it refined); where the stage's time goes on those
-frames.
+frames, on one thread. The stage's threads are OpenCV's (:mod:`loop_core.pose.threads`).
 """
 
 from __future__ import annotations
@@ -359,6 +359,7 @@ def latency(quick: bool) -> dict:
     figures["max_size_gap"] = float(f"{gaps[:, 2].max():.2g}")
     figures["refined"] = int(sum(o["pose_ok"].sum() for (n, label, _), o in outputs.items()
                                  if n == fast and label == "one_each"))
+    cv2.setNumThreads(1)  # process time per phase and function: meaningful on one thread
     for name in paths:
         align_module.COMPILED = name == "compiled"
         try:
@@ -368,6 +369,7 @@ def latency(quick: bool) -> dict:
                 figures[f"profile.{name}.{where}"] = share
         finally:
             align_module.COMPILED = compiled
+    cv2.setNumThreads(threads_before)
     if not quick:
         figures.update(first_call())
     if FRAME_CHECKPOINT.is_file() and (FRAME_DATASET / "dataset.yaml").is_file():
@@ -470,7 +472,7 @@ def frame_latency(quick: bool) -> dict:
                             extra / max(n, 1), 2)
                 figures[f"{key}.evaluation_over_sift"] = round(
                     float(np.median(times["evaluation.stage"]) / np.median(times["sift"])), 3)
-            if threads == 2:
+            if threads == 1:  # process time per phase: meaningful on one thread
                 refiner = methods["evaluation.stage"].pose_refiner
                 coarse = [(image, alone([image])[0]) for image in scenes["Hard"][:8]]
                 for phase, share in phase_shares(refiner, coarse).items():

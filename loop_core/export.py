@@ -273,6 +273,8 @@ def onnx_predictor(onnx_path: str | Path, threads: int | None = None):
     options = ort.SessionOptions()
     if threads is not None:
         options.intra_op_num_threads = int(threads)
+    # no busy-waiting between runs: the pose stage's threads work on the same cores right after
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
     wrapper = sidecar_wrapper(meta)
 

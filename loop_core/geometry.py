@@ -436,6 +436,9 @@ def greedy_nms(boxes, scores, iou_threshold: float, groups=None) -> tuple[np.nda
     for g in np.unique(groups):
         members = np.flatnonzero(groups == g)
         members = members[np.argsort(rank[members])]
+        if len(members) == 1:  # nothing to suppress (and no overlap to compute)
+            owner[members[0]] = members[0]
+            continue
         iou = overlap(boxes[members], boxes[members])
         for a, i in enumerate(members):
             if owner[i] >= 0:
