@@ -914,4 +914,3 @@ def _align_compiled(images: list, which: list, P: np.ndarray, template: Template
     in_parallel(run_share, len(P))
     return [AlignResult(P[k].copy(), float(out[k, 0]), float(out[k, 1]), float(out[k, 2]),
                         int(steps[k])) for k in back]
-
