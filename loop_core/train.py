@@ -104,6 +104,10 @@ class TrainConfig:
         tables the model never saw, :func:`threshold_on_other_tables`: a new table scores its
         parts lower).
     :param augment: :class:`loop_core.augment.AugmentConfig` fields, or ``None`` for none.
+    :param scene_balance: each epoch draws its samples from the training scenes in equal shares
+        (a scene's frames in a new order each epoch, repeated when its share is larger than
+        it; :func:`balanced_order`), instead of every frame once: a short video or shoot of
+        other tables counts as much as a long one. The epoch keeps its length.
     """
 
     epochs: int | str = 52
@@ -130,6 +134,7 @@ class TrainConfig:
     pose_check: bool = True
     threshold: str = "validation"
     augment: dict | None = field(default_factory=dict)
+    scene_balance: bool = False
 
     @classmethod
     def from_mapping(cls, mapping) -> "TrainConfig":
@@ -349,6 +354,42 @@ class EpochShuffle(torch.utils.data.Sampler):
         yield from torch.randperm(self.n, generator=generator).tolist()
 
 
+def balanced_order(groups, generator: torch.Generator) -> list[int]:
+    """``len(groups)`` indices, each group (``groups[i]``: the scene of index ``i``) in an equal
+    share (the first ``len % G`` groups of a random order one more): a group's indices in a
+    random order, cycled in new orders while its share is larger, then all the shares shuffled
+    together. Depends on ``generator``'s state alone."""
+    groups = np.asarray(groups)
+    names = np.unique(groups)
+    n, g = len(groups), len(names)
+    extra = torch.randperm(g, generator=generator).tolist()[: n % g]
+    picks = []
+    for k, name in enumerate(names):
+        members = np.flatnonzero(groups == name)
+        share = n // g + (k in extra)
+        while share > 0:
+            order = members[torch.randperm(len(members), generator=generator).numpy()]
+            picks += order[:share].tolist()
+            share -= len(order)
+    return [picks[i] for i in torch.randperm(n, generator=generator).tolist()]
+
+
+class BalancedShuffle(EpochShuffle):
+    """:class:`EpochShuffle` with the scenes in equal shares (``train.scene_balance``,
+    :func:`balanced_order`), split over ``world`` ranks as ``DistributedSampler`` splits
+    (every ``world``-th index from ``rank``, the order padded to a multiple of ``world``)."""
+
+    def __init__(self, groups, seed: int, rank: int = 0, world: int = 1):
+        super().__init__(-(-len(groups) // world), seed)
+        self.groups, self.rank, self.world = list(groups), int(rank), int(world)
+
+    def __iter__(self):
+        generator = torch.Generator().manual_seed(self.seed * 1000 + self.epoch)
+        order = balanced_order(self.groups, generator)
+        order += order[: self.n * self.world - len(order)]
+        yield from order[self.rank::self.world]
+
+
 class EpochIndices(torch.utils.data.Sampler):
     """``(epoch, index)`` pairs of a sampler with ``set_epoch`` (:class:`EpochShuffle`,
     ``DistributedSampler``): each item carries its epoch to whichever worker loads it."""
@@ -380,13 +421,16 @@ def _worker_init(_worker_id: int) -> None:
 
 def make_loader(samples: DetectionSamples, cfg: TrainConfig, seed: int, device: torch.device,
                 rank: int = 0, world: int = 1):
-    """The training DataLoader: shuffled by ``(seed, epoch)`` (split over the ranks when
-    distributed), ``cfg.num_workers`` workers (``auto`` resolved for ``device``), pinned memory
+    """The training DataLoader: shuffled by ``(seed, epoch)`` (the scenes in equal shares with
+    ``cfg.scene_balance``; split over the ranks when distributed), ``cfg.num_workers`` workers (``auto`` resolved for ``device``), pinned memory
     and persistent workers as configured. Call ``loader.sampler.set_epoch(epoch)`` each epoch.
 
     :return: ``(loader, number of workers, pinned)``.
     """
-    if world > 1:
+    scenes = [si for si, _ in samples.items]
+    if cfg.scene_balance and len(set(scenes)) > 1:
+        base = BalancedShuffle(scenes, seed, rank, world)
+    elif world > 1:
         base = torch.utils.data.distributed.DistributedSampler(samples, world, rank, seed=seed)
     else:
         base = EpochShuffle(len(samples), seed)

@@ -207,6 +207,24 @@ def test_the_epoch_order_is_the_one_of_earlier_runs():
         assert list(sampler) == [i for batch in tqdm(legacy, disable=True) for i in batch]
 
 
+def test_scene_balance_is_used_by_the_loader_only_for_several_scenes(toy):
+    """``make_loader`` draws balanced epochs with ``scene_balance`` when the training frames
+    come from several scenes; with one scene (or the option off) every frame once."""
+    from loop_core.train import BalancedShuffle
+
+    items = [(si, fi) for si, scene in enumerate(toy.scenes)
+             for fi in range(len(scene.frames))]
+    assert len({si for si, _ in items}) > 1
+    for balance, scenes, kind in ((True, None, BalancedShuffle), (False, None, EpochShuffle),
+                                  (True, 0, EpochShuffle)):
+        chosen = [it for it in items if scenes is None or it[0] == scenes]
+        samples = DetectionSamples(toy, chosen, None, None, 0, 0.5)
+        loader, _, _ = make_loader(samples, TrainConfig(scene_balance=balance, num_workers=0),
+                                   0, torch.device("cpu"))
+        assert type(loader.sampler.base) is kind
+        assert len(list(loader.sampler)) == len(chosen)
+
+
 def _batches(toy, workers, epochs=2, persistent=True):
     _, wrapper, _ = _setup(toy)
     train_items, _ = split_frames(toy, 0.25, 4)

@@ -490,3 +490,47 @@ def test_train_names_the_detector_preset(compose):
         assert default_out(full, detector_preset(full)) == "runs/models/yolov3_tiny_20"
     finally:
         HydraConfig.instance().cfg = None
+
+
+def test_balanced_order_gives_each_scene_an_equal_share():
+    """``train.scene_balance``: 90 frames of one scene and 10 of another make an epoch of 100
+    samples, 50 of each; the short scene's frames 5 times each, the long one's at most once; the
+    order depends on the generator's seed alone."""
+    import collections
+
+    from loop_core.train import balanced_order
+
+    groups = [0] * 90 + [1] * 10
+    order = balanced_order(groups, torch.Generator().manual_seed(3))
+    assert len(order) == 100
+    count = collections.Counter(order)
+    assert sum(1 for i in order if groups[i] == 1) == 50
+    assert all(count[i] == 5 for i in range(90, 100))
+    assert max(count[i] for i in range(90)) == 1
+    assert order == balanced_order(groups, torch.Generator().manual_seed(3))
+    assert order != balanced_order(groups, torch.Generator().manual_seed(4))
+    # three scenes, 10 samples: shares 4, 3, 3 in some order
+    shares = collections.Counter(balanced_order([0] * 6 + [1] * 2 + [2] * 2,
+                                                torch.Generator().manual_seed(0)))
+    per_scene = sorted(sum(v for i, v in shares.items() if g[0] <= i < g[1])
+                       for g in ((0, 6), (6, 8), (8, 10)))
+    assert per_scene == [3, 3, 4]
+
+
+def test_balanced_shuffle_splits_one_order_over_the_ranks():
+    """Two ranks take every other index of the one balanced order of their epoch (padded to an
+    even length, as ``DistributedSampler`` pads), and the order changes with the epoch."""
+    from loop_core.train import BalancedShuffle, balanced_order
+
+    groups = [0] * 7 + [1] * 2
+    ranks = [BalancedShuffle(groups, seed=5, rank=r, world=2) for r in (0, 1)]
+    for sampler in ranks:
+        sampler.set_epoch(2)
+    parts = [list(s) for s in ranks]
+    assert [len(p) for p in parts] == [5, 5] == [len(s) for s in ranks]
+    whole = balanced_order(groups, torch.Generator().manual_seed(5 * 1000 + 2))
+    whole += whole[:1]
+    assert parts[0] == whole[0::2] and parts[1] == whole[1::2]
+    ranks[0].set_epoch(3)
+    assert list(ranks[0]) != parts[0]
+

@@ -27,6 +27,8 @@ pose_check: true          # at the end, the pose stage checked part by part on t
                           # the parts whose validation AP it costs (loop_core.pose.check)
 threshold: validation     # the threshold loop predict uses: validation (the training tables') or other_tables
                           # (the validation frames' parts moved onto new tables, loop_core.other_tables)
+scene_balance: false      # true: each epoch draws from the training scenes in equal shares (a short video counts
+                          # as much as a long one; the epoch keeps its length)
 augment:
   rotate: true            # random turn in [0, 360): every angle bin gets examples
   rotate_prob: 1.0
