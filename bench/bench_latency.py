@@ -451,7 +451,8 @@ def frame_latency(quick: bool) -> dict:
                 # each method over all the frames in turn, as a camera's stream runs it (its
                 # threads and caches warm), in two rounds of opposite order (a drift in the
                 # machine's speed falls on all alike)
-                for order in (list(methods), list(methods)[::-1]):
+                rounds = (list(methods), list(methods)[::-1])
+                for order in rounds:
                     for name in order:
                         predict = methods[name]
                         predict([images[0]])
@@ -459,17 +460,15 @@ def frame_latency(quick: bool) -> dict:
                             start = time.perf_counter()
                             predict([image])
                             times[name].append(1000 * (time.perf_counter() - start))
-                refined = {mode: 2 * n for mode, n in refined.items()}  # two rounds
                 key = f"frames.{threads}_threads.{label}"
                 for name, ms in times.items():
                     figures[f"{key}.{name}.ms_per_frame"] = round(float(np.median(ms)), 1)
-                for mode, n in refined.items():
-                    figures[f"frames.{label}.{mode}.refined_per_frame"] = round(
-                        n / len(times["detector"]), 1)
+                for mode, n in refined.items():  # n: the detections refined in one round
+                    figures[f"frames.{label}.{mode}.refined_per_frame"] = round(n / len(images), 1)
                     for base, staged in (("detector", "stage"), ("onnx", "onnx_stage")):
                         extra = sum(times[f"{mode}.{staged}"]) - sum(times[base])
                         figures[f"{key}.{mode}.{staged}_ms_per_detection"] = round(
-                            extra / max(n, 1), 2)
+                            extra / max(len(rounds) * n, 1), 2)
                 figures[f"{key}.evaluation_over_sift"] = round(
                     float(np.median(times["evaluation.stage"]) / np.median(times["sift"])), 3)
             if threads == 1:  # process time per phase: meaningful on one thread

@@ -268,11 +268,10 @@ class PoseRefiner:
         items = [(np.asarray(obb, dtype=np.float64), int(cls)) for obb, cls in zip(obbs, classes)]
         if self.reference:
             plans = [self._plan(images, obb, cls) for obb, cls in items]
-        else:  # the detections' searches shared among the stage's threads
-            plans = parallel_map(lambda item: self._plan(images, *item), items)
-        if self.reference:
             return [None if plan is None else self._decide(plan, self._finish(plan, self._align(
                 plan.image, plan.template, plan.froms, plan.order != 0, COARSE))) for plan in plans]
+        # the detections' searches shared among the stage's threads
+        plans = parallel_map(lambda item: self._plan(images, *item), items)
         coarse = self._align_parts(plans, [plan and plan.froms for plan in plans], COARSE)
         distinct = [None if plan is None else self._distinct(plan, results)
                     for plan, results in zip(plans, coarse)]
