@@ -145,9 +145,13 @@ def build(checkout: str | Path, test_shoots=TEST_SHOOTS):
             inst = read_label_file(label, names, w, h)
             frames.append((str(image.relative_to(root)), w, h, inst))
             for name, obb, _ in inst:
-                shapes[name].append(obb[2] / obb[3])
+                shapes[name, test].append(obb[2] / obb[3])
         scenes.append((f"rokey_{shoot}", "test" if test else "train", len(seen), frames))
-    classes = [ClassInfo(n, float(np.median(shapes[n])), symmetry=2) for n in sorted(shapes)]
+    # a class's ratio is the median of its training boxes: the test shoot's labels stay unseen
+    # (a class only the test shoot has: its own boxes; no model can learn it anyway)
+    names = sorted({n for n, _ in shapes})
+    classes = [ClassInfo(n, float(np.median(shapes[n, False] or shapes[n, True])), symmetry=2)
+               for n in names]
     index = {c.name: i for i, c in enumerate(classes)}
     out = []
     for name, split, photos, frames in scenes:

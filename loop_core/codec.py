@@ -17,7 +17,8 @@ classification (docs/architecture.md, "Conventions and public API"; docs/codec.m
   two methods, ``"paper"`` (the paper's leftmost-vertex scaling) and ``"lsq"`` (least squares on
   both AABB extents with the ratio as a prior; the default). :func:`fit_obbs` is the same fit for
   angles that are not bin centres (the wrapper's refined angles). See ``docs/codec.md`` for the
-  comparison benchmark.
+  comparison benchmark. :func:`fit_obbs_modes` fits a box of a class of several shapes
+  (:mod:`loop_core.shape_modes`) to the likeliest of them.
 
 All functions are vectorised over the leading axis; angles are radians, boxes pixels, and the OBB
 and AABB conventions are those of :mod:`loop_core.geometry`.
@@ -37,6 +38,10 @@ U2O_METHODS = ("lsq", "paper")
 # benchmark (bench/bench_codec.py): it keeps the exact solve where the AABB pins the shape down
 # (far from 45 degrees) and lets the class ratio take over near the singularity.
 DEFAULT_RATIO_WEIGHT = 3.0
+# The noise of a detector's AABB extents, as a fraction of their mean, with which a class of
+# several shapes picks one for a box (fit_obbs_modes): a few percent of a part's size is a
+# trained detector's typical box error. Set a priori, not fitted on a benchmark.
+DEFAULT_BOX_NOISE = 0.05
 # Slack when counting bins, so that floating point (2*pi / (pi/18) = 36.000000000000004) does not
 # add a bin: k = ceil(P / step - _BIN_SLACK).
 _BIN_SLACK = 1e-9
@@ -340,6 +345,58 @@ def fit_obbs(aabbs, thetas, ratios, method: str = "lsq",
     centre_x = 0.5 * (boxes[:, 0] + boxes[:, 2])
     centre_y = 0.5 * (boxes[:, 1] + boxes[:, 3])
     return np.column_stack([centre_x, centre_y, w, h, normalize_angle(theta, TWO_PI)])
+
+
+def fit_obbs_modes(aabbs, thetas, mode_ratios, mode_shares,
+                   ratio_weight: float = DEFAULT_RATIO_WEIGHT,
+                   box_noise: float = DEFAULT_BOX_NOISE) -> np.ndarray:
+    """:func:`fit_obbs` ("lsq") with a prior of several shapes: each box takes the mode that
+    explains its AABB best (:mod:`loop_core.shape_modes`).
+
+    Each box is fitted once per mode ``m`` (ratio ``r_m``, share ``p_m`` of the labelled boxes);
+    the fit's cost is the "lsq" objective of :func:`fit_obbs`, ``E_m`` in square pixels, read as
+    Gaussian noise of ``sigma = box_noise * (W + H) / 2`` on the AABB's extents; the box keeps the
+    mode of least ``E_m / sigma^2 - 2 log p_m`` (the most probable shape given the box). Away
+    from 45 degrees the extents tell the shapes apart; near 45 degrees they cannot, and the most
+    common shape wins. With one mode a box is fitted exactly as by :func:`fit_obbs`.
+
+    :param aabbs: ``(N, 4)`` xyxy pixels. :param thetas: ``(N,)`` radians.
+    :param mode_ratios: ``(N, K)`` positive ratios ``w / h`` of each box's class's modes.
+    :param mode_shares: ``(N, K)`` their shares, ``0`` for a padded column (never chosen).
+    :param ratio_weight: the prior weight ``lam`` of :func:`fit_obbs`.
+    :param box_noise: the AABB extents' noise as a fraction of their mean, > 0.
+    :returns: ``(N, 5)`` float64 OBBs.
+    :raises ValueError: as :func:`fit_obbs`; shapes that do not match; a row with no share > 0.
+    """
+    boxes = _check_aabbs(aabbs)
+    r = np.asarray(mode_ratios, dtype=np.float64)
+    p = np.asarray(mode_shares, dtype=np.float64)
+    if r.ndim != 2 or r.shape != p.shape or len(r) != len(boxes):
+        raise ValueError(f"fit_obbs_modes: expected mode ratios and shares of shape "
+                         f"({len(boxes)}, K), got {r.shape} and {p.shape}")
+    if not box_noise > 0:
+        raise ValueError(f"fit_obbs_modes: box_noise must be > 0, got {box_noise}")
+    if len(boxes) and not (p > 0).any(axis=1).all():
+        raise ValueError("fit_obbs_modes: every box needs a mode with a share > 0")
+    if r.shape[1] == 1:
+        return fit_obbs(boxes, thetas, r[:, 0], "lsq", ratio_weight)
+    theta = np.asarray(thetas, dtype=np.float64).reshape(-1)
+    big_w, big_h = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
+    c, s = np.abs(np.cos(theta)), np.abs(np.sin(theta))
+    sigma2 = np.maximum(box_noise * 0.5 * (big_w + big_h), 1e-6) ** 2
+    lam = 0.0 if ratio_weight == np.inf else ratio_weight
+    fits, costs = [], []
+    for k in range(r.shape[1]):
+        rk = np.where(p[:, k] > 0, r[:, k], 1.0)
+        obb = fit_obbs(boxes, theta, rk, "lsq", ratio_weight)
+        w, h = obb[:, 2], obb[:, 3]
+        energy = ((c * w + s * h - big_w) ** 2 + (s * w + c * h - big_h) ** 2
+                  + lam * (w - rk * h) ** 2 / (1.0 + rk * rk))
+        with np.errstate(divide="ignore"):
+            costs.append(np.where(p[:, k] > 0, energy / sigma2 - 2.0 * np.log(p[:, k]), np.inf))
+        fits.append(obb)
+    best = np.argmin(np.stack(costs, axis=1), axis=1)
+    return np.stack(fits, axis=1)[np.arange(len(boxes)), best]
 
 
 def u2o(aabbs, expanded, codec: AngleCodec, ratios, method: str = "lsq",

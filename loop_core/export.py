@@ -242,7 +242,7 @@ def sidecar_wrapper(meta: dict, pose: bool = True):
     classes = [ClassInfo(**c) for c in meta["classes"]]
     codec = AngleCodec(len(classes), step_deg=meta["codec"]["step_deg"],
                        symmetry=meta["codec"]["symmetry"])
-    wrapper = make_wrapper(classes, codec, meta["wrapper"])
+    wrapper = make_wrapper(classes, codec, meta["wrapper"], shape_modes=meta.get("shape_modes"))
     if pose and meta.get("pose") is not None:
         wrapper.attach_pose(meta["pose"])
     return wrapper

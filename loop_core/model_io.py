@@ -40,9 +40,14 @@ def make_codec(classes: list[ClassInfo], codec_cfg) -> AngleCodec:
 
 
 def make_wrapper(classes: list[ClassInfo], codec: AngleCodec, wrapper_cfg=None,
-                 overrides=None) -> LoopWrapper:
-    """The wrapper of ``wrapper_cfg`` (``conf/wrapper/*.yaml``), with ``overrides`` on top."""
+                 overrides=None, shape_modes: dict | None = None) -> LoopWrapper:
+    """The wrapper of ``wrapper_cfg`` (``conf/wrapper/*.yaml``), with ``overrides`` on top, and
+    the classes' shapes of a model's ``meta["shape_modes"]`` (``None``: the class ratios).
+
+    :raises ValueError: ``shape_modes`` not :meth:`ShapeModes.to_state`'s form for ``classes``.
+    """
     from loop_core.errors import ConfigError
+    from loop_core.shape_modes import ShapeModes
 
     base, over = to_plain(wrapper_cfg), to_plain(overrides)
     config = {**base, **over}
@@ -52,7 +57,8 @@ def make_wrapper(classes: list[ClassInfo], codec: AngleCodec, wrapper_cfg=None,
         wrapper_config = WrapperConfig(**config)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"wrapper: {exc}") from None
-    return LoopWrapper(codec, [c.ratio for c in classes], wrapper_config)
+    modes = None if shape_modes is None else ShapeModes.from_state(shape_modes, len(classes))
+    return LoopWrapper(codec, [c.ratio for c in classes], wrapper_config, modes)
 
 
 #: The value of a detector's ``class_groups`` option that the core fills in (hookspecs).
@@ -148,7 +154,12 @@ def load_model(checkpoint: str | Path, wrapper_overrides=None, device=None):
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: not {EXPECTED}: its 'meta' is incomplete or invalid "
                               f"({type(exc).__name__}: {exc})") from None
-    wrapper = make_wrapper(classes, codec, meta["wrapper"], wrapper_overrides)
+    try:
+        wrapper = make_wrapper(classes, codec, meta["wrapper"], wrapper_overrides,
+                               meta.get("shape_modes"))
+    except ValueError as exc:
+        raise CheckpointError(f"{path}: its 'meta' has {exc}: not what `loop train` writes; "
+                              f"train the model again, or use another checkpoint") from None
     pose = ckpt.get("pose")
     if pose is not None:
         problem = pose_state_problem(pose, len(classes))

@@ -40,11 +40,15 @@ from loop_core.errors import CheckpointError, ConfigError, RecordError, UserErro
 from loop_core.io import (atomic_save_torch, atomic_write_json, json_default, read_record,
                           remove_stale_temps)
 from loop_core import contracts
+from loop_core.shape_modes import ShapeModes
 from loop_core.wrapper import LoopWrapper
 from loop_core.inference import bgr_to_tensor, predict_oriented, read_image  # noqa: F401  (re-exported)
 
 CHECKPOINT_LAST = "last.ckpt"
 CHECKPOINT_BEST = "best.ckpt"
+#: The training boxes whose shape counts (:func:`training_shape_modes`): whole parts only, as
+#: the pose stage's templates (a part cut by the frame's edge has a shorter box).
+SHAPE_MIN_VISIBILITY = 0.95
 SCHEDULE_ON = ("time", "steps")
 
 
@@ -219,6 +223,27 @@ def resolve_epochs(cfg: TrainConfig, train_frames: int) -> int:
 
 
 # -- data ------------------------------------------------------------------------------------
+
+def training_shape_modes(dataset: Dataset, items) -> ShapeModes:
+    """The shapes of the classes' whole parts (visibility >= :data:`SHAPE_MIN_VISIBILITY`) in
+    the training frames ``items`` (``(scene, frame)`` pairs; :mod:`loop_core.shape_modes`)."""
+    obbs, classes = [np.zeros((0, 5))], [np.zeros(0, np.int64)]
+    for si, fi in items:
+        frame = dataset.scenes[si].frames[fi].visible(SHAPE_MIN_VISIBILITY)
+        obbs.append(frame.obb)
+        classes.append(frame.cls)
+    return ShapeModes.from_labels(dataset.ratios, np.concatenate(obbs), np.concatenate(classes))
+
+
+def log_shape_modes(modes: ShapeModes, classes, log=print) -> None:
+    """One line for the classes whose training boxes show several shapes."""
+    several = [f"{c.name} {'/'.join(f'{r:.2g}' for r in modes.ratios[i][modes.shares[i] > 0])}"
+               for i, c in enumerate(classes) if modes.counts[i] > 1]
+    if several:
+        log(f"shapes: {len(several)} of {len(classes)} classes have boxes of several ratios w/h; "
+            f"each box is fitted to the likeliest ({'; '.join(several)}; "
+            f"wrapper.shape_modes=false: the class ratio alone)")
+
 
 def split_frames(dataset: Dataset, val_fraction: float, val_max_frames: int):
     """Every ``round(1/val_fraction)``-th frame of each scene to validation, the rest to training.
@@ -639,6 +664,11 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
     # what a weak model's warning needs to advise (loop_core.model_health)
     meta["schedule"] = {"epochs": cfg.epochs, "train_frames": len(train_items),
                         "val_frames": len(val_items)}
+    modes = training_shape_modes(dataset, train_items)
+    meta["shape_modes"] = modes.to_state()
+    wrapper.shape_modes = modes  # validation decodes as the saved model will
+    if rank == 0 and state.epoch == 0:
+        log_shape_modes(modes, dataset.classes, log)
     scenes = scene_count(train_items)
     aug = augment_config(cfg.augment, scenes) if cfg.augment is not None else None
     if rank == 0 and aug is not None and cfg.augment.get("background_prob") == "auto":

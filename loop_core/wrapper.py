@@ -20,8 +20,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from loop_core.codec import AngleCodec, fit_obbs, o2u
+from loop_core.codec import AngleCodec, fit_obbs, fit_obbs_modes, o2u
 from loop_core.geometry import greedy_nms
+from loop_core.shape_modes import ShapeModes
 
 NMS_MODES = ("per_base_class", "per_expanded_class")
 SCORE_MODES = ("max", "noisy_or")
@@ -41,6 +42,10 @@ class WrapperConfig:
     :param score: ``max``: a kept detection keeps its own score; ``noisy_or``: it takes
         ``1 - prod(1 - s_i)`` over itself and the suppressed neighbours within ``refine_bins``
         (one part seen in several neighbouring bins is surer than any of its bins says).
+    :param shape_modes: a class whose labelled boxes have several shapes (the model's
+        ``meta["shape_modes"]``, :mod:`loop_core.shape_modes`) fits each box to the shape its
+        AABB shows (:func:`loop_core.codec.fit_obbs_modes`); ``False``: one ratio per class, the
+        class table's. Used with ``u2o: lsq`` only.
     :param pose: :class:`loop_core.pose.PoseConfig` fields (the pose stage).
     """
 
@@ -52,6 +57,7 @@ class WrapperConfig:
     max_detections: int = 100
     u2o: str = "lsq"
     score: str = "max"
+    shape_modes: bool = True
     pose: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -78,9 +84,12 @@ class LoopWrapper:
     :param codec: the :class:`loop_core.codec.AngleCodec` of the model.
     :param ratios: ``(num_classes,)`` class ratios ``w / h``.
     :param config: :class:`WrapperConfig` (or a mapping with its fields).
+    :param shape_modes: the shapes of each class's training boxes (:class:`ShapeModes`;
+        ``None``: the class ratios alone).
     """
 
-    def __init__(self, codec: AngleCodec, ratios, config: WrapperConfig | dict | None = None):
+    def __init__(self, codec: AngleCodec, ratios, config: WrapperConfig | dict | None = None,
+                 shape_modes: ShapeModes | None = None):
         self.codec = codec
         self.ratios = np.asarray(ratios, dtype=np.float64)
         if isinstance(config, WrapperConfig):
@@ -89,7 +98,20 @@ class LoopWrapper:
             self.config = WrapperConfig(**dict(config or {}))
         if len(self.ratios) != codec.num_classes:
             raise ValueError(f"{len(self.ratios)} ratios for a codec of {codec.num_classes} classes")
+        self.shape_modes = shape_modes
         self.pose = None
+
+    @property
+    def shape_modes(self) -> ShapeModes | None:
+        """The classes' shapes that :meth:`decode` fits boxes to (``None``: the class ratios)."""
+        return self._shape_modes
+
+    @shape_modes.setter
+    def shape_modes(self, modes: ShapeModes | None) -> None:
+        if modes is not None and len(modes.ratios) != self.codec.num_classes:
+            raise ValueError(f"shape modes of {len(modes.ratios)} classes for a codec of "
+                             f"{self.codec.num_classes} classes")
+        self._shape_modes = modes
 
     def attach_pose(self, state: dict | None) -> None:
         """Give the wrapper the pose stage of a model (a checkpoint's ``pose`` entry, see
@@ -158,7 +180,13 @@ class LoopWrapper:
                     refined[j] = circular_mean(thetas[members], scores[members], periods[i])
                 if cfg.score == "noisy_or":
                     kept_scores[j] = 1.0 - np.prod(1.0 - np.clip(scores[members], 0.0, 1.0))
-        obb = fit_obbs(boxes[keep], refined, self.ratios[base[keep]], method=cfg.u2o)
+        kept_base = base[keep]
+        modes = self._shape_modes
+        if modes is not None and cfg.shape_modes and cfg.u2o == "lsq" and modes.ratios.shape[1] > 1:
+            obb = fit_obbs_modes(boxes[keep], refined, modes.ratios[kept_base],
+                                 modes.shares[kept_base])
+        else:
+            obb = fit_obbs(boxes[keep], refined, self.ratios[kept_base], method=cfg.u2o)
         order = np.argsort(-kept_scores, kind="stable")
         return {"obb": obb[order], "cls": base[keep][order], "score": kept_scores[order],
                 "aabb": boxes[keep][order], "expanded": labels[keep][order]}

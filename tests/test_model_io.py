@@ -231,3 +231,22 @@ def test_a_crafted_pose_entry_is_one_error_naming_the_checkpoint(training_toy, t
     message = str(err.value)
     assert message.startswith(f"{crafted}: its pose templates ('pose') ") and "\n" not in message
     assert words in message and "train the model again" in message, message
+
+
+@pytest.mark.parametrize("modes,words", [
+    ({"ratios": [[1.0]], "shares": [[1.0]]}, "shape modes of 1 classes for 2"),
+    ({"ratios": [[1.0], [2.0, 3.0]], "shares": [[1.0], [0.7, 0.7]]}, "summing to 1"),
+    ({"ratios": [[1.0], [2.0]]}, "expected"),
+])
+def test_crafted_shape_modes_are_one_error_naming_the_checkpoint(training_toy, tmp_path, modes,
+                                                                  words):
+    _train(training_toy, tmp_path / "m", epochs=1)
+    ckpt = torch.load(tmp_path / "m" / "last.ckpt", weights_only=True)
+    ckpt["meta"]["shape_modes"] = modes
+    crafted = tmp_path / "crafted.ckpt"
+    torch.save(ckpt, crafted)
+    with pytest.raises(CheckpointError) as err:
+        load_model(crafted)
+    message = str(err.value)
+    assert message.startswith(f"{crafted}: its 'meta' has shape modes") and "\n" not in message
+    assert words in message and "train the model again" in message, message

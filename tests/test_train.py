@@ -135,9 +135,34 @@ def test_same_seed_same_run(training_toy, tmp_path):
         assert torch.equal(x, y)
 
 
+def test_training_shape_modes_count_the_whole_parts_of_the_training_frames():
+    from loop_core.data.model import ClassInfo, Dataset, Frame, Scene
+    from loop_core.train import training_shape_modes
+
+    rng = np.random.default_rng(0)
+
+    def frame(i, ratio, visibility):
+        h = rng.uniform(20, 30)
+        return Frame(f"{i}.jpg", 640, 480, [[100, 100, ratio * h, h, 0.3]], [0], [visibility])
+
+    # 30 slim and 30 stubby whole parts, 40 stubby ones cut by the frame's edge (not counted),
+    # and 40 held-out frames of slim parts (not training frames)
+    frames = ([frame(i, 6.0, 1.0) for i in range(30)] + [frame(i, 1.5, 1.0) for i in range(30, 60)]
+              + [frame(i, 1.0, 0.5) for i in range(60, 100)] + [frame(i, 6.0, 1.0)
+                                                               for i in range(100, 140)])
+    ds = Dataset([ClassInfo("tool", 3.0, 2)], [Scene("s", frames)])
+    modes = training_shape_modes(ds, [(0, i) for i in range(100)])
+    assert modes.counts.tolist() == [2]
+    assert np.allclose(modes.ratios[0], [1.5, 6.0], rtol=0.01)
+    assert np.allclose(modes.shares[0], [0.5, 0.5])
+
+
 def test_checkpoint_rebuilds_the_model_and_predicts_oriented(training_toy, tmp_path):
     model, _ = _train(training_toy, tmp_path, epochs=1)
     loaded, wrapper, meta = load_model(tmp_path / "last.ckpt")
+    # the training boxes' shapes travel with the model: one a class for the toy's rigid parts
+    assert meta["shape_modes"]["ratios"] == [[c.ratio] for c in training_toy.classes]
+    assert wrapper.shape_modes is not None and wrapper.shape_modes.counts.tolist() == [1, 1]
     frame = training_toy.scene("toy_01").frames[0]
     image = read_image(training_toy.image_path(frame))
     a = predict_oriented(model, wrapper, [image])[0]

@@ -12,7 +12,7 @@ schedule_on: steps
 time_budget_min: 180
 threshold: other_tables   # loop predict's threshold chosen on the validation frames' parts on new tables
 scene_balance: true       # each scene (video, shoot) in an equal share of every epoch: a short video of other
-                          # tables counts as much as a long one (Rokey photographs: test mAP 0.50 against 0.39)
+                          # tables counts as much as a long one (Rokey photographs: test mAP 0.50 against 0.39, one ratio a class)
 augment:
   background_prob: auto   # the frame's whole parts moved onto a new table: in 60% of the samples
                           # when the training frames come from one scene, 30% from several ...

@@ -6,3 +6,4 @@ nms: per_expanded_class
 refine: false
 pose:
   enabled: false         # the paper had no pose stage
+shape_modes: false        # one ratio per class (the paper)
