@@ -173,3 +173,24 @@ def test_a_deflate_bomb_or_an_oversized_template_is_refused_with_its_limit(tmp_p
     write_pose_templates(onnx, {"version": 1, "templates": [big]})
     with pytest.raises(CheckpointError, match=f"over the limit of {MAX_TEMPLATE_SIDE} px a side"):
         read_pose_templates(onnx, 1)
+
+
+def test_the_sidecar_carries_the_classes_shapes_into_postprocess(tmp_path):
+    """A model whose class has two shapes decodes the same from its ONNX export: the sidecar
+    holds ``meta["shape_modes"]`` and :func:`postprocess` fits each box to the likeliest."""
+    pytest.importorskip("onnx")
+    from loop_core.export import export_onnx, load_sidecar, postprocess
+
+    meta = {**META, "shape_modes": {"ratios": [[1.5, 6.0]], "shares": [[0.5, 0.5]]}}
+    path = tmp_path / "model.onnx"
+    export_onnx(_Fixed(), meta, path, height=32, width=48)
+    sidecar = load_sidecar(path)
+    assert sidecar["shape_modes"] == meta["shape_modes"]
+    # a 6:1 box at 30 degrees (bin 1 of the 30-degree codec: its exact AABB)
+    from loop_core.geometry import obb_to_aabb
+
+    box = obb_to_aabb(np.array([[100.0, 100.0, 240.0, 40.0, np.radians(30)]]))
+    fitted = postprocess(box, np.array([1]), np.array([0.9]), sidecar)["obb"][0]
+    assert fitted[2] / fitted[3] == pytest.approx(6.0, rel=1e-6)
+    one = postprocess(box, np.array([1]), np.array([0.9]), META)["obb"][0]
+    assert abs(one[2] / one[3] - 6.0) > 1.0
