@@ -221,15 +221,23 @@ def test_a_crafted_pose_entry_is_one_error_naming_the_checkpoint(training_toy, t
     """A checkpoint whose ``pose`` entry is not the templates ``loop train`` writes is a
     ``CheckpointError`` naming the file and the fix (a ``KeyError 'r'``, a ``ValueError`` or
     NaN scores before)."""
+    def craft(ckpt):
+        ckpt["pose"] = pose
+    _assert_crafted_is_refused(training_toy, tmp_path, craft, "its pose templates ('pose') ", words)
+
+
+def _assert_crafted_is_refused(training_toy, tmp_path, craft, starts: str, words: str) -> None:
+    """A trained checkpoint changed by ``craft(ckpt)`` fails to load with one line naming the
+    file (then ``starts``), ``words`` and the fix."""
     _train(training_toy, tmp_path / "m", epochs=1)
     ckpt = torch.load(tmp_path / "m" / "last.ckpt", weights_only=True)
-    ckpt["pose"] = pose
+    craft(ckpt)
     crafted = tmp_path / "crafted.ckpt"
     torch.save(ckpt, crafted)
     with pytest.raises(CheckpointError) as err:
         load_model(crafted)
     message = str(err.value)
-    assert message.startswith(f"{crafted}: its pose templates ('pose') ") and "\n" not in message
+    assert message.startswith(f"{crafted}: {starts}") and "\n" not in message
     assert words in message and "train the model again" in message, message
 
 
@@ -240,13 +248,6 @@ def test_a_crafted_pose_entry_is_one_error_naming_the_checkpoint(training_toy, t
 ])
 def test_crafted_shape_modes_are_one_error_naming_the_checkpoint(training_toy, tmp_path, modes,
                                                                   words):
-    _train(training_toy, tmp_path / "m", epochs=1)
-    ckpt = torch.load(tmp_path / "m" / "last.ckpt", weights_only=True)
-    ckpt["meta"]["shape_modes"] = modes
-    crafted = tmp_path / "crafted.ckpt"
-    torch.save(ckpt, crafted)
-    with pytest.raises(CheckpointError) as err:
-        load_model(crafted)
-    message = str(err.value)
-    assert message.startswith(f"{crafted}: its 'meta' has shape modes") and "\n" not in message
-    assert words in message and "train the model again" in message, message
+    def craft(ckpt):
+        ckpt["meta"]["shape_modes"] = modes
+    _assert_crafted_is_refused(training_toy, tmp_path, craft, "its 'meta' has shape modes", words)
