@@ -37,12 +37,14 @@ POSE_RULES = {
     "max_shift": Num(0, 10, lo_open=True),
     "max_scale": Num(1, 100),
     "fail_score": Num(0, 1),
+    "keep_score": Num(0, 2),
     "nms_iou": Num(0, 1),
 }
 NOTES = {
     "search_radius": "part widths; its cost grows with its square",
     "max_scale": "a factor either way: 1 accepts no change of size",
     "fail_score": "the factor of a failed fit's score with on_fail=lower",
+    "keep_score": "a detection's score; above 1: every failed fit follows on_fail",
     "heading_prior": "a correlation",
     "ruled_out_lead": "a correlation",
     "end_margin": "a correlation",

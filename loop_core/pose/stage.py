@@ -104,6 +104,10 @@ class PoseConfig:
     :param on_fail: ``keep`` (the detector's pose), ``lower`` (score times ``fail_score``) or
         ``drop`` the detection.
     :param fail_score: score factor of a failed fit with ``on_fail: lower``.
+    :param keep_score: a failed fit of a detection scoring at least this keeps the detector's
+        pose and score whatever ``on_fail`` says: a confident detection is not thrown away
+        because its part's template, learnt on the training tables, does not fit it under
+        another table's light (above 1: never).
     :param nms_iou: after refinement, detections of one part overlapping more than this
         (exact oriented IoU) are merged into the best-scoring one.
     :param learn: :class:`loop_core.pose.templates.TemplateConfig` fields.
@@ -125,6 +129,7 @@ class PoseConfig:
     max_scale: float = 1.35
     on_fail: str = "drop"
     fail_score: float = 0.5
+    keep_score: float = 0.3
     nms_iou: float = 0.5
     learn: dict = field(default_factory=dict)
 
@@ -448,6 +453,8 @@ class PoseRefiner:
             if fit.ok:
                 out["obb"][i] = fit.obb
                 ok[i] = True
+            elif out["score"][i] >= cfg.keep_score:
+                continue  # a confident detection keeps the detector's pose
             elif cfg.on_fail == "lower":
                 out["score"][i] *= cfg.fail_score
             elif cfg.on_fail == "drop":

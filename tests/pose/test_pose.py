@@ -140,18 +140,22 @@ def test_other_lighting_and_partial_occlusion(printed):
 
 def test_nothing_there_fails_and_on_fail_is_honoured(printed):
     """On a background with no part the fit fails: ``keep`` keeps the detector's pose,
-    ``lower`` lowers the score, ``drop`` drops the detection."""
+    ``lower`` lowers the score, ``drop`` drops the detection; a detection scoring at least
+    ``keep_score`` keeps its pose and score whatever ``on_fail`` says."""
     tex, template, _ = printed
     rng = np.random.default_rng(9)
     img = clutter(rng)
     pred = {"obb": TRUE[None].copy(), "cls": np.array([0]), "score": np.array([0.8])}
-    for mode, check in [("keep", lambda o: np.allclose(o["obb"][0], TRUE) and o["score"][0] == 0.8),
-                        ("lower", lambda o: np.isclose(o["score"][0], 0.4)),
-                        ("drop", lambda o: len(o["score"]) == 0)]:
-        out = PoseRefiner([template], [1], PoseConfig(min_score=0.0, on_fail=mode)).refine(img, pred)
-        if mode != "drop":
+    kept = lambda o: np.allclose(o["obb"][0], TRUE) and o["score"][0] == 0.8  # noqa: E731
+    for mode, keep_score, check in [
+            ("keep", 1.01, kept), ("lower", 1.01, lambda o: np.isclose(o["score"][0], 0.4)),
+            ("drop", 1.01, lambda o: len(o["score"]) == 0),
+            ("drop", 0.8, kept), ("lower", 0.3, kept), ("drop", 0.81, lambda o: len(o["score"]) == 0)]:
+        config = PoseConfig(min_score=0.0, on_fail=mode, keep_score=keep_score)
+        out = PoseRefiner([template], [1], config).refine(img, pred)
+        if len(out["score"]):
             assert not out["pose_ok"][0] and out["pose_ncc"][0] < 0.35
-        assert check(out), (mode, out)
+        assert check(out), (mode, keep_score, out)
 
 
 def test_symmetric_part_keeps_its_period(plain):
@@ -812,8 +816,9 @@ def test_a_frame_of_parts_gives_the_reference_fits(printed, plain, square, loop)
     in one :func:`loop_core.pose.align.align_many`, each in the copy of the frame for its scale)
     give the fits of ``reference=True`` (:func:`frame_of_parts`)."""
     img, pred, templates, symmetry = frame_of_parts(printed, plain, square)
-    ref, fast = (PoseRefiner(templates, symmetry, PoseConfig(nms_iou=1.0), reference=r
-                             ).refine(img, pred) for r in (True, False))
+    config = PoseConfig(nms_iou=1.0, keep_score=1.01)  # a failed fit dropped, whatever its score
+    ref, fast = (PoseRefiner(templates, symmetry, config, reference=r).refine(img, pred)
+                 for r in (True, False))
     for k in ("cls", "score", "pose_ok"):
         assert np.array_equal(ref[k], fast[k]), k
     assert np.isnan(ref["pose_ncc"][ref["cls"] == 3]).all() and ref["pose_ok"][ref["cls"] < 3].all()

@@ -26,6 +26,8 @@ pose:                    # the pose stage (loop_core/pose, docs/pose.md): each d
   max_scale: 1.35        # ... or whose size changed by more than this factor
   on_fail: drop          # drop (measured best: fewest flips, best F), keep (the detector's pose) or lower (score x fail_score)
   fail_score: 0.5
+  keep_score: 0.3        # ... but a failed fit of a detection scoring at least this keeps the detector's pose
+                         # (its template, learnt on the training tables, may not fit under another light); > 1: never
   nms_iou: 0.5           # refined detections of one part overlapping more than this are merged
   learn:                 # how templates are learnt (loop_core.pose.templates.TemplateConfig)
     max_len: 64          # longest top-face side of a template, pixels
