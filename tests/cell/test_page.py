@@ -49,9 +49,16 @@ def test_the_page_shows_the_parts_and_their_millimetres(tmp_path, live_server):
     x_px, y_px, x_mm, y_mm = (float(cells[k]) for k in (2, 3, 5, 6))
     assert x_mm == pytest.approx(x_px * 0.5, abs=0.06) and y_mm == pytest.approx(y_px * 0.5, abs=0.06)
     assert int(re.search(r'<span id="frame">(\d+)</span>', dom).group(1)) >= 1
-    shot = tmp_path / "page.png"
-    subprocess.run([CHROMIUM, *FLAGS, f"--screenshot={shot}", url + "/"], capture_output=True,
-                   timeout=120)
-    image = cv2.imread(str(shot))
-    saturation = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)[..., 1]
-    assert (saturation > 120).sum() > 20  # the box and its label are drawn in colour on grey
+    # the box and its label are drawn in colour on grey once a pose has come over the socket,
+    # in real time: a screenshot taken before the first message shows the page without them,
+    # so up to three are taken (one in five came too early on the 2-core VM)
+    coloured = []
+    for attempt in range(3):
+        shot = tmp_path / f"page_{attempt}.png"
+        subprocess.run([CHROMIUM, *FLAGS, f"--screenshot={shot}", url + "/"], capture_output=True,
+                       timeout=120)
+        image = cv2.imread(str(shot))
+        coloured.append(int((cv2.cvtColor(image, cv2.COLOR_BGR2HSV)[..., 1] > 120).sum()))
+        if coloured[-1] > 20:
+            break
+    assert coloured[-1] > 20, coloured
