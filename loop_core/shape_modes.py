@@ -33,12 +33,17 @@ MERGE_FACTOR = 1.2
 MIN_BOXES_PER_MODE = 10
 
 
+def _nearest(x: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """``(N,)`` index of the centre nearest each of ``x`` ``(N,)``."""
+    return np.argmin(np.abs(x[:, None] - centres[None, :]), axis=1)
+
+
 def _kmeans_1d(x: np.ndarray, k: int, iterations: int = 50) -> tuple[np.ndarray, np.ndarray]:
     """``(centres (k,), assignment (N,))`` of a deterministic 1-D k-means (quantile start)."""
     centres = np.quantile(x, (np.arange(k) + 0.5) / k)
     assign = np.zeros(len(x), np.int64)
     for _ in range(iterations):
-        assign = np.argmin(np.abs(x[:, None] - centres[None, :]), axis=1)
+        assign = _nearest(x, centres)
         new = np.array([x[assign == j].mean() if np.any(assign == j) else centres[j]
                         for j in range(k)])
         if np.allclose(new, centres):
@@ -75,7 +80,7 @@ def estimate_modes(ratios, table_ratio: float) -> tuple[np.ndarray, np.ndarray]:
         return single
     centres = np.sort(best[1])
     while True:  # drop the smallest mode under MIN_SHARE, then merge the closest pair
-        assign = np.argmin(np.abs(x[:, None] - centres[None, :]), axis=1)
+        assign = _nearest(x, centres)
         shares = np.bincount(assign, minlength=len(centres)) / n
         if len(centres) > 1 and shares.min() < MIN_SHARE:
             centres = np.delete(centres, int(np.argmin(shares)))

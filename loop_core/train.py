@@ -448,7 +448,8 @@ def make_loader(samples: DetectionSamples, cfg: TrainConfig, seed: int, device: 
                 rank: int = 0, world: int = 1):
     """The training DataLoader: shuffled by ``(seed, epoch)`` (the scenes in equal shares with
     ``cfg.scene_balance``; split over the ranks when distributed), ``cfg.num_workers`` workers
-    (``auto`` resolved for ``device``), pinned memory and persistent workers as configured. Call ``loader.sampler.set_epoch(epoch)`` each epoch.
+    (``auto`` resolved for ``device``), pinned memory and persistent workers as configured.
+    Call ``loader.sampler.set_epoch(epoch)`` each epoch.
 
     :return: ``(loader, number of workers, pinned)``.
     """

@@ -182,13 +182,13 @@ class LoopWrapper:
                     kept_scores[j] = 1.0 - np.prod(1.0 - np.clip(scores[members], 0.0, 1.0))
         kept_base = base[keep]
         modes = self._shape_modes
-        if modes is not None and cfg.shape_modes and cfg.u2o == "lsq" and modes.ratios.shape[1] > 1:
+        if modes is not None and cfg.shape_modes and cfg.u2o == "lsq":
             obb = fit_obbs_modes(boxes[keep], refined, modes.ratios[kept_base],
                                  modes.shares[kept_base])
         else:
             obb = fit_obbs(boxes[keep], refined, self.ratios[kept_base], method=cfg.u2o)
         order = np.argsort(-kept_scores, kind="stable")
-        return {"obb": obb[order], "cls": base[keep][order], "score": kept_scores[order],
+        return {"obb": obb[order], "cls": kept_base[order], "score": kept_scores[order],
                 "aabb": boxes[keep][order], "expanded": labels[keep][order]}
 
 

@@ -148,8 +148,8 @@ def test_training_shape_modes_count_the_whole_parts_of_the_training_frames():
     # 30 slim and 30 stubby whole parts, 40 stubby ones cut by the frame's edge (not counted),
     # and 40 held-out frames of slim parts (not training frames)
     frames = ([frame(i, 6.0, 1.0) for i in range(30)] + [frame(i, 1.5, 1.0) for i in range(30, 60)]
-              + [frame(i, 1.0, 0.5) for i in range(60, 100)] + [frame(i, 6.0, 1.0)
-                                                               for i in range(100, 140)])
+              + [frame(i, 1.0, 0.5) for i in range(60, 100)]
+              + [frame(i, 6.0, 1.0) for i in range(100, 140)])
     ds = Dataset([ClassInfo("tool", 3.0, 2)], [Scene("s", frames)])
     modes = training_shape_modes(ds, [(0, i) for i in range(100)])
     assert modes.counts.tolist() == [2]
