@@ -168,7 +168,8 @@ def refine_only_output(predictor, threshold: float) -> None:
     ``min_score`` raised to ``threshold``. The poses written are the same (the stage never
     raises a score, and its suppression removes only lower-scoring detections: tests/pose/test_pose.py);
     detections under the threshold go unrefined, so a few that the stage would have dropped are
-    counted in the summary's detections under the threshold."""
+    counted in the summary's detections under the threshold, and none of them takes the place
+    of a part that is written (``wrapper.pose.place_iou``: only fitted detections compete)."""
     from dataclasses import replace
 
     refiner = getattr(predictor, "pose_refiner", None)

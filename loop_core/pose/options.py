@@ -39,6 +39,7 @@ POSE_RULES = {
     "fail_score": Num(0, 1),
     "keep_score": Num(0, 2),
     "nms_iou": Num(0, 1),
+    "place_iou": Num(0, 1),
 }
 NOTES = {
     "search_radius": "part widths; its cost grows with its square",
@@ -48,6 +49,7 @@ NOTES = {
     "heading_prior": "a correlation",
     "ruled_out_lead": "a correlation",
     "end_margin": "a correlation",
+    "place_iou": "an oriented IoU; 1: parts never compete for a place",
 }
 LEARN_RULES = {
     "max_len": Num(8, MAX_TEMPLATE_LEN, whole=True),

@@ -69,7 +69,8 @@ class PoseConfig:
         caller that outputs only the detections scoring at least ``t`` (``loop predict`` with
         its threshold) may set it to ``t``: it outputs the same detections, with the same fits
         (the stage never raises a score, and its NMS lets a detection suppress only lower-scoring
-        ones), and refines only those.
+        ones), and refines only those; only in :attr:`place_iou`'s arbitration does a detection
+        under ``t`` then take no part (one that will not be output takes no place).
     :param flip: also try the opposite heading for parts of symmetry order 1.
     :param quarter_ratio: parts of symmetry order 1 or 2 whose template's top face is less
         elongated than this (length / width) also try the quarter turns (a near-square part's
@@ -110,6 +111,12 @@ class PoseConfig:
         another table's light (above 1: never).
     :param nms_iou: after refinement, detections of one part overlapping more than this
         (exact oriented IoU) are merged into the best-scoring one.
+    :param place_iou: after that, fitted detections of different parts overlapping more than
+        this (exact oriented IoU) claim one place on the table, where only one part can lie: the
+        one whose template correlates best there stays (``pose_ncc``, whatever the scores; on a
+        new table the detector often calls a screwdriver a ratchet too, at a lower score but
+        not always). A detection without a fit (under ``min_score``, a part the stage is off
+        for or without a template) takes no part (1: never).
     :param learn: :class:`loop_core.pose.templates.TemplateConfig` fields.
     """
 
@@ -131,6 +138,7 @@ class PoseConfig:
     fail_score: float = 0.5
     keep_score: float = 0.3
     nms_iou: float = 0.5
+    place_iou: float = 0.5
     learn: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -461,7 +469,7 @@ class PoseRefiner:
                 keep[i] = False
         out["pose_ncc"], out["pose_ok"] = ncc, ok
         out = {k: v[keep] for k, v in out.items()}
-        return _oriented_nms(out, cfg.nms_iou)
+        return one_part_per_place(_oriented_nms(out, cfg.nms_iou), cfg.place_iou)
 
     # -- persistence ----------------------------------------------------------------------
 
@@ -507,6 +515,36 @@ def _oriented_nms(pred: dict, iou_threshold: float) -> dict:
     from loop_core.geometry import greedy_nms
 
     keep, _ = greedy_nms(pred["obb"], pred["score"], iou_threshold, pred["cls"])
+    return {k: v[keep] for k, v in pred.items()}
+
+
+def one_part_per_place(pred: dict, iou_threshold: float) -> dict:
+    """Refined predictions with one part per place: among the fitted detections (a finite
+    ``pose_ncc``), whichever part's template correlates best suppresses the others overlapping it
+    more than ``iou_threshold`` (exact oriented IoU), whatever their part
+    (:func:`loop_core.geometry.greedy_nms` on ``pose_ncc``); the others pass. The order (by
+    descending score) is kept.
+
+    :param pred: ``{"obb": (K,5), "cls": (K,), "score": (K,), "pose_ncc": (K,), ...}``.
+    """
+    from loop_core.geometry import greedy_nms, obb_to_aabb
+
+    fitted = np.flatnonzero(np.isfinite(pred["pose_ncc"]))
+    if len(fitted) < 2 or iou_threshold >= 1.0:
+        return pred
+    # only the detections whose boxes meet another's can be suppressed or suppress (IoU 0
+    # otherwise): the NMS over those alone is the NMS over all, at a fraction of its cost
+    box = obb_to_aabb(pred["obb"][fitted])
+    meet = ((box[:, None, 0] < box[None, :, 2]) & (box[None, :, 0] < box[:, None, 2])
+            & (box[:, None, 1] < box[None, :, 3]) & (box[None, :, 1] < box[:, None, 3]))
+    np.fill_diagonal(meet, False)
+    involved = fitted[meet.any(axis=1)]
+    if len(involved) < 2:  # no two boxes meet (most frames): nothing to arbitrate
+        return pred
+    won, _ = greedy_nms(pred["obb"][involved], pred["pose_ncc"][involved], iou_threshold)
+    keep = np.ones(len(pred["score"]), dtype=bool)
+    keep[involved] = False
+    keep[involved[won]] = True
     return {k: v[keep] for k, v in pred.items()}
 
 

@@ -230,6 +230,26 @@ def test_duplicates_that_converge_are_merged(printed):
     assert len(out["score"]) == 1 and out["score"][0] == 0.9
 
 
+def test_one_part_per_place_the_better_fit_stays(printed, plain):
+    """Two parts called at one place (a screwdriver also called a ratchet): the part whose
+    template correlates best there stays, whatever the scores; ``place_iou: 1`` keeps both, and
+    a detection without a fit (its part's stage off) takes no part."""
+    tex, template, _ = printed
+    img = render(tex, TRUE, np.random.default_rng(5))
+    pred = {"obb": np.stack([TRUE + CASES["scaled"], TRUE + CASES["offset"]]),
+            "cls": np.array([1, 0]), "score": np.array([0.9, 0.5])}  # the wrong part scores higher
+    templates = [template, plain[1]]
+    out = PoseRefiner(templates, [1, 1], PoseConfig()).refine(img, pred)
+    assert list(out["cls"]) == [0] and out["score"][0] == 0.5 and out["pose_ok"][0]
+    both = PoseRefiner(templates, [1, 1], PoseConfig(place_iou=1.0)).refine(img, pred)
+    assert list(both["cls"]) == [1, 0] and both["pose_ncc"][1] > both["pose_ncc"][0]
+    off = PoseRefiner(templates, [1, 1], PoseConfig(), off={1}).refine(img, pred)
+    assert list(off["cls"]) == [1, 0] and np.isnan(off["pose_ncc"][0])
+    apart = {**pred, "obb": np.stack([np.array([60.0, 50.0, 95.0, 38.0, 0.3]), TRUE])}
+    out = PoseRefiner(templates, [1, 1], PoseConfig(keep_score=0.0)).refine(img, apart)
+    assert sorted(out["cls"]) == [0, 1]  # apart: no competition
+
+
 def test_low_scores_are_passed_through(printed):
     tex, template, _ = printed
     rng = np.random.default_rng(5)

@@ -29,6 +29,8 @@ pose:                    # the pose stage (loop_core/pose, docs/pose.md): each d
   keep_score: 0.3        # ... but a failed fit of a detection scoring at least this keeps the detector's pose
                          # (its template, learnt on the training tables, may not fit under another light); > 1: never
   nms_iou: 0.5           # refined detections of one part overlapping more than this are merged
+  place_iou: 0.5         # fitted detections of different parts overlapping more than this claim one place:
+                         # the part whose template correlates best there stays; 1: never
   learn:                 # how templates are learnt (loop_core.pose.templates.TemplateConfig)
     max_len: 64          # longest top-face side of a template, pixels
     margin: 0.3          # margin around the top face (fraction of its width): the silhouette's edges
