@@ -27,8 +27,9 @@ from bench.bench_transfer import cached_json, run_logged
 from bench.harness import RESULTS_DIR, benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
-CHECKOUT = Path(os.environ.get("LOOP_ROKEY_CHECKOUT", ROOT / "data" / "rokey_checkout"))
-WORK = Path(os.environ.get("LOOP_GROWTH_OUT", ROOT / "runs" / "growth"))
+CHECKOUT = Path(os.environ.get("LOOP_ROKEY_CHECKOUT", ROOT / "data" / "rokey_checkout")).resolve()
+# absolute: its commands run in the work folder (a relative LOOP_GROWTH_OUT would name another)
+WORK = Path(os.environ.get("LOOP_GROWTH_OUT", ROOT / "runs" / "growth")).resolve()
 COUNTS = [int(n) for n in os.environ.get("LOOP_GROWTH_FRAMES", "25,50,100,200,400").split(",")]
 IMAGES = int(os.environ.get("LOOP_GROWTH_IMAGES", "3000"))
 TEST_FRAMES = 150

@@ -39,7 +39,7 @@ from bench.harness import benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("LOOP_TRANSFER_DATA", ROOT / "data" / "rokey"))
-WORK = Path(os.environ.get("LOOP_TRANSFER_OUT", ROOT / "runs" / "transfer"))
+WORK = Path(os.environ.get("LOOP_TRANSFER_OUT", ROOT / "runs" / "transfer")).resolve()  # commands run in it
 TRAIN_ARGS = shlex.split(os.environ.get("LOOP_TRANSFER_TRAIN", ""))  # "": loop train's defaults
 STEPS = [int(s) for s in os.environ.get("LOOP_TRANSFER_STEPS", "10").split(",")]
 ULTRA_PY = ROOT / ".venv-ultralytics" / "bin" / "python"

@@ -27,8 +27,9 @@ from bench.bench_transfer import cached_json, run_logged
 from bench.harness import benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
-CHECKOUT = Path(os.environ.get("LOOP_ROKEY_CHECKOUT", ROOT / "data" / "rokey_checkout"))
-WORK = Path(os.environ.get("LOOP_USERVIDEO_OUT", ROOT / "runs" / "uservideo"))
+CHECKOUT = Path(os.environ.get("LOOP_ROKEY_CHECKOUT", ROOT / "data" / "rokey_checkout")).resolve()
+# absolute: its commands run in the work folder
+WORK = Path(os.environ.get("LOOP_USERVIDEO_OUT", ROOT / "runs" / "uservideo")).resolve()
 LOOP = str(ROOT / ".venv" / "bin" / "loop")
 
 
