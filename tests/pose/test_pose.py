@@ -250,6 +250,32 @@ def test_one_part_per_place_the_better_fit_stays(printed, plain):
     assert sorted(out["cls"]) == [0, 1]  # apart: no competition
 
 
+def test_one_part_per_place_is_the_greedy_nms_on_the_correlations():
+    """:func:`one_part_per_place` (the IoU of the pairs whose boxes meet only) keeps what
+    :func:`loop_core.geometry.greedy_nms` on ``pose_ncc`` keeps among the fitted detections,
+    ties and unfitted detections included, in the input order."""
+    from loop_core.geometry import greedy_nms
+    from loop_core.pose.stage import one_part_per_place
+
+    for seed in range(200):
+        rng = np.random.default_rng(seed)
+        n = int(rng.integers(2, 25))
+        pred = {"obb": np.c_[rng.uniform(0, 300, (n, 2)), rng.uniform(20, 120, n),
+                             rng.uniform(10, 40, n), rng.uniform(0, 6, n)],
+                "cls": rng.integers(0, 4, n), "score": np.sort(rng.random(n))[::-1],
+                "pose_ncc": np.where(rng.random(n) < 0.2, np.nan, np.round(rng.random(n), 1))}
+        fitted = np.flatnonzero(np.isfinite(pred["pose_ncc"]))
+        keep = np.ones(n, dtype=bool)
+        if len(fitted) >= 2:
+            won, _ = greedy_nms(pred["obb"][fitted], pred["pose_ncc"][fitted], 0.5)
+            keep[fitted] = False
+            keep[fitted[won]] = True
+        out = one_part_per_place(pred, 0.5)
+        for k in pred:
+            assert np.array_equal(out[k], pred[k][keep], equal_nan=k == "pose_ncc"), (seed, k)
+        assert one_part_per_place(pred, 1.0) is pred
+
+
 def test_low_scores_are_passed_through(printed):
     tex, template, _ = printed
     rng = np.random.default_rng(5)
