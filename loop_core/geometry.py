@@ -409,12 +409,48 @@ def aabb_iou_matrix(a, b) -> np.ndarray:
     return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
 
 
+def _obb_iou_above(obb: np.ndarray, threshold: float) -> np.ndarray:
+    """``(N, N)`` bool, symmetric: whether the exact IoU of OBBs ``i`` and ``j`` (``(N, 5)``)
+    exceeds ``threshold``. The intersection of two boxes lies in that of their axis-aligned
+    hulls, so a pair whose hulls' overlap bounds its IoU at ``threshold`` or less is not clipped
+    (the greedy NMS's usual case: most boxes are apart or barely touch); the others get
+    :func:`iou_pairs`' exact IoU, the value :func:`iou_matrix` gives. Rows a block at a time, as
+    :func:`iou_matrix` does.
+
+    :raises ValueError: wrong shapes, non-finite values or negative sizes (as :func:`iou_matrix`).
+    """
+    obb = _checked_obbs(obb, "greedy_nms(boxes)")
+    n = len(obb)
+    over = np.zeros((n, n), dtype=bool)
+    if n < 2 or threshold >= 1.0:  # no IoU exceeds 1
+        return over
+    hull, area = obb_to_aabb(obb), obb_area(obb)
+    step = max(1, _MASK_CELLS // n)
+    for start in range(0, n, step):
+        ii, jj = np.nonzero(np.arange(start, min(n, start + step))[:, None] < np.arange(n)[None, :])
+        ii += start
+        low = np.maximum(hull[ii, :2], hull[jj, :2])
+        high = np.minimum(hull[ii, 2:], hull[jj, 2:])
+        inter = np.minimum(np.prod(np.clip(high - low, 0.0, None), axis=1),
+                           np.minimum(area[ii], area[jj]))
+        union = area[ii] + area[jj] - inter
+        # the bound with a margin of rounding: a pair at the bound is clipped, never skipped
+        maybe = (inter > threshold * union * (1.0 - 1e-9)) if threshold >= 0 else inter >= 0
+        ii, jj = ii[maybe], jj[maybe]
+        if len(ii):
+            hit = iou_pairs(obb[ii], obb[jj]) > threshold
+            over[ii[hit], jj[hit]] = True
+            over[jj[hit], ii[hit]] = True
+    return over
+
+
 def greedy_nms(boxes, scores, iou_threshold: float, groups=None) -> tuple[np.ndarray, np.ndarray]:
     """Greedy non-maximum suppression, LOOP's one: the highest score first, each kept box
     suppressing the boxes of its group that overlap it more than ``iou_threshold``.
 
-    :param boxes: ``(N, 5)`` OBBs (exact polygon IoU, :func:`iou_matrix`) or ``(N, 4)`` xyxy
-        AABBs (:func:`aabb_iou_matrix`).
+    :param boxes: ``(N, 5)`` OBBs (exact polygon IoU, clipped only where the axis-aligned hulls
+        allow more than ``iou_threshold``: :func:`_obb_iou_above`) or ``(N, 4)`` xyxy AABBs
+        (:func:`aabb_iou_matrix`).
     :param scores: ``(N,)``; ties keep the input order.
     :param groups: ``(N,)`` ints (e.g. the class): boxes of different groups never suppress each
         other, and their overlaps are not computed; ``None``: one group.
@@ -427,7 +463,7 @@ def greedy_nms(boxes, scores, iou_threshold: float, groups=None) -> tuple[np.nda
     if boxes.ndim != 2 or boxes.shape[1] not in (4, 5) or len(boxes) != n:
         raise ValueError(f"greedy_nms: boxes (N, 5) OBBs or (N, 4) AABBs for {n} scores, "
                          f"got shape {boxes.shape}")
-    overlap = iou_matrix if boxes.shape[1] == 5 else aabb_iou_matrix
+    oriented = boxes.shape[1] == 5
     order = np.argsort(-scores, kind="stable")
     rank = np.empty(n, dtype=np.int64)
     rank[order] = np.arange(n)
@@ -439,12 +475,14 @@ def greedy_nms(boxes, scores, iou_threshold: float, groups=None) -> tuple[np.nda
         if len(members) == 1:  # nothing to suppress (and no overlap to compute)
             owner[members[0]] = members[0]
             continue
-        iou = overlap(boxes[members], boxes[members])
+        b = boxes[members]
+        over = (_obb_iou_above(b, iou_threshold) if oriented
+                else aabb_iou_matrix(b, b) > iou_threshold)
         for a, i in enumerate(members):
             if owner[i] >= 0:
                 continue
             owner[i] = i
-            victims = members[a + 1:][(iou[a, a + 1:] > iou_threshold) & (owner[members[a + 1:]] < 0)]
+            victims = members[a + 1:][over[a, a + 1:] & (owner[members[a + 1:]] < 0)]
             owner[victims] = i
     keep = order[owner[order] == order]
     return keep.astype(np.int64), owner

@@ -370,6 +370,35 @@ def test_greedy_nms_is_the_textbook_loop_for_obbs_and_aabbs_with_groups():
         greedy_nms(np.zeros((3, 3)), np.zeros(3), 0.5)
 
 
+def test_greedy_nms_of_obbs_clips_only_what_the_hulls_allow_and_keeps_the_textbook_result():
+    """The OBB path skips the pairs whose axis-aligned hulls bound the IoU at the threshold or
+    less; at every threshold it keeps what the loop over the full :func:`iou_matrix` keeps,
+    axis-aligned boxes on a grid (where the bound is the IoU itself, ties at the threshold)
+    and boxes too thin to count (zero width) included."""
+    from loop_core.geometry import greedy_nms, iou_matrix
+
+    rng = np.random.default_rng(11)
+    for trial in range(30):
+        n = int(rng.integers(2, 40))
+        turned = trial % 3 != 0
+        obb = np.column_stack([rng.integers(0, 8, n) * 5.0, rng.integers(0, 6, n) * 5.0,
+                               rng.integers(1, 5, n) * 10.0, rng.integers(1, 4, n) * 5.0,
+                               rng.uniform(0, 2 * np.pi, n) if turned else np.zeros(n)])
+        if trial % 5 == 0:
+            obb[0, 3] = 0.0
+        scores = np.round(rng.uniform(0, 1, n), 1)
+        groups = rng.integers(0, 2, n)
+        iou = iou_matrix(obb, obb)
+        for threshold in (0.0, 0.1, 0.25, 0.3, 0.5, 0.8, 1.0):
+            keep, owner = greedy_nms(obb, scores, threshold, groups)
+            ref_keep, ref_owner = _reference_nms(iou, scores, groups, threshold)
+            assert keep.tolist() == ref_keep.tolist(), (trial, threshold)
+            assert owner.tolist() == ref_owner.tolist(), (trial, threshold)
+    with pytest.raises(ValueError, match="not finite"):
+        greedy_nms(np.array([[1.0, 1.0, 2.0, 1.0, 0.0], [np.nan, 1.0, 1.0, 1.0, 0.0]]),
+                   np.array([0.9, 0.5]), 0.5)
+
+
 # -- non-finite and huge boxes --------------------------------------------------------------------
 
 def test_nan_is_refused_by_the_metrics_and_propagated_row_wise_by_the_primitives():

@@ -521,44 +521,23 @@ def _oriented_nms(pred: dict, iou_threshold: float) -> dict:
 def one_part_per_place(pred: dict, iou_threshold: float) -> dict:
     """Refined predictions with one part per place: among the fitted detections (a finite
     ``pose_ncc``), whichever part's template correlates best suppresses the others overlapping it
-    more than ``iou_threshold`` (exact oriented IoU), whatever their part: the greedy NMS of
-    :func:`loop_core.geometry.greedy_nms` on ``pose_ncc``, the exact IoU computed only for the
-    pairs whose axis-aligned boxes overlap enough to exceed the threshold (most frames have
-    none). The others pass; the order (by descending score) is kept.
+    more than ``iou_threshold`` (exact oriented IoU), whatever their part
+    (:func:`loop_core.geometry.greedy_nms` on ``pose_ncc``); the others pass. The order (by
+    descending score) is kept.
 
     :param pred: ``{"obb": (K,5), "cls": (K,), "score": (K,), "pose_ncc": (K,), ...}``.
     """
-    from loop_core.geometry import iou_pairs, obb_to_aabb
+    from loop_core.geometry import greedy_nms
 
     fitted = np.flatnonzero(np.isfinite(pred["pose_ncc"]))
     if len(fitted) < 2 or iou_threshold >= 1.0:
         return pred
-    obb = pred["obb"][fitted]
-    box = obb_to_aabb(obb)
-    ii, jj = np.triu_indices(len(fitted), 1)
-    # the axis-aligned boxes' intersection bounds the parts' (each part lies in its box): a
-    # pair whose bound on the IoU is at most the threshold needs no clipping
-    low, high = np.maximum(box[ii, :2], box[jj, :2]), np.minimum(box[ii, 2:], box[jj, 2:])
-    inter = np.prod(np.clip(high - low, 0, None), axis=1)
-    area = obb[:, 2] * obb[:, 3]
-    inter = np.minimum(inter, np.minimum(area[ii], area[jj]))
-    union = area[ii] + area[jj] - inter
-    maybe = inter > iou_threshold * union
-    ii, jj = ii[maybe], jj[maybe]
-    if len(ii) == 0:  # no two parts can overlap that much: nothing to arbitrate
+    won, _ = greedy_nms(pred["obb"][fitted], pred["pose_ncc"][fitted], iou_threshold)
+    if len(won) == len(fitted):
         return pred
-    close = iou_pairs(obb[ii], obb[jj]) > iou_threshold
-    ii, jj = ii[close], jj[close]
-    if len(ii) == 0:
-        return pred
-    alive = np.ones(len(fitted), dtype=bool)
-    for a in np.argsort(-pred["pose_ncc"][fitted], kind="stable"):
-        if alive[a]:  # a kept detection suppresses every live one it overlaps
-            alive[jj[ii == a]] = False
-            alive[ii[jj == a]] = False
-            alive[a] = True
     keep = np.ones(len(pred["score"]), dtype=bool)
-    keep[fitted[~alive]] = False
+    keep[fitted] = False
+    keep[fitted[won]] = True
     return {k: v[keep] for k, v in pred.items()}
 
 

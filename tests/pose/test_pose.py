@@ -251,9 +251,9 @@ def test_one_part_per_place_the_better_fit_stays(printed, plain):
 
 
 def test_one_part_per_place_is_the_greedy_nms_on_the_correlations():
-    """:func:`one_part_per_place` (the exact IoU of the pairs its box bound admits only) keeps what
-    :func:`loop_core.geometry.greedy_nms` on ``pose_ncc`` keeps among the fitted detections,
-    ties and unfitted detections included, in the input order."""
+    """:func:`one_part_per_place` keeps what :func:`loop_core.geometry.greedy_nms` on
+    ``pose_ncc`` keeps among the fitted detections, ties and unfitted detections included, in
+    the input order."""
     from loop_core.geometry import greedy_nms
     from loop_core.pose.stage import one_part_per_place
 
