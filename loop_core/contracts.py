@@ -42,6 +42,9 @@ class Detector(Protocol):
     * ``prepare(boxes_wh: np.ndarray) -> None``: called once before training with the ``(N,2)``
       widths and heights of the training AABBs (e.g. YOLOv3's anchors by k-means). Default: not
       called.
+    * ``training_note(device_type: str) -> str | None``: what a user must know before training
+      this model on that kind of device (``"cpu"``, ``"cuda"``), e.g. that it is a GPU detector
+      on a CPU; ``loop train`` prints it as a warning. Default: nothing to say.
     """
 
     def __call__(self, images: Sequence[Any], targets: Sequence[Mapping] | None = None) -> Any: ...
@@ -60,6 +63,7 @@ DETECTOR_OPTIONAL = {
     "backbone_parameters": "none: nothing is frozen",
     "backbone_is_pretrained": False,
     "prepare": "not called",
+    "training_note": "nothing to say",
 }
 
 
@@ -90,13 +94,20 @@ def prepare(model, boxes_wh) -> bool:
     return True
 
 
+def training_note(model, device_type: str) -> str | None:
+    """The model's ``training_note(device_type)`` (``None`` when it has none or nothing to say)."""
+    fn = getattr(model, "training_note", None)
+    note = fn(str(device_type)) if callable(fn) else None
+    return str(note) if note else None
+
+
 def check_detector(model) -> list[str]:
     """What ``model`` lacks of the detector contract (an empty list when it meets it)."""
     problems = [f"missing {name}()" for name in ("train", "eval", "parameters", "state_dict")
                 if not callable(getattr(model, name, None))]
     if not callable(model):
         problems.append("not callable: model(images, targets) / model(images)")
-    for name in ("backbone_parameters", "prepare"):
+    for name in ("backbone_parameters", "prepare", "training_note"):
         if hasattr(model, name) and not callable(getattr(model, name)):
             problems.append(f"{name} must be a method")
     flag = getattr(model, "backbone_is_pretrained", False)
@@ -220,4 +231,4 @@ Factory = Callable[[int, Any], Any]
 __all__ = ["BASELINE_OPTIONAL", "Baseline", "DETECTOR_OPTIONAL", "DatasetFormat", "Detector",
            "FORMAT_OPTIONAL", "Factory", "backbone_is_pretrained", "backbone_parameters",
            "can_cache", "check_baseline", "check_detector", "check_format", "format_description",
-           "format_sniffs", "has_prepare", "prepare", "reads_without_images"]
+           "format_sniffs", "has_prepare", "prepare", "reads_without_images", "training_note"]

@@ -638,6 +638,9 @@ def fit(model: torch.nn.Module, wrapper: LoopWrapper, dataset: Dataset, cfg: Tra
     if rank == 0:  # what a kill during a checkpoint write left behind (never a final name)
         for name in (CHECKPOINT_LAST, CHECKPOINT_BEST, "history.json", "meta.json"):
             remove_stale_temps(out_dir, name)
+    note = contracts.training_note(model, device.type)
+    if rank == 0 and note and not (resume and last.is_file()):
+        log(f"WARNING: {note}")
     init = (meta.get("detector") or {}).get("init_weights")
     if rank == 0 and init and not (resume and last.is_file()):
         log(f"detector.init_weights={init}: the detector starts from those weights "

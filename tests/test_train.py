@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -389,6 +390,33 @@ def test_a_run_too_slow_for_its_budget_is_told_so_from_its_first_steps(training_
     fit(model, wrapper, training_toy.subset(["toy_00"]), cfg, tmp_path, meta, progress=False,
         log=said.append)
     assert sum("WARNING: at" in s and "train.time_budget_min of 0.1" in s for s in said) == 1
+
+
+def test_a_detectors_training_note_for_the_device_is_a_warning_once(training_toy, tmp_path):
+    """A model's ``training_note(device_type)`` (a GPU detector on a CPU) is printed as a warning
+    at the start of its training, once, and not again when the run resumes; a model without one,
+    or with nothing to say, gives none (``loop_core.contracts``)."""
+    from loop_core import contracts
+
+    codec, wrapper, meta = _setup(training_toy)
+    model = build_fcos_tiny(codec.num_expanded, CONFIG)
+    assert contracts.training_note(model, "cpu") is None  # the contract's default
+    asked = []
+    model.training_note = lambda device: asked.append(device) or (
+        "a GPU detector: use the CPU one" if device == "cpu" else None)
+    assert contracts.check_detector(model) == []
+    said = []
+    cfg = TrainConfig(epochs=1, freeze_backbone_epochs=0, batch_size=2, val_fraction=0)
+    fit(model, wrapper, training_toy.subset(["toy_00"]), cfg, tmp_path, meta, progress=False,
+        log=said.append)
+    assert asked == ["cpu"] and said.count("WARNING: a GPU detector: use the CPU one") == 1
+    said.clear()
+    fit(model, wrapper, training_toy.subset(["toy_00"]), replace(cfg, epochs=2), tmp_path, meta,
+        progress=False, log=said.append, resume=True)
+    assert not any("GPU detector" in s for s in said)
+    assert contracts.training_note(model, "cuda") is None
+    model.training_note = "not a method"
+    assert contracts.check_detector(model) == ["training_note must be a method"]
 
 
 # -- resume: a kill at any checkpoint write, never past a better best.ckpt, one model -------------
