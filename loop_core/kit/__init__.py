@@ -9,13 +9,15 @@
 * :mod:`loop_core.kit.plugin_tests`: the tests every bundled detector plugin passes, a class to
   subclass in a plugin's own tests (needs pytest);
 * :mod:`loop_core.kit.torchvision`: adapters for plugins that wrap a torchvision detector (its
-  background class 0 in and out);
-* :mod:`loop_core.kit.backbone_weights`: loading a local ImageNet state dict into a backbone.
+  background class 0 in and out; a box generator's fitted sizes as state saved with the weights);
+* :mod:`loop_core.kit.backbone_weights`: loading a local ImageNet state dict into a backbone;
+* :mod:`loop_core.kit.class_groups`: LOOP's (part, bin) class groupings as a head indexes them
+  (``detector.class_groups: loop``).
 
 The contracts themselves (``Detector``, ``Baseline``, ``DatasetFormat``) are
 :mod:`loop_core.contracts`; the hooks are :mod:`loop_core.hookspecs`. Importing this package
-imports none of its modules (``torch`` is needed only by ``testing``, ``torchvision`` and
-``backbone_weights``).
+imports none of its modules (``torch`` is needed only by ``testing``, ``torchvision``,
+``backbone_weights`` and ``class_groups``).
 """
 
-__all__ = ["backbone_weights", "formats", "testing", "torchvision"]
+__all__ = ["backbone_weights", "class_groups", "formats", "testing", "torchvision"]

@@ -120,6 +120,21 @@ class DetectorPluginTests:
             totals.append(total.item())
         assert np.mean(totals[-3:]) < self.loss_drop * np.mean(totals[:3])
 
+    def test_pickles_for_training_processes(self, entry):
+        """``train.processes`` starts its ranks with ``spawn``: the model travels pickled (no
+        lambdas or local functions in it) and comes back with the same state."""
+        import pickle
+
+        import torch
+
+        torch.manual_seed(0)
+        model = self.build(entry)
+        # the bytes this test has just made, in memory: what spawn sends its ranks, never a file
+        copy = pickle.loads(pickle.dumps(model))
+        mine, theirs = model.state_dict(), copy.state_dict()
+        assert list(mine) == list(theirs)
+        assert all(torch.equal(mine[k], theirs[k]) for k in mine)
+
     def test_frozen_backbone_does_not_move(self, entry):
         import torch
 

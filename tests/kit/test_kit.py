@@ -106,3 +106,19 @@ def test_make_toy_dataset_writes_what_it_returns_in_either_layout(tmp_path):
                                                                           again.frames()))
     with pytest.raises(ValueError, match="layout"):
         make_toy_dataset(tmp_path / "other", layout="grid")
+
+
+def test_class_groups_index_and_add_the_group_logits():
+    """Two groupings of 4 classes (part, bin): their columns follow each other, and each class's
+    logit gets its part's and its bin's added."""
+    from loop_core.kit.class_groups import add_group_logits, group_index
+
+    index = group_index([[0, 0, 1, 1], [0, 1, 0, 1]], 4)
+    assert index.tolist() == [[0, 0, 1, 1], [2, 3, 2, 3]]
+    assert group_index(None, 4).shape == (0, 4)
+    own = torch.zeros(2, 4)
+    groups = torch.tensor([[1.0, 2.0, 10.0, 20.0], [0.0, 0.0, 0.0, 0.0]])
+    assert add_group_logits(own, groups, index).tolist() == [[11.0, 21.0, 12.0, 22.0],
+                                                             [0.0, 0.0, 0.0, 0.0]]
+    with pytest.raises(ValueError, match="must list 4"):
+        group_index([[0, 1]], 4)

@@ -62,6 +62,8 @@ class YOLOv3Detector(nn.Module):
         if input_size < PAD or input_size % PAD:
             raise ValueError(f"detector.input_size={input_size}: must be a multiple of {PAD}")
         self.num_classes, self.input_size = int(num_classes), int(input_size)
+        self.variant, self.width_multiple = str(variant), float(width_multiple)
+        self.backbone_name = str(backbone)
         self.backbone = build_backbone(backbone, variant, width_multiple, depth_multiple, pretrained)
         self.head = YoloHead(self.backbone.out_channels, strides, anchors_per_scale, num_classes,
                              width_multiple, convs=5 if variant == "full" else 1,
@@ -136,6 +138,18 @@ class YOLOv3Detector(nn.Module):
                 "YOLOv3 has no anchors yet: call model.prepare(train_boxes_wh, image_hw) once with "
                 "the training boxes (k-means), or set detector.anchors in the config")
         self.prepare(pending, tuple(images[0].shape[-2:]))
+
+    def training_note(self, device_type: str) -> str | None:
+        """On a CPU: the full Darknet-53 YOLOv3 (``width_multiple`` >= 0.75) is a GPU detector
+        (BENCHMARKS.md, ``python -m bench detectors``: 0.81-0.98 training images/s on a 2-core CPU,
+        against yolov3_tiny's 10)."""
+        if (device_type != "cpu" or self.variant != "full" or self.backbone_name != "darknet"
+                or self.width_multiple < 0.75):
+            return None
+        return ("the full YOLOv3 (Darknet-53) is a GPU detector: on a 2-core CPU it trains at "
+                "about 0.8 images/s (BENCHMARKS.md), so a CPU budget of minutes leaves it a "
+                "model that finds little. On a CPU use detector=yolov3_tiny (the CPU detector); "
+                "on a GPU add train=gpu.")
 
     def backbone_parameters(self) -> Iterator[nn.Parameter]:
         """The backbone's parameters (frozen during the first epochs of the paper's schedule)."""

@@ -19,6 +19,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from loop_core.kit.class_groups import add_group_logits, group_index
+
 STRIDES = (8, 16, 32)
 
 
@@ -184,7 +186,7 @@ class GroupedLogits:
 
     def _combine(self, own: torch.Tensor, groups: torch.Tensor, dim: int) -> torch.Tensor:
         """``own + sum_f groups[group_index[f]]``, the classes along ``dim`` of both."""
-        return own + sum(groups.index_select(dim, g) for g in self.group_index)
+        return add_group_logits(own, groups, self.group_index, dim)
 
     def at(self, b, a, gy, gx) -> torch.Tensor:
         """``(P, C)``: the logits of the cells ``(b[i], a[i], gy[i], gx[i])``."""
@@ -222,7 +224,7 @@ class YoloHead(nn.Module):
         if class_head not in ("per_anchor", "shared"):
             raise ValueError(f"detector.class_head={class_head!r}: choose per_anchor or shared")
         self.num_classes = num_classes
-        index = _group_index(class_groups, num_classes)
+        index = group_index(class_groups, num_classes)
         self.num_group_logits = int(index.max()) + 1 if index.numel() else 0
         self.register_buffer("group_index", index, persistent=False)
         self.class_anchors = num_anchors if class_head == "per_anchor" else 1
@@ -287,24 +289,3 @@ class YoloHead(nn.Module):
             if str(s) in self.lateral:
                 x = self.lateral[str(s)](f)
         return out
-
-
-def _group_index(class_groups, num_classes: int) -> torch.Tensor:
-    """``(F, C)`` int64: grouping ``f``'s column of each class in the group logits (the groupings'
-    group ids offset so that they follow each other); ``(0, C)`` without groupings."""
-    if class_groups is None or len(class_groups) == 0:
-        return torch.zeros(0, num_classes, dtype=torch.long)
-    if isinstance(class_groups, str):
-        raise ValueError(f"detector.class_groups={class_groups!r} reached the model unresolved: "
-                         "the core replaces 'loop' by LOOP's groupings when it builds the detector "
-                         "(loop_core.model_io.build_detector); calling the factory yourself, pass "
-                         "loop_core.model_io.resolve_class_groups(cfg, codec)")
-    rows, offset = [], 0
-    for f, groups in enumerate(class_groups):
-        g = torch.as_tensor(list(groups), dtype=torch.long)
-        if g.ndim != 1 or len(g) != num_classes or (g < 0).any():
-            raise ValueError(f"detector.class_groups[{f}] must list {num_classes} non-negative "
-                             f"group ids (one per class), got {len(g)} entries")
-        rows.append(g + offset)
-        offset += int(g.max()) + 1
-    return torch.stack(rows)

@@ -266,3 +266,12 @@ def test_onnx_export_matches_pytorch(entry, tmp_path, groups):
     # (the oriented decode after it is loop_core.export.postprocess, the same NumPy code for
     # both; on this untrained model's tied scores its NMS order is arbitrary)
     assert len(postprocess(*got, meta)["obb"]) > 0
+
+
+def test_the_full_yolov3_warns_on_a_cpu_and_the_tiny_one_does_not(entry):
+    full = entry.factory(3, {**entry.config, "variant": "full", "width_multiple": 1.0,
+                             "input_size": 64})
+    note = full.training_note("cpu")
+    assert "GPU detector" in note and "detector=yolov3_tiny" in note
+    assert full.training_note("cuda") is None
+    assert entry.factory(3, {**entry.config, **TINY}).training_note("cpu") is None
