@@ -10,6 +10,8 @@ CONFIG = {
     "input_size": None,            # null = native (300 / 320); only SSDlite takes other sizes
     "pretrained": False,           # torchvision's ImageNet backbone weights (downloads)
     "backbone_weights": None,      # PATH: local state dict of torchvision's vgg16 / mobilenet_v3_large
+    "box_scales": None,            # default boxes: null = torchvision's | auto = fitted to the training parts | [s_1, ..., s_L+1]
+    "class_groups": None,          # loop: a logit per part and per bin added to each class's (the core's groupings)
     "score_threshold": 0.01,
     "nms_iou": 0.45,
     "max_detections": 100,

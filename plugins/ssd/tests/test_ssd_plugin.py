@@ -93,3 +93,118 @@ def test_ssdlite_backbone_weights_mismatch_is_explained(entry, tmp_path):
     torch.save(mobilenet_v3_large(weights=None).state_dict(), path)
     with pytest.raises(BackboneWeightsError, match="reduced tail"):
         lite(entry, backbone_weights=str(path))
+
+
+def test_fitted_default_boxes_span_the_parts_sizes():
+    """The scales run from the 20th percentile of the parts' relative sizes to the 95th at the
+    third map, on at the same ratio (capped at 1), plus torchvision's extra 1."""
+    import numpy as np
+    from loop_ssd.detector import fit_box_scales
+
+    sizes = np.linspace(0.05, 0.35, 1001)
+    scales = fit_box_scales(sizes, levels=6)
+    low, high = np.percentile(sizes, [20, 95])
+    assert len(scales) == 7 and scales[-1] == 1.0
+    assert scales[0] == pytest.approx(low) and scales[2] == pytest.approx(high)
+    assert scales[1] == pytest.approx(np.sqrt(low * high))
+    assert all(b >= a for a, b in zip(scales, scales[1:])) and max(scales) <= 1.0
+    with pytest.raises(ValueError, match="box_scales=null"):
+        fit_box_scales(np.zeros(3), levels=6)
+
+
+def test_box_scales_auto_are_fitted_once_used_and_saved(entry):
+    """``prepare`` without an image size waits for the first training batch; the fit puts the
+    scales into torchvision's generator (its smallest default box is the first scale times the
+    input), and a state dict carries them into a fresh model, which predicts the same."""
+    import numpy as np
+
+    torch.manual_seed(0)
+    model = lite(entry, box_scales="auto").train()
+    before = [float(v) for v in model.box_scales]
+    assert before == pytest.approx([0.2, 0.35, 0.5, 0.65, 0.8, 0.95, 1.0])  # torchvision's
+    wh = np.array([[12.0, 10.0], [20.0, 16.0], [30.0, 25.0]] * 10)
+    assert model.prepare(wh) is None  # waits for the image size
+    model(*rectangles(2))             # 96x128 images
+    fitted = [float(v) for v in model.box_scales]
+    rel = np.sqrt(wh.prod(1) / (96 * 128))
+    assert fitted[0] == pytest.approx(np.percentile(rel, 20))
+    assert model.model.anchor_generator.scales == pytest.approx(fitted)
+    assert bool(model.box_scales_fitted)
+    assert model.prepare(wh * 3, (96, 128)) == pytest.approx(fitted)  # kept: fitted once
+    fresh = lite(entry, box_scales="auto")
+    fresh.load_state_dict(model.state_dict())
+    assert fresh.model.anchor_generator.scales == pytest.approx(fitted)
+    model.eval(), fresh.eval()
+    image = [rectangles(1)[0][0]]
+    with torch.no_grad():
+        a, b = model(image)[0], fresh(image)[0]
+    assert torch.equal(a["boxes"], b["boxes"]) and torch.equal(a["scores"], b["scores"])
+
+
+def test_box_scales_null_keep_torchvisions_and_a_bad_list_is_refused(entry):
+    model = lite(entry)
+    assert model.prepare([[10.0, 10.0]], (96, 128)) == pytest.approx(
+        [0.2, 0.35, 0.5, 0.65, 0.8, 0.95, 1.0])
+    given = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 1.0]
+    assert lite(entry, box_scales=given).model.anchor_generator.scales == pytest.approx(given)
+    with pytest.raises(ValueError, match="7 increasing scales"):
+        lite(entry, box_scales=[0.3, 0.2])
+
+
+def test_class_groups_add_a_logit_per_group(entry):
+    """6 classes = 2 parts x 3 bins: class ``k``'s logit is its own plus its part's plus its
+    bin's; the background's is its own; the group logits learn."""
+    groups = [[0, 0, 0, 1, 1, 1], [0, 1, 2, 0, 1, 2]]
+    torch.manual_seed(0)
+    model = lite(entry, num_classes=6, class_groups=groups).eval()
+    head = model.model.head.classification_head
+    assert head.index.tolist() == [[0, 0, 0, 1, 1, 1], [2, 3, 4, 2, 3, 4]]
+    image = [torch.rand(3, 96, 128)]
+    with torch.no_grad():
+        x = model.model.transform(image)[0].tensors
+        features = list(model.model.backbone(x).values())
+        own, g, full = head.own(features), head.groups(features), head(features)
+    assert own.shape == full.shape and full.shape[-1] == 7 and g.shape[-1] == 5
+    torch.testing.assert_close(full[..., 0], own[..., 0])
+    torch.testing.assert_close(full[..., 1:], own[..., 1:] + g[..., [0, 0, 0, 1, 1, 1]]
+                               + g[..., [2, 3, 4, 2, 3, 4]])
+    images, targets = rectangles(4, num_classes=6)
+    losses = model.train()(images, targets)
+    sum(losses.values()).backward()
+    assert sum(p.grad.abs().sum() for p in head.groups.parameters() if p.grad is not None) > 0
+    with pytest.raises(ValueError, match="class_groups\\[1\\] must list 6"):
+        lite(entry, num_classes=6, class_groups=[groups[0], [0, 1]])
+    with pytest.raises(ValueError, match="unresolved"):
+        lite(entry, num_classes=6, class_groups="loop")
+
+
+def test_the_ssdlite_preset_builds_with_the_cores_groupings():
+    """``detector=ssdlite`` through the core: the default boxes fitted, LOOP's groupings in."""
+    from loop_core.codec import AngleCodec
+    from loop_core.model_io import build_detector
+
+    codec = AngleCodec(2, step_deg=90, symmetry=[1, 2])  # 4 + 2 expanded classes
+    model = build_detector({"name": "ssd", "variant": LITE, "input_size": 128,
+                            "box_scales": "auto", "class_groups": "loop"}, codec)
+    head = model.model.head.classification_head
+    assert head.index.tolist() == [[0, 0, 0, 0, 1, 1], [2, 3, 4, 5, 2, 3]]
+    assert model.fit_scales
+
+
+def test_ssd300_warns_on_a_cpu_and_ssdlite_does_not(entry):
+    ssd300 = entry.factory(3, entry.config)
+    note = ssd300.training_note("cpu")
+    assert "GPU detector" in note and "detector=ssdlite" in note
+    assert ssd300.training_note("cuda") is None
+    assert lite(entry).training_note("cpu") is None
+
+
+def test_a_checkpoint_from_before_the_box_scales_loads_with_torchvisions(entry):
+    """A state dict without ``box_scales`` (saved before they were state) loads strictly and
+    keeps torchvision's scales, which it was trained with."""
+    torch.manual_seed(0)
+    old = {k: v for k, v in lite(entry).state_dict().items() if not k.startswith("box_scales")}
+    model = lite(entry)
+    default = model.box_scales.clone()
+    model.load_state_dict(old)
+    assert torch.equal(model.box_scales, default) and not bool(model.box_scales_fitted)
