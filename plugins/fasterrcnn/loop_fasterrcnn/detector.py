@@ -5,19 +5,79 @@ classes and labels are shifted by one inside, so LOOP sees ``0..num_classes-1``.
 transform scales each image so its short side is ``min_size`` (long side at most ``max_size``);
 the defaults here keep a 640x480 frame at its own size instead of torchvision's 800 px upscale.
 Boxes come back in the input's pixels.
+
+The RPN's anchor sizes are state, saved with the weights. With ``anchor_sizes: auto``
+:meth:`FasterRCNNDetector.prepare` fits them to the training parts before training
+(:func:`fit_anchor_sizes`), as YOLOv3 fits its anchors by k-means: torchvision's 32-512 px
+are laid out for COCO, whose objects fill the frame far more than parts on a table.
+
+With ``class_groups`` (``loop``: the core's (part, bin) groupings, ``loop_core.hookspecs``) the box
+predictor adds one logit per group to each class's own (:class:`GroupedBoxPredictor`), as
+``loop_yolov3``'s and ``loop_ssd``'s heads do: a part's identity is learnt from all its bins.
 """
 
 from __future__ import annotations
 
 from typing import Iterator
 
+import numpy as np
 import torch
 from torch import nn
 
-from loop_core.kit.torchvision import from_torchvision_outputs, to_torchvision_targets
+from loop_core.kit.class_groups import add_group_logits, group_index
+from loop_core.kit.torchvision import (from_torchvision_outputs, register_generator_state,
+                                       to_torchvision_targets)
 
 VARIANTS = ("fasterrcnn_resnet50_fpn", "fasterrcnn_mobilenet_v3_large_fpn",
             "fasterrcnn_mobilenet_v3_large_320_fpn")
+
+
+def fit_anchor_sizes(sizes_px: np.ndarray, levels: int, per_level: int, shared: bool,
+                     low_pct: float = 2.0, high_pct: float = 98.0) -> list[list[float]]:
+    """``levels`` rows of ``per_level`` anchor sizes (network-input pixels) fitted to parts.
+
+    :param sizes_px: ``(N,)`` each training box's ``sqrt(w * h)`` in network-input pixels.
+    :param shared: every feature map has the same sizes (torchvision's MobileNetV3 FPN): the
+        ``per_level`` sizes are the sizes' quantiles at evenly spaced percentiles from
+        ``low_pct`` to ``high_pct``, repeated on each map. Otherwise (ResNet50 FPN: one size a
+        map, finest first) the ``levels * per_level`` quantiles are dealt out in order.
+    """
+    r = np.asarray(sizes_px, dtype=np.float64).ravel()
+    r = r[np.isfinite(r) & (r > 0)]
+    if not len(r):
+        raise ValueError("no training boxes to fit the anchors to: give boxes, or set "
+                         "detector.anchor_sizes=null (torchvision's)")
+    count = per_level if shared else levels * per_level
+    q = np.percentile(r, np.linspace(low_pct, high_pct, count))
+    q = np.maximum.accumulate(np.maximum(np.round(q, 1), 1.0))
+    rows = [q.tolist()] * levels if shared else q.reshape(levels, per_level).tolist()
+    return [[float(v) for v in row] for row in rows]
+
+
+class GroupedBoxPredictor(nn.Module):
+    """torchvision's ``FastRCNNPredictor`` with group logits added to the classes' own.
+
+    ``forward(x) -> (scores (R, 1 + C), deltas (R, 4 (1 + C)))`` for ``R`` RoI features: column 0
+    of ``scores`` is the background's logit, column ``1 + k`` is ``own[k] + sum_f
+    group[index[f, k]]``, ``group`` a linear layer with one column per group; the box deltas are
+    the predictor's own.
+    """
+
+    def __init__(self, own: nn.Module, num_groups: int, index: torch.Tensor):
+        super().__init__()
+        self.own = own
+        self.groups = nn.Linear(own.cls_score.in_features, int(num_groups))
+        self.register_buffer("index", index, persistent=False)
+
+    @property
+    def cls_score(self) -> nn.Module:  # what torchvision's code and ours read of a predictor
+        return self.own.cls_score
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        scores, deltas = self.own(x)
+        g = self.groups(x.flatten(start_dim=1))
+        return torch.cat([scores[:, :1], add_group_logits(scores[:, 1:], g, self.index)],
+                         dim=1), deltas
 
 
 class FasterRCNNDetector(nn.Module):
@@ -32,13 +92,25 @@ class FasterRCNNDetector(nn.Module):
     :param score_threshold, nms_iou, max_detections: post-processing (per class, torchvision's).
     :param box_batch_size_per_image: RoIs sampled per image for the box head's training loss
         (torchvision's 512 dominates a CPU step; fewer is faster).
+    :param anchor_sizes: the RPN's anchor sizes: ``None`` (torchvision's), ``"auto"`` (fitted to
+        the training boxes by :meth:`prepare`; torchvision's until then) or one row of sizes per
+        feature map (network-input pixels, as many per row as torchvision's variant has).
+    :param representation_size: width of the box head's two fully connected layers
+        (torchvision's 1024: on a CPU they dominate each RoI's cost).
+    :param rpn_options: torchvision's RPN options (``rpn_pre_nms_top_n_train``,
+        ``rpn_post_nms_top_n_train``, ``rpn_pre_nms_top_n_test``, ``rpn_post_nms_top_n_test``,
+        ``rpn_batch_size_per_image``, ``rpn_score_thresh``); ``None`` entries keep its default.
+    :param class_groups: ``None`` or a list of groupings, each a list of ``num_classes`` group
+        ids (:class:`GroupedBoxPredictor`; the option value ``loop`` is resolved by the core
+        before it reaches here).
     """
 
     def __init__(self, num_classes: int, variant: str = "fasterrcnn_resnet50_fpn",
                  min_size: int = 480, max_size: int = 640, pretrained: bool = False,
                  trainable_backbone_layers=None, score_threshold: float = 0.01,
                  nms_iou: float = 0.5, max_detections: int = 100,
-                 box_batch_size_per_image: int = 512):
+                 box_batch_size_per_image: int = 512, anchor_sizes=None,
+                 representation_size: int = 1024, rpn_options=None, class_groups=None):
         super().__init__()
         from torchvision.models import detection
 
@@ -55,11 +127,106 @@ class FasterRCNNDetector(nn.Module):
             trainable_backbone_layers=trainable_backbone_layers if pretrained else None,
             min_size=int(min_size), max_size=int(max_size), box_score_thresh=float(score_threshold),
             box_nms_thresh=float(nms_iou), box_detections_per_img=int(max_detections),
-            box_batch_size_per_image=int(box_batch_size_per_image))
+            box_batch_size_per_image=int(box_batch_size_per_image),
+            **{k: v for k, v in (rpn_options or {}).items() if v is not None})
+        heads = self.model.roi_heads
+        if int(representation_size) != heads.box_predictor.cls_score.in_features:
+            from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
+
+            if int(representation_size) < 1:
+                raise ValueError(f"detector.representation_size={representation_size}: need >= 1")
+            size = heads.box_roi_pool.output_size
+            size = size[0] * size[1] if isinstance(size, (tuple, list)) else size * size
+            heads.box_head = TwoMLPHead(self.model.backbone.out_channels * size,
+                                        int(representation_size))
+            heads.box_predictor = FastRCNNPredictor(int(representation_size), num_classes + 1)
+        index = group_index(class_groups, num_classes)
+        if len(index):
+            heads.box_predictor = GroupedBoxPredictor(heads.box_predictor, int(index.max()) + 1,
+                                                      index)
         self.num_classes, self.variant = int(num_classes), variant
+        self.min_size, self.max_size = int(min_size), int(max_size)
+        self.representation_size = int(representation_size)
         #: whether the backbone starts from ImageNet weights (set by the factory): freezing a
         #: randomly initialised backbone for the first epochs only wastes them
         self.backbone_is_pretrained = bool(pretrained)
+        # the anchor sizes are state: saved in checkpoints with the weights they were trained
+        # with, and put into the RPN's generator whenever a state dict is loaded
+        generator = self.model.rpn.anchor_generator
+        self.fit_sizes = anchor_sizes == "auto"
+        self.shared_sizes = len(set(generator.sizes)) == 1
+        register_generator_state(self, "anchor_sizes", generator.sizes, "_use_anchor_sizes")
+        self._pending_wh = None  # box sizes given to prepare() without their image size
+        if anchor_sizes not in (None, "auto"):
+            self.set_anchor_sizes(anchor_sizes)
+
+    # ------------------------------------------------------------------ anchors
+    def set_anchor_sizes(self, sizes) -> None:
+        """Use ``sizes``: one row per feature map, each as long as the variant's, in pixels."""
+        shape = tuple(self.anchor_sizes.shape)
+        try:
+            values = torch.tensor(sizes, dtype=torch.float64)
+        except (TypeError, ValueError):
+            values = None
+        if values is None or tuple(values.shape) != shape or not bool((values > 0).all()):
+            raise ValueError(f"detector.anchor_sizes={sizes!r}: give {shape[0]} rows of "
+                             f"{shape[1]} positive sizes (network-input pixels, one row per "
+                             f"feature map), 'auto', or null")
+        self.anchor_sizes.copy_(values)
+        self._use_anchor_sizes()
+
+    def _use_anchor_sizes(self) -> None:
+        from torchvision.models.detection.anchor_utils import AnchorGenerator
+
+        old = self.model.rpn.anchor_generator
+        sizes = tuple(tuple(float(v) for v in row) for row in self.anchor_sizes.tolist())
+        if sizes != tuple(tuple(float(v) for v in row) for row in old.sizes):
+            self.model.rpn.anchor_generator = AnchorGenerator(sizes, old.aspect_ratios)
+
+    def prepare(self, train_boxes_wh: np.ndarray, image_hw=None) -> list[list[float]] | None:
+        """With ``anchor_sizes: auto``, fit the RPN's anchors to the training boxes
+        (:func:`fit_anchor_sizes`); call once before training.
+
+        :param train_boxes_wh: ``(N, 2)`` widths and heights of the training AABBs, in pixels.
+        :param image_hw: ``(H, W)`` of their images (scaled as torchvision's transform scales
+            them); ``None``: the fit waits for the first training batch's first image.
+        :return: the sizes in use, or ``None`` while the fit waits. Sizes given in the config,
+            fitted before or loaded from a checkpoint are kept.
+        """
+        if not self.fit_sizes or bool(self.anchor_sizes_fitted):
+            return self.anchor_sizes.tolist()
+        wh = np.asarray(train_boxes_wh, dtype=np.float64).reshape(-1, 2)
+        wh = wh[(wh > 0).all(1)]
+        if image_hw is None:
+            self._pending_wh = wh
+            return None
+        h, w = (float(v) for v in image_hw)
+        scale = min(self.min_size / min(h, w), self.max_size / max(h, w))
+        levels, per_level = self.anchor_sizes.shape
+        self.set_anchor_sizes(fit_anchor_sizes(np.sqrt(wh.prod(1)) * scale, levels, per_level,
+                                               self.shared_sizes))
+        self.anchor_sizes_fitted.fill_(True)
+        self._pending_wh = None
+        return self.anchor_sizes.tolist()
+
+    def training_note(self, device_type: str) -> str | None:
+        """On a CPU: the ResNet50 FPN, and the MobileNetV3 FPN above 320 px with torchvision's
+        1024-wide box head, are GPU detectors (``python -m bench detectors``: 0.24 and 0.84
+        training images/s on a 2-core CPU at 480 px, against yolov3_tiny's 10-12; the second in
+        bench/results/superseded-benchmarks.md; the preset's light heads at 480 px: 2.5-2.7)."""
+        if device_type != "cpu":
+            return None
+        if self.variant == "fasterrcnn_resnet50_fpn":
+            speed = "about 0.2 images/s"
+        elif self.min_size > 320 and self.representation_size >= 1024:
+            speed = (f"about 0.8 images/s at min_size={self.min_size} with torchvision's "
+                     f"1024-wide box head")
+        else:
+            return None
+        return (f"{self.variant} is a GPU detector: on a 2-core CPU it trains at {speed} "
+                f"(BENCHMARKS.md), so a CPU budget of minutes leaves it a model that finds "
+                f"little. On a CPU use detector=fasterrcnn_mobilenet (its CPU preset: 320 px) "
+                f"or yolov3_tiny (the CPU detector); on a GPU add train=gpu.")
 
     @property
     def feature_extractor(self) -> nn.Module:
@@ -77,5 +244,7 @@ class FasterRCNNDetector(nn.Module):
         if self.training:
             if targets is None:
                 raise ValueError("in training mode the model needs targets")
+            if self._pending_wh is not None:
+                self.prepare(self._pending_wh, tuple(images[0].shape[-2:]))
             return self.model(list(images), to_torchvision_targets(targets, self.num_classes))
         return from_torchvision_outputs(self.model(list(images)))

@@ -14,6 +14,16 @@ CONFIG = {
     "trainable_backbone_layers": None,  # with pretrained: stages that train (torchvision's)
     "backbone_weights": None,      # PATH: local state dict of torchvision's resnet50 / mobilenet_v3_large
     "box_batch_size_per_image": 512,  # RoIs sampled per image for the box head's loss
+    "class_groups": None,          # loop: a logit per part and per bin added to each class's own
+    "representation_size": 1024,   # width of the box head's two fully connected layers (torchvision's 1024)
+    "anchor_sizes": None,          # RPN anchors: null = torchvision's | auto = fitted to the training parts | [[px, ...], ...] a row per map
+    # torchvision's RPN options (null: its default; proposals kept before / after the RPN's NMS)
+    "rpn_pre_nms_top_n_train": None,
+    "rpn_post_nms_top_n_train": None,
+    "rpn_pre_nms_top_n_test": None,
+    "rpn_post_nms_top_n_test": None,
+    "rpn_batch_size_per_image": None,
+    "rpn_score_thresh": None,
     "score_threshold": 0.01,
     "nms_iou": 0.5,
     "max_detections": 100,
@@ -28,7 +38,8 @@ def build_fasterrcnn(num_classes: int, cfg=None):
 
     opts = plugin_options(cfg, CONFIG, "fasterrcnn")
     path = opts.pop("backbone_weights")
-    model = FasterRCNNDetector(num_classes, **opts)
+    rpn = {k: opts.pop(k) for k in list(opts) if k.startswith("rpn_")}
+    model = FasterRCNNDetector(num_classes, rpn_options=rpn, **opts)
     model.backbone_is_pretrained = bool(opts["pretrained"] or path)
     if path:
         load_backbone_weights_in_order(model.feature_extractor, path, model.variant)
