@@ -399,6 +399,93 @@ def fit_obbs_modes(aabbs, thetas, mode_ratios, mode_shares,
     return np.stack(fits, axis=1)[np.arange(len(boxes)), best]
 
 
+#: The grid of :func:`fit_obbs_angles`' heading search (radians): 0.5 degree.
+ANGLE_FIT_GRID = np.radians(0.5)
+
+
+def fit_obbs_angles(aabbs, thetas, mode_ratios, mode_shares, span, angle_sigma,
+                    ratio_weight: float = DEFAULT_RATIO_WEIGHT,
+                    box_noise: float = DEFAULT_BOX_NOISE) -> np.ndarray:
+    """:func:`fit_obbs_modes` with the heading fitted too: the AABB's extents tell an elongated
+    part's heading far better than an angle bin does.
+
+    A box of ratio ``r`` at heading ``theta`` has one pair of extents ``(W, H)`` for each size,
+    so with the shape known the extents pin the heading down to its mirror images
+    (``|cos|``, ``|sin|``): a 370 x 30 px screwdriver whose AABB is 10 px off is 1.5 degrees off
+    at most, where a 10 degree bin leaves up to 5. Each box is fitted (the "lsq" fit of
+    :func:`fit_obbs`) at every heading within ``span`` of its decoded one, on a
+    :data:`ANGLE_FIT_GRID` grid, in every shape of its class; it keeps the heading and shape of
+    least ``E / sigma^2 - 2 log p_m + (dtheta / angle_sigma)^2`` (``E`` the "lsq" fit's cost in
+    square pixels, the extents' misfit and the ratio prior's: the prior is what tells headings
+    apart, as a free shape fits any heading's extents; ``sigma`` the extents' noise as in
+    :func:`fit_obbs_modes`; ``dtheta`` the offset from the decoded heading), refined between
+    grid points by a parabola through the cost. Holding the shape to the ratio instead (``lam``
+    infinite) did worse on the validation frames of real photographs and of the demo (a class's
+    shapes are not exact). The
+    prior keeps the decoded heading where the extents cannot tell (a square part: every heading
+    has the same extents; near 45 degrees, a part's shape), and picks the mirror image nearest
+    the decoded heading where two fit equally (near 0 and 90 degrees). Rows with ``span`` 0
+    (round parts) keep their heading.
+
+    :param aabbs: ``(N, 4)`` xyxy pixels. :param thetas: ``(N,)`` decoded headings, radians.
+    :param mode_ratios: ``(N, K)`` ratios ``w / h`` of each box's class's shapes (``K = 1``: the
+        class ratio). :param mode_shares: ``(N, K)`` their shares, ``0`` for a padded column.
+    :param span: ``(N,)`` or scalar: the largest offset searched, radians, >= 0.
+    :param angle_sigma: the decoded heading's error scale, radians, > 0.
+    :returns: ``(N, 5)`` float64 OBBs.
+    :raises ValueError: as :func:`fit_obbs_modes`; a negative span or a non-positive sigma.
+    """
+    boxes = _check_aabbs(aabbs)
+    n = len(boxes)
+    if n == 0:
+        return np.zeros((0, 5))
+    r = np.asarray(mode_ratios, dtype=np.float64).reshape(n, -1)
+    p = np.asarray(mode_shares, dtype=np.float64).reshape(n, -1)
+    theta = np.asarray(thetas, dtype=np.float64).reshape(-1)
+    span = np.broadcast_to(np.asarray(span, dtype=np.float64), (n,))
+    if (span < 0).any() or not angle_sigma > 0:
+        raise ValueError(f"fit_obbs_angles: span must be >= 0 and angle_sigma > 0, got "
+                         f"{span.min()} and {angle_sigma}")
+    steps = int(np.ceil(span.max() / ANGLE_FIT_GRID)) if span.max() > 0 else 0
+    offsets = np.arange(-steps, steps + 1) * ANGLE_FIT_GRID  # (G,)
+    g = len(offsets)
+    tried = theta[:, None] + offsets[None, :]  # (N, G)
+    allowed = np.abs(offsets)[None, :] <= span[:, None] + 1e-12
+    rows = np.repeat(boxes, g, axis=0)
+    big_w, big_h = rows[:, 2] - rows[:, 0], rows[:, 3] - rows[:, 1]
+    c, s = np.abs(np.cos(tried.ravel())), np.abs(np.sin(tried.ravel()))
+    sigma2 = np.maximum(box_noise * 0.5 * (big_w + big_h), 1e-6) ** 2
+    lam = 0.0 if ratio_weight == np.inf else ratio_weight
+    prior = (offsets / angle_sigma) ** 2
+    costs, sizes = [], []
+    for k in range(r.shape[1]):
+        rk = np.repeat(np.where(p[:, k] > 0, r[:, k], 1.0), g)
+        obb = fit_obbs(rows, tried.ravel(), rk, "lsq", ratio_weight)
+        w, h = obb[:, 2], obb[:, 3]
+        energy = ((c * w + s * h - big_w) ** 2 + (s * w + c * h - big_h) ** 2
+                  + lam * (w - rk * h) ** 2 / (1.0 + rk * rk))
+        with np.errstate(divide="ignore"):
+            share = np.where(p[:, k] > 0, -2.0 * np.log(np.where(p[:, k] > 0, p[:, k], 1.0)), np.inf)
+        cost = (energy / sigma2).reshape(n, g) + share[:, None] + prior[None, :]
+        costs.append(np.where(allowed, cost, np.inf))
+        sizes.append(rk.reshape(n, g)[:, 0])
+    cost = np.stack(costs, axis=1)  # (N, K, G)
+    flat = cost.reshape(n, -1).argmin(axis=1)
+    mode, at = flat // g, flat % g
+    idx = np.arange(n)
+    best = cost[idx, mode]  # (N, G)
+    # a parabola through the best grid point and its neighbours (where both are searched)
+    left = best[idx, np.maximum(at - 1, 0)]
+    right = best[idx, np.minimum(at + 1, g - 1)]
+    centre = best[idx, at]
+    inner = (at > 0) & (at < g - 1) & np.isfinite(left) & np.isfinite(right)
+    curve = left - 2.0 * centre + right
+    shift = np.where(inner & (curve > 0), 0.5 * (left - right) / np.where(curve > 0, curve, 1.0), 0.0)
+    fitted = theta + offsets[at] + np.clip(shift, -0.5, 0.5) * ANGLE_FIT_GRID
+    ratio = np.stack(sizes, axis=1)[idx, mode]
+    return fit_obbs(boxes, fitted, ratio, "lsq", ratio_weight)
+
+
 def u2o(aabbs, expanded, codec: AngleCodec, ratios, method: str = "lsq",
         ratio_weight: float = DEFAULT_RATIO_WEIGHT) -> tuple[np.ndarray, np.ndarray]:
     """The paper's f_u2o: AABBs and expanded classes -> ``(obbs (N,5), classes (N,))``.

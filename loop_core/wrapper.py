@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from loop_core.codec import AngleCodec, fit_obbs, fit_obbs_modes, o2u
+from loop_core.codec import AngleCodec, fit_obbs, fit_obbs_angles, fit_obbs_modes, o2u
 from loop_core.geometry import greedy_nms
 from loop_core.shape_modes import ShapeModes
 
@@ -46,6 +46,11 @@ class WrapperConfig:
         ``meta["shape_modes"]``, :mod:`loop_core.shape_modes`) fits each box to the shape its
         AABB shows (:func:`loop_core.codec.fit_obbs_modes`); ``False``: one ratio per class, the
         class table's. Used with ``u2o: lsq`` only.
+    :param box_angle: fit each box's heading to its AABB's extents as well as its shape
+        (:func:`loop_core.codec.fit_obbs_angles`: within one angle step of the decoded heading,
+        a prior of half a step); ``False``: the decoded heading is kept. Used with ``u2o: lsq``
+        only. ``False`` here is what a checkpoint saved without the option was trained and
+        checked with; ``conf/wrapper/default.yaml`` turns it on for new models.
     :param pose: :class:`loop_core.pose.PoseConfig` fields (the pose stage).
     """
 
@@ -58,6 +63,7 @@ class WrapperConfig:
     u2o: str = "lsq"
     score: str = "max"
     shape_modes: bool = True
+    box_angle: bool = False
     pose: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -182,7 +188,16 @@ class LoopWrapper:
                     kept_scores[j] = 1.0 - np.prod(1.0 - np.clip(scores[members], 0.0, 1.0))
         kept_base = base[keep]
         modes = self._shape_modes
-        if modes is not None and cfg.shape_modes and cfg.u2o == "lsq":
+        if cfg.box_angle and cfg.u2o == "lsq":
+            if modes is not None and cfg.shape_modes:
+                ratios, shares = modes.ratios[kept_base], modes.shares[kept_base]
+            else:
+                ratios = self.ratios[kept_base][:, None]
+                shares = np.ones_like(ratios)
+            step = self.codec.step
+            span = np.where(self.codec.period(kept_base) > 0, step, 0.0)
+            obb = fit_obbs_angles(boxes[keep], refined, ratios, shares, span, 0.5 * step)
+        elif modes is not None and cfg.shape_modes and cfg.u2o == "lsq":
             obb = fit_obbs_modes(boxes[keep], refined, modes.ratios[kept_base],
                                  modes.shares[kept_base])
         else:

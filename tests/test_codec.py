@@ -266,3 +266,97 @@ def test_angle_codec_refuses_a_step_that_makes_too_many_bins():
     with pytest.raises(ValueError, match="step_deg"):
         AngleCodec(3, step_deg=1e-3)
     assert AngleCodec(1, step_deg=0.5).num_expanded == 720
+
+
+def _thin_parts(n: int, ratio: float, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    length = rng.uniform(200.0, 370.0, n)
+    return np.column_stack([rng.uniform(200, 440, n), rng.uniform(150, 330, n), length,
+                            length / ratio, rng.uniform(0.0, 2 * np.pi, n)])
+
+
+def _heading_gap(a: np.ndarray, b: np.ndarray, period: float = 2 * np.pi) -> np.ndarray:
+    return np.abs((a - b + period / 2) % period - period / 2)
+
+
+def test_the_box_angle_fit_recovers_an_elongated_parts_heading_from_its_aabb():
+    """:func:`fit_obbs_angles` on exact AABBs of 8:1 parts decoded up to 4.9 degrees off: with
+    little box noise assumed the heading comes back to 0.5 degree (median 0.05), or, within 4.9
+    degrees of 0 or 90 degrees, to its mirror image (the same AABB);
+    with the default noise the prior still weighs, and 95% of the headings come closer than
+    decoded, the mean IoU from 0.85 to over 0.95."""
+    from loop_core.codec import fit_obbs_angles, fit_obbs_modes
+    from loop_core.geometry import iou_matrix, obb_to_aabb
+
+    true = _thin_parts(200, 8.0)
+    rng = np.random.default_rng(1)
+    decoded = true[:, 4] + rng.uniform(-np.radians(4.9), np.radians(4.9), len(true))
+    ratios, shares = np.full((len(true), 1), 8.0), np.ones((len(true), 1))
+    aabbs = obb_to_aabb(true)
+    exact = fit_obbs_angles(aabbs, decoded, ratios, shares, np.radians(10), np.radians(5),
+                            box_noise=0.01)
+    images = np.stack([true[:, 4], -true[:, 4], np.pi - true[:, 4], np.pi + true[:, 4]], axis=1)
+    gaps = _heading_gap(exact[:, 4, None], images)
+    which = gaps.argmin(axis=1)
+    assert np.degrees(gaps.min(axis=1)).max() < 0.5
+    assert np.degrees(np.median(gaps.min(axis=1))) < 0.05
+    mirrored = which != 0  # only where the mirror image is within the decoding's error
+    assert (_heading_gap(true[mirrored, 4], 0.0, np.pi / 2) < np.radians(4.9)).all()
+    np.testing.assert_allclose(exact[~mirrored, 2:4], true[~mirrored, 2:4], rtol=0.02)
+
+    fitted = fit_obbs_angles(aabbs, decoded, ratios, shares, np.radians(10), np.radians(5))
+    kept = fit_obbs_modes(aabbs, decoded, ratios, shares)
+    closer = _heading_gap(fitted[:, 4], true[:, 4]) < _heading_gap(kept[:, 4], true[:, 4])
+    assert closer.mean() >= 0.95
+    iou = [iou_matrix(fitted[i:i + 1], true[i:i + 1])[0, 0] for i in range(len(true))]
+    before = [iou_matrix(kept[i:i + 1], true[i:i + 1])[0, 0] for i in range(len(true))]
+    assert np.mean(iou) > 0.95 and np.mean(before) < 0.86
+
+
+def test_the_box_angle_fit_keeps_the_decoded_heading_where_the_aabb_cannot_tell():
+    """A square part (every heading has the same extents), a round part (span 0) and a part
+    decoded exactly keep their heading; the fit never leaves ``span``; between two mirror
+    images that fit equally (a part near 0 degrees) it takes the one nearest the decoded
+    heading."""
+    from loop_core.codec import fit_obbs_angles
+    from loop_core.geometry import obb_to_aabb
+
+    square = np.array([[100.0, 100.0, 60.0, 60.0, np.radians(30.0)]])
+    decoded = np.array([np.radians(33.0)])
+    out = fit_obbs_angles(obb_to_aabb(square), decoded, [[1.0]], [[1.0]], np.radians(10),
+                          np.radians(5))
+    assert np.degrees(_heading_gap(out[0, 4], decoded[0])) < 0.3
+    bar = np.array([[100.0, 100.0, 300.0, 30.0, np.radians(40.0)]])
+    out = fit_obbs_angles(obb_to_aabb(bar), np.radians([45.0]), [[10.0]], [[1.0]], 0.0, 0.1)
+    assert out[0, 4] == pytest.approx(np.radians(45.0))
+    out = fit_obbs_angles(obb_to_aabb(bar), np.radians([55.0]), [[10.0]], [[1.0]],
+                          np.radians(5), np.radians(5))
+    assert np.degrees(out[0, 4]) >= 50.0 - 1e-9  # 40 degrees is out of reach
+    near_zero = np.array([[100.0, 100.0, 300.0, 30.0, np.radians(2.0)]])
+    out = fit_obbs_angles(obb_to_aabb(near_zero), np.radians([-1.0]), [[10.0]], [[1.0]],
+                          np.radians(10), np.radians(5))
+    assert np.degrees(_heading_gap(out[0, 4], np.radians(-2.0))) < 0.2  # the mirror of 2 deg
+    with pytest.raises(ValueError, match="span"):
+        fit_obbs_angles(obb_to_aabb(bar), [0.0], [[10.0]], [[1.0]], -1.0, 0.1)
+    assert fit_obbs_angles(np.zeros((0, 4)), [], np.zeros((0, 1)), np.zeros((0, 1)), 0.1,
+                           0.1).shape == (0, 5)
+
+
+def test_the_box_angle_fit_picks_the_shape_and_heading_together():
+    """With two shapes of a class (ratios 3 and 8, the 3:1 the commoner), exact AABBs of 8:1
+    parts away from 45 degrees: decoded at the true heading, every one is fitted as 8:1 there;
+    decoded 2 degrees off, at least 90% (a 3:1 box at another heading can have the same
+    extents: the priors decide)."""
+    from loop_core.codec import fit_obbs_angles
+    from loop_core.geometry import obb_to_aabb
+
+    true = _thin_parts(200, 8.0, seed=3)
+    true = true[np.abs(np.cos(2 * true[:, 4])) > 0.5]
+    n = len(true)
+    for off, share in ((0.0, 1.0), (2.0, 0.9)):
+        fitted = fit_obbs_angles(obb_to_aabb(true), true[:, 4] + np.radians(off),
+                                 np.tile([3.0, 8.0], (n, 1)), np.tile([0.6, 0.4], (n, 1)),
+                                 np.radians(10), np.radians(5))
+        right = ((np.abs(fitted[:, 2] / fitted[:, 3] / 8.0 - 1.0) < 0.03)
+                 & (np.degrees(_heading_gap(fitted[:, 4], true[:, 4])) < 0.5))
+        assert right.mean() >= share, (off, right.mean())

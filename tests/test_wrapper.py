@@ -122,3 +122,23 @@ def test_noisy_or_score_combines_neighbouring_bins():
 def test_bad_score_mode_is_an_error():
     with pytest.raises(ValueError, match="wrapper.score must be one of"):
         WrapperConfig(score="sum")
+
+
+@pytest.mark.parametrize("box_angle", [False, True])
+def test_box_angle_fits_an_elongated_parts_heading_to_its_box(box_angle):
+    """``box_angle``: a 8:1 part at 124 degrees seen in the 120-degree bin alone decodes at 120
+    degrees (IoU < 0.8); with the heading fitted to its AABB, within a degree of 124 (the prior
+    of half a step keeps some pull; IoU > 0.9). A round part's heading is never fitted."""
+    codec = AngleCodec(2, step_deg=10.0, symmetry=[1, 0])
+    w = LoopWrapper(codec, [8.0, 1.0], WrapperConfig(score_threshold=0.0, box_angle=box_angle))
+    truth = np.array([[200.0, 150.0, 320.0, 40.0, 124 * DEG]])
+    boxes, labels, scores = detections_of(w, truth[0], 0)
+    out = w.decode(boxes, labels, scores)
+    iou = iou_matrix(out["obb"], truth)[0, 0]
+    if box_angle:
+        assert abs(out["obb"][0, 4] - 124 * DEG) < 1.0 * DEG and iou > 0.9
+    else:
+        assert out["obb"][0, 4] == pytest.approx(120 * DEG) and iou < 0.8
+    disc = np.array([[100.0, 100.0, 50.0, 50.0, 0.0]])
+    boxes, labels, scores = detections_of(w, disc[0], 1)
+    assert w.decode(boxes, labels, scores)["obb"][0, 4] == 0.0

@@ -7,3 +7,4 @@ refine: false
 pose:
   enabled: false         # the paper had no pose stage
 shape_modes: false        # one ratio per class (the paper)
+box_angle: false          # the heading of the decoded bin (the paper)
