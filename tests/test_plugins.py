@@ -212,6 +212,7 @@ def test_fixture_plugin_is_listed_and_selectable(installed_fixture_plugin):
     assert f"name: {name}" in job.stdout and "channels: 32" in job.stdout
 
 
+@pytest.mark.slow  # ~30-40 s of `loop` processes: `make test-slow`
 def test_fixture_plugin_ships_a_preset(installed_fixture_plugin):
     out = _loop("plugins")
     assert out.returncode == 0, out.stderr
@@ -305,6 +306,7 @@ def test_a_user_folder_overrides_a_shipped_preset_and_adds_options(tmp_path, mon
         assert cfg.train.epochs == 3
 
 
+@pytest.mark.slow  # ~30-40 s of `loop` processes: `make test-slow`
 def test_cli_config_dir_and_searchpath_reach_the_listings(tmp_path):
     (tmp_path / "detector").mkdir()
     (tmp_path / "detector" / "my_yolo.yaml").write_text(

@@ -71,6 +71,7 @@ def test_train_processes_split_each_batch_over_cpu_processes(tmp_path):
     assert done["epoch"] == 2 and done["step"] == 8
 
 
+@pytest.mark.slow  # ~30-40 s of `loop` processes: `make test-slow`
 def test_train_processes_reproducible(tmp_path):
     """A fixed amount of work in two processes gives the same weights twice: each rank trains its
     own copy of the model (:func:`loop_core.train.own_copy`), not one shared copy that both
