@@ -3,13 +3,14 @@
 LOOP's detector contract numbers the (expanded) classes ``0..num_classes-1``; torchvision's
 detection models are built with ``num_classes + 1`` and reserve label 0 for the background.
 :func:`register_generator_state` keeps a generator's fitted sizes (anchors, default boxes) as
-state saved with the weights.
+state saved with the weights; :class:`FitsGeneratorSizes` fits them once to the training boxes.
 """
 
 from __future__ import annotations
 
 from functools import partial
 
+import numpy as np
 import torch
 
 
@@ -60,3 +61,47 @@ def _keep_state_a_checkpoint_lacks(module, state_dict, prefix, *args, names) -> 
 
 def _use_state_after_load(module, incompatible_keys, *, use: str) -> None:
     getattr(module, use)()
+
+
+class FitsGeneratorSizes:
+    """The ``prepare`` of a detector whose box generator's sizes (its
+    :func:`register_generator_state` state ``generator_state``) are fitted to the training boxes,
+    once, at the size of the images it trains on.
+
+    The detector sets ``fits_generator`` (``True`` for ``auto`` in its config) and gives
+    ``fit_generator(wh, image_hw)`` (fit and use the sizes for boxes ``wh`` ``(N, 2)`` pixels of
+    images ``(H, W)``) and ``generator_sizes()`` (the sizes in use, as plain values); its
+    training ``forward`` calls :meth:`prepare_on_first_batch`.
+    """
+
+    generator_state: str = ""
+    fits_generator: bool = False
+    _pending_wh = None
+
+    def prepare(self, train_boxes_wh, image_hw=None):
+        """Fit the generator's sizes to the training boxes (a ``auto`` config; call once before
+        training).
+
+        :param train_boxes_wh: ``(N, 2)`` widths and heights of the training AABBs, in pixels.
+        :param image_hw: ``(H, W)`` of their images; ``None``: the fit waits for the first
+            training batch and takes its first image's size (one camera).
+        :return: the sizes in use, or ``None`` while the fit waits. Sizes given in the config,
+            fitted before or loaded from a checkpoint are kept.
+        """
+        fitted = getattr(self, self.generator_state + "_fitted")
+        if not self.fits_generator or bool(fitted):
+            return self.generator_sizes()
+        wh = np.asarray(train_boxes_wh, dtype=np.float64).reshape(-1, 2)
+        wh = wh[(wh > 0).all(1)]
+        if image_hw is None:
+            self._pending_wh = wh
+            return None
+        self.fit_generator(wh, tuple(float(v) for v in image_hw))
+        fitted.fill_(True)
+        self._pending_wh = None
+        return self.generator_sizes()
+
+    def prepare_on_first_batch(self, images) -> None:
+        """The fit that :meth:`prepare` left waiting for an image size, on ``images[0]``'s."""
+        if self._pending_wh is not None:
+            self.prepare(self._pending_wh, tuple(images[0].shape[-2:]))

@@ -25,8 +25,8 @@ import torch
 from torch import nn
 
 from loop_core.kit.class_groups import add_group_logits, group_index
-from loop_core.kit.torchvision import (from_torchvision_outputs, register_generator_state,
-                                       to_torchvision_targets)
+from loop_core.kit.torchvision import (FitsGeneratorSizes, from_torchvision_outputs,
+                                       register_generator_state, to_torchvision_targets)
 
 VARIANTS = ("fasterrcnn_resnet50_fpn", "fasterrcnn_mobilenet_v3_large_fpn",
             "fasterrcnn_mobilenet_v3_large_320_fpn")
@@ -80,7 +80,7 @@ class GroupedBoxPredictor(nn.Module):
                          dim=1), deltas
 
 
-class FasterRCNNDetector(nn.Module):
+class FasterRCNNDetector(FitsGeneratorSizes, nn.Module):
     """One torchvision Faster R-CNN for ``num_classes`` classes (labels ``0..num_classes-1``).
 
     :param variant: one of :data:`VARIANTS`.
@@ -153,10 +153,9 @@ class FasterRCNNDetector(nn.Module):
         # the anchor sizes are state: saved in checkpoints with the weights they were trained
         # with, and put into the RPN's generator whenever a state dict is loaded
         generator = self.model.rpn.anchor_generator
-        self.fit_sizes = anchor_sizes == "auto"
+        self.generator_state, self.fits_generator = "anchor_sizes", anchor_sizes == "auto"
         self.shared_sizes = len(set(generator.sizes)) == 1
         register_generator_state(self, "anchor_sizes", generator.sizes, "_use_anchor_sizes")
-        self._pending_wh = None  # box sizes given to prepare() without their image size
         if anchor_sizes not in (None, "auto"):
             self.set_anchor_sizes(anchor_sizes)
 
@@ -183,30 +182,17 @@ class FasterRCNNDetector(nn.Module):
         if sizes != tuple(tuple(float(v) for v in row) for row in old.sizes):
             self.model.rpn.anchor_generator = AnchorGenerator(sizes, old.aspect_ratios)
 
-    def prepare(self, train_boxes_wh: np.ndarray, image_hw=None) -> list[list[float]] | None:
-        """With ``anchor_sizes: auto``, fit the RPN's anchors to the training boxes
-        (:func:`fit_anchor_sizes`); call once before training.
-
-        :param train_boxes_wh: ``(N, 2)`` widths and heights of the training AABBs, in pixels.
-        :param image_hw: ``(H, W)`` of their images (scaled as torchvision's transform scales
-            them); ``None``: the fit waits for the first training batch's first image.
-        :return: the sizes in use, or ``None`` while the fit waits. Sizes given in the config,
-            fitted before or loaded from a checkpoint are kept.
-        """
-        if not self.fit_sizes or bool(self.anchor_sizes_fitted):
-            return self.anchor_sizes.tolist()
-        wh = np.asarray(train_boxes_wh, dtype=np.float64).reshape(-1, 2)
-        wh = wh[(wh > 0).all(1)]
-        if image_hw is None:
-            self._pending_wh = wh
-            return None
-        h, w = (float(v) for v in image_hw)
+    def fit_generator(self, wh: np.ndarray, image_hw: tuple[float, float]) -> None:
+        """``anchor_sizes: auto``: the RPN's anchors fitted to the training boxes ``wh``
+        (:func:`fit_anchor_sizes`, in the network's pixels: scaled as torchvision's transform
+        scales images ``image_hw``)."""
+        h, w = image_hw
         scale = min(self.min_size / min(h, w), self.max_size / max(h, w))
         levels, per_level = self.anchor_sizes.shape
         self.set_anchor_sizes(fit_anchor_sizes(np.sqrt(wh.prod(1)) * scale, levels, per_level,
                                                self.shared_sizes))
-        self.anchor_sizes_fitted.fill_(True)
-        self._pending_wh = None
+
+    def generator_sizes(self) -> list[list[float]]:
         return self.anchor_sizes.tolist()
 
     def training_note(self, device_type: str) -> str | None:
@@ -244,7 +230,6 @@ class FasterRCNNDetector(nn.Module):
         if self.training:
             if targets is None:
                 raise ValueError("in training mode the model needs targets")
-            if self._pending_wh is not None:
-                self.prepare(self._pending_wh, tuple(images[0].shape[-2:]))
+            self.prepare_on_first_batch(images)
             return self.model(list(images), to_torchvision_targets(targets, self.num_classes))
         return from_torchvision_outputs(self.model(list(images)))

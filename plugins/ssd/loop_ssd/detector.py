@@ -25,8 +25,8 @@ import torch
 from torch import nn
 
 from loop_core.kit.class_groups import add_group_logits, group_index
-from loop_core.kit.torchvision import (from_torchvision_outputs, register_generator_state,
-                                       to_torchvision_targets)
+from loop_core.kit.torchvision import (FitsGeneratorSizes, from_torchvision_outputs,
+                                       register_generator_state, to_torchvision_targets)
 
 VARIANTS = ("ssd300_vgg16", "ssdlite320_mobilenet_v3_large")
 NATIVE_SIZE = {"ssd300_vgg16": 300, "ssdlite320_mobilenet_v3_large": 320}
@@ -94,7 +94,7 @@ def _group_head(model, variant: str, num_groups: int) -> nn.Module:
                                  num_groups)
 
 
-class SSDDetector(nn.Module):
+class SSDDetector(FitsGeneratorSizes, nn.Module):
     """One torchvision SSD model for ``num_classes`` classes (labels ``0..num_classes-1``).
 
     :param variant: one of :data:`VARIANTS`.
@@ -150,9 +150,8 @@ class SSDDetector(nn.Module):
         # trained with, and put into the generator whenever a state dict is loaded
         generator = self.model.anchor_generator
         self.levels = len(generator.aspect_ratios)
-        self.fit_scales = box_scales == "auto"
+        self.generator_state, self.fits_generator = "box_scales", box_scales == "auto"
         register_generator_state(self, "box_scales", generator.scales, "_use_box_scales")
-        self._pending_rel = None  # box sizes given to prepare() without their image size
         if box_scales not in (None, "auto"):
             self.set_box_scales(box_scales)
 
@@ -177,27 +176,13 @@ class SSDDetector(nn.Module):
             self.model.anchor_generator = DefaultBoxGenerator(
                 old.aspect_ratios, scales=scales, steps=old.steps, clip=old.clip)
 
-    def prepare(self, train_boxes_wh: np.ndarray, image_hw=None) -> list[float] | None:
-        """With ``box_scales: auto``, fit the default boxes to the training boxes
-        (:func:`fit_box_scales`); call once before training.
-
-        :param train_boxes_wh: ``(N, 2)`` widths and heights of the training AABBs, in pixels.
-        :param image_hw: ``(H, W)`` of their images; ``None``: the fit waits for the first
-            training batch and takes its first image's size (one camera).
-        :return: the scales in use, or ``None`` while the fit waits. Scales given in the config,
-            fitted before or loaded from a checkpoint are kept.
-        """
-        if not self.fit_scales or bool(self.box_scales_fitted):
-            return [float(v) for v in self.box_scales]
-        wh = np.asarray(train_boxes_wh, dtype=np.float64).reshape(-1, 2)
-        wh = wh[(wh > 0).all(1)]
-        if image_hw is None:
-            self._pending_rel = wh
-            return None
-        h, w = (float(v) for v in image_hw)
+    def fit_generator(self, wh: np.ndarray, image_hw: tuple[float, float]) -> None:
+        """``box_scales: auto``: the default boxes fitted to the training boxes ``wh`` of images
+        ``image_hw`` (:func:`fit_box_scales`, as fractions of the image)."""
+        h, w = image_hw
         self.set_box_scales(fit_box_scales(np.sqrt(wh.prod(1) / (h * w)), self.levels))
-        self.box_scales_fitted.fill_(True)
-        self._pending_rel = None
+
+    def generator_sizes(self) -> list[float]:
         return [float(v) for v in self.box_scales]
 
     def training_note(self, device_type: str) -> str | None:
@@ -229,8 +214,7 @@ class SSDDetector(nn.Module):
         if self.training:
             if targets is None:
                 raise ValueError("in training mode the model needs targets")
-            if self._pending_rel is not None:
-                self.prepare(self._pending_rel, tuple(images[0].shape[-2:]))
+            self.prepare_on_first_batch(images)
             targets = to_torchvision_targets(targets, self.num_classes)
             if len(images) < 2 and self.variant.startswith("ssdlite"):
                 # one image (an epoch's last batch): the 1x1 maps of SSDlite's extra layers hold

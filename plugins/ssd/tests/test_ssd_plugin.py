@@ -188,7 +188,7 @@ def test_the_ssdlite_preset_builds_with_the_cores_groupings():
                             "box_scales": "auto", "class_groups": "loop"}, codec)
     head = model.model.head.classification_head
     assert head.index.tolist() == [[0, 0, 0, 0, 1, 1], [2, 3, 4, 5, 2, 3]]
-    assert model.fit_scales
+    assert model.fits_generator
 
 
 def test_ssd300_warns_on_a_cpu_and_ssdlite_does_not(entry):
