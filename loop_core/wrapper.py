@@ -49,8 +49,7 @@ class WrapperConfig:
     :param box_angle: fit each box's heading to its AABB's extents as well as its shape
         (:func:`loop_core.codec.fit_obbs_angles`: within one angle step of the decoded heading,
         a prior of half a step); ``False``: the decoded heading is kept. Used with ``u2o: lsq``
-        only. ``False`` here is what a checkpoint saved without the option was trained and
-        checked with; ``conf/wrapper/default.yaml`` turns it on for new models.
+        only. Off by default: on the demo it cost 0.01-0.02 mAP (docs/codec.md).
     :param pose: :class:`loop_core.pose.PoseConfig` fields (the pose stage).
     """
 

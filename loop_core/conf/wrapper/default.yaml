@@ -8,7 +8,7 @@ max_detections: 100
 u2o: ${codec.u2o}        # lsq (both AABB extents) or paper (leftmost vertex)
 score: max               # max: the kept detection's score; noisy_or: 1 - prod(1 - s) over it and its neighbours
 shape_modes: true        # a class whose training boxes have several shapes (a kind of tool, not one part): each box fitted to the nearest
-box_angle: true          # each box's heading fitted to its AABB's extents too, within one angle step (elongated parts); false: the bin's
+box_angle: false         # true: each box's heading fitted to its AABB's extents too, within one angle step (docs/codec.md: measured, not the default)
 pose:                    # the pose stage (loop_core/pose, docs/pose.md): each detection aligned to its part's template
   enabled: true          # templates are learnt by `loop train` from the training labels and saved with the model
   min_score: 0.0         # detections scoring less are passed through unrefined (0: all that the wrapper keeps)
