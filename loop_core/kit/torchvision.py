@@ -79,7 +79,7 @@ class FitsGeneratorSizes:
     _pending_wh = None
 
     def prepare(self, train_boxes_wh, image_hw=None):
-        """Fit the generator's sizes to the training boxes (a ``auto`` config; call once before
+        """Fit the generator's sizes to the training boxes (an ``auto`` config; call once before
         training).
 
         :param train_boxes_wh: ``(N, 2)`` widths and heights of the training AABBs, in pixels.
