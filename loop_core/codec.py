@@ -369,18 +369,36 @@ def fit_obbs_modes(aabbs, thetas, mode_ratios, mode_shares,
     :raises ValueError: as :func:`fit_obbs`; shapes that do not match; a row with no share > 0.
     """
     boxes = _check_aabbs(aabbs)
+    r, p = _check_modes(boxes, mode_ratios, mode_shares, box_noise, "fit_obbs_modes")
+    if r.shape[1] == 1:
+        return fit_obbs(boxes, thetas, r[:, 0], "lsq", ratio_weight)
+    fits, costs = _mode_costs(boxes, np.asarray(thetas, dtype=np.float64).reshape(-1), r, p,
+                              ratio_weight, box_noise)
+    return fits[np.arange(len(boxes)), np.argmin(costs, axis=1)]
+
+
+def _check_modes(boxes: np.ndarray, mode_ratios, mode_shares, box_noise: float,
+                 who: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(ratios, shares)`` as ``(N, K)`` float64 arrays for :func:`fit_obbs_modes` and
+    :func:`fit_obbs_angles`; ``ValueError`` naming ``who`` for shapes that do not match, a
+    non-positive ``box_noise`` or a row with no share > 0."""
     r = np.asarray(mode_ratios, dtype=np.float64)
     p = np.asarray(mode_shares, dtype=np.float64)
     if r.ndim != 2 or r.shape != p.shape or len(r) != len(boxes):
-        raise ValueError(f"fit_obbs_modes: expected mode ratios and shares of shape "
+        raise ValueError(f"{who}: expected mode ratios and shares of shape "
                          f"({len(boxes)}, K), got {r.shape} and {p.shape}")
     if not box_noise > 0:
-        raise ValueError(f"fit_obbs_modes: box_noise must be > 0, got {box_noise}")
+        raise ValueError(f"{who}: box_noise must be > 0, got {box_noise}")
     if len(boxes) and not (p > 0).any(axis=1).all():
-        raise ValueError("fit_obbs_modes: every box needs a mode with a share > 0")
-    if r.shape[1] == 1:
-        return fit_obbs(boxes, thetas, r[:, 0], "lsq", ratio_weight)
-    theta = np.asarray(thetas, dtype=np.float64).reshape(-1)
+        raise ValueError(f"{who}: every box needs a mode with a share > 0")
+    return r, p
+
+
+def _mode_costs(boxes: np.ndarray, theta: np.ndarray, r: np.ndarray, p: np.ndarray,
+                ratio_weight: float, box_noise: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each box fitted ("lsq") at its heading ``theta`` ``(N,)`` in each shape ``r`` ``(N, K)``:
+    ``(fits (N, K, 5), costs (N, K))``, the cost ``E_m / sigma^2 - 2 log p_m`` of
+    :func:`fit_obbs_modes` (``inf`` for a padded column, ``p_m = 0``)."""
     big_w, big_h = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
     c, s = np.abs(np.cos(theta)), np.abs(np.sin(theta))
     sigma2 = np.maximum(box_noise * 0.5 * (big_w + big_h), 1e-6) ** 2
@@ -395,8 +413,7 @@ def fit_obbs_modes(aabbs, thetas, mode_ratios, mode_shares,
         with np.errstate(divide="ignore"):
             costs.append(np.where(p[:, k] > 0, energy / sigma2 - 2.0 * np.log(p[:, k]), np.inf))
         fits.append(obb)
-    best = np.argmin(np.stack(costs, axis=1), axis=1)
-    return np.stack(fits, axis=1)[np.arange(len(boxes)), best]
+    return np.stack(fits, axis=1), np.stack(costs, axis=1)
 
 
 #: The grid of :func:`fit_obbs_angles`' heading search (radians): 0.5 degree.
@@ -436,40 +453,24 @@ def fit_obbs_angles(aabbs, thetas, mode_ratios, mode_shares, span, angle_sigma,
     :raises ValueError: as :func:`fit_obbs_modes`; a negative span or a non-positive sigma.
     """
     boxes = _check_aabbs(aabbs)
+    r, p = _check_modes(boxes, mode_ratios, mode_shares, box_noise, "fit_obbs_angles")
     n = len(boxes)
-    if n == 0:
-        return np.zeros((0, 5))
-    r = np.asarray(mode_ratios, dtype=np.float64).reshape(n, -1)
-    p = np.asarray(mode_shares, dtype=np.float64).reshape(n, -1)
     theta = np.asarray(thetas, dtype=np.float64).reshape(-1)
     span = np.broadcast_to(np.asarray(span, dtype=np.float64), (n,))
     if (span < 0).any() or not angle_sigma > 0:
         raise ValueError(f"fit_obbs_angles: span must be >= 0 and angle_sigma > 0, got "
                          f"{span.min()} and {angle_sigma}")
+    if n == 0:
+        return np.zeros((0, 5))
     steps = int(np.ceil(span.max() / ANGLE_FIT_GRID)) if span.max() > 0 else 0
     offsets = np.arange(-steps, steps + 1) * ANGLE_FIT_GRID  # (G,)
     g = len(offsets)
-    tried = theta[:, None] + offsets[None, :]  # (N, G)
+    tried = (theta[:, None] + offsets[None, :]).ravel()  # (N * G,), box by box
+    _, costs = _mode_costs(np.repeat(boxes, g, axis=0), tried, np.repeat(r, g, axis=0),
+                           np.repeat(p, g, axis=0), ratio_weight, box_noise)
+    cost = costs.reshape(n, g, -1).transpose(0, 2, 1) + ((offsets / angle_sigma) ** 2)[None, None]
     allowed = np.abs(offsets)[None, :] <= span[:, None] + 1e-12
-    rows = np.repeat(boxes, g, axis=0)
-    big_w, big_h = rows[:, 2] - rows[:, 0], rows[:, 3] - rows[:, 1]
-    c, s = np.abs(np.cos(tried.ravel())), np.abs(np.sin(tried.ravel()))
-    sigma2 = np.maximum(box_noise * 0.5 * (big_w + big_h), 1e-6) ** 2
-    lam = 0.0 if ratio_weight == np.inf else ratio_weight
-    prior = (offsets / angle_sigma) ** 2
-    costs, sizes = [], []
-    for k in range(r.shape[1]):
-        rk = np.repeat(np.where(p[:, k] > 0, r[:, k], 1.0), g)
-        obb = fit_obbs(rows, tried.ravel(), rk, "lsq", ratio_weight)
-        w, h = obb[:, 2], obb[:, 3]
-        energy = ((c * w + s * h - big_w) ** 2 + (s * w + c * h - big_h) ** 2
-                  + lam * (w - rk * h) ** 2 / (1.0 + rk * rk))
-        with np.errstate(divide="ignore"):
-            share = np.where(p[:, k] > 0, -2.0 * np.log(np.where(p[:, k] > 0, p[:, k], 1.0)), np.inf)
-        cost = (energy / sigma2).reshape(n, g) + share[:, None] + prior[None, :]
-        costs.append(np.where(allowed, cost, np.inf))
-        sizes.append(rk.reshape(n, g)[:, 0])
-    cost = np.stack(costs, axis=1)  # (N, K, G)
+    cost = np.where(allowed[:, None, :], cost, np.inf)  # (N, K, G)
     flat = cost.reshape(n, -1).argmin(axis=1)
     mode, at = flat // g, flat % g
     idx = np.arange(n)
@@ -479,10 +480,12 @@ def fit_obbs_angles(aabbs, thetas, mode_ratios, mode_shares, span, angle_sigma,
     right = best[idx, np.minimum(at + 1, g - 1)]
     centre = best[idx, at]
     inner = (at > 0) & (at < g - 1) & np.isfinite(left) & np.isfinite(right)
-    curve = left - 2.0 * centre + right
-    shift = np.where(inner & (curve > 0), 0.5 * (left - right) / np.where(curve > 0, curve, 1.0), 0.0)
+    with np.errstate(invalid="ignore"):  # inf - inf beside a grid point out of span: unused
+        curve = left - 2.0 * centre + right
+        step = 0.5 * (left - right) / np.where(curve > 0, curve, 1.0)
+    shift = np.where(inner & (curve > 0), step, 0.0)
     fitted = theta + offsets[at] + np.clip(shift, -0.5, 0.5) * ANGLE_FIT_GRID
-    ratio = np.stack(sizes, axis=1)[idx, mode]
+    ratio = np.where(p > 0, r, 1.0)[idx, mode]
     return fit_obbs(boxes, fitted, ratio, "lsq", ratio_weight)
 
 
