@@ -12,7 +12,8 @@
   background class 0 in and out; a box generator's fitted sizes as state saved with the weights);
 * :mod:`loop_core.kit.backbone_weights`: loading a local ImageNet state dict into a backbone;
 * :mod:`loop_core.kit.class_groups`: LOOP's (part, bin) class groupings as a head indexes them
-  (``detector.class_groups: loop``).
+  (``detector.class_groups: loop``);
+* :mod:`loop_core.kit.notes`: the wording of a detector's ``training_note``.
 
 The contracts themselves (``Detector``, ``Baseline``, ``DatasetFormat``) are
 :mod:`loop_core.contracts`; the hooks are :mod:`loop_core.hookspecs`. Importing this package
@@ -20,4 +21,4 @@ imports none of its modules (``torch`` is needed only by ``testing``, ``torchvis
 ``backbone_weights`` and ``class_groups``).
 """
 
-__all__ = ["backbone_weights", "class_groups", "formats", "testing", "torchvision"]
+__all__ = ["backbone_weights", "class_groups", "formats", "notes", "testing", "torchvision"]

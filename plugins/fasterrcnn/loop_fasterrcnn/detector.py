@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from loop_core.kit.class_groups import add_group_logits, group_index
+from loop_core.kit.notes import gpu_detector_note
 from loop_core.kit.torchvision import (FitsGeneratorSizes, from_torchvision_outputs,
                                        register_generator_state, to_torchvision_targets)
 
@@ -209,10 +210,9 @@ class FasterRCNNDetector(FitsGeneratorSizes, nn.Module):
                      f"1024-wide box head")
         else:
             return None
-        return (f"{self.variant} is a GPU detector: on a 2-core CPU it trains at {speed} "
-                f"(BENCHMARKS.md), so a CPU budget of minutes leaves it a model that finds "
-                f"little. On a CPU use detector=fasterrcnn_mobilenet (its CPU preset: 320 px) "
-                f"or yolov3_tiny (the CPU detector); on a GPU add train=gpu.")
+        return gpu_detector_note(self.variant, speed,
+                                 "detector=fasterrcnn_mobilenet (its CPU preset: 320 px) or "
+                                 "yolov3_tiny (the CPU detector)")
 
     @property
     def feature_extractor(self) -> nn.Module:

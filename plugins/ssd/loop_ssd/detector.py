@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from loop_core.kit.class_groups import add_group_logits, group_index
+from loop_core.kit.notes import gpu_detector_note
 from loop_core.kit.torchvision import (FitsGeneratorSizes, from_torchvision_outputs,
                                        register_generator_state, to_torchvision_targets)
 
@@ -190,10 +191,8 @@ class SSDDetector(FitsGeneratorSizes, nn.Module):
         detectors``: 0.47-0.57 training images/s on a 2-core CPU, against yolov3_tiny's 10-12)."""
         if device_type != "cpu" or self.variant != "ssd300_vgg16":
             return None
-        return ("ssd300_vgg16 is a GPU detector: on a 2-core CPU it trains at about 0.5 "
-                "images/s (BENCHMARKS.md), so a CPU budget of minutes leaves it a model that "
-                "finds little. On a CPU use detector=ssdlite or yolov3_tiny (the CPU detector); "
-                "on a GPU add train=gpu.")
+        return gpu_detector_note("ssd300_vgg16", "about 0.5 images/s",
+                                 "detector=ssdlite or yolov3_tiny (the CPU detector)")
 
     @property
     def feature_extractor(self) -> nn.Module:

@@ -17,6 +17,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from loop_core.kit.notes import gpu_detector_note
 from loop_yolov3.anchors import kmeans_anchors
 from loop_yolov3.loss import yolo_loss
 from loop_yolov3.model import YoloHead, build_backbone
@@ -146,10 +147,8 @@ class YOLOv3Detector(nn.Module):
         if (device_type != "cpu" or self.variant != "full" or self.backbone_name != "darknet"
                 or self.width_multiple < 0.75):
             return None
-        return ("the full YOLOv3 (Darknet-53) is a GPU detector: on a 2-core CPU it trains at "
-                "about 0.8 images/s (BENCHMARKS.md), so a CPU budget of minutes leaves it a "
-                "model that finds little. On a CPU use detector=yolov3_tiny (the CPU detector); "
-                "on a GPU add train=gpu.")
+        return gpu_detector_note("the full YOLOv3 (Darknet-53)", "about 0.8 images/s",
+                                 "detector=yolov3_tiny (the CPU detector)")
 
     def backbone_parameters(self) -> Iterator[nn.Parameter]:
         """The backbone's parameters (frozen during the first epochs of the paper's schedule)."""
