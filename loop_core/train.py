@@ -1035,7 +1035,7 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     state = fit(model, wrapper, dataset, cfg, out_dir, meta, seed=seed, resume=resume,
                 progress=progress, log=log, extras=extras, device=device)
     if int(os.environ.get("RANK", "0")) == 0 and not state.capped:  # a capped run is not done
-        check_pose_stage(out_dir, dataset, cfg, log, device=device)
+        check_pose_stage(out_dir, dataset, cfg, log, device=device, seed=seed)
         if cfg.threshold == "other_tables":
             threshold_on_other_tables(out_dir, dataset, cfg, seed, log, device=device)
         atomic_write_json(done, asdict(state))
@@ -1043,12 +1043,16 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
 
 
 def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
-                     log: Callable[[str], None] = print, device=None) -> dict | None:
-    """The pose stage of ``out_dir/best.ckpt`` checked part by part on the validation frames
-    (:mod:`loop_core.pose.check`): the parts whose validation AP it costs are switched off in the
-    checkpoint (its ``pose`` entry's ``off``), and ``meta["pose_check"]`` records the check.
-    Returns that record; ``None`` without ``train.pose_check``, a pose stage or validation frames."""
+                     log: Callable[[str], None] = print, device=None,
+                     seed: int = 0) -> dict | None:
+    """The pose stage of ``out_dir/best.ckpt`` checked part by part (:mod:`loop_core.pose.check`)
+    on the validation frames and on their parts moved onto new tables
+    (:func:`other_table_views`, when ``train.augment`` has tables): the parts whose usable AP it
+    costs on either are switched off in the checkpoint (its ``pose`` entry's ``off``), and
+    ``meta["pose_check"]`` records the check. Returns that record; ``None`` without
+    ``train.pose_check``, a pose stage or validation frames."""
     from loop_core.model_io import load_model, read_checkpoint
+    from loop_core.other_tables import scored_views
     from loop_core.pose.check import parts_off, report, summary
 
     best = Path(out_dir) / CHECKPOINT_BEST
@@ -1064,8 +1068,18 @@ def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
     wrapper.pose.off = frozenset()  # every part measured
     results = {refine: validate(model, wrapper, dataset, val_items, cfg.visibility_threshold,
                                 cfg.batch_size, refine=refine) for refine in (True, False)}
-    off = parts_off(results[True], results[False])
-    record = report(results[True], results[False], off, dataset.class_names)
+    off = set(parts_off(results[True], results[False]))
+    moved = None
+    views = other_table_views(dataset, cfg, seed)
+    if views:
+        moved = tuple(scored_views(
+            lambda images, refine=refine: predict_oriented(model, wrapper, images,
+                                                           cfg.batch_size, refine=refine),
+            views, dataset.num_classes, wrapper.codec.symmetry, dataset.class_names)
+            for refine in (True, False))
+        off |= set(parts_off(*moved))
+    off = sorted(off)
+    record = report(results[True], results[False], off, dataset.class_names, moved)
     ckpt["pose"] = {**ckpt["pose"], "off": off}
     ckpt["meta"] = {**ckpt["meta"], "pose_check": record}
     atomic_save_torch(ckpt, best)
@@ -1073,25 +1087,36 @@ def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
     return record
 
 
+def other_table_views(dataset: Dataset, cfg: TrainConfig, seed: int = 0) -> list[tuple]:
+    """The validation frames' whole parts moved onto new tables (:func:`loop_core.other_tables.
+    moved_views` with the training's own ``train.augment`` tables, cut and light, seeded by
+    ``seed``); ``[]`` without validation frames."""
+    from loop_core.other_tables import moved_views
+
+    train_items, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
+    if not val_items:
+        return []
+    augment = augment_config(cfg.augment, scene_count(train_items))
+    return moved_views(dataset, val_items, augment, read_image, seed)
+
+
 def threshold_on_other_tables(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
                               seed: int = 0, log: Callable[[str], None] = print,
                               device=None) -> dict | None:
     """The score threshold of ``out_dir/best.ckpt`` chosen on the validation frames' whole
-    parts moved onto new tables (:mod:`loop_core.other_tables`, the training's own
+    parts moved onto new tables (:func:`other_table_views`: the training's own
     ``train.augment`` tables, cut and light; two views a frame), the F-best there, as
     ``meta["score_threshold"]`` (``source: other tables``; the training tables' threshold kept
     as ``training_tables``). Returns that record; ``None`` without validation frames or a part
     found right."""
     from loop_core.evaluation import best_score_threshold
     from loop_core.model_io import load_model, read_checkpoint
-    from loop_core.other_tables import moved_views, scored_views
+    from loop_core.other_tables import scored_views
 
     best = Path(out_dir) / CHECKPOINT_BEST
-    train_items, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
-    if not best.is_file() or not val_items:
+    if not best.is_file():
         return None
-    augment = augment_config(cfg.augment, scene_count(train_items))
-    views = moved_views(dataset, val_items, augment, read_image, seed)
+    views = other_table_views(dataset, cfg, seed)
     if not views:
         return None
     model, wrapper, _ = load_model(best, device=device)

@@ -118,3 +118,63 @@ def test_check_pose_stage_switches_off_what_costs_ap(tmp_path, monkeypatch):
     _, reloaded, _ = load_model(out / "best.ckpt")
     assert reloaded.pose.off == {1}
     assert train.check_pose_stage(out, toy, train.TrainConfig(pose_check=False)) is None
+
+
+def test_a_part_the_stage_costs_on_new_tables_is_off(tmp_path, monkeypatch):
+    """The check also runs on the validation parts moved onto new tables: a part the stage
+    serves on the training tables' frames but costs on the new tables is switched off, and the
+    record and the log line say where."""
+    import torch
+
+    from loop_core import other_tables, train
+    from loop_core.model_io import read_checkpoint
+
+    from tests import FIXTURE_PLUGIN
+
+    sys.path.insert(0, str(FIXTURE_PLUGIN))
+    from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny
+    from tests.fcos_tiny import fcos_tiny_setup, register_fcos_tiny
+
+    from loop_core.kit.testing import make_toy_dataset
+
+    register_fcos_tiny("fcos_tiny_moved")
+    toy = make_toy_dataset(tmp_path / "toy", frames=6, layout="pair")
+    codec, wrapper, meta = fcos_tiny_setup(toy, "fcos_tiny_moved", 30.0)
+    cfg = train.TrainConfig(epochs=1, batch_size=2, val_fraction=0.5, val_max_frames=2)
+    pose = train.learn_pose_stage(toy, wrapper, cfg, log=lambda *_: None)
+    torch.manual_seed(0)
+    out = tmp_path / "model"
+    train.fit(build_fcos_tiny(codec.num_expanded, CONFIG), wrapper, toy, cfg, out, meta,
+              progress=False, log=lambda *_: None, extras={"pose": pose})
+    views = train.other_table_views(toy, cfg, seed=0)
+    assert len(views) == 2 * 2 and all(v[0].ndim == 3 and len(v[1]) for v in views)
+    assert [v[1].tolist() for v in train.other_table_views(toy, cfg, seed=0)] == [
+        v[1].tolist() for v in views]  # the same views every time
+
+    def fake_validate(model, wrapper, dataset, items, vis, batch, refine=False, **_):
+        return {"per_class": [{"ap": 0.6}, {"ap": 0.5}], "mAP": 0.55, "num_images": len(items)}
+
+    moved_calls = []
+
+    def fake_scored(predict, views, num_classes, symmetry, class_names=None):
+        refined = predict([views[0][0]])[0]
+        moved_calls.append(len(views))
+        # part 0 loses usable AP on the new tables with the stage; part 1 gains
+        with_stage = moved_calls == [len(views)]
+        aps = [0.3, 0.7] if with_stage else [0.5, 0.6]
+        assert isinstance(refined, dict)
+        return {"per_class": [{"ap": a} for a in aps], "mAP": float(np.mean(aps)),
+                "num_images": len(views)}
+
+    monkeypatch.setattr(train, "validate", fake_validate)
+    monkeypatch.setattr(other_tables, "scored_views", fake_scored)
+    said = []
+    record = train.check_pose_stage(out, toy, cfg, log=said.append)
+    assert moved_calls == [len(views)] * 2
+    assert [p["on"] for p in record["parts"].values()] == [False, True]
+    assert record["other_tables"]["views"] == len(views)
+    assert record["other_tables"]["parts"][toy.class_names[0]]["usable_ap_with"] == 0.3
+    assert "views of their parts on new tables" in said[0]
+    assert f"{toy.class_names[0]} 0.500 -> 0.300 new tables" in said[0]
+    assert read_checkpoint(out / "best.ckpt")["pose"]["off"] == [0]
+    assert train.other_table_views(toy, train.TrainConfig(val_fraction=0.0), seed=0) == []
