@@ -1047,13 +1047,14 @@ def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
                      seed: int = 0) -> dict | None:
     """The pose stage of ``out_dir/best.ckpt`` checked part by part (:mod:`loop_core.pose.check`)
     on the validation frames and on their parts moved onto new tables
-    (:func:`other_table_views`, when ``train.augment`` has tables): the parts whose usable AP it
-    costs on either are switched off in the checkpoint (its ``pose`` entry's ``off``), and
+    (:func:`other_table_views`): the parts whose usable AP it costs on either (by
+    ``pose.check.TOLERANCE`` on the first, by the fraction ``OTHER_TABLES_TOLERANCE`` of it on
+    the second) are switched off in the checkpoint (its ``pose`` entry's ``off``), and
     ``meta["pose_check"]`` records the check. Returns that record; ``None`` without
     ``train.pose_check``, a pose stage or validation frames."""
     from loop_core.model_io import load_model, read_checkpoint
     from loop_core.other_tables import scored_views
-    from loop_core.pose.check import parts_off, report, summary
+    from loop_core.pose.check import parts_off, parts_off_on_other_tables, report, summary
 
     best = Path(out_dir) / CHECKPOINT_BEST
     if not cfg.pose_check or not best.is_file():
@@ -1077,7 +1078,7 @@ def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
                                                            cfg.batch_size, refine=refine),
             views, dataset.num_classes, wrapper.codec.symmetry, dataset.class_names)
             for refine in (True, False))
-        off |= set(parts_off(*moved))
+        off |= set(parts_off_on_other_tables(*moved))
     off = sorted(off)
     record = report(results[True], results[False], off, dataset.class_names, moved)
     ckpt["pose"] = {**ckpt["pose"], "off": off}

@@ -17,13 +17,24 @@ The validation frames come from the training videos, where the templates were le
 stage serves there can lose its detections on a new table (other light, other wood). So the check
 is also run on the validation frames' parts moved onto tables the model never saw
 (:mod:`loop_core.other_tables`, the views that pick ``loop predict``'s threshold), and a part
-that the stage costs on either kind of frame is switched off.
+that the stage costs on either kind of frame is switched off: on the validation frames by more
+than :data:`TOLERANCE`, on the new tables by more than the fraction
+:data:`OTHER_TABLES_TOLERANCE` of its usable AP without the stage. The moved views are pasted
+(a cut edge, the augment's light on a generated or photographed table): a harsher test of a
+template than a real table, so a small cost there is not taken for a failure. Measured
+(BENCHMARKS.md, issue 36): on the demo model the stage cost two parts 1.8% of their usable AP on
+the new tables while it served them on the held-out tables (switched off, the demo's F fell 0.02
+/ 0.04); on a Rokey model it cost the test shoot's tools 22-52% there, and 24-63% of their AP on
+the real next table.
 """
 
 from __future__ import annotations
 
 #: AP that the stage may cost a part on the validation frames before it is switched off for it
 TOLERANCE = 0.01
+#: the fraction of a part's usable AP without the stage that the stage may cost it on the
+#: validation parts moved onto new tables before it is switched off for it
+OTHER_TABLES_TOLERANCE = 0.10
 
 
 def usable_ap(result: dict, c: int) -> float | None:
@@ -37,16 +48,26 @@ def usable_ap(result: dict, c: int) -> float | None:
     return float(ap) * (1.0 - float(flips or 0.0))
 
 
-def parts_off(with_stage: dict, without: dict, tolerance: float = TOLERANCE) -> list[int]:
-    """The classes whose usable validation AP (:func:`usable_ap`) falls by more than
-    ``tolerance`` with the stage; both arguments are results of
+def costs(a: float | None, b: float | None, tolerance: float = TOLERANCE,
+          fraction: float = 0.0) -> bool:
+    """Whether a usable AP of ``a`` with the stage against ``b`` without it is a cost: ``a``
+    below ``b - tolerance`` and below ``b * (1 - fraction)``; never when either is ``None``."""
+    return a is not None and b is not None and a < b - tolerance and a < b * (1.0 - fraction)
+
+
+def parts_off(with_stage: dict, without: dict, tolerance: float = TOLERANCE,
+              fraction: float = 0.0) -> list[int]:
+    """The classes whose usable AP (:func:`usable_ap`) the stage costs (:func:`costs`: lower by
+    more than ``tolerance`` and by more than ``fraction`` of it); both arguments are results of
     :func:`loop_core.evaluation.evaluate` on the same frames."""
-    off = []
-    for c in range(len(with_stage["per_class"])):
-        a, b = usable_ap(with_stage, c), usable_ap(without, c)
-        if a is not None and b is not None and a < b - tolerance:
-            off.append(c)
-    return off
+    return [c for c in range(len(with_stage["per_class"]))
+            if costs(usable_ap(with_stage, c), usable_ap(without, c), tolerance, fraction)]
+
+
+def parts_off_on_other_tables(with_stage: dict, without: dict) -> list[int]:
+    """:func:`parts_off` on the validation parts moved onto new tables: a cost of more than
+    :data:`OTHER_TABLES_TOLERANCE` of the part's usable AP without the stage."""
+    return parts_off(with_stage, without, 0.0, OTHER_TABLES_TOLERANCE)
 
 
 def _part_figures(with_stage: dict, without: dict, names: list[str]) -> dict:
@@ -73,6 +94,7 @@ def report(with_stage: dict, without: dict, off: list[int], names: list[str],
     if other_tables is not None:
         moved_with, moved_without = other_tables
         record["other_tables"] = {"views": int(moved_with.get("num_images", 0)),
+                                  "tolerance_fraction": OTHER_TABLES_TOLERANCE,
                                   "mAP_with": moved_with.get("mAP"),
                                   "mAP_without": moved_without.get("mAP"),
                                   "parts": _part_figures(moved_with, moved_without, names)}
@@ -99,11 +121,13 @@ def summary(record: dict) -> str:
 
     def cost(n):
         out = []
-        for where, parts in (("validation", record["parts"]),
-                             ("new tables", (moved or {}).get("parts", {}))):
+        for where, parts, rule in (
+                ("validation", record["parts"], (record["tolerance"], 0.0)),
+                ("new tables", (moved or {}).get("parts", {}),
+                 (0.0, (moved or {}).get("tolerance_fraction", 0.0)))):
             p = parts.get(n) or {}
             a, b = p.get("usable_ap_with"), p.get("usable_ap_without")
-            if a is not None and b is not None and a < b - record["tolerance"]:
+            if costs(a, b, *rule):
                 out.append(f"{fmt(b)} -> {fmt(a)} {where}")
         return f"{n} {', '.join(out)}"
 

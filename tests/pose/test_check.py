@@ -11,12 +11,28 @@ import pytest
 
 from tests.pose.test_pose import learnt, part_texture, render
 
-from loop_core.pose.check import TOLERANCE, parts_off, report, summary
+from loop_core.pose.check import (OTHER_TABLES_TOLERANCE, TOLERANCE, costs, parts_off,
+                                  parts_off_on_other_tables, report, summary)
 from loop_core.pose.stage import PoseConfig, PoseRefiner
 
 
 def _result(aps, m):
     return {"per_class": [{"ap": a} for a in aps], "mAP": m, "num_images": 7}
+
+
+def test_on_new_tables_a_cost_is_a_fraction_of_the_part_s_usable_ap():
+    """On the moved views a part is off when the stage costs it more than
+    OTHER_TABLES_TOLERANCE of its usable AP: the demo's clip (0.976 -> 0.958, 1.8%) stays on,
+    the Rokey screwdriver (0.102 -> 0.079, 22%) goes off; on the validation frames the absolute
+    TOLERANCE rules."""
+    assert OTHER_TABLES_TOLERANCE == 0.10
+    with_stage = _result([0.958, 0.079, 0.5 * (1 - OTHER_TABLES_TOLERANCE) + 1e-6, 0.9, None], 0)
+    without = _result([0.976, 0.102, 0.5, 0.8, 0.4], 0)
+    assert parts_off_on_other_tables(with_stage, without) == [1]
+    assert parts_off(with_stage, without) == [0, 1, 2]  # the validation frames' rule
+    assert costs(0.44, 0.5, 0.0, 0.1) and not costs(0.46, 0.5, 0.0, 0.1)
+    assert costs(0.48, 0.5) and not costs(0.495, 0.5) and not costs(None, 0.5)
+    assert not costs(0.44, 0.5, 0.1, 0.1)  # both must hold
 
 
 def test_a_part_whose_usable_ap_falls_is_off_and_the_rest_stay_on():
@@ -176,5 +192,6 @@ def test_a_part_the_stage_costs_on_new_tables_is_off(tmp_path, monkeypatch):
     assert record["other_tables"]["parts"][toy.class_names[0]]["usable_ap_with"] == 0.3
     assert "views of their parts on new tables" in said[0]
     assert f"{toy.class_names[0]} 0.500 -> 0.300 new tables" in said[0]
+    assert record["other_tables"]["tolerance_fraction"] == OTHER_TABLES_TOLERANCE
     assert read_checkpoint(out / "best.ckpt")["pose"]["off"] == [0]
     assert train.other_table_views(toy, train.TrainConfig(val_fraction=0.0), seed=0) == []
