@@ -39,14 +39,27 @@ def predict_oriented(model: torch.nn.Module, wrapper: LoopWrapper, images: Itera
 
     :param refine: run the wrapper's pose stage (when it has one) on each image.
     """
+    return predict_oriented_ways(model, wrapper, images, batch_size, (refine,))[refine]
+
+
+@torch.no_grad()
+def predict_oriented_ways(model: torch.nn.Module, wrapper: LoopWrapper,
+                          images: Iterable[np.ndarray], batch_size: int = 8,
+                          refines: tuple[bool, ...] = (True, False)) -> dict[bool, list[dict]]:
+    """:func:`predict_oriented` with and without the pose stage from one run of the detector:
+    ``{refine: one prediction dict per image}`` for each of ``refines``."""
     model.eval()
     device = devices.model_device(model)
-    out, batch = [], []
+    out = {refine: [] for refine in refines}
+    batch = []
 
     def flush():
         for im, raw in zip(batch, model([bgr_to_tensor(im, device) for im in batch])):
-            out.append(wrapper.decode(raw["boxes"].cpu().numpy(), raw["labels"].cpu().numpy(),
-                                      raw["scores"].cpu().numpy(), image=im if refine else None))
+            boxes, labels = raw["boxes"].cpu().numpy(), raw["labels"].cpu().numpy()
+            scores = raw["scores"].cpu().numpy()
+            for refine in refines:
+                out[refine].append(wrapper.decode(boxes, labels, scores,
+                                                  image=im if refine else None))
         batch.clear()
 
     for image in images:

@@ -42,7 +42,8 @@ from loop_core.io import (atomic_save_torch, atomic_write_json, json_default, re
 from loop_core import contracts
 from loop_core.shape_modes import ShapeModes
 from loop_core.wrapper import LoopWrapper
-from loop_core.inference import bgr_to_tensor, predict_oriented, read_image  # noqa: F401  (re-exported)
+from loop_core.inference import (  # noqa: F401  (re-exported)
+    bgr_to_tensor, predict_oriented, predict_oriented_ways, read_image)
 
 CHECKPOINT_LAST = "last.ckpt"
 CHECKPOINT_BEST = "best.ckpt"
@@ -1035,23 +1036,29 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     state = fit(model, wrapper, dataset, cfg, out_dir, meta, seed=seed, resume=resume,
                 progress=progress, log=log, extras=extras, device=device)
     if int(os.environ.get("RANK", "0")) == 0 and not state.capped:  # a capped run is not done
-        check_pose_stage(out_dir, dataset, cfg, log, device=device, seed=seed)
+        # the validation parts on new tables, made once for both
+        views = other_table_views(dataset, cfg, seed) if (
+            cfg.pose_check and pose is not None) or cfg.threshold == "other_tables" else None
+        check_pose_stage(out_dir, dataset, cfg, log, device=device, seed=seed, views=views)
         if cfg.threshold == "other_tables":
-            threshold_on_other_tables(out_dir, dataset, cfg, seed, log, device=device)
+            threshold_on_other_tables(out_dir, dataset, cfg, seed, log, device=device,
+                                      views=views)
         atomic_write_json(done, asdict(state))
     return state
 
 
 def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
-                     log: Callable[[str], None] = print, device=None,
-                     seed: int = 0) -> dict | None:
+                     log: Callable[[str], None] = print, device=None, seed: int = 0,
+                     views: list[tuple] | None = None) -> dict | None:
     """The pose stage of ``out_dir/best.ckpt`` checked part by part (:mod:`loop_core.pose.check`)
     on the validation frames and on their parts moved onto new tables
     (:func:`other_table_views`): the parts whose usable AP it costs on either (by
     ``pose.check.TOLERANCE`` on the first, by the fraction ``OTHER_TABLES_TOLERANCE`` of it on
     the second) are switched off in the checkpoint (its ``pose`` entry's ``off``), and
     ``meta["pose_check"]`` records the check. Returns that record; ``None`` without
-    ``train.pose_check``, a pose stage or validation frames."""
+    ``train.pose_check``, a pose stage or validation frames. ``views``: those moved views when
+    the caller has made them (``None``: made here). One run of the detector serves both ways."""
+    from loop_core.evaluation import evaluate
     from loop_core.model_io import load_model, read_checkpoint
     from loop_core.other_tables import scored_views
     from loop_core.pose.check import parts_off, parts_off_on_other_tables, report, summary
@@ -1067,17 +1074,22 @@ def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
     if not wrapper.refines_poses:
         return None
     wrapper.pose.off = frozenset()  # every part measured
-    results = {refine: validate(model, wrapper, dataset, val_items, cfg.visibility_threshold,
-                                cfg.batch_size, refine=refine) for refine in (True, False)}
+    frames = [dataset.scenes[si].frames[fi].visible(cfg.visibility_threshold)
+              for si, fi in val_items]
+    both = predict_oriented_ways(model, wrapper, (read_image(dataset.image_path(f))
+                                                  for f in frames), cfg.batch_size)
+    results = {refine: evaluate(
+        [{"obb": f.obb, "cls": f.cls} for f in frames], preds, dataset.num_classes,
+        symmetry=wrapper.codec.symmetry, class_names=dataset.class_names,
+        textured=dataset.textured) for refine, preds in both.items()}
     off = set(parts_off(results[True], results[False]))
     moved = None
-    views = other_table_views(dataset, cfg, seed)
+    views = other_table_views(dataset, cfg, seed) if views is None else views
     if views:
-        moved = tuple(scored_views(
-            lambda images, refine=refine: predict_oriented(model, wrapper, images,
-                                                           cfg.batch_size, refine=refine),
-            views, dataset.num_classes, wrapper.codec.symmetry, dataset.class_names)
-            for refine in (True, False))
+        both = predict_oriented_ways(model, wrapper, [v[0] for v in views], cfg.batch_size)
+        moved = tuple(scored_views(lambda _, refine=refine: both[refine], views,
+                                   dataset.num_classes, wrapper.codec.symmetry,
+                                   dataset.class_names) for refine in (True, False))
         off |= set(parts_off_on_other_tables(*moved))
     off = sorted(off)
     record = report(results[True], results[False], off, dataset.class_names, moved)
@@ -1103,13 +1115,13 @@ def other_table_views(dataset: Dataset, cfg: TrainConfig, seed: int = 0) -> list
 
 def threshold_on_other_tables(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
                               seed: int = 0, log: Callable[[str], None] = print,
-                              device=None) -> dict | None:
+                              device=None, views: list[tuple] | None = None) -> dict | None:
     """The score threshold of ``out_dir/best.ckpt`` chosen on the validation frames' whole
     parts moved onto new tables (:func:`other_table_views`: the training's own
     ``train.augment`` tables, cut and light; two views a frame), the F-best there, as
     ``meta["score_threshold"]`` (``source: other tables``; the training tables' threshold kept
     as ``training_tables``). Returns that record; ``None`` without validation frames or a part
-    found right."""
+    found right. ``views``: those views when the caller has made them (``None``: made here)."""
     from loop_core.evaluation import best_score_threshold
     from loop_core.model_io import load_model, read_checkpoint
     from loop_core.other_tables import scored_views
@@ -1117,7 +1129,7 @@ def threshold_on_other_tables(out_dir: str | Path, dataset: Dataset, cfg: TrainC
     best = Path(out_dir) / CHECKPOINT_BEST
     if not best.is_file():
         return None
-    views = other_table_views(dataset, cfg, seed)
+    views = other_table_views(dataset, cfg, seed) if views is None else views
     if not views:
         return None
     model, wrapper, _ = load_model(best, device=device)

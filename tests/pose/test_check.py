@@ -114,17 +114,25 @@ def test_check_pose_stage_switches_off_what_costs_ap(tmp_path, monkeypatch):
               extras={"pose": pose})
     # the validation, told apart: with the stage class 1 loses AP, class 0 gains
     calls = []
+    ways = train.predict_oriented_ways
 
-    def fake_validate(model, wrapper, dataset, items, vis, batch, refine=False, **_):
-        calls.append((refine, len(items)))
-        aps = [0.6, 0.2] if refine else [0.5, 0.4]
+    def tagged_ways(model, wrapper, images, batch_size, refines=(True, False)):
+        out = ways(model, wrapper, images, batch_size, refines)
+        calls.append(sorted(out))  # one run of the detector for both ways
+        return {r: [{**p, "refined": r} for p in preds] for r, preds in out.items()}
+
+    def fake_evaluate(gts, preds, num_classes, **_):
+        aps = [0.6, 0.2] if preds[0]["refined"] else [0.5, 0.4]
         return {"per_class": [{"ap": a} for a in aps], "mAP": float(np.mean(aps)),
-                "num_images": len(items)}
+                "num_images": len(gts)}
 
-    monkeypatch.setattr(train, "validate", fake_validate)
+    import loop_core.evaluation
+
+    monkeypatch.setattr(train, "predict_oriented_ways", tagged_ways)
+    monkeypatch.setattr(loop_core.evaluation, "evaluate", fake_evaluate)
     said = []
-    record = train.check_pose_stage(out, toy, cfg, log=said.append)
-    assert sorted(calls) == [(False, 2), (True, 2)]
+    record = train.check_pose_stage(out, toy, cfg, log=said.append, views=[])
+    assert calls == [[False, True]] and record["frames"] == 2 and "other_tables" not in record
     assert [p["on"] for p in record["parts"].values()] == [True, False]
     assert "off for 1" in said[0]
     ckpt = read_checkpoint(out / "best.ckpt")
@@ -167,8 +175,8 @@ def test_a_part_the_stage_costs_on_new_tables_is_off(tmp_path, monkeypatch):
     assert [v[1].tolist() for v in train.other_table_views(toy, cfg, seed=0)] == [
         v[1].tolist() for v in views]  # the same views every time
 
-    def fake_validate(model, wrapper, dataset, items, vis, batch, refine=False, **_):
-        return {"per_class": [{"ap": 0.6}, {"ap": 0.5}], "mAP": 0.55, "num_images": len(items)}
+    def fake_evaluate(gts, preds, num_classes, **_):
+        return {"per_class": [{"ap": 0.6}, {"ap": 0.5}], "mAP": 0.55, "num_images": len(gts)}
 
     moved_calls = []
 
@@ -182,7 +190,9 @@ def test_a_part_the_stage_costs_on_new_tables_is_off(tmp_path, monkeypatch):
         return {"per_class": [{"ap": a} for a in aps], "mAP": float(np.mean(aps)),
                 "num_images": len(views)}
 
-    monkeypatch.setattr(train, "validate", fake_validate)
+    import loop_core.evaluation
+
+    monkeypatch.setattr(loop_core.evaluation, "evaluate", fake_evaluate)
     monkeypatch.setattr(other_tables, "scored_views", fake_scored)
     said = []
     record = train.check_pose_stage(out, toy, cfg, log=said.append)

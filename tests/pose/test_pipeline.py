@@ -64,6 +64,17 @@ def test_load_model_attaches_the_stage_and_predict_runs_it(trained, training_toy
     assert "pose_ok" in pred and len(pred["pose_ok"]) == len(pred["score"])
     coarse = predict_oriented(model, wrapper, [image], refine=False)[0]
     assert "pose_ok" not in coarse
+    # both ways from one run of the detector: the same predictions as two runs
+    from loop_core.inference import predict_oriented_ways
+
+    images = [image, read_image(training_toy.image_path(training_toy.scene("toy_01").frames[1]))]
+    both = predict_oriented_ways(model, wrapper, iter(images), batch_size=1)
+    for refine in (True, False):
+        alone = predict_oriented(model, wrapper, images, batch_size=1, refine=refine)
+        assert len(both[refine]) == 2
+        for a, b in zip(both[refine], alone):
+            assert a.keys() == b.keys()
+            assert all(np.array_equal(a[k], b[k]) for k in a)
 
 
 def test_the_ablation_switch_turns_it_off(trained, training_toy):
