@@ -1141,8 +1141,11 @@ def threshold_on_other_tables(out_dir: str | Path, dataset: Dataset, cfg: TrainC
             "new tables; the training tables' threshold is kept")
         return None
     ckpt = read_checkpoint(best)
-    same = dict(ckpt["meta"].get("score_threshold") or {})
-    record = {"value": chosen["score_threshold"], "epoch": same.get("epoch"),
+    prior = dict(ckpt["meta"].get("score_threshold") or {})
+    # chosen here before (a rerun of the end of training): the training tables' one is kept
+    same = dict(prior.get("training_tables") or {}) if prior.get("source") == "other tables" \
+        else prior
+    record = {"value": chosen["score_threshold"], "epoch": prior.get("epoch"),
               "source": "other tables", "views": len(views),
               **{k: round(chosen[k], 4) for k in ("fscore", "precision", "recall")},
               "training_tables": {k: same[k] for k in ("value", "fscore", "precision", "recall")

@@ -364,6 +364,19 @@ def test_threshold_on_other_tables_stores_the_f_best_threshold_of_the_moved_view
     assert meta["score_threshold"] == record
     value, how = resolve_threshold("auto", meta)
     assert value == record["value"] and "moved onto tables the model never saw" in how
+    # the end of training rerun on the same checkpoint keeps the training tables' threshold
+    from loop_core.io import atomic_save_torch
+
+    ckpt = read_checkpoint(tmp_path / "best.ckpt")
+    own = {"value": 0.45, "fscore": 0.5, "precision": 0.6, "recall": 0.4}
+    ckpt["meta"]["score_threshold"] = {**record, "training_tables": own}
+    atomic_save_torch(ckpt, tmp_path / "best.ckpt")
+    found = [(v[1], v[2]) for v in moved_views(training_toy.subset(["toy_00"]), val_items,
+                                               AugmentConfig(background_tables=("black",)),
+                                               read_image, 0)]
+    again = threshold_on_other_tables(tmp_path, training_toy.subset(["toy_00"]), cfg, 0,
+                                      lambda *_: None)
+    assert again == {**record, "training_tables": own}
     with pytest.raises(Exception, match="threshold"):
         TrainConfig(threshold="median").check()
 
