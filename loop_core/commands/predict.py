@@ -221,6 +221,13 @@ def main(cfg) -> int:
     if weak:
         print(weak)
     refine_only_output(predictor, threshold)
+    refiner = getattr(predictor, "pose_refiner", None)
+    if refiner is not None:
+        from loop_core.pose.check import off_note
+
+        note = off_note(refiner.off, names)
+        if note:
+            print(note)
     calib = None
     if cfg.get("calibration"):
         from loop_core.cell.calibration import Calibration

@@ -133,3 +133,16 @@ def summary(record: dict) -> str:
 
     return (f"{head}, off for {len(off)} whose usable AP (AP x unflipped) it cost "
             f"({'; '.join(cost(n) for n in off)}): their detections keep the detector's poses")
+
+
+def off_note(off, names: list[str]) -> str | None:
+    """What ``loop predict`` says of the parts the check switched off (``None`` when none is):
+    their poses are the detector's, coarser than the stage's."""
+    off = sorted(int(c) for c in off)
+    if not off:
+        return None
+    which = "every part" if len(off) == len(names) else ", ".join(names[c] for c in off)
+    return (f"pose stage off for {len(off)} of {len(names)} parts ({which}): the check at the "
+            f"end of training found it costing them detections (meta pose_check), so their "
+            f"poses are the detector's, coarser in heading and centre than the stage's; more "
+            f"labelled frames on other tables and under other light give templates that fit")

@@ -114,6 +114,26 @@ def test_predict_refines_only_what_it_outputs(tmp_path, compose, monkeypatch, ca
     assert predictor.pose_refiner.config.min_score == 0.5
 
 
+def test_predict_says_which_parts_keep_the_detector_s_poses(tmp_path, compose, monkeypatch,
+                                                             capsys):
+    """The parts the end-of-training check switched the pose stage off for are named (their
+    poses are the detector's); nothing is said when the stage is on for every part."""
+    from loop_core.pose.stage import PoseRefiner
+
+    predictor = _FakePredictor()
+    predictor.pose_refiner = PoseRefiner([None, None], [1, 1], off=[1])
+    out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, 0.3, META, predictor)
+    assert "pose stage off for 1 of 2 parts (clip): the check at the end of training" in out
+    predictor = _FakePredictor()
+    predictor.pose_refiner = PoseRefiner([None, None], [1, 1], off=[0, 1])
+    out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, 0.3, META, predictor)
+    assert "pose stage off for 2 of 2 parts (every part)" in out
+    predictor = _FakePredictor()
+    predictor.pose_refiner = PoseRefiner([None, None], [1, 1])
+    out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, 0.3, META, predictor)
+    assert "pose stage off" not in out
+
+
 def test_predict_default_threshold_is_auto():
     from omegaconf import OmegaConf
 
