@@ -103,6 +103,11 @@ class TrainConfig:
     :param visibility_threshold: instances less visible than this are not targets.
     :param pose_check: at the end, check the pose stage part by part on the validation frames
         and switch it off for the parts whose AP it costs (:func:`check_pose_stage`).
+    :param pose_check_other_tables: that check also on the validation frames' parts moved onto
+        new tables (:func:`other_table_views`), off for the parts it costs more than 10% there.
+        Off by default: on the Rokey photographs it turned the stage off where it costs the next
+        table (mAP 0.489 -> 0.553), on the user video where it serves it (recall 0.904 -> 0.884,
+        precision 0.913 -> 0.808, heading 0.63 -> 1.28 deg; docs/pose.md).
     :param threshold: the score threshold a checkpoint stores for ``loop predict``:
         ``validation`` (the F-best on the validation frames, the training tables') or
         ``other_tables`` (at the end, the F-best on the validation frames' parts moved onto
@@ -137,6 +142,7 @@ class TrainConfig:
     grad_clip: float = 10.0
     visibility_threshold: float = 0.5
     pose_check: bool = True
+    pose_check_other_tables: bool = False
     threshold: str = "validation"
     augment: dict | None = field(default_factory=dict)
     scene_balance: bool = False
@@ -185,8 +191,9 @@ class TrainConfig:
                 bad(key, "a finite number >= 0")
         if not self.lr > 0:
             bad("lr", "a positive number, e.g. 1e-3")
-        if not isinstance(self.pose_check, bool):
-            bad("pose_check", "true or false")
+        for key in ("pose_check", "pose_check_other_tables"):
+            if not isinstance(getattr(self, key), bool):
+                bad(key, "true or false")
         if self.threshold not in ("validation", "other_tables"):
             bad("threshold", "validation or other_tables")
         if self.batch_size % self.processes:
@@ -1038,7 +1045,8 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     if int(os.environ.get("RANK", "0")) == 0 and not state.capped:  # a capped run is not done
         # the validation parts on new tables, made once for both
         views = other_table_views(dataset, cfg, seed) if (
-            cfg.pose_check and pose is not None) or cfg.threshold == "other_tables" else None
+            cfg.pose_check and cfg.pose_check_other_tables and pose is not None) or \
+            cfg.threshold == "other_tables" else None
         check_pose_stage(out_dir, dataset, cfg, log, device=device, seed=seed, views=views)
         if cfg.threshold == "other_tables":
             threshold_on_other_tables(out_dir, dataset, cfg, seed, log, device=device,
@@ -1051,8 +1059,8 @@ def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
                      log: Callable[[str], None] = print, device=None, seed: int = 0,
                      views: list[tuple] | None = None) -> dict | None:
     """The pose stage of ``out_dir/best.ckpt`` checked part by part (:mod:`loop_core.pose.check`)
-    on the validation frames and on their parts moved onto new tables
-    (:func:`other_table_views`): the parts whose usable AP it costs on either (by
+    on the validation frames and, with ``train.pose_check_other_tables``, on their parts moved
+    onto new tables (:func:`other_table_views`): the parts whose usable AP it costs on either (by
     ``pose.check.TOLERANCE`` on the first, by the fraction ``OTHER_TABLES_TOLERANCE`` of it on
     the second) are switched off in the checkpoint (its ``pose`` entry's ``off``), and
     ``meta["pose_check"]`` records the check. Returns that record; ``None`` without
@@ -1084,8 +1092,9 @@ def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
         textured=dataset.textured) for refine, preds in both.items()}
     off = set(parts_off(results[True], results[False]))
     moved = None
-    views = other_table_views(dataset, cfg, seed) if views is None else views
-    if views:
+    if cfg.pose_check_other_tables and views is None:
+        views = other_table_views(dataset, cfg, seed)
+    if cfg.pose_check_other_tables and views:
         both = predict_oriented_ways(model, wrapper, [v[0] for v in views], cfg.batch_size)
         moved = tuple(scored_views(lambda _, refine=refine: both[refine], views,
                                    dataset.num_classes, wrapper.codec.symmetry,

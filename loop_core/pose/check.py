@@ -14,18 +14,18 @@ headings round stays on; one that loses a part's detections and fixes no heading
 with no validation instance stays on (nothing says the stage costs it).
 
 The validation frames come from the training videos, where the templates were learnt; a part the
-stage serves there can lose its detections on a new table (other light, other wood). So the check
-is also run on the validation frames' parts moved onto tables the model never saw
-(:mod:`loop_core.other_tables`, the views that pick ``loop predict``'s threshold), and a part
-that the stage costs on either kind of frame is switched off: on the validation frames by more
-than :data:`TOLERANCE`, on the new tables by more than the fraction
-:data:`OTHER_TABLES_TOLERANCE` of its usable AP without the stage. The moved views are pasted
-(a cut edge, the augment's light on a generated or photographed table): a harsher test of a
-template than a real table, so a small cost there is not taken for a failure. Measured
-(BENCHMARKS.md, issue 36): on the demo model the stage cost two parts 1.8% of their usable AP on
-the new tables while it served them on the held-out tables (switched off, the demo's F fell 0.02
-/ 0.04); on a Rokey model it cost the test shoot's tools 22-52% there, and 24-63% of their AP on
-the real next table.
+stage serves there can lose its detections on a new table (other light, other wood). With
+``train.pose_check_other_tables`` (off by default) the check is also run on the validation
+frames' parts moved onto tables the model never saw (:mod:`loop_core.other_tables`, the views
+that pick ``loop predict``'s threshold), and a part that the stage costs on either kind of frame
+is switched off: on the validation frames by more than :data:`TOLERANCE`, on the new tables by
+more than the fraction :data:`OTHER_TABLES_TOLERANCE` of its usable AP without the stage. The
+moved views are pasted (a cut edge, the augment's light on a generated or photographed table):
+a harsher test of a template than a real table, so a small cost there is not taken for a
+failure (on the demo model the stage cost two parts 1.8% there while it served them on the
+held-out tables). Why it is off by default: the moved views foretold the next table on the
+Rokey photographs (mAP 0.489 -> 0.553) and not on the user video, where the stage serves the two
+parts they turned off (docs/pose.md, BENCHMARKS.md).
 """
 
 from __future__ import annotations

@@ -145,9 +145,9 @@ def test_check_pose_stage_switches_off_what_costs_ap(tmp_path, monkeypatch):
 
 
 def test_a_part_the_stage_costs_on_new_tables_is_off(tmp_path, monkeypatch):
-    """The check also runs on the validation parts moved onto new tables: a part the stage
-    serves on the training tables' frames but costs on the new tables is switched off, and the
-    record and the log line say where."""
+    """With ``pose_check_other_tables`` the check also runs on the validation parts moved onto
+    new tables: a part the stage serves on the training tables' frames but costs on the new
+    tables is switched off, and the record and the log line say where."""
     import torch
 
     from loop_core import other_tables, train
@@ -164,7 +164,8 @@ def test_a_part_the_stage_costs_on_new_tables_is_off(tmp_path, monkeypatch):
     register_fcos_tiny("fcos_tiny_moved")
     toy = make_toy_dataset(tmp_path / "toy", frames=6, layout="pair")
     codec, wrapper, meta = fcos_tiny_setup(toy, "fcos_tiny_moved", 30.0)
-    cfg = train.TrainConfig(epochs=1, batch_size=2, val_fraction=0.5, val_max_frames=2)
+    cfg = train.TrainConfig(epochs=1, batch_size=2, val_fraction=0.5, val_max_frames=2,
+                            pose_check_other_tables=True)
     pose = train.learn_pose_stage(toy, wrapper, cfg, log=lambda *_: None)
     torch.manual_seed(0)
     out = tmp_path / "model"
@@ -205,3 +206,12 @@ def test_a_part_the_stage_costs_on_new_tables_is_off(tmp_path, monkeypatch):
     assert record["other_tables"]["tolerance_fraction"] == OTHER_TABLES_TOLERANCE
     assert read_checkpoint(out / "best.ckpt")["pose"]["off"] == [0]
     assert train.other_table_views(toy, train.TrainConfig(val_fraction=0.0), seed=0) == []
+    # by default the check stays on the validation frames: no views made, part 0 stays on
+    moved_calls.clear()
+    default = train.TrainConfig(epochs=1, batch_size=2, val_fraction=0.5, val_max_frames=2)
+    assert not default.pose_check_other_tables
+    record = train.check_pose_stage(out, toy, default, log=said.append)
+    assert moved_calls == [] and "other_tables" not in record
+    assert read_checkpoint(out / "best.ckpt")["pose"]["off"] == []
+    with pytest.raises(Exception, match="pose_check_other_tables"):
+        train.TrainConfig(pose_check_other_tables="yes").check()

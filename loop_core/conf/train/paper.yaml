@@ -25,6 +25,9 @@ grad_clip: 10.0
 visibility_threshold: ${oc.select:dataset.visibility_threshold,0.5}  # less visible instances are not targets
 pose_check: true          # at the end, the pose stage checked part by part on the validation frames: off for
                           # the parts whose validation AP it costs (loop_core.pose.check)
+pose_check_other_tables: false  # true: that check also on the validation frames' parts moved onto new tables
+                          # (off where it costs a part > 10% there; helped the Rokey photographs, hurt the
+                          # user video: docs/pose.md)
 threshold: validation     # the threshold loop predict uses: validation (the training tables') or other_tables
                           # (the validation frames' parts moved onto new tables, loop_core.other_tables)
 scene_balance: false      # true: each epoch draws from the training scenes in equal shares (a short video counts
