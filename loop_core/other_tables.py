@@ -50,10 +50,15 @@ def moved_views(dataset: Dataset, items: Sequence[tuple[int, int]], augment: Aug
 
 def scored_views(predict: Callable, views: list[tuple], num_classes: int, symmetry,
                  class_names=None) -> dict:
-    """:func:`loop_core.evaluation.evaluate` of ``predict(list of images) -> list of
-    predictions`` on ``views``."""
+    """:func:`score_views` of ``predict(list of images) -> list of predictions`` on ``views``."""
+    return score_views(predict([v[0] for v in views]), views, num_classes, symmetry, class_names)
+
+
+def score_views(preds: list[dict], views: list[tuple], num_classes: int, symmetry,
+                class_names=None) -> dict:
+    """:func:`loop_core.evaluation.evaluate` of ``preds`` (one per view) against ``views``'
+    boxes."""
     from loop_core.evaluation import evaluate
 
-    preds = predict([v[0] for v in views])
     gts = [{"obb": v[1], "cls": v[2]} for v in views]
     return evaluate(gts, preds, num_classes, symmetry=symmetry, class_names=class_names)

@@ -586,8 +586,6 @@ def validate(model, wrapper: LoopWrapper, dataset: Dataset, items, visibility_th
     ``world``-th frame with rank 0's batch-norm statistics and weights (DDP keeps the weights
     equal), and rank 0 scores them all: the result is rank 0's, ``None`` on the other ranks.
     """
-    from loop_core.evaluation import evaluate
-
     frames = [dataset.scenes[si].frames[fi].visible(visibility_threshold) for si, fi in items]
     mine = frames[rank::world]
     if world > 1:
@@ -603,6 +601,14 @@ def validate(model, wrapper: LoopWrapper, dataset: Dataset, items, visibility_th
         if rank != 0:
             return None
         preds = [shares[i % world][i // world] for i in range(len(frames))]
+    return score_frames(dataset, wrapper, frames, preds)
+
+
+def score_frames(dataset: Dataset, wrapper: LoopWrapper, frames, preds: list[dict]) -> dict:
+    """:func:`loop_core.evaluation.evaluate` of ``preds`` (one per frame) against ``frames``'
+    labels (the validation's protocol: the wrapper's symmetries, the dataset's textured parts)."""
+    from loop_core.evaluation import evaluate
+
     gts = [{"obb": f.obb, "cls": f.cls} for f in frames]
     return evaluate(gts, preds, dataset.num_classes, symmetry=wrapper.codec.symmetry,
                     class_names=dataset.class_names, textured=dataset.textured)
@@ -1066,9 +1072,8 @@ def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
     ``meta["pose_check"]`` records the check. Returns that record; ``None`` without
     ``train.pose_check``, a pose stage or validation frames. ``views``: those moved views when
     the caller has made them (``None``: made here). One run of the detector serves both ways."""
-    from loop_core.evaluation import evaluate
     from loop_core.model_io import load_model, read_checkpoint
-    from loop_core.other_tables import scored_views
+    from loop_core.other_tables import score_views
     from loop_core.pose.check import parts_off, parts_off_on_other_tables, report, summary
 
     best = Path(out_dir) / CHECKPOINT_BEST
@@ -1086,22 +1091,20 @@ def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
               for si, fi in val_items]
     both = predict_oriented_ways(model, wrapper, (read_image(dataset.image_path(f))
                                                   for f in frames), cfg.batch_size)
-    results = {refine: evaluate(
-        [{"obb": f.obb, "cls": f.cls} for f in frames], preds, dataset.num_classes,
-        symmetry=wrapper.codec.symmetry, class_names=dataset.class_names,
-        textured=dataset.textured) for refine, preds in both.items()}
-    off = set(parts_off(results[True], results[False]))
-    moved = None
+    results = {refine: score_frames(dataset, wrapper, frames, preds)
+               for refine, preds in both.items()}
+    off_validation, moved, off_moved = parts_off(results[True], results[False]), None, []
     if cfg.pose_check_other_tables and views is None:
         views = other_table_views(dataset, cfg, seed)
     if cfg.pose_check_other_tables and views:
         both = predict_oriented_ways(model, wrapper, [v[0] for v in views], cfg.batch_size)
-        moved = tuple(scored_views(lambda _, refine=refine: both[refine], views,
-                                   dataset.num_classes, wrapper.codec.symmetry,
-                                   dataset.class_names) for refine in (True, False))
-        off |= set(parts_off_on_other_tables(*moved))
-    off = sorted(off)
-    record = report(results[True], results[False], off, dataset.class_names, moved)
+        moved = tuple(score_views(both[refine], views, dataset.num_classes,
+                                  wrapper.codec.symmetry, dataset.class_names)
+                      for refine in (True, False))
+        off_moved = parts_off_on_other_tables(*moved)
+    off = sorted(set(off_validation) | set(off_moved))
+    record = report(results[True], results[False], off_validation, dataset.class_names, moved,
+                    off_moved)
     ckpt["pose"] = {**ckpt["pose"], "off": off}
     ckpt["meta"] = {**ckpt["meta"], "pose_check": record}
     atomic_save_torch(ckpt, best)

@@ -81,16 +81,20 @@ def _part_figures(with_stage: dict, without: dict, names: list[str]) -> dict:
 
 
 def report(with_stage: dict, without: dict, off: list[int], names: list[str],
-           other_tables: tuple[dict, dict] | None = None) -> dict:
+           other_tables: tuple[dict, dict] | None = None, off_other_tables=()) -> dict:
     """What a checkpoint records of the check (``meta["pose_check"]``): per part its AP with and
     without the stage on the validation frames and whether the stage is on, the validation mAP
     both ways, and (``other_tables``: the results with and without the stage on the validation
-    parts moved onto new tables) the same under ``"other_tables"``."""
-    parts = {n: {**p, "on": c not in off}
+    parts moved onto new tables) the same under ``"other_tables"``; ``off_by``: for each part
+    switched off, where the stage cost it (``off``: on the validation frames,
+    ``off_other_tables``: on the new tables)."""
+    where = {c: [w for w, cs in (("validation", off), ("new tables", off_other_tables))
+                 if c in cs] for c in range(len(names))}
+    parts = {n: {**p, "on": not where[c]}
              for c, (n, p) in enumerate(_part_figures(with_stage, without, names).items())}
     record = {"tolerance": TOLERANCE, "frames": int(with_stage.get("num_images", 0)),
               "mAP_with": with_stage.get("mAP"), "mAP_without": without.get("mAP"),
-              "parts": parts}
+              "parts": parts, "off_by": {names[c]: w for c, w in where.items() if w}}
     if other_tables is not None:
         moved_with, moved_without = other_tables
         record["other_tables"] = {"views": int(moved_with.get("num_images", 0)),
@@ -103,8 +107,8 @@ def report(with_stage: dict, without: dict, off: list[int], names: list[str],
 
 def summary(record: dict) -> str:
     """One line for the training log."""
-    off = [n for n, p in record["parts"].items() if not p["on"]]
-    on = len(record["parts"]) - len(off)
+    off_by = record["off_by"]
+    on = len(record["parts"]) - len(off_by)
     moved = record.get("other_tables")
 
     def fmt(v):
@@ -116,23 +120,17 @@ def summary(record: dict) -> str:
         head += (f" and on {moved['views']} views of their parts on new tables (mAP "
                  f"{fmt(moved['mAP_without'])} without, {fmt(moved['mAP_with'])} with)")
     head += f": on for {on} parts"
-    if not off:
+    if not off_by:
         return head
+    sections = {"validation": record["parts"], "new tables": (moved or {}).get("parts", {})}
 
     def cost(n):
-        out = []
-        for where, parts, rule in (
-                ("validation", record["parts"], (record["tolerance"], 0.0)),
-                ("new tables", (moved or {}).get("parts", {}),
-                 (0.0, (moved or {}).get("tolerance_fraction", 0.0)))):
-            p = parts.get(n) or {}
-            a, b = p.get("usable_ap_with"), p.get("usable_ap_without")
-            if costs(a, b, *rule):
-                out.append(f"{fmt(b)} -> {fmt(a)} {where}")
-        return f"{n} {', '.join(out)}"
+        return f"{n} " + ", ".join(
+            f"{fmt(sections[w][n]['usable_ap_without'])} -> "
+            f"{fmt(sections[w][n]['usable_ap_with'])} {w}" for w in off_by[n])
 
-    return (f"{head}, off for {len(off)} whose usable AP (AP x unflipped) it cost "
-            f"({'; '.join(cost(n) for n in off)}): their detections keep the detector's poses")
+    return (f"{head}, off for {len(off_by)} whose usable AP (AP x unflipped) it cost "
+            f"({'; '.join(cost(n) for n in off_by)}): their detections keep the detector's poses")
 
 
 def off_note(off, names: list[str]) -> str | None:

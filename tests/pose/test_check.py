@@ -181,8 +181,8 @@ def test_a_part_the_stage_costs_on_new_tables_is_off(tmp_path, monkeypatch):
 
     moved_calls = []
 
-    def fake_scored(predict, views, num_classes, symmetry, class_names=None):
-        refined = predict([views[0][0]])[0]
+    def fake_scored(preds, views, num_classes, symmetry, class_names=None):
+        refined = preds[0]
         moved_calls.append(len(views))
         # part 0 loses usable AP on the new tables with the stage; part 1 gains
         with_stage = moved_calls == [len(views)]
@@ -194,7 +194,7 @@ def test_a_part_the_stage_costs_on_new_tables_is_off(tmp_path, monkeypatch):
     import loop_core.evaluation
 
     monkeypatch.setattr(loop_core.evaluation, "evaluate", fake_evaluate)
-    monkeypatch.setattr(other_tables, "scored_views", fake_scored)
+    monkeypatch.setattr(other_tables, "score_views", fake_scored)
     said = []
     record = train.check_pose_stage(out, toy, cfg, log=said.append)
     assert moved_calls == [len(views)] * 2
