@@ -211,7 +211,7 @@ class FasterRCNNDetector(FitsGeneratorSizes, nn.Module):
         else:
             return None
         return gpu_detector_note(self.variant, speed,
-                                 "detector=fasterrcnn_mobilenet (its CPU preset: 320 px) or "
+                                 "detector=fasterrcnn_mobilenet (its CPU preset: light heads) or "
                                  "yolov3_tiny (the CPU detector)")
 
     @property
