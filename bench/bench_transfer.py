@@ -8,8 +8,10 @@ head/tail). The steps, each resumable (a rerun skips what is on disk under ``run
 1. ``loop train dataset.root=data/rokey codec.angle_step=STEP`` as a user runs it (its defaults,
    or the options of ``LOOP_TRANSFER_TRAIN``), for each step of ``LOOP_TRANSFER_STEPS``
    (default ``10``; e.g. ``10,30``: the coarser bins give each class x bin more examples);
-2. the model on the test shoot with the pose stage as ``loop train`` checked it (the parts whose
-   validation AP it cost switched off), with it on every part, and without it
+2. the model on the test shoot with the pose stage as ``loop predict`` runs it (the parts whose
+   validation AP it cost switched off at the end of training, and those whose fits its check
+   on the first test photographs finds failing far more often than on the validation frames,
+   :mod:`loop_core.pose.shift`), without that check, with it on every part, and without it
    (``wrapper.pose.enabled=false``):
    mAP at IoU 0.5 over every prediction; P, R, F, mean IoU and median centre error of the true
    positives at the checkpoint's own threshold (what ``loop predict`` keeps); ms per image;
@@ -104,30 +106,52 @@ def score_at(dataset, frames, preds, threshold: float) -> dict:
 
 
 def ensure_pose_check(out: Path, train_ds) -> None:
-    """The end of ``loop train`` for a model trained before it checked its pose stage
-    (:func:`loop_core.train.check_pose_stage`, on the run's own validation frames)."""
+    """The end of ``loop train`` for a model trained before it checked its pose stage, or before
+    the check recorded its fits (:func:`loop_core.train.check_pose_stage`, on the run's own
+    validation frames)."""
     from loop_core.model_io import read_checkpoint
     from loop_core.train import TrainConfig, check_pose_stage
 
     meta = read_checkpoint(out / "best.ckpt")["meta"]
-    if "pose_check" not in meta and "schedule" in meta:
+    if "fits" not in meta.get("pose_check", {}) and "schedule" in meta:
         check_pose_stage(out, train_ds, TrainConfig(val_max_frames=meta["schedule"]["val_frames"]))
 
 
 def eval_loop(dataset, frames, checkpoint: Path, pose) -> tuple[dict, list]:
-    """The model's predictions on ``frames``: with its pose stage (``True``: as checked, the parts
-    it costs off; ``"all"``: on every part), or without (``False``)."""
+    """The model's predictions on ``frames``: with its pose stage (``True``: as ``loop predict``
+    runs it, the parts the end of training found it costing off and those its check on the
+    first ``self_check`` images finds shifted; ``"trained"``: without that check; ``"all"``: on
+    every part), or without (``False``)."""
+    from omegaconf import OmegaConf
+
+    from loop_core.inference import read_image
     from loop_core.methods import loop_predictor, predict_frames
+    from loop_core.model_io import classes_of
+    from loop_core.paths import conf_dir
+    from loop_core.pose.shift import first_images_check
 
     over = None if pose else {"pose": {"enabled": False}}
     predictor, meta = loop_predictor(checkpoint, wrapper_overrides=over)
     if pose == "all" and predictor.pose_refiner is not None:
         predictor.pose_refiner.off = frozenset()
-    started = time.perf_counter()
-    preds = predict_frames(predictor, dataset, frames)
-    ms = 1000 * (time.perf_counter() - started) / max(1, len(frames))
     threshold = float((meta.get("score_threshold") or {}).get("value", 0.0))
-    return {"threshold": threshold, "ms_per_image": round(ms, 1)}, preds
+    check, first = None, 0
+    started = time.perf_counter()
+    if pose is True:  # as loop predict: its first images, then every image after them
+        first = int(OmegaConf.load(conf_dir() / "predict.yaml").self_check)
+        check = first_images_check(
+            predictor, (read_image(dataset.image_path(f)) for f in frames[:first]),
+            (meta.get("pose_check") or {}).get("fits"), [c.name for c in classes_of(meta)])
+    preds = []
+    for start in range(0, len(frames), 8):
+        chunk = predict_frames(predictor, dataset, frames[start:start + 8])
+        if check is not None:
+            check.add(chunk[max(0, first - start):])
+        preds += chunk
+    ms = 1000 * (time.perf_counter() - started) / max(1, len(frames))
+    shifted = [] if check is None else [(dataset.class_names[c], check_at) for c, check_at in
+                                        zip(check.shifted, check.shifted_at)]
+    return {"threshold": threshold, "ms_per_image": round(ms, 1), "shifted": shifted}, preds
 
 
 def _split_for_ultralytics(dataset):
@@ -239,13 +263,16 @@ if (DATA / "dataset.yaml").is_file():
                             f"{name}.train_wall_s": cost["wall_s"],
                             f"{name}.best_val_mAP": round(cost["best_val_mAP"], 4)})
             ensure_pose_check(loop_out, train_ds)
-            for pose, label in ((True, name), ("all", f"{name}_all_parts"),
-                                (False, f"{name}_no_pose")):
+            for pose, label in ((True, name), ("trained", f"{name}_no_self_check"),
+                                ("all", f"{name}_all_parts"), (False, f"{name}_no_pose")):
                 info, preds = eval_loop(dataset, frames, loop_out / "best.ckpt", pose)
                 figures.update(figures_of(score_at(dataset, frames, preds, info["threshold"]),
                                           label))
                 figures[f"{label}.threshold"] = info["threshold"]
                 figures[f"{label}.ms_per_image"] = info["ms_per_image"]
+                if pose is True:  # each part the check switched off, after how many images
+                    figures[f"{label}.self_check_off"] = ", ".join(
+                        f"{n} after {k}" for n, k in info["shifted"]) or "-"
         figures["load_avg_1min_at_end"] = round(os.getloadavg()[0], 2)
         if ULTRA_PY.is_file() and not quick:
             figures.update(run_ultralytics(dataset, train_ds, frames, budget_cpu_s,

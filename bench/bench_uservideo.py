@@ -69,22 +69,28 @@ def label_quality(work: Path) -> dict:
             "median_centre_px": pose["median_centre_px"]}
 
 
-def ensure_threshold(work: Path, name: str, extra: list[str]) -> None:
-    """The end of ``loop train`` for a run trained before it chose its threshold on other
-    tables (:func:`loop_core.train.threshold_on_other_tables`), when the run's options
-    (``loop train``'s defaults and ``extra``) say ``train.threshold=other_tables``."""
+def ensure_end_of_training(work: Path, name: str, extra: list[str]) -> None:
+    """The end of ``loop train`` for a run trained before it did all of it: its pose check when
+    the check recorded no fits (:func:`loop_core.train.check_pose_stage`; ``loop predict``'s own
+    check needs them), its threshold on other tables when the run's options (``loop train``'s
+    defaults and ``extra``) say ``train.threshold=other_tables``
+    (:func:`loop_core.train.threshold_on_other_tables`)."""
     from loop_core.config import compose
     from loop_core.data.formats.native import read_dataset
     from loop_core.model_io import read_checkpoint
-    from loop_core.train import TrainConfig, threshold_on_other_tables
+    from loop_core.train import TrainConfig, check_pose_stage, threshold_on_other_tables
 
     out = work / "runs" / name
     cfg = compose("train", [f"dataset.root={work / 'data'}", f"out={out}", *extra])
     train_cfg = TrainConfig.from_mapping(cfg.train)
-    meta = read_checkpoint(out / "best.ckpt")["meta"]
+    ckpt = read_checkpoint(out / "best.ckpt")
+    meta, dataset = ckpt["meta"], read_dataset(work / "data")
+    if ckpt.get("pose") is not None and train_cfg.pose_check and \
+            "fits" not in (meta.get("pose_check") or {}):
+        check_pose_stage(out, dataset, train_cfg, seed=int(cfg.seed))
     if train_cfg.threshold == "other_tables" and \
             (meta.get("score_threshold") or {}).get("source") != "other tables":
-        threshold_on_other_tables(out, read_dataset(work / "data"), train_cfg, int(cfg.seed))
+        threshold_on_other_tables(out, dataset, train_cfg, int(cfg.seed))
 
 
 def _round(d: dict) -> dict:
@@ -118,7 +124,7 @@ if (CHECKOUT / "Calibration&Yolo_v11").is_dir() or (CHECKOUT / "data.yaml").is_f
                 return {**run_logged(cmd, work / f"train_{name}.log", cwd=work), "args": extra}
             cost = cached_json(out.with_suffix(".train.json"), train)
             history = json.loads((out / "history.json").read_text())
-            ensure_threshold(work, name, extra)
+            ensure_end_of_training(work, name, extra)
 
             def predict():
                 cmd = [LOOP, "predict", f"checkpoint=runs/{name}/best.ckpt",

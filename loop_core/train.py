@@ -1069,12 +1069,14 @@ def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
     onto new tables (:func:`other_table_views`): the parts whose usable AP it costs on either (by
     ``pose.check.TOLERANCE`` on the first, by the fraction ``OTHER_TABLES_TOLERANCE`` of it on
     the second) are switched off in the checkpoint (its ``pose`` entry's ``off``), and
-    ``meta["pose_check"]`` records the check. Returns that record; ``None`` without
+    ``meta["pose_check"]`` records the check (with ``fits``: per part, how many of its confident
+    detections the stage fitted and accepted, :mod:`loop_core.pose.shift`). Returns that record; ``None`` without
     ``train.pose_check``, a pose stage or validation frames. ``views``: those moved views when
     the caller has made them (``None``: made here). One run of the detector serves both ways."""
     from loop_core.model_io import load_model, read_checkpoint
     from loop_core.other_tables import score_views
     from loop_core.pose.check import parts_off, parts_off_on_other_tables, report, summary
+    from loop_core.pose.shift import counts_record, fit_counts
 
     best = Path(out_dir) / CHECKPOINT_BEST
     if not cfg.pose_check or not best.is_file():
@@ -1093,6 +1095,11 @@ def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
                                                   for f in frames), cfg.batch_size)
     results = {refine: score_frames(dataset, wrapper, frames, preds)
                for refine, preds in both.items()}
+    # how often the stage accepts its fits of each part's confident detections here: what
+    # loop predict compares the new images' share with (loop_core.pose.shift)
+    confident = wrapper.pose.config.keep_score
+    fits = counts_record(fit_counts(both[True], dataset.num_classes, confident),
+                         dataset.class_names, confident)
     off_validation, moved, off_moved = parts_off(results[True], results[False]), None, []
     if cfg.pose_check_other_tables and views is None:
         views = other_table_views(dataset, cfg, seed)
@@ -1105,6 +1112,7 @@ def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
     off = sorted(set(off_validation) | set(off_moved))
     record = report(results[True], results[False], off_validation, dataset.class_names, moved,
                     off_moved)
+    record["fits"] = fits
     ckpt["pose"] = {**ckpt["pose"], "off": off}
     ckpt["meta"] = {**ckpt["meta"], "pose_check": record}
     atomic_save_torch(ckpt, best)

@@ -90,6 +90,8 @@ class PoseService:
         self.lock = threading.Lock()
         self.metrics = Metrics()
         self.weak: str | None = None  # loop_core.model_health.warning of the model, if weak
+        # the pose stage checked on the images served (loop_core.pose.shift.ShiftCheck), if any
+        self.shift = None
 
     def decode(self, body: bytes) -> np.ndarray:
         """The BGR image of a request body, or :class:`ServiceError` 400/413."""
@@ -124,6 +126,8 @@ class PoseService:
             ms = 1000.0 * (time.perf_counter() - started)
             self.metrics.latencies.append(ms)
             self.metrics.images += 1
+            if self.shift is not None and (now := self.shift.add([pred])):
+                print(self.shift.note(now), flush=True)
         keep = pred["score"] >= self.threshold
         record = frame_record(name, image.shape, pred["obb"][keep], pred["cls"][keep],
                               pred["score"][keep], self.names, self.calibration, self.handeye)
@@ -226,6 +230,8 @@ def make_app(service: PoseService, token: str | None = None, stream=None):
                              "score_threshold": service.threshold,
                              "calibrated": service.calibration is not None,
                              "weak_model": service.weak,
+                             "pose_stage_off_here": [] if service.shift is None else
+                             [service.names[c] for c in service.shift.shifted],
                              "stream": stream is not None,
                              "stream_error": stream.error if stream is not None else None})
 

@@ -228,6 +228,17 @@ def main(cfg) -> int:
         note = off_note(refiner.off, names)
         if note:
             print(note)
+    # the pose stage checked on these images (loop_core.pose.shift): on the first ones before
+    # anything is written, then on every image after them
+    window, check = int(cfg.get("self_check", 0)), None
+    if refiner is not None and window > 0:
+        from loop_core.pose.shift import first_images_check
+
+        check = first_images_check(
+            predictor, (im for _, im in islice(frames_of(cfg.images), window)),
+            (meta.get("pose_check") or {}).get("fits"), names, int(cfg.batch_size))
+        if check is not None and check.shifted:
+            print(check.note(check.shifted))
     calib = None
     if cfg.get("calibration"):
         from loop_core.cell.calibration import Calibration
@@ -242,8 +253,15 @@ def main(cfg) -> int:
     each = bool(cfg.get("list_images", True))  # the per-image lines are the progress then
     with atomic_open(out / "predictions.jsonl", "w") as fh, \
             tqdm(desc="predict", unit="img", disable=each or not cfg.progress) as bar:
+        written = 0
         while chunk := list(islice(stream, int(cfg.batch_size))):
-            for (name, image), pred in zip(chunk, predictor([im for _, im in chunk])):
+            preds = predictor([im for _, im in chunk])
+            if check is not None:  # the images the check has not seen yet
+                now = check.add(preds[max(0, window - written):])
+                if now:
+                    print(check.note(now))
+            written += len(chunk)
+            for (name, image), pred in zip(chunk, preds):
                 keep = pred["score"] >= threshold
                 obb, cls, score = pred["obb"][keep], pred["cls"][keep], pred["score"][keep]
                 tally.add(pred["cls"], pred["score"], keep)

@@ -56,6 +56,11 @@ def build(cfg):
     from loop_core.model_health import warning
 
     service.weak = warning(meta)  # printed by main, in /health
+    refiner, fits = predictor.pose_refiner, (meta.get("pose_check") or {}).get("fits")
+    if cfg.get("self_check", True) and refiner is not None and fits:
+        from loop_core.pose.shift import ShiftCheck
+
+        service.shift = ShiftCheck(refiner, fits, service.names)
     stream = None
     if cfg.source is not None:
         stream = FrameStream(cfg.source, service, float(cfg.fps), bool(cfg.loop_video),

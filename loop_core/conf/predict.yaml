@@ -14,5 +14,8 @@ calibration: null         # a file of `loop calibrate`: each part's pose on the 
 render: true              # draw OBB, heading arrow, name and score on each image
 list_images: true         # print each image's count of parts
 batch_size: 4
+self_check: 32            # the pose stage checked on the first N images, without labels: a part whose fits
+                          # fail far more often than on the validation frames keeps the detector's poses
+                          # (docs/pose.md, loop_core.pose.shift); 0: the stage as trained
 wrapper: {}               # override the checkpoint's wrapper options, e.g. +wrapper.pose.enabled=false or
                           # +wrapper.pose.on_fail=keep (docs/pose.md); as loop eval's

@@ -72,6 +72,34 @@ def test_predict_answers_the_image_it_was_sent():
     assert m["images"] == 1 and m["latency_ms"]["n"] == 1 and "p99" in m["latency_ms"]
 
 
+def test_the_pose_stage_is_checked_on_the_images_served(capsys):
+    """A part whose confident fits the stage refuses on the images served, where it accepted
+    them on the validation frames, keeps the detector's poses from then on; /health says so."""
+    from loop_core.pose.shift import MIN_FITS, ShiftCheck
+    from loop_core.pose.stage import PoseRefiner
+
+    class Refused(BrightnessModel):
+        def __call__(self, images):
+            out = super().__call__(images)
+            for pred in out:
+                pred.update(pose_ncc=np.array([0.2, 0.2]), pose_ok=np.array([False, True]),
+                            score=np.array([0.9, 0.9]))
+            return out
+
+    refiner = PoseRefiner([None, None], [1, 1])
+    service = _service(model=Refused())
+    fits = {"min_score": 0.3, "parts": {"small": {"accepted": 10, "fitted": 10},
+                                        "large": {"accepted": 10, "fitted": 10}}}
+    service.shift = ShiftCheck(refiner, fits, service.names)
+    client = TestClient(make_app(service))
+    for k in range(MIN_FITS):
+        assert client.get("/health").json()["pose_stage_off_here"] == []
+        client.post("/predict", content=_png(30, 20), headers={"content-type": "image/png"})
+    assert client.get("/health").json()["pose_stage_off_here"] == ["large"]
+    assert refiner.off == {1}
+    assert "pose stage off for 1 part(s) from here on" in capsys.readouterr().out
+
+
 def test_bad_requests_get_one_line_and_the_service_goes_on():
     client = TestClient(make_app(_service(max_bytes=5000, max_pixels=10_000)))
     cases = [(b"", 400, "empty body"), (b"GIF89a not really", 400, "not an image OpenCV can decode"),

@@ -134,6 +134,43 @@ def test_predict_says_which_parts_keep_the_detector_s_poses(tmp_path, compose, m
     assert "pose stage off" not in out
 
 
+class _FittingPredictor:
+    """Three confident glue detections an image whose fits the stage refuses while ``refuse``,
+    with a pose stage; it records whether the stage was off for glue at each call."""
+
+    def __init__(self):
+        from loop_core.pose.stage import PoseRefiner
+
+        self.pose_refiner = PoseRefiner([None, None], [1, 1])
+        self.glue_off = []
+
+    def __call__(self, images):
+        self.glue_off.append(0 in self.pose_refiner.off)
+        return [{"obb": np.tile([50.0, 40, 20, 10, 0.5], (3, 1)), "cls": np.zeros(3, np.int64),
+                 "score": np.full(3, 0.9), "pose_ncc": np.full(3, 0.2),
+                 "pose_ok": np.zeros(3, bool)} for _ in images]
+
+
+def test_predict_checks_the_pose_stage_on_its_first_images(tmp_path, compose, monkeypatch,
+                                                           capsys):
+    """A part whose confident fits the stage accepted on the validation frames and refuses on
+    the new images keeps the detector's poses for the run, and the log says why; a checkpoint
+    without the record runs no check."""
+    fits = {"min_score": 0.3, "parts": {"glue": {"accepted": 40, "fitted": 50},
+                                        "clip": {"accepted": 9, "fitted": 10}}}
+    meta = {**META, "pose_check": {"fits": fits}}
+    predictor = _FittingPredictor()
+    out, summary = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto", meta, predictor)
+    assert "pose stage off for 1 part(s) from here on: after 3 images" in out
+    assert "glue 0/9 against 40/50" in out
+    # the check's runs with the stage on, then every image written with it off for glue
+    assert predictor.glue_off == [False, False, True, True]
+    assert summary["parts"] == 9
+    predictor = _FittingPredictor()
+    out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto", META, predictor)
+    assert "on these images" not in out and predictor.glue_off == [False, False]
+
+
 def test_predict_default_threshold_is_auto():
     from omegaconf import OmegaConf
 

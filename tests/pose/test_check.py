@@ -113,12 +113,13 @@ def test_check_pose_stage_switches_off_what_costs_ap(tmp_path, monkeypatch):
     train.fit(model, wrapper, toy, cfg, out, meta, progress=False, log=lambda *_: None,
               extras={"pose": pose})
     # the validation, told apart: with the stage class 1 loses AP, class 0 gains
-    calls = []
+    calls, refined = [], []
     ways = train.predict_oriented_ways
 
     def tagged_ways(model, wrapper, images, batch_size, refines=(True, False)):
         out = ways(model, wrapper, images, batch_size, refines)
         calls.append(sorted(out))  # one run of the detector for both ways
+        refined.extend(out[True])
         return {r: [{**p, "refined": r} for p in preds] for r, preds in out.items()}
 
     def fake_evaluate(gts, preds, num_classes, **_):
@@ -135,6 +136,17 @@ def test_check_pose_stage_switches_off_what_costs_ap(tmp_path, monkeypatch):
     assert calls == [[False, True]] and record["frames"] == 2 and "other_tables" not in record
     assert [p["on"] for p in record["parts"].values()] == [True, False]
     assert "off for 1" in said[0]
+    # how often each part's confident fits were accepted, for loop predict's own check
+    from loop_core.pose.stage import PoseConfig
+
+    keep = PoseConfig().keep_score
+    fits = record["fits"]
+    assert fits["min_score"] == keep and list(fits["parts"]) == toy.class_names
+    for c, name in enumerate(toy.class_names):
+        mine = [(p["pose_ok"][k], p["score"][k]) for p in refined for k in range(len(p["cls"]))
+                if p["cls"][k] == c and np.isfinite(p["pose_ncc"][k]) and p["score"][k] >= keep]
+        assert fits["parts"][name] == {"accepted": sum(bool(ok) for ok, _ in mine),
+                                       "fitted": len(mine)}
     ckpt = read_checkpoint(out / "best.ckpt")
     assert ckpt["pose"]["off"] == [1] and ckpt["meta"]["pose_check"] == record
     assert sum(t is not None for t in ckpt["pose"]["templates"]) == sum(
