@@ -139,7 +139,7 @@ def eval_loop(dataset, frames, checkpoint: Path, pose) -> tuple[dict, list]:
     started = time.perf_counter()
     if pose is True:  # as loop predict: its first images, then every image after them
         first = int(OmegaConf.load(conf_dir() / "predict.yaml").self_check)
-        check = first_images_check(
+        check, _ = first_images_check(
             predictor, (read_image(dataset.image_path(f)) for f in frames[:first]),
             (meta.get("pose_check") or {}).get("fits"), [c.name for c in classes_of(meta)])
     preds = []

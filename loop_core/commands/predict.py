@@ -230,15 +230,16 @@ def main(cfg) -> int:
             print(note)
     # the pose stage checked on these images (loop_core.pose.shift): on the first ones before
     # anything is written, then on every image after them
-    window, check = int(cfg.get("self_check", 0)), None
+    window, check, checked = int(cfg.get("self_check", 0)), None, []
     if refiner is not None and window > 0:
         from loop_core.pose.shift import first_images_check
 
-        check = first_images_check(
+        check, checked = first_images_check(
             predictor, (im for _, im in islice(frames_of(cfg.images), window)),
             (meta.get("pose_check") or {}).get("fits"), names, int(cfg.batch_size))
         if check is not None and check.shifted:
             print(check.note(check.shifted))
+            checked = []  # predicted again with those parts off
     calib = None
     if cfg.get("calibration"):
         from loop_core.cell.calibration import Calibration
@@ -255,7 +256,9 @@ def main(cfg) -> int:
             tqdm(desc="predict", unit="img", disable=each or not cfg.progress) as bar:
         written = 0
         while chunk := list(islice(stream, int(cfg.batch_size))):
-            preds = predictor([im for _, im in chunk])
+            # the check's own predictions where nothing was switched off: not run twice
+            ahead = checked[written:written + len(chunk)]
+            preds = ahead if len(ahead) == len(chunk) else predictor([im for _, im in chunk])
             if check is not None:  # the images the check has not seen yet
                 now = check.add(preds[max(0, window - written):])
                 if now:

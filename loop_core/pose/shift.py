@@ -124,18 +124,21 @@ class ShiftCheck:
 
 
 def first_images_check(predictor, images: Iterable[np.ndarray], record: dict | None,
-                       names: Sequence[str], batch: int = 8) -> ShiftCheck | None:
-    """A :class:`ShiftCheck` of ``predictor``'s pose stage (:func:`loop_core.methods.
-    loop_predictor`'s ``pose_refiner``) that has counted its predictions on ``images``
-    (``batch`` at a time), with the parts judged shifted there already off (``.shifted``). The
-    caller goes on adding its predictions of the images after them. ``None`` (nothing run)
-    without a record or a refiner."""
+                       names: Sequence[str], batch: int = 8) -> tuple[ShiftCheck | None, list]:
+    """``(check, predictions)``: a :class:`ShiftCheck` of ``predictor``'s pose stage
+    (:func:`loop_core.methods.loop_predictor`'s ``pose_refiner``) that has counted its
+    predictions on ``images`` (``batch`` at a time), with the parts judged shifted there already
+    off (``check.shifted``), and those predictions, one per image: the ones to output when
+    nothing was switched off (the same model on the same images). The caller goes on adding its
+    predictions of the images after them. ``(None, [])`` (nothing run) without a record or a
+    refiner."""
     from itertools import islice
 
     refiner = getattr(predictor, "pose_refiner", None)
     if refiner is None or not record:
-        return None
-    check, stream = ShiftCheck(refiner, record, names), iter(images)
+        return None, []
+    check, stream, preds = ShiftCheck(refiner, record, names), iter(images), []
     while chunk := list(islice(stream, batch)):
-        check.add(predictor(chunk))
-    return check
+        preds += predictor(chunk)
+        check.add(preds[-len(chunk):])
+    return check, preds

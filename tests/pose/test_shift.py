@@ -70,19 +70,20 @@ class _Refined:
 def test_first_images_check_switches_the_shifted_parts_off_before_anything_is_written():
     record = counts_record(np.array([[48, 59], [30, 30], [0, 0]]), NAMES, 0.3)
     predictor = _Refined(ok_images=3)
-    check = first_images_check(predictor, (np.zeros((8, 8, 3)) for _ in range(20)), record,
-                               NAMES, batch=8)
+    check, preds = first_images_check(predictor, (np.zeros((8, 8, 3)) for _ in range(20)),
+                                      record, NAMES, batch=8)
     assert predictor.seen == 20 and check.shifted == [0] and check.images == 20
+    assert len(preds) == 20 and [p["pose_ok"][0] for p in preds[2:4]] == [True, False]
     assert predictor.pose_refiner.off == {0, 2}  # the part off since training stays off
     note = check.note(check.shifted)
     assert "off for 1 part(s) from here on: after 20 images" in note
     assert "spanner 3/20 against 48/59" in note and check.note([]) is None
     steady = _Refined(ok_images=20)
-    check = first_images_check(steady, [np.zeros((8, 8, 3))] * 20, record, NAMES)
+    check, _ = first_images_check(steady, [np.zeros((8, 8, 3))] * 20, record, NAMES)
     assert check.shifted == [] and steady.pose_refiner.off == {2}
     # a checkpoint without the record (trained before it): nothing is run
     older = _Refined(ok_images=0)
-    assert first_images_check(older, [np.zeros((8, 8, 3))] * 20, None, NAMES) is None
+    assert first_images_check(older, [np.zeros((8, 8, 3))] * 20, None, NAMES) == (None, [])
     assert older.seen == 0
 
 
