@@ -278,6 +278,9 @@ def main(cfg) -> int:
                     print(image_line(name, pred["cls"], keep, names), flush=True)
             bar.update(len(chunk))
     summary = tally.summary()
+    if check is not None:  # each part the check switched the stage off for, after how many images
+        summary["pose_stage_off_here"] = {names[c]: at for c, at in
+                                          zip(check.shifted, check.shifted_at)}
     atomic_write_json(out / "summary.json", summary)
     per_image = summary["parts_per_image"]
     classes = ", ".join(f"{n} {k}" for n, k in summary["per_class"].items() if k)

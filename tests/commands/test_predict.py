@@ -165,14 +165,14 @@ def test_predict_checks_the_pose_stage_on_its_first_images(tmp_path, compose, mo
     assert "glue 0/9 against 40/50" in out
     # the check's runs with the stage on, then every image written with it off for glue
     assert predictor.glue_off == [False, False, True, True]
-    assert summary["parts"] == 9
+    assert summary["parts"] == 9 and summary["pose_stage_off_here"] == {"glue": 3}
     # nothing switched off: the check's own predictions are written, the model not run twice
     steady = {**META, "pose_check": {"fits": {"min_score": 0.3, "parts": {
         "glue": {"accepted": 0, "fitted": 50}, "clip": {"accepted": 0, "fitted": 0}}}}}
     predictor = _FittingPredictor()
     out, summary = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto", steady, predictor)
     assert "from here on" not in out and predictor.glue_off == [False, False]
-    assert summary["parts"] == 9
+    assert summary["parts"] == 9 and summary["pose_stage_off_here"] == {}
     predictor = _FittingPredictor()
     out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto", META, predictor)
     assert "from here on" not in out and predictor.glue_off == [False, False]
