@@ -128,7 +128,7 @@ def eval_loop(dataset, frames, checkpoint: Path, pose) -> tuple[dict, list]:
     from loop_core.methods import loop_predictor, predict_frames
     from loop_core.model_io import classes_of
     from loop_core.paths import conf_dir
-    from loop_core.pose.shift import first_images_check
+    from loop_core.pose.shift import CheckedPredictor, first_images_check
 
     over = None if pose else {"pose": {"enabled": False}}
     predictor, meta = loop_predictor(checkpoint, wrapper_overrides=over)
@@ -142,12 +142,9 @@ def eval_loop(dataset, frames, checkpoint: Path, pose) -> tuple[dict, list]:
         check, _ = first_images_check(
             predictor, (read_image(dataset.image_path(f)) for f in frames[:first]),
             (meta.get("pose_check") or {}).get("fits"), [c.name for c in classes_of(meta)])
-    preds = []
-    for start in range(0, len(frames), 8):
-        chunk = predict_frames(predictor, dataset, frames[start:start + 8])
-        if check is not None:
-            check.add(chunk[max(0, first - start):])
-        preds += chunk
+    scored = predictor if check is None else CheckedPredictor(predictor, check, first,
+                                                              log=lambda _: None)
+    preds = predict_frames(scored, dataset, frames)
     ms = 1000 * (time.perf_counter() - started) / max(1, len(frames))
     shifted = [] if check is None else [(dataset.class_names[c], check_at) for c, check_at in
                                         zip(check.shifted, check.shifted_at)]

@@ -83,3 +83,24 @@ def live_server():
     for server, thread in servers:
         server.should_exit = True
         thread.join(5)
+
+
+@pytest.fixture(autouse=True)
+def _no_log_files_left_behind():
+    """A `loop` command run in-process (Hydra's job logging) adds file handlers to the loggers
+    that write into the test's tmp_path; left behind, a later test's logging (httpx's request
+    lines from a client thread) tries to reopen a file under a removed folder and raises. Each
+    test's new file handlers are closed and removed after it."""
+    import logging
+
+    def file_handlers():
+        loggers = [logging.getLogger()] + [v for v in logging.Logger.manager.loggerDict.values()
+                                           if isinstance(v, logging.Logger)]
+        return {(lg, h) for lg in loggers for h in lg.handlers
+                if isinstance(h, logging.FileHandler)}
+
+    before = file_handlers()
+    yield
+    for logger, handler in file_handlers() - before:
+        logger.removeHandler(handler)
+        handler.close()

@@ -5,6 +5,32 @@ from __future__ import annotations
 HELP = "evaluate a trained model or a baseline on held-out scenes (P/R/F/IoU/OIoU/mAP tables)"
 
 
+def self_checked(predictor, meta: dict, dataset, scene: str, trained_off, cfg):
+    """``predictor`` as ``loop predict`` runs it on the frames of ``scene`` (a video of its
+    own): the pose stage as trained (``trained_off``), checked on the scene's first
+    ``cfg.self_check`` frames and then on every frame scored (:mod:`loop_core.pose.shift`); the
+    predictor itself where the checkpoint records no fits or has no pose stage."""
+    from loop_core.inference import read_image
+    from loop_core.methods import scene_frames
+    from loop_core.pose.shift import CheckedPredictor, first_images_check
+
+    refiner = getattr(predictor, "pose_refiner", None)
+    if refiner is None:
+        return predictor
+    refiner.off = trained_off  # each scene starts from the stage as trained
+    window = int(cfg.self_check)
+    frames = scene_frames(dataset, [scene], cfg.visibility_threshold, int(cfg.every))[:window]
+    check, _ = first_images_check(predictor, (read_image(dataset.image_path(f)) for f in frames),
+                                  (meta.get("pose_check") or {}).get("fits"),
+                                  dataset.class_names)
+    if check is None:
+        return predictor
+    if check.shifted:
+        print(f"{scene}: {check.note(check.shifted)}")
+    return CheckedPredictor(predictor, check, skip=len(frames),
+                            log=lambda line: print(f"{scene}: {line}"))
+
+
 def main(cfg) -> int:
     from pathlib import Path
 
@@ -41,8 +67,12 @@ def main(cfg) -> int:
         predictor = baseline_predictor(cfg.method, None, fit)
         name = cfg.method
     results = {}
+    trained_off = getattr(getattr(predictor, "pose_refiner", None), "off", None)
     for scene in scenes:  # scene by scene, each table printed as soon as it is scored
-        run = evaluate_scenes(predictor, dataset, {scene: [scene]}, cfg.visibility_threshold,
+        scored = predictor
+        if cfg.checkpoint is not None and int(cfg.get("self_check", 0)) > 0:
+            scored = self_checked(predictor, meta, dataset, scene, trained_off, cfg)
+        run = evaluate_scenes(scored, dataset, {scene: [scene]}, cfg.visibility_threshold,
                               int(cfg.every), iou_threshold=cfg.iou_threshold,
                               score_threshold=cfg.score_threshold, name=name,
                               progress=bool(cfg.progress))[scene]

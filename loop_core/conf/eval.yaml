@@ -13,4 +13,6 @@ iou_threshold: 0.5
 score_threshold: 0.0
 visibility_threshold: ${oc.select:dataset.visibility_threshold,0.5} # ground truth less visible than this is not counted
 every: 1                  # evaluate every n-th frame
+self_check: 32            # as loop predict's, on each scene: the pose stage checked on its first N frames, then on every
+                          # frame (docs/pose.md); 0: the stage as trained (a LOOP checkpoint only)
 wrapper: {}               # override the checkpoint's wrapper options, e.g. +wrapper.nms=per_expanded_class

@@ -142,3 +142,23 @@ def first_images_check(predictor, images: Iterable[np.ndarray], record: dict | N
         preds += predictor(chunk)
         check.add(preds[-len(chunk):])
     return check, preds
+
+
+class CheckedPredictor:
+    """``predictor`` whose pose stage is checked on the images it is called on after the first
+    ``skip`` (which :func:`first_images_check` has counted): a predictor (same call, same
+    ``pose_refiner``) that adds its predictions to ``check`` and prints :meth:`ShiftCheck.note`
+    when a part is switched off. ``loop eval``'s view of ``loop predict``'s loop."""
+
+    def __init__(self, predictor, check: ShiftCheck, skip: int = 0, log=print):
+        self.predictor, self.check, self.skip, self.log = predictor, check, int(skip), log
+        self.pose_refiner = getattr(predictor, "pose_refiner", None)
+        self.seen = 0
+
+    def __call__(self, images) -> list:
+        preds = self.predictor(images)
+        now = self.check.add(preds[max(0, self.skip - self.seen):])
+        self.seen += len(preds)
+        if now:
+            self.log(self.check.note(now))
+        return preds
