@@ -120,7 +120,7 @@ class ShiftCheck:
                 f"images its fits of their confident detections were accepted far less often "
                 f"than on the validation frames ({'; '.join(share(c) for c in parts)}): their "
                 f"templates do not describe them on this table, so their poses are the "
-                f"detector's (self_check=0: the stage as trained)")
+                f"detector's (self_check off: the stage as trained)")
 
 
 def first_images_check(predictor, images: Iterable[np.ndarray], record: dict | None,
