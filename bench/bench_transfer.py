@@ -128,22 +128,21 @@ def eval_loop(dataset, frames, checkpoint: Path, pose) -> tuple[dict, list]:
     from loop_core.methods import loop_predictor, predict_frames
     from loop_core.model_io import classes_of
     from loop_core.paths import conf_dir
-    from loop_core.pose.shift import CheckedPredictor, first_images_check
+    from loop_core.pose.shift import self_checked
 
     over = None if pose else {"pose": {"enabled": False}}
     predictor, meta = loop_predictor(checkpoint, wrapper_overrides=over)
     if pose == "all" and predictor.pose_refiner is not None:
         predictor.pose_refiner.off = frozenset()
     threshold = float((meta.get("score_threshold") or {}).get("value", 0.0))
-    check, first = None, 0
+    scored, check = predictor, None
     started = time.perf_counter()
     if pose is True:  # as loop predict: its first images, then every image after them
         first = int(OmegaConf.load(conf_dir() / "predict.yaml").self_check)
-        check, _ = first_images_check(
+        scored, check = self_checked(
             predictor, (read_image(dataset.image_path(f)) for f in frames[:first]),
-            (meta.get("pose_check") or {}).get("fits"), [c.name for c in classes_of(meta)])
-    scored = predictor if check is None else CheckedPredictor(predictor, check, first,
-                                                              log=lambda _: None)
+            (meta.get("pose_check") or {}).get("fits"), [c.name for c in classes_of(meta)],
+            log=lambda _: None)
     preds = predict_frames(scored, dataset, frames)
     ms = 1000 * (time.perf_counter() - started) / max(1, len(frames))
     shifted = [] if check is None else [(dataset.class_names[c], check_at) for c, check_at in

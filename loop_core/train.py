@@ -1070,8 +1070,8 @@ def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
     ``pose.check.TOLERANCE`` on the first, by the fraction ``OTHER_TABLES_TOLERANCE`` of it on
     the second) are switched off in the checkpoint (its ``pose`` entry's ``off``), and
     ``meta["pose_check"]`` records the check (with ``fits``: per part, how many of its confident
-    detections the stage fitted and accepted, :mod:`loop_core.pose.shift`). Returns that record; ``None`` without
-    ``train.pose_check``, a pose stage or validation frames. ``views``: those moved views when
+    detections the stage fitted and accepted, :mod:`loop_core.pose.shift`). Returns that
+    record; ``None`` without ``train.pose_check``, a pose stage or validation frames. ``views``: those moved views when
     the caller has made them (``None``: made here). One run of the detector serves both ways."""
     from loop_core.model_io import load_model, read_checkpoint
     from loop_core.other_tables import score_views

@@ -8,27 +8,23 @@ HELP = "evaluate a trained model or a baseline on held-out scenes (P/R/F/IoU/OIo
 def self_checked(predictor, meta: dict, dataset, scene: str, trained_off, cfg):
     """``predictor`` as ``loop predict`` runs it on the frames of ``scene`` (a video of its
     own): the pose stage as trained (``trained_off``), checked on the scene's first
-    ``cfg.self_check`` frames and then on every frame scored (:mod:`loop_core.pose.shift`); the
-    predictor itself where the checkpoint records no fits or has no pose stage."""
+    ``cfg.self_check`` frames and then on every frame scored (:func:`loop_core.pose.shift.
+    self_checked`); the predictor itself where the checkpoint records no fits or has no pose
+    stage."""
     from loop_core.inference import read_image
     from loop_core.methods import scene_frames
-    from loop_core.pose.shift import CheckedPredictor, first_images_check
+    from loop_core.pose.shift import self_checked as checked
 
     refiner = getattr(predictor, "pose_refiner", None)
     if refiner is None:
         return predictor
     refiner.off = trained_off  # each scene starts from the stage as trained
-    window = int(cfg.self_check)
-    frames = scene_frames(dataset, [scene], cfg.visibility_threshold, int(cfg.every))[:window]
-    check, _ = first_images_check(predictor, (read_image(dataset.image_path(f)) for f in frames),
-                                  (meta.get("pose_check") or {}).get("fits"),
-                                  dataset.class_names)
-    if check is None:
-        return predictor
-    if check.shifted:
-        print(f"{scene}: {check.note(check.shifted)}")
-    return CheckedPredictor(predictor, check, skip=len(frames),
-                            log=lambda line: print(f"{scene}: {line}"))
+    frames = scene_frames(dataset, [scene], cfg.visibility_threshold,
+                          int(cfg.every))[:int(cfg.self_check)]
+    scored, _ = checked(predictor, (read_image(dataset.image_path(f)) for f in frames),
+                        (meta.get("pose_check") or {}).get("fits"), dataset.class_names,
+                        log=lambda line: print(f"{scene}: {line}"))
+    return scored
 
 
 def main(cfg) -> int:

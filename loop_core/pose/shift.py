@@ -148,7 +148,7 @@ class CheckedPredictor:
     """``predictor`` whose pose stage is checked on the images it is called on after the first
     ``skip`` (which :func:`first_images_check` has counted): a predictor (same call, same
     ``pose_refiner``) that adds its predictions to ``check`` and prints :meth:`ShiftCheck.note`
-    when a part is switched off. ``loop eval``'s view of ``loop predict``'s loop."""
+    when a part is switched off (:func:`self_checked` makes one)."""
 
     def __init__(self, predictor, check: ShiftCheck, skip: int = 0, log=print):
         self.predictor, self.check, self.skip, self.log = predictor, check, int(skip), log
@@ -162,3 +162,18 @@ class CheckedPredictor:
         if now:
             self.log(self.check.note(now))
         return preds
+
+
+def self_checked(predictor, first_images: Iterable[np.ndarray], record: dict | None,
+                 names: Sequence[str], log=print, batch: int = 8):
+    """``(predictor, check)`` as ``loop predict`` runs it over a sequence of images that starts
+    with ``first_images``: :func:`first_images_check` on them (the note logged when it switches
+    a part off), then a :class:`CheckedPredictor` that goes on checking every image after them.
+    Its caller predicts the whole sequence with it, first images included. ``(predictor, None)``
+    without a record or a refiner."""
+    check, _ = first_images_check(predictor, first_images, record, names, batch)
+    if check is None:
+        return predictor, None
+    if check.shifted:
+        log(check.note(check.shifted))
+    return CheckedPredictor(predictor, check, skip=check.images, log=log), check
