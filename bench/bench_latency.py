@@ -426,28 +426,37 @@ def frame_latency(quick: bool) -> dict:
         for threads in ((2,) if quick else (1, 2)):
             torch.set_num_threads(threads)
             cv2.setNumThreads(threads)
-            alone, meta = loop_predictor(FRAME_CHECKPOINT, batch_size=1,
-                                         wrapper_overrides={"pose": {"enabled": False}})
-            threshold = float((meta.get("score_threshold") or {}).get("value", 0.0))
-            methods = {"detector": alone}
-            for mode in ("deployment", "evaluation"):
-                staged, _ = loop_predictor(FRAME_CHECKPOINT, batch_size=1)
-                onnx, _ = onnx_predictor(onnx_path, threads=threads)
-                if mode == "deployment":
-                    refine_only_output(staged, threshold)
-                    refine_only_output(onnx, threshold)
-                methods[f"{mode}.stage"], methods[f"{mode}.onnx_stage"] = staged, onnx
-            onnx_alone, _ = onnx_predictor(onnx_path, threads=threads)
-            onnx_alone.pose_refiner.config = replace(onnx_alone.pose_refiner.config, enabled=False)
-            methods["onnx"] = onnx_alone
+            methods, alone_of = {}, {}
+            # the wrapper's views of each frame (its default: the three quarter turns), and
+            # the frame alone (wrapper.views=[]), each with and without the stage
+            for suffix, views in (("", None), ("_one_view", [])):
+                over = {} if views is None else {"views": views}
+                alone, meta = loop_predictor(FRAME_CHECKPOINT, batch_size=1,
+                                             wrapper_overrides={**over, "pose": {"enabled": False}})
+                threshold = float((meta.get("score_threshold") or {}).get("value", 0.0))
+                methods[f"detector{suffix}"] = alone_of[suffix] = alone
+                for mode in ("deployment", "evaluation"):
+                    staged, _ = loop_predictor(FRAME_CHECKPOINT, batch_size=1,
+                                               wrapper_overrides=over or None)
+                    onnx, _ = onnx_predictor(onnx_path, threads=threads, views=views)
+                    if mode == "deployment":
+                        refine_only_output(staged, threshold)
+                        refine_only_output(onnx, threshold)
+                    methods[f"{mode}.stage{suffix}"] = staged
+                    methods[f"{mode}.onnx_stage{suffix}"] = onnx
+                onnx_alone, _ = onnx_predictor(onnx_path, threads=threads, views=views)
+                onnx_alone.pose_refiner.config = replace(onnx_alone.pose_refiner.config,
+                                                         enabled=False)
+                methods[f"onnx{suffix}"] = onnx_alone
             methods["sift"] = sift
             for name, predict in methods.items():  # warm-up: the compiled loop, the graph
                 predict([scenes["Simple"][0]])
             for label, images in scenes.items():
                 times = {name: [] for name in methods}
-                refined = {mode: sum(refined_count(methods[f"{mode}.stage"].pose_refiner,
-                                                   alone([image])[0]) for image in images)
-                           for mode in ("deployment", "evaluation")}
+                refined = {(mode, suffix): sum(
+                    refined_count(methods[f"{mode}.stage{suffix}"].pose_refiner,
+                                  alone_of[suffix]([image])[0]) for image in images)
+                    for mode in ("deployment", "evaluation") for suffix in alone_of}
                 # each method over all the frames in turn, as a camera's stream runs it (its
                 # threads and caches warm), in two rounds of opposite order (a drift in the
                 # machine's speed falls on all alike)
@@ -463,16 +472,21 @@ def frame_latency(quick: bool) -> dict:
                 key = f"frames.{threads}_threads.{label}"
                 for name, ms in times.items():
                     figures[f"{key}.{name}.ms_per_frame"] = round(float(np.median(ms)), 1)
-                for mode, n in refined.items():  # n: the detections refined in one round
-                    figures[f"frames.{label}.{mode}.refined_per_frame"] = round(n / len(images), 1)
+                for (mode, suffix), n in refined.items():  # n: the detections refined in one round
+                    figures[f"frames.{label}.{mode}.refined_per_frame{suffix}"] = round(
+                        n / len(images), 1)
                     for base, staged in (("detector", "stage"), ("onnx", "onnx_stage")):
-                        extra = sum(times[f"{mode}.{staged}"]) - sum(times[base])
-                        figures[f"{key}.{mode}.{staged}_ms_per_detection"] = round(
+                        extra = (sum(times[f"{mode}.{staged}{suffix}"])
+                                 - sum(times[f"{base}{suffix}"]))
+                        figures[f"{key}.{mode}.{staged}_ms_per_detection{suffix}"] = round(
                             extra / max(len(rounds) * n, 1), 2)
-                figures[f"{key}.evaluation_over_sift"] = round(
-                    float(np.median(times["evaluation.stage"]) / np.median(times["sift"])), 3)
+                for suffix in alone_of:
+                    figures[f"{key}.evaluation_over_sift{suffix}"] = round(
+                        float(np.median(times[f"evaluation.stage{suffix}"])
+                              / np.median(times["sift"])), 3)
             if threads == 1:  # process time per phase: meaningful on one thread
                 refiner = methods["evaluation.stage"].pose_refiner
+                alone = alone_of[""]
                 coarse = [(image, alone([image])[0]) for image in scenes["Hard"][:8]]
                 for phase, share in phase_shares(refiner, coarse).items():
                     figures[f"frames.time.{phase}"] = share

@@ -12,7 +12,9 @@ head/tail). The steps, each resumable (a rerun skips what is on disk under ``run
    validation AP it cost switched off at the end of training, and those whose fits its check
    on the first test photographs finds failing far more often than on the validation frames,
    :mod:`loop_core.pose.shift`), without that check, with it on every part, and without it
-   (``wrapper.pose.enabled=false``):
+   (``wrapper.pose.enabled=false``); each with the wrapper's views of every photograph (its
+   default, :mod:`loop_core.views`), and the first and the last also on the photograph alone
+   (``wrapper.views=[]``):
    mAP at IoU 0.5 over every prediction; P, R, F, mean IoU and median centre error of the true
    positives at the checkpoint's own threshold (what ``loop predict`` keeps); ms per image;
 3. Ultralytics YOLO11n-OBB from scratch on the same training frames (the same validation frames
@@ -117,11 +119,12 @@ def ensure_pose_check(out: Path, train_ds) -> None:
         check_pose_stage(out, train_ds, TrainConfig(val_max_frames=meta["schedule"]["val_frames"]))
 
 
-def eval_loop(dataset, frames, checkpoint: Path, pose) -> tuple[dict, list]:
+def eval_loop(dataset, frames, checkpoint: Path, pose, views=None) -> tuple[dict, list]:
     """The model's predictions on ``frames``: with its pose stage (``True``: as ``loop predict``
     runs it, the parts the end of training found it costing off and those its check on the
     first ``self_check`` images finds shifted; ``"trained"``: without that check; ``"all"``: on
-    every part), or without (``False``)."""
+    every part), or without (``False``); each image also seen in the wrapper's views
+    (``views=None``; ``()``: the image alone)."""
     from omegaconf import OmegaConf
 
     from loop_core.inference import read_image
@@ -130,8 +133,10 @@ def eval_loop(dataset, frames, checkpoint: Path, pose) -> tuple[dict, list]:
     from loop_core.paths import conf_dir
     from loop_core.pose.shift import self_checked
 
-    over = None if pose else {"pose": {"enabled": False}}
-    predictor, meta = loop_predictor(checkpoint, wrapper_overrides=over)
+    over = {} if pose else {"pose": {"enabled": False}}
+    if views is not None:
+        over["views"] = list(views)
+    predictor, meta = loop_predictor(checkpoint, wrapper_overrides=over or None)
     if pose == "all" and predictor.pose_refiner is not None:
         predictor.pose_refiner.off = frozenset()
     threshold = float((meta.get("score_threshold") or {}).get("value", 0.0))
@@ -259,9 +264,11 @@ if (DATA / "dataset.yaml").is_file():
                             f"{name}.train_wall_s": cost["wall_s"],
                             f"{name}.best_val_mAP": round(cost["best_val_mAP"], 4)})
             ensure_pose_check(loop_out, train_ds)
-            for pose, label in ((True, name), ("trained", f"{name}_no_self_check"),
-                                ("all", f"{name}_all_parts"), (False, f"{name}_no_pose")):
-                info, preds = eval_loop(dataset, frames, loop_out / "best.ckpt", pose)
+            for pose, views, label in (
+                    (True, None, name), ("trained", None, f"{name}_no_self_check"),
+                    ("all", None, f"{name}_all_parts"), (False, None, f"{name}_no_pose"),
+                    (True, (), f"{name}_one_view"), (False, (), f"{name}_no_pose_one_view")):
+                info, preds = eval_loop(dataset, frames, loop_out / "best.ckpt", pose, views)
                 figures.update(figures_of(score_at(dataset, frames, preds, info["threshold"]),
                                           label))
                 figures[f"{label}.threshold"] = info["threshold"]

@@ -250,19 +250,39 @@ def sidecar_wrapper(meta: dict, pose: bool = True):
 
 def postprocess(boxes, labels, scores, meta: dict, image: np.ndarray | None = None) -> dict:
     """Raw ONNX outputs of one image -> oriented predictions (the LOOP wrapper's decode, and
-    the pose stage when ``image`` is given and ``meta`` carries templates)."""
+    the pose stage when ``image`` is given and ``meta`` carries templates). One view: the
+    outputs of the image itself (:func:`onnx_predictor` runs the wrapper's ``views`` too)."""
     wrapper = sidecar_wrapper(meta, pose=image is not None)
     return wrapper.decode(np.asarray(boxes), np.asarray(labels), np.asarray(scores), image=image)
 
 
-def onnx_predictor(onnx_path: str | Path, threads: int | None = None):
+def chw_input(image: np.ndarray) -> np.ndarray:
+    """A BGR uint8 ``(H, W, 3)`` image as the graph's input: float32 ``(3, H, W)`` RGB in [0, 1]."""
+    return np.ascontiguousarray(image[:, :, ::-1].transpose(2, 0, 1), np.float32) / 255
+
+
+def predict_image(run, meta: dict, image: np.ndarray, views=None) -> dict:
+    """One BGR uint8 image's oriented predictions from an exported graph, as ``loop_core.load``
+    gives them: the image and each of the sidecar wrapper's ``views`` of it through ``run``
+    (``run(chw) -> (boxes, labels, scores)``, e.g. ``lambda x: session.run(None, {"image": x})``
+    with :func:`chw_input`'s array), the views' boxes fused, then the pose stage on the image.
+
+    :param views: view names over the sidecar's (``()``: the image alone, as :func:`postprocess`).
+    """
+    wrapper = sidecar_wrapper(meta)
+    return wrapper.predict_views([image], lambda ims: [tuple(run(chw_input(im))) for im in ims],
+                                 views)[True][0]
+
+
+def onnx_predictor(onnx_path: str | Path, threads: int | None = None, views=None):
     """``(predictor, sidecar)`` of an exported model run by onnxruntime (CPU): the predictor
     has :func:`loop_core.methods.loop_predictor`'s interface (a list of BGR uint8 images in, one
     oriented prediction dict each out, ``pose_refiner`` the pose stage or ``None``), the graph
-    plus :func:`postprocess` with the image (the pose stage included). ``threads``: the
-    session's intra-op threads (``None``: onnxruntime's default, one per core)."""
+    plus :func:`postprocess` with the image (the pose stage included), the image also seen in
+    the wrapper's ``views`` (as :func:`loop_core.inference.predict_oriented`). ``threads``: the
+    session's intra-op threads (``None``: onnxruntime's default, one per core). ``views``:
+    view names over the sidecar wrapper's (``()``: each image alone)."""
     from loop_core.errors import CheckpointError
-    from loop_core.inference import bgr_to_tensor
 
     try:
         import onnxruntime as ort
@@ -278,13 +298,11 @@ def onnx_predictor(onnx_path: str | Path, threads: int | None = None):
     session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
     wrapper = sidecar_wrapper(meta)
 
+    def detect(images):
+        return [tuple(session.run(None, {"image": chw_input(image)})) for image in images]
+
     def predict(images):
-        out = []
-        for image in images:
-            tensor = bgr_to_tensor(image).numpy()
-            boxes, labels, scores = session.run(None, {"image": tensor})
-            out.append(wrapper.decode(boxes, labels, scores, image=image))
-        return out
+        return wrapper.predict_views(list(images), detect, views)[True]
 
     predict.pose_refiner = wrapper.pose if wrapper.refines_poses else None
     return predict, meta

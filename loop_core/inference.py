@@ -34,32 +34,40 @@ def bgr_to_tensor(image: np.ndarray, device=None) -> torch.Tensor:
 
 @torch.no_grad()
 def predict_oriented(model: torch.nn.Module, wrapper: LoopWrapper, images: Iterable[np.ndarray],
-                     batch_size: int = 8, refine: bool = True) -> list[dict]:
+                     batch_size: int = 8, refine: bool = True, views=None) -> list[dict]:
     """Oriented predictions of a detector for BGR uint8 images (one dict per image).
 
     :param refine: run the wrapper's pose stage (when it has one) on each image.
+    :param views: the views each image is also seen in (:mod:`loop_core.views`); ``None``: the
+        wrapper's (``wrapper.config.views``), ``()``: the image alone.
     """
-    return predict_oriented_ways(model, wrapper, images, batch_size, (refine,))[refine]
+    return predict_oriented_ways(model, wrapper, images, batch_size, (refine,), views)[refine]
 
 
 @torch.no_grad()
 def predict_oriented_ways(model: torch.nn.Module, wrapper: LoopWrapper,
                           images: Iterable[np.ndarray], batch_size: int = 8,
-                          refines: tuple[bool, ...] = (True, False)) -> dict[bool, list[dict]]:
+                          refines: tuple[bool, ...] = (True, False), views=None
+                          ) -> dict[bool, list[dict]]:
     """:func:`predict_oriented` with and without the pose stage from one run of the detector:
-    ``{refine: one prediction dict per image}`` for each of ``refines``."""
+    ``{refine: one prediction dict per image}`` for each of ``refines``.
+
+    With ``wrapper.config.views`` the detector also sees each of those views of every image
+    (:mod:`loop_core.views`); their boxes are mapped back and fused with the image's own, and
+    the pose stage refines the fused boxes on the image itself.
+    """
     model.eval()
     device = devices.model_device(model)
     out = {refine: [] for refine in refines}
     batch = []
 
+    def detect(images):
+        return [(raw["boxes"].cpu().numpy(), raw["labels"].cpu().numpy(), raw["scores"].cpu().numpy())
+                for raw in model([bgr_to_tensor(im, device) for im in images])]
+
     def flush():
-        for im, raw in zip(batch, model([bgr_to_tensor(im, device) for im in batch])):
-            boxes, labels = raw["boxes"].cpu().numpy(), raw["labels"].cpu().numpy()
-            scores = raw["scores"].cpu().numpy()
-            for refine in refines:
-                out[refine].append(wrapper.decode(boxes, labels, scores,
-                                                  image=im if refine else None))
+        for refine, preds in wrapper.predict_views(batch, detect, views, refines).items():
+            out[refine] += preds
         batch.clear()
 
     for image in images:

@@ -593,8 +593,10 @@ def validate(model, wrapper: LoopWrapper, dataset: Dataset, items, visibility_th
 
         for buffer in model.buffers():  # each rank's last step updated its own running stats
             dist.broadcast(buffer, 0)
+    # the frame alone (not the wrapper's views): the epochs' validation ranks epochs, at a
+    # quarter of the detector's runs
     preds = predict_oriented(model, wrapper, (read_image(dataset.image_path(f)) for f in mine),
-                             batch_size, refine=refine)
+                             batch_size, refine=refine, views=())
     if world > 1:
         shares = [None] * world
         dist.all_gather_object(shares, preds)

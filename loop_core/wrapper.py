@@ -23,6 +23,7 @@ import numpy as np
 from loop_core.codec import AngleCodec, fit_obbs, fit_obbs_angles, fit_obbs_modes, o2u
 from loop_core.geometry import greedy_nms
 from loop_core.shape_modes import ShapeModes
+from loop_core.views import check_views, fuse_views, obbs_from_view, view_image
 
 NMS_MODES = ("per_base_class", "per_expanded_class")
 SCORE_MODES = ("max", "noisy_or")
@@ -50,6 +51,12 @@ class WrapperConfig:
         (:func:`loop_core.codec.fit_obbs_angles`: within one angle step of the decoded heading,
         a prior of half a step); ``False``: the decoded heading is kept. Used with ``u2o: lsq``
         only. Off by default: on the demo it cost 0.01-0.02 mAP (docs/codec.md).
+    :param views: the views of each frame the detector also sees (:mod:`loop_core.views`:
+        ``rot90``, ``rot180``, ``rot270``, ``hflip``, ``vflip``); their boxes, mapped back, are
+        fused with the frame's own before the pose stage (one detector run per view); empty:
+        the frame alone. Run by :func:`loop_core.inference.predict_oriented` (every command's
+        prediction); :meth:`LoopWrapper.decode` itself decodes one view.
+    :param view_iou: OBB IoU above which two views' detections of one part are fused.
     :param pose: :class:`loop_core.pose.PoseConfig` fields (the pose stage).
     """
 
@@ -63,6 +70,8 @@ class WrapperConfig:
     score: str = "max"
     shape_modes: bool = True
     box_angle: bool = False
+    views: tuple = ("rot90", "rot180", "rot270")
+    view_iou: float = 0.4
     pose: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -70,6 +79,9 @@ class WrapperConfig:
             raise ValueError(f"wrapper.nms must be one of {NMS_MODES}, got {self.nms!r}")
         if self.score not in SCORE_MODES:
             raise ValueError(f"wrapper.score must be one of {SCORE_MODES}, got {self.score!r}")
+        self.views = check_views(self.views)
+        if not 0.0 <= float(self.view_iou) < 1.0:
+            raise ValueError(f"wrapper.view_iou must be in [0, 1), got {self.view_iou!r}")
         from loop_core.pose.stage import PoseConfig
 
         self.pose = dict(self.pose or {})
@@ -150,9 +162,53 @@ class LoopWrapper:
             sorted by descending score (plus ``pose_ncc``, ``pose_ok`` when refined).
         """
         pred = self._decode(boxes, labels, scores)
+        return self.refine(pred, image)
+
+    def refine(self, pred: dict, image: np.ndarray | None) -> dict:
+        """``pred`` (one image's oriented predictions) through the pose stage, when ``image`` is
+        given and the stage is attached and enabled; else ``pred`` itself."""
         if image is not None and self.refines_poses:
-            pred = self.pose.refine(image, pred)
+            return self.pose.refine(image, pred)
         return pred
+
+    def predict_views(self, images: list[np.ndarray], detect, views=None,
+                      refines: tuple[bool, ...] = (True,)) -> dict[bool, list[dict]]:
+        """Oriented predictions of BGR uint8 images, each also seen in ``views``.
+
+        :param detect: ``detect(images) -> [(boxes (M, 4), labels (M,), scores (M,)), ...]``, the
+            detector's raw outputs for a list of images (numpy).
+        :param views: names of :data:`loop_core.views.VIEW_NAMES` (``None``: the config's
+            ``views``; ``()``: each image alone). Each view's boxes are mapped back to the image
+            and fused with its own (:meth:`fuse_views`); then the pose stage refines them on the
+            image itself.
+        :param refines: with (``True``) and / or without (``False``) the pose stage.
+        :returns: ``{refine: one prediction dict per image}``.
+        """
+        views = self.config.views if views is None else check_views(views)
+        seen = [[self._decode(*raw)] for raw in detect(images)]
+        for name in views:
+            for image, raw, mine in zip(images, detect([view_image(im, name) for im in images]),
+                                        seen):
+                height, width = image.shape[:2]
+                pred = self._decode(*raw)
+                mine.append({**pred, "obb": obbs_from_view(pred["obb"], name, width, height)})
+        fused = [mine[0] if len(mine) == 1 else self.fuse_views(mine) for mine in seen]
+        return {refine: [self.refine(pred, image if refine else None)
+                         for image, pred in zip(images, fused)] for refine in refines}
+
+    def fuse_views(self, preds: list[dict]) -> dict:
+        """One image's predictions in each of its views (the frame's own first, each already in
+        the frame's pixels) fused into one (:func:`loop_core.views.fuse_views`), with the
+        ``aabb`` and ``expanded`` class of each fused box; those under the score floor
+        (``score_threshold``) dropped, at most ``max_detections`` kept."""
+        fused = fuse_views(preds, self.codec.period(np.arange(self.codec.num_classes)),
+                           self.config.view_iou)
+        # the score floor again, on the fused scores: a box one view of four found at 0.02 is
+        # a 0.005 detection (evaluation mode refines every detection over the floor)
+        keep = fused["score"] >= self.config.score_threshold
+        fused = {k: v[keep][: self.config.max_detections] for k, v in fused.items()}
+        aabb, expanded = o2u(fused["obb"], fused["cls"], self.codec)
+        return {**fused, "aabb": aabb, "expanded": expanded}
 
     def _decode(self, boxes, labels, scores) -> dict:
         cfg = self.config

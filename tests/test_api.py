@@ -193,11 +193,12 @@ def test_a_calibrated_model_gives_each_pose_in_table_mm_and_the_robots_frame(tra
 
 def test_an_exported_onnx_model_loads_and_predicts_as_its_runtime(trained):
     """``load("model.onnx")``: the sidecar's classes and threshold, and the poses of the ONNX
-    recipe (onnxruntime + ``export.postprocess`` with the image, the pose stage included; a
+    recipe (onnxruntime + ``export.predict_image``: the frame and its views, the pose stage
+    included; ``postprocess`` of the frame's own run is ``predict_image`` without views; a
     2-epoch model's tied scores make it a poor match of PyTorch's, which tests/test_export.py
     checks on trained ones)."""
     ort = pytest.importorskip("onnxruntime")
-    from loop_core.export import export_onnx, load_sidecar, postprocess
+    from loop_core.export import chw_input, export_onnx, load_sidecar, postprocess, predict_image
     from loop_core.model_io import load_model
 
     work, toy, best = trained
@@ -208,13 +209,17 @@ def test_an_exported_onnx_model_loads_and_predicts_as_its_runtime(trained):
     assert exported.class_names == from_ckpt.class_names and exported.refines_poses
     assert exported.score_threshold == from_ckpt.score_threshold
     bgr = cv2.imread(str(toy.image_path(toy.scenes[-1].frames[0])))
-    image = np.ascontiguousarray(bgr[:, :, ::-1].transpose(2, 0, 1), np.float32) / 255
     session = ort.InferenceSession(str(onnx))
-    pred = postprocess(*session.run(None, {"image": image}), load_sidecar(onnx), image=bgr)
+    run = lambda x: session.run(None, {"image": x})  # noqa: E731
+    sidecar = load_sidecar(onnx)
+    assert sidecar["wrapper"]["views"]
+    pred = predict_image(run, sidecar, bgr)
     poses = exported.predict(bgr)
     assert poses and len(poses) == len(pred["score"])
     np.testing.assert_allclose([p.obb for p in poses], pred["obb"], atol=1e-6)
     assert [p.refined for p in poses] == pred["pose_ok"].tolist()
+    alone = postprocess(*run(chw_input(bgr)), sidecar, image=bgr)
+    np.testing.assert_allclose(predict_image(run, sidecar, bgr, views=())["obb"], alone["obb"])
 
 
 def test_the_readmes_onnx_recipe_prints_the_poses_that_load_gives(trained, capsys):

@@ -47,7 +47,8 @@ def build(cfg):
     from loop_core.commands.predict import robot_frame
 
     handeye = robot_frame(cfg, calib)
-    predictor, meta = loop_predictor(cfg.checkpoint, batch_size=1)
+    predictor, meta = loop_predictor(cfg.checkpoint, batch_size=1,
+                                     wrapper_overrides=cfg.get("wrapper") or None)
     threshold, _ = resolve_threshold(cfg.score_threshold, meta)
     refine_only_output(predictor, threshold)
     service = PoseService(predictor, [c.name for c in classes_of(meta)], threshold, calib,
