@@ -1,11 +1,11 @@
 """Test-time views: the detector run on turned and mirrored copies of a frame, its oriented
-boxes mapped back and fused (``wrapper.views``, docs/pose.md "Views of one frame").
+boxes mapped back and fused (``wrapper.views``, docs/codec.md "Views of one frame").
 
 A detector trained on few frames places its boxes loosely, and each view of the frame misplaces
 them differently: the score-weighted mean of the boxes that the views agree on is closer to the
 part than any one of them (the weighted box fusion of Solovyev et al., 2021, on oriented boxes).
-On the Rokey photographs of a table LOOP never saw, the four turns lift the detector's mAP from
-0.55 to 0.68 (BENCHMARKS.md).
+On the Rokey photographs of a table LOOP never saw, the frame and its three turns lift the
+detector's mAP from 0.55 to 0.68 (BENCHMARKS.md).
 
 Every view is exact on the pixel grid (a quarter turn or a mirror: no resampling), so an OBB
 maps back without loss. Pure functions over arrays; the angle convention is

@@ -186,7 +186,7 @@ class LoopWrapper:
         """
         views = self.config.views if views is None else check_views(views)
         seen = [[self._decode(*raw)] for raw in detect(images)]
-        for name in views:
+        for name in views:  # a call of the detector for each view (one orientation a batch)
             for image, raw, mine in zip(images, detect([view_image(im, name) for im in images]),
                                         seen):
                 height, width = image.shape[:2]

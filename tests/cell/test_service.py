@@ -275,3 +275,26 @@ def test_loop_serve_serves_a_trained_model_as_loop_predict_writes_it(trained, co
 
         with pytest.raises(ConfigError):
             serve.build(compose("serve", [f"checkpoint={ckpt}", *bad]))
+
+
+def test_loop_serve_takes_the_wrapper_overrides_of_loop_predict(trained, compose, monkeypatch):
+    """``loop serve +wrapper.views=[]`` builds its model with the override, as ``loop predict``
+    does (the frame alone), and a wrong view is refused by name before anything is served."""
+    from loop_core import methods
+    from loop_core.commands import serve
+
+    toy, ckpt = trained
+    loop_predictor = methods.loop_predictor
+    seen = []
+
+    def spy(checkpoint, **kwargs):
+        predictor, meta = loop_predictor(checkpoint, **kwargs)
+        seen.append(kwargs["wrapper_overrides"])
+        return predictor, meta
+
+    monkeypatch.setattr(methods, "loop_predictor", spy)
+    serve.build(compose("serve", [f"checkpoint={ckpt}", "+wrapper.views=[]"]))
+    serve.build(compose("serve", [f"checkpoint={ckpt}"]))
+    assert list(seen[0]["views"]) == [] and seen[1] is None
+    with pytest.raises(ValueError, match="rot45"):
+        serve.build(compose("serve", [f"checkpoint={ckpt}", "+wrapper.views=[rot45]"]))
