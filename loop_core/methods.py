@@ -42,6 +42,7 @@ def loop_predictor(checkpoint: str | Path, batch_size: int = 8, wrapper_override
     # the model's pose stage (None without one, or when switched off), for a caller that has a
     # predicted pose to check against the image (the servo's track, loop_core.servo.detectors)
     predict.pose_refiner = wrapper.pose if wrapper.refines_poses else None
+    predict.views = wrapper.config.views  # the views each image is also seen in (loop_core.views)
     return predict, meta
 
 

@@ -289,12 +289,13 @@ def test_loop_serve_takes_the_wrapper_overrides_of_loop_predict(trained, compose
 
     def spy(checkpoint, **kwargs):
         predictor, meta = loop_predictor(checkpoint, **kwargs)
-        seen.append(kwargs["wrapper_overrides"])
+        seen.append((kwargs["wrapper_overrides"], predictor.views))
         return predictor, meta
 
     monkeypatch.setattr(methods, "loop_predictor", spy)
     serve.build(compose("serve", [f"checkpoint={ckpt}", "+wrapper.views=[]"]))
     serve.build(compose("serve", [f"checkpoint={ckpt}"]))
-    assert list(seen[0]["views"]) == [] and seen[1] is None
+    assert list(seen[0][0]["views"]) == [] and seen[0][1] == ()
+    assert seen[1] == (None, ("rot90", "rot180", "rot270"))   # the checkpoint's: the default
     with pytest.raises(ValueError, match="rot45"):
         serve.build(compose("serve", [f"checkpoint={ckpt}", "+wrapper.views=[rot45]"]))

@@ -217,3 +217,16 @@ def test_predict_passes_wrapper_options_over_the_checkpoints(tmp_path, compose, 
     assert seen[0] is None
     assert {k: dict(v) for k, v in dict(seen[1]).items()} == {"pose": {"enabled": False,
                                                                       "on_fail": "keep"}}
+
+
+def test_predict_says_which_views_each_image_is_seen_in(tmp_path, compose, monkeypatch, capsys):
+    predictor = _FakePredictor()
+    predictor.views = ("rot90", "rot180", "rot270")
+    out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto", META, predictor)
+    assert ("views: each image also seen rot90, rot180, rot270 (wrapper.views), its boxes fused: "
+            "4x the detector's time; +wrapper.views=[] for the image alone") in out
+    predictor = _FakePredictor()
+    predictor.views = ()
+    out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto", META, predictor)
+    assert "views: each image alone (wrapper.views=[])" in out
+
