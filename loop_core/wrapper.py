@@ -201,8 +201,7 @@ class LoopWrapper:
         the frame's pixels) fused into one (:func:`loop_core.views.fuse_views`), with the
         ``aabb`` and ``expanded`` class of each fused box; those under the score floor
         (``score_threshold``) dropped, at most ``max_detections`` kept."""
-        fused = fuse_views(preds, self.codec.period(np.arange(self.codec.num_classes)),
-                           self.config.view_iou)
+        fused = fuse_views(preds, self.codec.periods, self.config.view_iou)
         # the score floor again, on the fused scores: a box one view of four found at 0.02 is
         # a 0.005 detection (evaluation mode refines every detection over the floor)
         keep = fused["score"] >= self.config.score_threshold

@@ -249,6 +249,11 @@ def main(cfg) -> int:
         if check is not None and check.shifted:
             print(check.note(check.shifted))
             checked = []  # predicted again with those parts off
+    scored = predictor
+    if check is not None:  # every image the check has not counted yet, counted as it is predicted
+        from loop_core.pose.shift import CheckedPredictor
+
+        scored = CheckedPredictor(predictor, check, skip=0 if checked else check.images)
     calib = None
     if cfg.get("calibration"):
         from loop_core.cell.calibration import Calibration
@@ -267,11 +272,8 @@ def main(cfg) -> int:
         while chunk := list(islice(stream, int(cfg.batch_size))):
             # the check's own predictions where nothing was switched off: not run twice
             ahead = checked[written:written + len(chunk)]
-            preds = ahead if len(ahead) == len(chunk) else predictor([im for _, im in chunk])
-            if check is not None:  # the images the check has not seen yet
-                now = check.add(preds[max(0, window - written):])
-                if now:
-                    print(check.note(now))
+            rest = [im for _, im in chunk[len(ahead):]]
+            preds = ahead + (scored(rest) if rest else [])
             written += len(chunk)
             for (name, image), pred in zip(chunk, preds):
                 keep = pred["score"] >= threshold

@@ -46,7 +46,8 @@ class _FakePredictor:
         self.seen = []
 
 
-def _run_predict(tmp_path, compose, monkeypatch, capsys, threshold, meta, predictor=None):
+def _run_predict(tmp_path, compose, monkeypatch, capsys, threshold, meta, predictor=None,
+                 extra=()):
     import cv2
 
     from loop_core import methods
@@ -60,7 +61,7 @@ def _run_predict(tmp_path, compose, monkeypatch, capsys, threshold, meta, predic
     monkeypatch.setattr(methods, "loop_predictor", lambda *a, **k: (predictor, meta))
     cfg = compose("predict", [f"checkpoint={tmp_path / 'x.ckpt'}", f"images={images}",
                               f"out={tmp_path / 'out'}", f"score_threshold={threshold}",
-                              "batch_size=2"])
+                              "batch_size=2", *extra])
     assert predict.main(cfg) == 0
     return capsys.readouterr().out, json.loads((tmp_path / "out" / "summary.json").read_text())
 
@@ -142,10 +143,11 @@ class _FittingPredictor:
         from loop_core.pose.stage import PoseRefiner
 
         self.pose_refiner = PoseRefiner([None, None], [1, 1])
-        self.glue_off = []
+        self.glue_off, self.sizes = [], []
 
     def __call__(self, images):
         self.glue_off.append(0 in self.pose_refiner.off)
+        self.sizes.append(len(images))
         return [{"obb": np.tile([50.0, 40, 20, 10, 0.5], (3, 1)), "cls": np.zeros(3, np.int64),
                  "score": np.full(3, 0.9), "pose_ncc": np.full(3, 0.2),
                  "pose_ok": np.zeros(3, bool)} for _ in images]
@@ -230,3 +232,18 @@ def test_predict_says_which_views_each_image_is_seen_in(tmp_path, compose, monke
     out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto", META, predictor)
     assert "views: each image alone (wrapper.views=[])" in out
 
+
+
+def test_predict_runs_the_model_once_an_image_when_the_check_ends_inside_a_batch(
+        tmp_path, compose, monkeypatch, capsys):
+    """``self_check=1`` with batches of 2: the first batch writes the check's prediction of its
+    first image and predicts only its second; every image is predicted once and counted once."""
+    fits = {"min_score": 0.3, "parts": {"glue": {"accepted": 0, "fitted": 50},
+                                        "clip": {"accepted": 0, "fitted": 0}}}
+    predictor = _FittingPredictor()
+    out, summary = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto",
+                                {**META, "pose_check": {"fits": fits}}, predictor,
+                                ["self_check=1"])
+    assert predictor.sizes == [1, 1, 1]
+    assert summary["images"] == 3 and summary["parts"] == 9
+    assert summary["pose_stage_off_here"] == {}
