@@ -41,6 +41,7 @@ from loop_core.io import (atomic_save_torch, atomic_write_json, json_default, re
                           remove_stale_temps)
 from loop_core import contracts
 from loop_core.shape_modes import ShapeModes
+from loop_core.views_check import DEFAULT_MIN_GAIN as DEFAULT_VIEWS_MIN_GAIN
 from loop_core.wrapper import LoopWrapper
 from loop_core.inference import (  # noqa: F401  (re-exported)
     bgr_to_tensor, predict_oriented, predict_oriented_ways, read_image)
@@ -108,6 +109,10 @@ class TrainConfig:
         Off by default: on the Rokey photographs it turned the stage off where it costs the next
         table (mAP 0.489 -> 0.553), on the user video where it serves it (recall 0.904 -> 0.884,
         precision 0.913 -> 0.808, heading 0.63 -> 1.28 deg; docs/pose.md).
+    :param views_check: at the end, measure the wrapper's views (:mod:`loop_core.views`) on the
+        validation frames and let the checkpoint run on each frame alone when they add less
+        than ``views_min_gain`` of mAP (:func:`check_views`, :mod:`loop_core.views_check`).
+    :param views_min_gain: the validation mAP the views must add to be kept.
     :param threshold: the score threshold a checkpoint stores for ``loop predict``:
         ``validation`` (the F-best on the validation frames, the training tables') or
         ``other_tables`` (at the end, the F-best on the validation frames' parts moved onto
@@ -143,6 +148,8 @@ class TrainConfig:
     visibility_threshold: float = 0.5
     pose_check: bool = True
     pose_check_other_tables: bool = False
+    views_check: bool = True
+    views_min_gain: float = DEFAULT_VIEWS_MIN_GAIN
     threshold: str = "validation"
     augment: dict | None = field(default_factory=dict)
     scene_balance: bool = False
@@ -186,12 +193,12 @@ class TrainConfig:
             if not is_int(getattr(self, key)) or getattr(self, key) < low:
                 bad(key, f"a whole number >= {low}")
         for key in ("lr", "weight_decay", "grad_clip", "min_lr_factor", "val_fraction",
-                    "visibility_threshold"):
+                    "visibility_threshold", "views_min_gain"):
             if not is_num(getattr(self, key)) or getattr(self, key) < 0:
                 bad(key, "a finite number >= 0")
         if not self.lr > 0:
             bad("lr", "a positive number, e.g. 1e-3")
-        for key in ("pose_check", "pose_check_other_tables"):
+        for key in ("pose_check", "pose_check_other_tables", "views_check"):
             if not isinstance(getattr(self, key), bool):
                 bad(key, "true or false")
         if self.threshold not in ("validation", "other_tables"):
@@ -1051,6 +1058,8 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     state = fit(model, wrapper, dataset, cfg, out_dir, meta, seed=seed, resume=resume,
                 progress=progress, log=log, extras=extras, device=device)
     if int(os.environ.get("RANK", "0")) == 0 and not state.capped:  # a capped run is not done
+        # the views first: the pose check and the threshold then measure the model as it runs
+        check_views(out_dir, dataset, cfg, log, device=device)
         # the validation parts on new tables, made once for both
         views = other_table_views(dataset, cfg, seed) if (
             cfg.pose_check and cfg.pose_check_other_tables and pose is not None) or \
@@ -1061,6 +1070,44 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
                                       views=views)
         atomic_write_json(done, asdict(state))
     return state
+
+
+def check_views(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
+                log: Callable[[str], None] = print, device=None) -> dict | None:
+    """The wrapper's views of ``out_dir/best.ckpt`` measured on the validation frames: the
+    detector's mAP without the pose stage on each frame alone and with the views. When they add
+    less than ``train.views_min_gain``, the checkpoint's wrapper runs on the frame alone
+    (``meta["wrapper"]["views"] = []``). ``meta["views_check"]`` keeps the record
+    (:func:`loop_core.views_check.record`), which a rerun measures again with the same views.
+    Returns it; ``None`` without ``train.views_check``, views or validation frames."""
+    from loop_core.model_io import load_model, read_checkpoint
+    from loop_core.views_check import record as views_record, summary
+
+    best = Path(out_dir) / CHECKPOINT_BEST
+    if not cfg.views_check or not best.is_file():
+        return None
+    _, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
+    if not val_items:
+        return None
+    ckpt = read_checkpoint(best)
+    model, wrapper, _ = load_model(best, device=device)
+    views = tuple(wrapper.config.views) or tuple((ckpt["meta"].get("views_check") or {})
+                                                 .get("views", ()))
+    if not views:
+        return None
+    frames = [dataset.scenes[si].frames[fi].visible(cfg.visibility_threshold)
+              for si, fi in val_items]
+    images = [read_image(dataset.image_path(f)) for f in frames]
+    maps = [score_frames(dataset, wrapper, frames, predict_oriented(
+        model, wrapper, images, cfg.batch_size, refine=False, views=seen))["mAP"]
+        for seen in ((), views)]
+    record = views_record(views, maps[0], maps[1], len(frames), cfg.views_min_gain)
+    meta = {**ckpt["meta"], "views_check": record}
+    meta["wrapper"] = {**meta["wrapper"], "views": list(views) if record["kept"] else []}
+    ckpt["meta"] = meta
+    atomic_save_torch(ckpt, best)
+    log(summary(record))
+    return record
 
 
 def check_pose_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,

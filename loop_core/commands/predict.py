@@ -163,14 +163,6 @@ def image_line(name: str, cls, keep, names: list[str]) -> str:
     return line + (f"; {under} under the threshold" if under else "")
 
 
-def views_note(views) -> str:
-    """The line ``loop predict`` prints about the views each image is also seen in."""
-    if not views:
-        return "views: each image alone (wrapper.views=[])"
-    return (f"views: each image also seen {', '.join(views)} (wrapper.views), its boxes fused: "
-            f"{len(views) + 1}x the detector's time; +wrapper.views=[] for the image alone")
-
-
 def refine_only_output(predictor, threshold: float) -> None:
     """Let the model's pose stage refine only the detections that can be output: its
     ``min_score`` raised to ``threshold``. The poses written are the same (the stage never
@@ -214,6 +206,7 @@ def main(cfg) -> int:
     from loop_core.io import atomic_open, atomic_write_bytes, atomic_write_json
     from loop_core.methods import loop_predictor
     from loop_core.model_health import warning
+    from loop_core.views_check import note as views_note
     from loop_core.model_io import classes_of
 
     from loop_core.device import announce
@@ -225,7 +218,7 @@ def main(cfg) -> int:
     names = [c.name for c in classes_of(meta)]
     threshold, how = resolve_threshold(cfg.score_threshold, meta)
     print(f"score_threshold {threshold:g} ({how})")
-    print(views_note(getattr(predictor, "views", ())))
+    print(views_note(getattr(predictor, "views", ()), meta.get("views_check")))
     weak = warning(meta)
     if weak:
         print(weak)

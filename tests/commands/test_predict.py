@@ -231,7 +231,22 @@ def test_predict_says_which_views_each_image_is_seen_in(tmp_path, compose, monke
     predictor.views = ()
     out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto", META, predictor)
     assert "views: each image alone (wrapper.views=[])" in out
+    # the training's views check left the model on the frame alone: the line says why and how
+    from loop_core.views_check import record
 
+    check = record(["rot90", "rot180", "rot270"], 0.930, 0.934, 100)
+    predictor = _FakePredictor()
+    predictor.views = ()
+    out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto",
+                          {**META, "views_check": check}, predictor)
+    assert ("views: each image alone: its views (rot90, rot180, rot270) added +0.004 validation "
+            "mAP at training, under 0.02; +wrapper.views=[rot90,rot180,rot270] to use them") in out
+    kept = record(["rot180"], 0.630, 0.697, 100)
+    predictor = _FakePredictor()
+    predictor.views = ("rot180",)
+    out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto",
+                          {**META, "views_check": kept}, predictor)
+    assert "also seen rot180 (wrapper.views) (validation mAP +0.067 with them), its boxes" in out
 
 
 def test_predict_runs_the_model_once_an_image_when_the_check_ends_inside_a_batch(

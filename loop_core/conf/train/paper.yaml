@@ -28,6 +28,9 @@ pose_check: true          # at the end, the pose stage checked part by part on t
 pose_check_other_tables: false  # true: that check also on the validation frames' parts moved onto new tables
                           # (off where it costs a part > 10% there; helped the Rokey photographs, hurt the
                           # user video: docs/pose.md)
+views_check: true         # at the end, the wrapper's views measured on the validation frames: the model runs on
+                          # each frame alone when they add < views_min_gain mAP there (loop_core.views_check)
+views_min_gain: 0.02      # the views cost the detector's time once more each (docs/codec.md, "Views of one frame")
 threshold: validation     # the threshold loop predict uses: validation (the training tables') or other_tables
                           # (the validation frames' parts moved onto new tables, loop_core.other_tables)
 scene_balance: false      # true: each epoch draws from the training scenes in equal shares (a short video counts
