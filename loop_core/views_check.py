@@ -57,3 +57,15 @@ def note(views: Sequence[str], check: dict | None) -> str:
                 f"{check['gain']:+.3f} validation mAP at training, under "
                 f"{check['min_gain']:g}; +wrapper.views=[{','.join(check['views'])}] to use them")
     return "views: each image alone (wrapper.views=[])"
+
+
+def training_overrides(overrides: dict | None, check: dict | None) -> dict:
+    """The wrapper options that a caller which trained the model (``loop compare``) evaluates it
+    with: ``overrides`` (its whole wrapper config, the one the training ran with) less their
+    ``views`` when those are the views the training's check decided on (``check``, the
+    checkpoint's ``views_check``): the checkpoint's views then rule, as they do for ``loop
+    predict``. Other views than the check's still override it."""
+    out = dict(overrides or {})
+    if check and "views" in out and list(out["views"]) == list(check["views"]):
+        del out["views"]
+    return out

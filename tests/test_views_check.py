@@ -123,3 +123,36 @@ def test_train_config_refuses_a_wrong_views_option():
         TrainConfig(views_min_gain=-0.1).check()
     with pytest.raises(ConfigError, match="views_check"):
         TrainConfig(views_check="yes").check()
+
+
+def test_a_comparison_defers_to_the_checkpoint_s_views():
+    """``loop compare`` evaluates its model with the wrapper config it trained with: the views
+    the training's check decided on are the checkpoint's; other views still override them."""
+    from loop_core.views_check import training_overrides
+
+    check = record(["rot90", "rot180", "rot270"], 0.9, 0.91, 10)
+    config = {"views": ["rot90", "rot180", "rot270"], "nms_iou": 0.5}
+    assert training_overrides(config, check) == {"nms_iou": 0.5}
+    assert training_overrides({**config, "views": ["rot180"]}, check)["views"] == ["rot180"]
+    assert training_overrides(config, None) == config  # no check: the config's views
+    assert training_overrides(None, check) == {}
+
+
+def test_compare_s_evaluation_reads_the_check_from_the_checkpoint(trained, monkeypatch):
+    from omegaconf import OmegaConf
+
+    from loop_core import train
+    from loop_core.compare import eval_wrapper
+
+    toy, cfg, out = trained
+    monkeypatch.setattr(train, "predict_oriented",
+                        lambda m, w, images, *a, **k: [{} for _ in images])
+    monkeypatch.setattr(train, "score_frames", lambda *a: {"mAP": 0.5})
+    train.check_views(out, toy, cfg, log=lambda *_: None)  # no gain: dropped
+    wrapper_cfg = OmegaConf.create({"views": ["rot90", "rot180", "rot270"], "nms_iou": 0.5})
+    assert eval_wrapper(out / "best.ckpt", wrapper_cfg) == {"nms_iou": 0.5}
+    from loop_core.methods import loop_predictor
+
+    predictor, _ = loop_predictor(out / "best.ckpt",
+                                  wrapper_overrides=eval_wrapper(out / "best.ckpt", wrapper_cfg))
+    assert predictor.views == ()

@@ -192,6 +192,17 @@ def train_cell(dataset_root: str, out: Path, step: float, cfg, log, detector=Non
             "train_minutes": round(state.elapsed_s / 60, 2), "history": state.history}
 
 
+def eval_wrapper(checkpoint, wrapper_cfg) -> dict:
+    """The wrapper options a comparison evaluates the model it trained with: those it trained
+    with, less the views when the training's views check decided them
+    (:func:`loop_core.views_check.training_overrides`)."""
+    from loop_core.model_io import read_checkpoint
+    from loop_core.views_check import training_overrides
+
+    meta = read_checkpoint(checkpoint)["meta"]
+    return training_overrides(to_plain(wrapper_cfg), meta.get("views_check"))
+
+
 def eval_cell(predictor, dataset: Dataset, out: Path, name: str, cfg) -> dict:
     """Predictions and scores of one method on each held-out scene (+ both together), through
     the evaluation loop ``loop eval`` uses (:func:`loop_core.methods.evaluate_scenes`)."""
@@ -260,7 +271,7 @@ def stitched_inputs(cfg, data: dict) -> dict:
 #: The wrapper options that training reads (dotted paths): whether the pose stage's templates are
 #: learnt and how. Every other wrapper option (NMS, refinement, scores, the pose stage's fitting,
 #: and any option added later) is an inference option: an input of the evaluation cells only.
-TRAIN_WRAPPER_KEYS = ("pose.enabled", "pose.learn")
+TRAIN_WRAPPER_KEYS = ("pose.enabled", "pose.learn", "views", "view_iou")
 
 
 def _pick(tree: dict, paths) -> dict:
@@ -432,7 +443,8 @@ def run(cfg, log: Callable[[str], None] = print) -> dict:
     try:
         for method, trained, detector in trained_models:
             name, mdir = method.id, out / "methods" / method.id
-            make = lambda: loop_predictor(trained["checkpoint"], wrapper_overrides=cfg.wrapper)[0]  # noqa: E731
+            make = lambda: loop_predictor(trained["checkpoint"], wrapper_overrides=eval_wrapper(  # noqa: E731
+                trained["checkpoint"], cfg.wrapper))[0]
             what = {"upstream": {name: trained["id"]}, "wrapper": to_plain(cfg.wrapper)}
             outputs = [mdir / "results.json", *(mdir / f"predictions_{s}.json" for s in SCENES)]
             evals[name] = cells.run(f"eval_{name}", lambda: eval_cell(make(), dataset, mdir, name, cfg),

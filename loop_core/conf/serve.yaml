@@ -23,7 +23,8 @@ max_bytes: 20000000       # the largest image body accepted (413 over it)
 max_pixels: 40000000      # the largest image (width x height) accepted (413 over it)
 max_waiting: 8            # requests that may wait for the model; more get 503 at once
 wrapper: {}               # override the checkpoint's wrapper options, as loop predict's: +wrapper.views=[] runs the
-                          # detector on each image alone, 4x faster than with its three quarter turns (docs/codec.md)
+                          # detector on each image alone, 4x faster than with its three quarter turns, where the
+                          # training's views check kept them (docs/codec.md)
 self_check: true          # the pose stage checked on the images served, as loop predict's: a part whose fits fail
                           # far more often than on the validation frames keeps the detector's poses from then on
                           # (/health's pose_stage_off_here; docs/pose.md); false: the stage as trained

@@ -279,9 +279,12 @@ def test_training_cells_ignore_inference_options_and_evaluations_do_not():
         inference.wrapper.pose.new_fit_option = True
     assert train(cfg) == train(inference)
     assert ev(cfg) != ev(inference)
-    assert train(cfg)["wrapper"] == {"pose": {"enabled": True, "learn": dict(cfg.wrapper.pose.learn)}}
+    assert train(cfg)["wrapper"] == {"pose": {"enabled": True, "learn": dict(cfg.wrapper.pose.learn)},
+                                     "views": ["rot90", "rot180", "rot270"], "view_iou": 0.4}
+    # the views are the training's too: its views check decides them for the checkpoint
     for override in ("detector=ssdlite", "train.lr=0.01", "seed=1", "codec.use_symmetry=false",
-                     "train=smoke", "wrapper.pose.enabled=false", "wrapper.pose.learn.max_len=32"):
+                     "train=smoke", "wrapper.pose.enabled=false", "wrapper.pose.learn.max_len=32",
+                     "wrapper.views=[rot180]", "wrapper.view_iou=0.5"):
         other = _compare_cfg(override)
         assert train(other) != train(cfg), override
     assert train_inputs(cfg, cfg.detector, 20, {}) != train(cfg)

@@ -9,7 +9,8 @@ u2o: ${codec.u2o}        # lsq (both AABB extents) or paper (leftmost vertex)
 score: max               # max: the kept detection's score; noisy_or: 1 - prod(1 - s) over it and its neighbours
 shape_modes: true        # a class whose training boxes have several shapes (a kind of tool, not one part): each box fitted to the nearest
 views: [rot90, rot180, rot270]   # the detector also sees each frame turned (loop_core/views.py): their boxes, mapped
-                         # back, fused with the frame's own (Rokey photographs mAP 0.55 -> 0.68; 4x the detector's time); []: the frame alone
+                         # back, fused with the frame's own (Rokey photographs mAP 0.55 -> 0.67; 4x the detector's time); []: the frame alone.
+                         # loop train keeps them in a checkpoint only where they add train.views_min_gain validation mAP
 view_iou: 0.4            # OBB IoU above which two views' detections of one part are fused
 box_angle: false         # true: each box's heading fitted to its AABB's extents too, within one angle step (docs/codec.md: measured, not the default)
 pose:                    # the pose stage (loop_core/pose, docs/pose.md): each detection aligned to its part's template
