@@ -38,6 +38,10 @@ mode (the checkpoint's threshold: the stage refines only what ``loop predict`` o
 over the wrapper's floor refined); the stage's ms per refined detection (the frames' time with
 the stage less without, over the detections it refined); where the stage's time goes on those
 frames, on one thread. The stage's threads are OpenCV's (:mod:`loop_core.pose.threads`).
+Each method runs two ways: with the checkpoint's own views (``frames.views``: what its
+training's views check kept; the keys without a suffix) and the other way (``_one_view``: the
+frame alone, for a model that keeps views; ``_views``: the three quarter turns, for one that
+runs alone).
 """
 
 from __future__ import annotations
@@ -389,8 +393,13 @@ def held_out_images(dataset, scene_names, count: int) -> list:
     return [read_image(dataset.image_path(frames[i])) for i in picks]
 
 
-def export_for_latency(checkpoint: Path, out: Path) -> Path:
-    """``loop export`` of ``checkpoint`` to ``out`` (once: a rerun reuses it)."""
+def export_for_latency(checkpoint: Path, folder: Path) -> Path:
+    """``loop export`` of ``checkpoint`` to ``folder/<its sha256's first 12>/model.onnx`` (once
+    per checkpoint: a rerun on the same one reuses it, another checkpoint is exported anew)."""
+    import hashlib
+
+    digest = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()[:12]
+    out = Path(folder) / digest / "model.onnx"
     if not (out.is_file() and out.with_name(out.stem + ".loop.json").is_file()):
         out.parent.mkdir(parents=True, exist_ok=True)
         loop = Path(sys.executable).with_name("loop")
@@ -412,24 +421,30 @@ def frame_latency(quick: bool) -> dict:
     from loop_core.data.formats.native import read_dataset
     from loop_core.export import onnx_predictor
     from loop_core.methods import baseline_predictor, first_frames, loop_predictor
+    from loop_core.wrapper import WrapperConfig
 
     dataset = read_dataset(FRAME_DATASET)
     split = dataset.split()
     count = 4 if quick else FRAMES_PER_SCENE
     scenes = {"Simple": held_out_images(dataset, split["simple"], count),
               "Hard": held_out_images(dataset, split["hard"], count)}
-    onnx_path = export_for_latency(FRAME_CHECKPOINT, ROOT / "runs/latency/model.onnx")
+    onnx_path = export_for_latency(FRAME_CHECKPOINT, ROOT / "runs/latency")
     sift = baseline_predictor("sift", None, first_frames(dataset, split.get("train", []), 0.5))
     figures = {"frames.checkpoint": str(FRAME_CHECKPOINT), "frames.per_scene": count}
     torch_threads, cv_threads = torch.get_num_threads(), cv2.getNumThreads()
+    own_views = loop_predictor(FRAME_CHECKPOINT)[0].views
+    other_way = ("_one_view", []) if own_views else ("_views", list(WrapperConfig().views))
+    figures["frames.views"] = ",".join(own_views) or "-"
     try:
         for threads in ((2,) if quick else (1, 2)):
             torch.set_num_threads(threads)
             cv2.setNumThreads(threads)
             methods, alone_of = {}, {}
-            # the wrapper's views of each frame (its default: the three quarter turns), and
-            # the frame alone (wrapper.views=[]), each with and without the stage
-            for suffix, views in (("", None), ("_one_view", [])):
+            # the checkpoint's own views (its training's views check decided them) and the
+            # other way: the frame alone (wrapper.views=[]) for a model that has views, the
+            # wrapper's default three quarter turns for one that runs alone; each with and
+            # without the stage
+            for suffix, views in (("", None), other_way):
                 over = {} if views is None else {"views": views}
                 alone, meta = loop_predictor(FRAME_CHECKPOINT, batch_size=1,
                                              wrapper_overrides={**over, "pose": {"enabled": False}})

@@ -123,3 +123,26 @@ def test_device_check_dry_run(tmp_path):
     figures = json.loads((out / "device_check.json").read_text())
     assert figures["epochs"] == 1 and figures["latency"]["frames"] == 3
     assert (out / "history.json").is_file()
+
+
+def test_the_latency_benchmark_exports_each_checkpoint_anew(tmp_path, monkeypatch):
+    """The ONNX model it times is the checkpoint's own: an export of another checkpoint (another
+    model, other views in its sidecar) is not reused; the same checkpoint's is."""
+    from bench import bench_latency
+
+    runs = []
+
+    def fake_run(cmd, **_):
+        out = Path(next(a for a in cmd if a.startswith("out="))[4:])
+        out.write_bytes(b"onnx")
+        out.with_name(out.stem + ".loop.json").write_text("{}")
+        runs.append(out)
+
+    monkeypatch.setattr(bench_latency.subprocess, "run", fake_run)
+    a, b = tmp_path / "a.ckpt", tmp_path / "b.ckpt"
+    a.write_bytes(b"one model")
+    b.write_bytes(b"another model")
+    first = bench_latency.export_for_latency(a, tmp_path / "latency")
+    assert bench_latency.export_for_latency(a, tmp_path / "latency") == first and len(runs) == 1
+    other = bench_latency.export_for_latency(b, tmp_path / "latency")
+    assert other != first and len(runs) == 2 and other.name == "model.onnx"
