@@ -14,9 +14,9 @@ from collections.abc import Sequence
 
 DEFAULT_MIN_GAIN = 0.02
 """The validation mAP the views must add to be kept: four times the detector's time (the default
-three views) is paid back by a real gain on new tables (Rokey photographs: +0.087 on validation,
-0.553 -> 0.672 on the test shoot), not by the +0.004 of the demo's generated tables
-(docs/codec.md, "Views of one frame")."""
+three views) pays where the gain is large (Rokey photographs: +0.086 on validation, 0.553 ->
+0.672 on the test shoot), not for the +0.014 of the demo's generated tables or the +0.001 of the
+user video's own table (docs/codec.md, "Views of one frame")."""
 
 
 def record(views: Sequence[str], alone_map: float, views_map: float, frames: int,

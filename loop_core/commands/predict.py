@@ -206,8 +206,8 @@ def main(cfg) -> int:
     from loop_core.io import atomic_open, atomic_write_bytes, atomic_write_json
     from loop_core.methods import loop_predictor
     from loop_core.model_health import warning
-    from loop_core.views_check import note as views_note
     from loop_core.model_io import classes_of
+    from loop_core.views_check import note as views_note
 
     from loop_core.device import announce
 
