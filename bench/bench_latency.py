@@ -408,6 +408,20 @@ def export_for_latency(checkpoint: Path, folder: Path) -> Path:
     return out
 
 
+def onnx_runs_views(onnx_path: Path, views) -> bool:
+    """Whether the exported graph can run ``views`` (``None``: its sidecar's own) exactly."""
+    from loop_core.errors import UserError
+    from loop_core.export import check_graph_views, load_sidecar, sidecar_wrapper
+
+    meta = load_sidecar(onnx_path)
+    try:
+        check_graph_views(meta, sidecar_wrapper(meta, pose=False).config.views
+                          if views is None else views)
+    except UserError:
+        return False
+    return True
+
+
 def refined_count(refiner, pred: dict) -> int:
     """The detections of ``pred`` (the detector's, without the stage) that ``refiner`` fits."""
     return int((pred["score"] >= refiner.config.min_score).sum())
@@ -450,19 +464,27 @@ def frame_latency(quick: bool) -> dict:
                                              wrapper_overrides={**over, "pose": {"enabled": False}})
                 threshold = float((meta.get("score_threshold") or {}).get("value", 0.0))
                 methods[f"detector{suffix}"] = alone_of[suffix] = alone
+                # a graph traced at 640x480 cannot run the quarter turns (export.graph_input)
+                runs_onnx = onnx_runs_views(onnx_path, views)
+                if not runs_onnx:
+                    figures[f"frames.onnx{suffix}"] = "not run: the quarter turns of a graph " \
+                                                      "traced at another size"
                 for mode in ("deployment", "evaluation"):
                     staged, _ = loop_predictor(FRAME_CHECKPOINT, batch_size=1,
                                                wrapper_overrides=over or None)
-                    onnx, _ = onnx_predictor(onnx_path, threads=threads, views=views)
                     if mode == "deployment":
                         refine_only_output(staged, threshold)
-                        refine_only_output(onnx, threshold)
                     methods[f"{mode}.stage{suffix}"] = staged
-                    methods[f"{mode}.onnx_stage{suffix}"] = onnx
-                onnx_alone, _ = onnx_predictor(onnx_path, threads=threads, views=views)
-                onnx_alone.pose_refiner.config = replace(onnx_alone.pose_refiner.config,
-                                                         enabled=False)
-                methods[f"onnx{suffix}"] = onnx_alone
+                    if runs_onnx:
+                        onnx, _ = onnx_predictor(onnx_path, threads=threads, views=views)
+                        if mode == "deployment":
+                            refine_only_output(onnx, threshold)
+                        methods[f"{mode}.onnx_stage{suffix}"] = onnx
+                if runs_onnx:
+                    onnx_alone, _ = onnx_predictor(onnx_path, threads=threads, views=views)
+                    onnx_alone.pose_refiner.config = replace(onnx_alone.pose_refiner.config,
+                                                             enabled=False)
+                    methods[f"onnx{suffix}"] = onnx_alone
             methods["sift"] = sift
             for name, predict in methods.items():  # warm-up: the compiled loop, the graph
                 predict([scenes["Simple"][0]])
@@ -491,6 +513,8 @@ def frame_latency(quick: bool) -> dict:
                     figures[f"frames.{label}.{mode}.refined_per_frame{suffix}"] = round(
                         n / len(images), 1)
                     for base, staged in (("detector", "stage"), ("onnx", "onnx_stage")):
+                        if f"{base}{suffix}" not in times:
+                            continue
                         extra = (sum(times[f"{mode}.{staged}{suffix}"])
                                  - sum(times[f"{base}{suffix}"]))
                         figures[f"{key}.{mode}.{staged}_ms_per_detection{suffix}"] = round(

@@ -1,7 +1,10 @@
 """ONNX export of a LOOP model, and the small post-processing that completes it.
 
 The exported graph is the detector plugin's module in eval mode: input ``image`` float32
-``(3, H, W)`` RGB in ``[0, 1]`` (H and W dynamic), outputs ``boxes (M,4)`` xyxy pixels,
+``(3, H, W)`` RGB in ``[0, 1]`` at the size it was traced at (``loop export height= width=``,
+recorded in the sidecar as ``input_hw``: the plugins' resizing is traced with that size, so the
+graph accepts other sizes but gives wrong boxes for them, which :func:`predict_image` and
+:func:`onnx_predictor` refuse), outputs ``boxes (M,4)`` xyxy pixels,
 ``labels (M,)`` expanded classes and ``scores (M,)``. The LOOP decode stays outside the graph, in
 :func:`postprocess`: bin-aware NMS, angle refinement and u2o, plain NumPy (no custom ONNX ops,
 so any runtime runs the graph). ``<model>.loop.json`` beside the ``.onnx`` file holds what
@@ -84,8 +87,62 @@ def export_onnx(model: torch.nn.Module, meta: dict, path: str | Path, height: in
     else:
         pose_path(path).unlink(missing_ok=True)
         record = None
-    atomic_write_json(sidecar_path(path), {**meta, POSE_RECORD: record})
+    atomic_write_json(sidecar_path(path), {**meta, POSE_RECORD: record,
+                                           INPUT_HW: [int(height), int(width)]})
     return path
+
+
+#: The sidecar's key of the ``[H, W]`` the graph was traced at: the only input size it gives the
+#: right boxes for (the resizing to the detector's input is traced as constants).
+INPUT_HW = "input_hw"
+
+
+def graph_input(image: np.ndarray, meta: dict, where: str = "the exported graph") -> np.ndarray:
+    """:func:`chw_input` of a BGR uint8 image, refused (``UserError``, with the fix) when the
+    sidecar ``meta`` records another traced size than the image's (a sidecar written before the
+    size was recorded is not checked)."""
+    traced = meta.get(INPUT_HW)
+    h, w = image.shape[:2]
+    if traced is not None and [h, w] != list(traced):
+        from loop_core.errors import UserError
+
+        th, tw = traced
+        fix = (f"a quarter turn of wrapper.views ({h}x{w} of a {th}x{tw} frame): run the graph "
+               f"with views=[rot180] or views=() (export.onnx_predictor, export.predict_image), "
+               f"or predict with the checkpoint" if (h, w) == (tw, th) and h != w else
+               f"export the model again at this size (loop export height={h} width={w}), or "
+               f"predict with the checkpoint")
+        raise UserError(f"{where}: traced at {th}x{tw} (H x W), it gives the right boxes only for "
+                        f"images of that size; this image is {h}x{w}: {fix}")
+    return chw_input(image)
+
+
+def graph_views(meta: dict, views) -> tuple:
+    """The ``views`` the graph of sidecar ``meta`` runs exactly: all of them, less the quarter
+    turns (``rot90``, ``rot270``) when it was traced at a non-square size (they turn a frame of
+    that size into another). What :func:`predict_image` and :func:`onnx_predictor` run when
+    they are given no views; ``loop export`` says when it drops the model's own."""
+    traced = meta.get(INPUT_HW)
+    if traced is None or traced[0] == traced[1]:
+        return tuple(views)
+    return tuple(v for v in views if v not in ("rot90", "rot270"))
+
+
+def check_graph_views(meta: dict, views, where: str = "the exported graph") -> None:
+    """Refuse (``UserError``) views that a graph traced at a non-square size cannot run: a
+    quarter turn (``rot90``, ``rot270``) makes a frame of the traced size another size."""
+    traced = meta.get(INPUT_HW)
+    turns = [v for v in views if v in ("rot90", "rot270")]
+    if traced is None or not turns or traced[0] == traced[1]:
+        return
+    from loop_core.errors import UserError
+
+    th, tw = traced
+    raise UserError(f"{where}: traced at {th}x{tw} (H x W), it gives the right boxes only for "
+                    f"images of that size, and the views {', '.join(turns)} of its wrapper turn a "
+                    f"frame to {tw}x{th}: run it with views=[rot180] or views=() "
+                    f"(export.onnx_predictor(..., views=...), export.predict_image(..., "
+                    f"views=...)), or predict with the checkpoint (loop_core.load of best.ckpt)")
 
 
 #: The sidecar's key naming the pose templates exported with the model (``null``: none).
@@ -267,11 +324,14 @@ def predict_image(run, meta: dict, image: np.ndarray, views=None) -> dict:
     (``run(chw) -> (boxes, labels, scores)``, e.g. ``lambda x: session.run(None, {"image": x})``
     with :func:`chw_input`'s array), the views' boxes fused, then the pose stage on the image.
 
-    :param views: view names over the sidecar's (``()``: the image alone, as :func:`postprocess`).
+    :param views: view names over the sidecar's (``None``: the sidecar wrapper's that the graph
+        can run, :func:`graph_views`; ``()``: the image alone, as :func:`postprocess`).
     """
     wrapper = sidecar_wrapper(meta)
-    return wrapper.predict_views([image], lambda ims: [tuple(run(chw_input(im))) for im in ims],
-                                 views)[True][0]
+    views = graph_views(meta, wrapper.config.views) if views is None else views
+    check_graph_views(meta, views)
+    return wrapper.predict_views([image], lambda ims: [tuple(run(graph_input(im, meta)))
+                                                       for im in ims], views)[True][0]
 
 
 def onnx_predictor(onnx_path: str | Path, threads: int | None = None, views=None):
@@ -290,19 +350,23 @@ def onnx_predictor(onnx_path: str | Path, threads: int | None = None, views=None
         raise CheckpointError(f"{onnx_path}: running an ONNX model needs onnxruntime "
                               f"(pip install onnxruntime), or load the checkpoint") from None
     meta = load_sidecar(onnx_path)
+    wrapper = sidecar_wrapper(meta)
+    views = graph_views(meta, wrapper.config.views) if views is None else tuple(views)
+    check_graph_views(meta, views, str(onnx_path))
     options = ort.SessionOptions()
     if threads is not None:
         options.intra_op_num_threads = int(threads)
     # no busy-waiting between runs: the pose stage's threads work on the same cores right after
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
-    wrapper = sidecar_wrapper(meta)
 
     def detect(images):
-        return [tuple(session.run(None, {"image": chw_input(image)})) for image in images]
+        return [tuple(session.run(None, {"image": graph_input(image, meta, str(onnx_path))}))
+                for image in images]
 
     def predict(images):
         return wrapper.predict_views(list(images), detect, views)[True]
 
     predict.pose_refiner = wrapper.pose if wrapper.refines_poses else None
+    predict.views = views  # the views each image is also seen in through the graph
     return predict, meta

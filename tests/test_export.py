@@ -194,3 +194,50 @@ def test_the_sidecar_carries_the_classes_shapes_into_postprocess(tmp_path):
     assert fitted[2] / fitted[3] == pytest.approx(6.0, rel=1e-6)
     one = postprocess(box, np.array([1]), np.array([0.9]), META)["obb"][0]
     assert abs(one[2] / one[3] - 6.0) > 1.0
+
+
+def test_the_graph_runs_only_the_size_it_was_traced_at(tmp_path):
+    """The detector's resizing is traced with the export's size: the sidecar records it, and an
+    image (or a quarter-turned view) of another size is refused with the fix, where it would
+    give wrong boxes (a 480x640 graph halved the boxes of a 960x1280 frame)."""
+    from loop_core.errors import UserError
+    from loop_core.export import (INPUT_HW, check_graph_views, export_onnx, graph_input,
+                                  graph_views, load_sidecar)
+
+    path = tmp_path / "model.onnx"
+    export_onnx(_Fixed(), META, path, height=32, width=48)
+    meta = load_sidecar(path)
+    assert meta[INPUT_HW] == [32, 48]
+    assert graph_input(np.zeros((32, 48, 3), np.uint8), meta).shape == (3, 32, 48)
+    with pytest.raises(UserError, match=r"traced at 32x48 .*this image is 64x96: export the model "
+                                        r"again at this size \(loop export height=64 width=96\)"):
+        graph_input(np.zeros((64, 96, 3), np.uint8), meta)
+    with pytest.raises(UserError, match="a quarter turn of wrapper.views"):
+        graph_input(np.zeros((48, 32, 3), np.uint8), meta)
+    check_graph_views(meta, ("rot180", "hflip", "vflip"))
+    assert graph_views(meta, ("rot90", "rot180", "rot270", "hflip")) == ("rot180", "hflip")
+    assert graph_views({**meta, INPUT_HW: [40, 40]}, ("rot90",)) == ("rot90",)
+    with pytest.raises(UserError, match=r"the views rot90, rot270 .* to 48x32"):
+        check_graph_views(meta, ("rot90", "rot180", "rot270"))
+    check_graph_views({**meta, INPUT_HW: [40, 40]}, ("rot90",))  # square: a turn keeps the size
+    older = {k: v for k, v in meta.items() if k != INPUT_HW}  # a sidecar before the record
+    check_graph_views(older, ("rot90",))
+    assert graph_input(np.zeros((64, 96, 3), np.uint8), older).shape == (3, 64, 96)
+
+
+def test_onnx_predictor_refuses_views_its_graph_cannot_run(tmp_path):
+    pytest.importorskip("onnxruntime")
+    from loop_core.errors import UserError
+    from loop_core.export import export_onnx, onnx_predictor
+
+    path = tmp_path / "model.onnx"
+    export_onnx(_Fixed(), {**META, "wrapper": {"views": ["rot90", "rot180", "rot270"]}}, path,
+                height=32, width=48)
+    own, _ = onnx_predictor(path)  # the sidecar's views that the graph can run
+    assert own.views == ("rot180",)
+    with pytest.raises(UserError, match=f"{path}: traced at 32x48"):
+        onnx_predictor(path, views=["rot90", "rot180"])  # asked for: refused, not dropped
+    predict, _ = onnx_predictor(path, views=())
+    assert len(predict([np.zeros((32, 48, 3), np.uint8)])[0]["score"]) == 1
+    with pytest.raises(UserError, match="this image is 64x96"):
+        predict([np.zeros((64, 96, 3), np.uint8)])

@@ -75,7 +75,7 @@ def set_difference(obb_a, cls_a, obb_b, cls_b) -> float:
 
 
 def main(cfg) -> int:
-    from loop_core.export import export_onnx, pose_path, sidecar_path
+    from loop_core.export import export_onnx, graph_views, load_sidecar, pose_path, sidecar_path
     from loop_core.model_io import load_model
 
     from loop_core.device import announce
@@ -86,6 +86,12 @@ def main(cfg) -> int:
     path = export_onnx(model, meta, cfg.out, int(cfg.height), int(cfg.width), int(cfg.opset),
                        pose=pose)
     print(f"wrote {path} and {sidecar_path(path)}")
+    runs = graph_views(load_sidecar(path), wrapper.config.views)
+    if tuple(runs) != tuple(wrapper.config.views):
+        print(f"views: the graph is traced at {int(cfg.height)}x{int(cfg.width)} (H x W) and "
+              f"cannot run the model's quarter turns ({', '.join(wrapper.config.views)}): through "
+              f"it each image is also seen {', '.join(runs) or 'in no other view'} only; the "
+              f"checkpoint runs them all")
     if pose is not None:
         print(f"wrote {pose_path(path)} (the pose stage's templates: pass image= to "
               f"loop_core.export.postprocess)")

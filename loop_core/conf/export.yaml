@@ -6,7 +6,8 @@ defaults:
 
 checkpoint: ???           # a checkpoint written by `loop train`
 out: ???                  # the .onnx file to write
-height: 480               # example input size for tracing (H and W stay dynamic in the graph)
+height: 480               # the input size the graph is traced at and gives right boxes for (the sidecar's input_hw:
+                          # other sizes are refused by export.predict_image and onnx_predictor)
 width: 640
 opset: 17
 check: true               # run onnxruntime on an image and compare with PyTorch
