@@ -1,10 +1,10 @@
 """ONNX export of a LOOP model, and the small post-processing that completes it.
 
 The exported graph is the detector plugin's module in eval mode: input ``image`` float32
-``(3, H, W)`` RGB in ``[0, 1]`` at the size it was traced at (``loop export height= width=``,
-recorded in the sidecar as ``input_hw``: the plugins' resizing is traced with that size, so the
-graph accepts other sizes but gives wrong boxes for them, which :func:`predict_image` and
-:func:`onnx_predictor` refuse), outputs ``boxes (M,4)`` xyxy pixels,
+``(3, H, W)`` RGB in ``[0, 1]``, any size for a detector whose module says its graph keeps the
+size dynamic (``onnx_any_size``: yolov3), else the size it was traced at (``loop export height=
+width=``, recorded in the sidecar as ``input_hw``: a resizing traced as constants gives wrong
+boxes at other sizes, which :func:`predict_image` and :func:`onnx_predictor` refuse), outputs ``boxes (M,4)`` xyxy pixels,
 ``labels (M,)`` expanded classes and ``scores (M,)``. The LOOP decode stays outside the graph, in
 :func:`postprocess`: bin-aware NMS, angle refinement and u2o, plain NumPy (no custom ONNX ops,
 so any runtime runs the graph). ``<model>.loop.json`` beside the ``.onnx`` file holds what
@@ -87,13 +87,17 @@ def export_onnx(model: torch.nn.Module, meta: dict, path: str | Path, height: in
     else:
         pose_path(path).unlink(missing_ok=True)
         record = None
+    # a plugin whose graph keeps the size dynamic says so (onnx_any_size); another's is checked
+    # at the traced size only, so its sidecar holds that size
+    any_size = bool(getattr(model, "onnx_any_size", False))
     atomic_write_json(sidecar_path(path), {**meta, POSE_RECORD: record,
-                                           INPUT_HW: [int(height), int(width)]})
+                                           INPUT_HW: None if any_size else [int(height), int(width)]})
     return path
 
 
-#: The sidecar's key of the ``[H, W]`` the graph was traced at: the only input size it gives the
-#: right boxes for (the resizing to the detector's input is traced as constants).
+#: The sidecar's key of the ``[H, W]`` the graph was traced at, the only input size it is known
+#: to give the right boxes for, or ``null`` for a detector whose graph takes any size (its module's
+#: ``onnx_any_size``, as yolov3's: tests/test_export.py checks its graph against PyTorch).
 INPUT_HW = "input_hw"
 
 

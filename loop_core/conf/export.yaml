@@ -6,8 +6,8 @@ defaults:
 
 checkpoint: ???           # a checkpoint written by `loop train`
 out: ???                  # the .onnx file to write
-height: 480               # the input size the graph is traced at and gives right boxes for (the sidecar's input_hw:
-                          # other sizes are refused by export.predict_image and onnx_predictor)
+height: 480               # the input size the graph is traced at; yolov3's graph takes any size, another plugin's is
+                          # known right at this one only (the sidecar's input_hw: other sizes refused, docs/guide.md)
 width: 640
 opset: 17
 check: true               # run onnxruntime on an image and compare with PyTorch

@@ -155,16 +155,22 @@ class YOLOv3Detector(nn.Module):
         return self.backbone.parameters()
 
     # ------------------------------------------------------------------ forward
+    #: Its ONNX graph gives the right boxes at any input size (``loop_core.export``: the
+    #: letterbox is traced with the input's shape, :meth:`_traced_letterbox`).
+    onnx_any_size = True
+
     def letterbox(self, images: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, 3, Hp, Wp)`` normalised batch and ``(B,)`` scales (network px per input px)."""
         if not isinstance(images, (list, tuple)) or not images:
             raise ValueError("images must be a non-empty list of (3, H, W) float tensors")
+        if torch.jit.is_tracing() and len(images) == 1:
+            return self._traced_letterbox(images[0])
         resized, scales = [], []
         for img in images:
             if img.ndim != 3 or img.shape[0] != 3 or not img.is_floating_point():
                 raise ValueError(f"each image must be a (3, H, W) float tensor in [0, 1], got "
                                  f"{tuple(img.shape)} {img.dtype}")
-            h, w = int(img.shape[-2]), int(img.shape[-1])  # (an ONNX trace fixes the size)
+            h, w = int(img.shape[-2]), int(img.shape[-1])
             s = self.input_size / max(h, w)
             size = (max(1, round(h * s)), max(1, round(w * s)))
             # plain bilinear (no antialias: ONNX opset 17 has none; at the demo's exact 1/2 it
@@ -178,6 +184,20 @@ class YOLOv3Detector(nn.Module):
         for i, r in enumerate(resized):
             batch[i, :, :r.shape[1], :r.shape[2]] = r
         return (batch - self.mean) / self.std, torch.tensor(scales, device=batch.device)
+
+    def _traced_letterbox(self, img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`letterbox` of one image in tensor operations on its shape, so that an ONNX
+        trace keeps the size dynamic (Python arithmetic on ``int(shape)`` is traced as
+        constants: such a graph resized every input to the traced size)."""
+        hw = torch._shape_as_tensor(img)[1:].to(torch.float32)
+        s = self.input_size / hw.max()
+        size = torch.clamp(torch.round(hw * s), min=1.0)
+        pads = (torch.ceil(size / PAD) * PAD - size).to(torch.int64)
+        resized = F.interpolate(img[None], size=(size[0].to(torch.int64), size[1].to(torch.int64)),
+                                mode="bilinear", align_corners=False)
+        zero = torch.zeros((), dtype=torch.int64)
+        batch = F.pad(resized, [zero, pads[1], zero, pads[0]], value=0.5)
+        return (batch - self.mean) / self.std, s.reshape(1)
 
     def raw(self, images: list[torch.Tensor]):
         """``({stride: (box_obj, cls)}, scales (B,))``: the raw maps (see ``loop_yolov3.model``)."""

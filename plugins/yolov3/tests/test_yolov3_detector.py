@@ -249,20 +249,37 @@ def test_onnx_export_matches_pytorch(entry, tmp_path, groups):
     meta = make_meta(cfg, codec, classes, LoopWrapper(codec, [2.0, 1.5], {"score_threshold": 0.0}))
     assert meta["detector"]["class_groups"] == groups  # rebuilt from the codec when loaded
     path = export_onnx(model.eval(), meta, tmp_path / "m.onnx", height=48, width=64)
-    image = torch.rand(3, 48, 64)
-    with torch.no_grad():
-        ref = model([image])[0]
-    got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
-        None, {"image": image.numpy()})
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
 
     def rows(boxes, labels, scores):
         table = np.column_stack([np.asarray(labels, np.float64), np.round(np.asarray(boxes), 2),
                                  np.asarray(scores, np.float64)])
         return table[np.lexsort(table[:, :5].T[::-1])]
 
-    a, b = rows(*got), rows(ref["boxes"], ref["labels"], ref["scores"])
-    assert len(a) == len(b) > 10
-    np.testing.assert_allclose(a, b, atol=2e-2)
+    # the traced size, its quarter turn, twice it and another aspect: the letterbox is traced
+    # with the input's shape, so the graph is PyTorch's at every size (a graph of constant
+    # sizes halved a doubled frame's boxes)
+    for h, w in ((48, 64), (64, 48), (96, 128), (40, 70)):
+        image = torch.rand(3, h, w)
+        with torch.no_grad():
+            ref = model([image])[0]
+            # the traced letterbox is the eager one
+            for mine, eager in zip(model._traced_letterbox(image), model.letterbox([image])):
+                torch.testing.assert_close(mine, eager)
+        got = session.run(None, {"image": image.numpy()})
+        a, b = rows(*got), rows(ref["boxes"], ref["labels"], ref["scores"])
+        if (h, w) == (48, 64):
+            assert len(a) == len(b) > 10
+            np.testing.assert_allclose(a, b, atol=2e-2)
+            continue
+        # elsewhere the resize rounds a little differently, and among this untrained model's
+        # ~1e-4 scores NMS keeps a few other boxes: PyTorch's are (nearly) all in the graph's
+        assert len(b) > 10 and abs(len(a) - len(b)) <= 0.05 * len(b), (h, w, len(a), len(b))
+        near = np.abs(a[:, None, :5] - b[None, :, :5]).max(-1).min(0) < 2e-2
+        assert near.mean() >= 0.95, (h, w, near.mean())
+    from loop_core.export import load_sidecar
+
+    assert load_sidecar(path)["input_hw"] is None  # any size (the module's onnx_any_size)
     # (the oriented decode after it is loop_core.export.postprocess, the same NumPy code for
     # both; on this untrained model's tied scores its NMS order is arbitrary)
     assert len(postprocess(*got, meta)["obb"]) > 0
