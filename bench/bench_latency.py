@@ -464,7 +464,8 @@ def frame_latency(quick: bool) -> dict:
                                              wrapper_overrides={**over, "pose": {"enabled": False}})
                 threshold = float((meta.get("score_threshold") or {}).get("value", 0.0))
                 methods[f"detector{suffix}"] = alone_of[suffix] = alone
-                # a graph traced at 640x480 cannot run the quarter turns (export.graph_input)
+                # a graph known right only at its traced size cannot run the quarter turns
+                # (export.graph_views: the torchvision plugins; yolov3 takes any size)
                 runs_onnx = onnx_runs_views(onnx_path, views)
                 if not runs_onnx:
                     figures[f"frames.onnx{suffix}"] = "not run: the quarter turns of a graph " \
