@@ -410,16 +410,11 @@ def export_for_latency(checkpoint: Path, folder: Path) -> Path:
 
 def onnx_runs_views(onnx_path: Path, views) -> bool:
     """Whether the exported graph can run ``views`` (``None``: its sidecar's own) exactly."""
-    from loop_core.errors import UserError
-    from loop_core.export import check_graph_views, load_sidecar, sidecar_wrapper
+    from loop_core.export import graph_views, load_sidecar, sidecar_wrapper
 
     meta = load_sidecar(onnx_path)
-    try:
-        check_graph_views(meta, sidecar_wrapper(meta, pose=False).config.views
-                          if views is None else views)
-    except UserError:
-        return False
-    return True
+    views = tuple(sidecar_wrapper(meta, pose=False).config.views if views is None else views)
+    return graph_views(meta, views) == views
 
 
 def refined_count(refiner, pred: dict) -> int:

@@ -87,12 +87,16 @@ def export_onnx(model: torch.nn.Module, meta: dict, path: str | Path, height: in
     else:
         pose_path(path).unlink(missing_ok=True)
         record = None
-    # a plugin whose graph keeps the size dynamic says so (onnx_any_size); another's is checked
-    # at the traced size only, so its sidecar holds that size
-    any_size = bool(getattr(model, "onnx_any_size", False))
     atomic_write_json(sidecar_path(path), {**meta, POSE_RECORD: record,
-                                           INPUT_HW: None if any_size else [int(height), int(width)]})
+                                           INPUT_HW: traced_input_hw(model, height, width)})
     return path
+
+
+def traced_input_hw(model: torch.nn.Module, height: int, width: int) -> list[int] | None:
+    """The sidecar's :data:`INPUT_HW` of ``model`` traced at ``height x width``: ``None`` for a
+    plugin whose graph keeps the size dynamic and says so (``onnx_any_size``); another's is
+    known right at the traced size only."""
+    return None if getattr(model, "onnx_any_size", False) else [int(height), int(width)]
 
 
 #: The sidecar's key of the ``[H, W]`` the graph was traced at, the only input size it is known
@@ -122,31 +126,40 @@ def graph_input(image: np.ndarray, meta: dict, where: str = "the exported graph"
 
 
 def graph_views(meta: dict, views) -> tuple:
-    """The ``views`` the graph of sidecar ``meta`` runs exactly: all of them, less the quarter
-    turns (``rot90``, ``rot270``) when it was traced at a non-square size (they turn a frame of
-    that size into another). What :func:`predict_image` and :func:`onnx_predictor` run when
-    they are given no views; ``loop export`` says when it drops the model's own."""
+    """The ``views`` the graph of sidecar ``meta`` runs exactly: those that keep a frame of the
+    traced size at that size (:func:`loop_core.views.view_size`: on a non-square graph, all but
+    the quarter turns; every view on a graph of any size). What :func:`predict_image` and
+    :func:`onnx_predictor` run when they are given no views; ``loop export`` says when it drops
+    the model's own."""
+    from loop_core.views import view_size
+
     traced = meta.get(INPUT_HW)
-    if traced is None or traced[0] == traced[1]:
-        return tuple(views)
-    return tuple(v for v in views if v not in ("rot90", "rot270"))
+    return tuple(v for v in views if traced is None or list(view_size(v, *traced)) == traced)
 
 
 def check_graph_views(meta: dict, views, where: str = "the exported graph") -> None:
-    """Refuse (``UserError``) views that a graph traced at a non-square size cannot run: a
-    quarter turn (``rot90``, ``rot270``) makes a frame of the traced size another size."""
-    traced = meta.get(INPUT_HW)
-    turns = [v for v in views if v in ("rot90", "rot270")]
-    if traced is None or not turns or traced[0] == traced[1]:
+    """Refuse (``UserError``) views that the graph cannot run (not in :func:`graph_views`)."""
+    cannot = [v for v in views if v not in graph_views(meta, views)]
+    if not cannot:
         return
     from loop_core.errors import UserError
 
-    th, tw = traced
+    th, tw = meta[INPUT_HW]
     raise UserError(f"{where}: traced at {th}x{tw} (H x W), it gives the right boxes only for "
-                    f"images of that size, and the views {', '.join(turns)} of its wrapper turn a "
+                    f"images of that size, and the views {', '.join(cannot)} of its wrapper turn a "
                     f"frame to {tw}x{th}: run it with views=[rot180] or views=() "
                     f"(export.onnx_predictor(..., views=...), export.predict_image(..., "
                     f"views=...)), or predict with the checkpoint (loop_core.load of best.ckpt)")
+
+
+def run_views(meta: dict, own, asked, where: str = "the exported graph") -> tuple:
+    """The views an exported graph runs: ``asked`` (refused by :func:`check_graph_views` when
+    it cannot run them), or with ``asked=None`` the sidecar wrapper's ``own`` that it can run
+    (:func:`graph_views`)."""
+    if asked is None:
+        return graph_views(meta, own)
+    check_graph_views(meta, asked, where)
+    return tuple(asked)
 
 
 #: The sidecar's key naming the pose templates exported with the model (``null``: none).
@@ -332,8 +345,7 @@ def predict_image(run, meta: dict, image: np.ndarray, views=None) -> dict:
         can run, :func:`graph_views`; ``()``: the image alone, as :func:`postprocess`).
     """
     wrapper = sidecar_wrapper(meta)
-    views = graph_views(meta, wrapper.config.views) if views is None else views
-    check_graph_views(meta, views)
+    views = run_views(meta, wrapper.config.views, views)
     return wrapper.predict_views([image], lambda ims: [tuple(run(graph_input(im, meta)))
                                                        for im in ims], views)[True][0]
 
@@ -355,8 +367,7 @@ def onnx_predictor(onnx_path: str | Path, threads: int | None = None, views=None
                               f"(pip install onnxruntime), or load the checkpoint") from None
     meta = load_sidecar(onnx_path)
     wrapper = sidecar_wrapper(meta)
-    views = graph_views(meta, wrapper.config.views) if views is None else tuple(views)
-    check_graph_views(meta, views, str(onnx_path))
+    views = run_views(meta, wrapper.config.views, views, str(onnx_path))
     options = ort.SessionOptions()
     if threads is not None:
         options.intra_op_num_threads = int(threads)

@@ -42,6 +42,12 @@ def check_views(views: Sequence[str]) -> tuple[str, ...]:
     return names
 
 
+def view_size(name: str, height: int, width: int) -> tuple[int, int]:
+    """``(H, W)`` of a ``height x width`` frame seen in view ``name``: a quarter turn swaps them
+    (:func:`view_image`)."""
+    return (width, height) if name in ("rot90", "rot270") else (height, width)
+
+
 def view_image(image: np.ndarray, name: str) -> np.ndarray:
     """The frame ``(H, W, ...)`` seen in view ``name`` (a quarter turn gives ``(W, H, ...)``);
     ``rot90`` turns it clockwise on screen."""

@@ -9,7 +9,8 @@ import pytest
 
 from loop_core.codec import AngleCodec, o2u
 from loop_core.geometry import angle_difference
-from loop_core.views import VIEW_NAMES, check_views, fuse_views, obbs_from_view, view_image
+from loop_core.views import (VIEW_NAMES, check_views, fuse_views, obbs_from_view, view_image,
+                             view_size)
 from loop_core.wrapper import LoopWrapper, WrapperConfig
 
 W, H = 64, 48
@@ -44,6 +45,8 @@ def test_a_turned_view_has_the_frames_sides_swapped():
     assert view_image(image, "rot90").shape == (W, H, 3)
     assert view_image(image, "rot180").shape == (H, W, 3)
     assert view_image(image, "hflip").flags["C_CONTIGUOUS"]
+    for name in VIEW_NAMES:  # view_size says what view_image makes
+        assert view_size(name, H, W) == view_image(image, name).shape[:2], name
 
 
 def test_unknown_or_repeated_views_are_errors_that_name_them():

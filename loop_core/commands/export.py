@@ -75,7 +75,8 @@ def set_difference(obb_a, cls_a, obb_b, cls_b) -> float:
 
 
 def main(cfg) -> int:
-    from loop_core.export import export_onnx, graph_views, load_sidecar, pose_path, sidecar_path
+    from loop_core.export import (INPUT_HW, export_onnx, graph_views, pose_path, sidecar_path,
+                                  traced_input_hw)
     from loop_core.model_io import load_model
 
     from loop_core.device import announce
@@ -86,7 +87,8 @@ def main(cfg) -> int:
     path = export_onnx(model, meta, cfg.out, int(cfg.height), int(cfg.width), int(cfg.opset),
                        pose=pose)
     print(f"wrote {path} and {sidecar_path(path)}")
-    runs = graph_views(load_sidecar(path), wrapper.config.views)
+    runs = graph_views({INPUT_HW: traced_input_hw(model, int(cfg.height), int(cfg.width))},
+                       wrapper.config.views)
     if tuple(runs) != tuple(wrapper.config.views):
         print(f"views: the graph is traced at {int(cfg.height)}x{int(cfg.width)} (H x W) and "
               f"cannot run the model's quarter turns ({', '.join(wrapper.config.views)}): through "
