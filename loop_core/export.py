@@ -23,6 +23,9 @@ the poses are the detector's coarse ones. The sidecar records which templates be
 (``"pose_templates"``: the file's name and digest, or ``null`` for a model without a pose stage):
 an export removes another model's ``.pose.npz`` at its path, and :func:`load_sidecar` reads only
 the recorded file, refusing one whose bytes differ (:class:`~loop_core.errors.CheckpointError`).
+The box stage (:mod:`loop_core.box_stage`), when the model has one, goes the same way: its
+network's weights in ``<model>.boxes.npz``, recorded as ``"box_stage"``; with ``image=`` it moves
+the boxes before the pose stage (it runs in PyTorch, on the CPU).
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from loop_core.model_io import make_wrapper
 
 SIDECAR_SUFFIX = ".loop.json"
 POSE_SUFFIX = ".pose.npz"
+BOXES_SUFFIX = ".boxes.npz"
 
 
 def sidecar_path(onnx_path: str | Path) -> Path:
@@ -62,11 +66,13 @@ class _ExportAdapter(torch.nn.Module):
 
 
 def export_onnx(model: torch.nn.Module, meta: dict, path: str | Path, height: int = 480,
-                width: int = 640, opset: int = 17, pose: dict | None = None) -> Path:
+                width: int = 640, opset: int = 17, pose: dict | None = None,
+                boxes: dict | None = None) -> Path:
     """Export ``model`` (eval mode) to ``path`` (atomic), then the pose stage's templates
     (``pose``: its state, ``wrapper.pose.state()``; ``None``: the model has none, and a
-    ``.pose.npz`` already at ``path``, another model's, is removed), then the sidecar that records
-    them (written last: a killed export leaves no sidecar that names other templates than its
+    ``.pose.npz`` already at ``path``, another model's, is removed) and the box stage's weights
+    (``boxes``: ``wrapper.boxes.state()``, likewise), then the sidecar that records
+    them (written last: a killed export leaves no sidecar that names other files than its
     own, see :func:`load_sidecar`); returns ``path``."""
     path = Path(path)
     model.eval()
@@ -87,7 +93,13 @@ def export_onnx(model: torch.nn.Module, meta: dict, path: str | Path, height: in
     else:
         pose_path(path).unlink(missing_ok=True)
         record = None
-    atomic_write_json(sidecar_path(path), {**meta, POSE_RECORD: record,
+    if boxes is not None:
+        weights = write_box_stage(path, boxes)
+        box_record = {"file": weights.name, "blake2b": _file_digest(weights)}
+    else:
+        boxes_path(path).unlink(missing_ok=True)
+        box_record = None
+    atomic_write_json(sidecar_path(path), {**meta, POSE_RECORD: record, BOXES_RECORD: box_record,
                                            INPUT_HW: traced_input_hw(model, height, width)})
     return path
 
@@ -164,6 +176,10 @@ def run_views(meta: dict, own, asked, where: str = "the exported graph") -> tupl
 
 #: The sidecar's key naming the pose templates exported with the model (``null``: none).
 POSE_RECORD = "pose_templates"
+#: ... and the box stage's weights (``null``: none).
+BOXES_RECORD = "box_stage"
+#: The most bytes a ``.boxes.npz``'s arrays may hold (the network is 4.7 MB).
+BOXES_FILE_LIMIT = 32 << 20
 
 
 def _file_digest(path: Path) -> str:
@@ -285,46 +301,111 @@ def check_npz_size(path: Path, limit: int, refuse) -> None:
                              f"for its classes (a deflate bomb?)")
 
 
+def boxes_path(onnx_path: str | Path) -> Path:
+    onnx_path = Path(onnx_path)
+    return onnx_path.with_name(onnx_path.stem + BOXES_SUFFIX)
+
+
+def write_box_stage(onnx_path: str | Path, state: dict) -> Path:
+    """The box stage's weights beside the ONNX model, as a plain ``.npz`` (no pickle)."""
+    arrays = {"version": np.asarray(state["version"]), "crop": np.asarray(state["crop"])}
+    for key, value in state["weights"].items():
+        arrays[f"weights/{key}"] = torch.as_tensor(value).cpu().numpy()
+    path = boxes_path(onnx_path)
+    with atomic_open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+    return path
+
+
+def read_box_stage(onnx_path: str | Path) -> dict | None:
+    """The inverse of :func:`write_box_stage` (``None`` when there is no file); one that is not
+    such a file is a :class:`CheckpointError` naming it."""
+    import zipfile
+
+    from loop_core.box_stage.stage import BoxStage
+    from loop_core.errors import CheckpointError
+
+    path = boxes_path(onnx_path)
+    if not path.is_file():
+        return None
+
+    def refuse(problem: str) -> CheckpointError:
+        return CheckpointError(f"{path}: {problem}: not the box stage `loop export` writes; "
+                               f"export the model again (loop export checkpoint=... "
+                               f"out={Path(onnx_path)})")
+
+    try:
+        check_npz_size(path, BOXES_FILE_LIMIT, refuse)
+        with np.load(path, allow_pickle=False) as data:
+            state = {"version": int(data["version"]), "crop": [int(v) for v in data["crop"]],
+                     "weights": {k[len("weights/"):]: torch.from_numpy(data[k].copy())
+                                 for k in data.files if k.startswith("weights/")}}
+    except CheckpointError:
+        raise
+    except (KeyError, ValueError, TypeError, IndexError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise refuse(f"it cannot be read as one ({type(exc).__name__}: {exc})") from None
+    try:
+        BoxStage.from_state(state)
+    except ValueError as exc:
+        raise refuse(f"it {exc}") from None
+    return state
+
+
+def _recorded_file(meta: dict, key: str, path: Path, sidecar: Path, onnx_path) -> bool:
+    """Whether the sidecar records a file under ``key`` (``False``: ``null``, the model has
+    none); a recorded file that is missing or whose bytes differ is a :class:`CheckpointError`."""
+    record = meta[key]
+    if record is None:
+        return False
+    if not path.is_file() or _file_digest(path) != record.get("blake2b"):
+        from loop_core.errors import CheckpointError
+
+        what = "is missing" if not path.is_file() else "is not the one exported with it"
+        raise CheckpointError(
+            f"{path} {what} (its sidecar {sidecar} records its digest): export the model "
+            f"again (loop export checkpoint=... out={Path(onnx_path)})")
+    return True
+
+
 def load_sidecar(onnx_path: str | Path) -> dict:
     """The sidecar of an exported model (with its pose templates, when it has them, under
-    ``"pose"``)."""
+    ``"pose"``, and its box stage under ``"boxes"``)."""
     path = sidecar_path(onnx_path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: it is written by `loop export` beside the model")
     meta = read_record(path, f"export the model again (loop export checkpoint=... "
                              f"out={Path(onnx_path)})")
-    if POSE_RECORD in meta:  # the templates exported with the model, and only those
-        record, templates = meta[POSE_RECORD], pose_path(onnx_path)
-        if record is None:
-            return meta  # no pose stage: a .pose.npz beside it is another model's, not read
-        if not templates.is_file() or _file_digest(templates) != record.get("blake2b"):
-            from loop_core.errors import CheckpointError
-
-            what = "is missing" if not templates.is_file() else "is not the one exported with it"
-            raise CheckpointError(
-                f"{templates} {what} (its sidecar {path} records the pose templates' digest): "
-                f"export the model again (loop export checkpoint=... out={Path(onnx_path)})")
-    pose = read_pose_templates(onnx_path, len(meta["classes"]))  # an older sidecar: as found
+    if BOXES_RECORD in meta and _recorded_file(meta, BOXES_RECORD, boxes_path(onnx_path), path,
+                                               onnx_path):
+        meta["boxes"] = read_box_stage(onnx_path)
+    # the templates exported with the model, and only those (an older sidecar: as found); no
+    # pose stage: a .pose.npz beside it is another model's, not read
+    if POSE_RECORD in meta and not _recorded_file(meta, POSE_RECORD, pose_path(onnx_path), path,
+                                                  onnx_path):
+        return meta
+    pose = read_pose_templates(onnx_path, len(meta["classes"]))
     if pose is not None:
         meta["pose"] = pose
     return meta
 
 
 def sidecar_wrapper(meta: dict, pose: bool = True):
-    """The LOOP wrapper a sidecar describes (with its pose stage when ``pose`` and the sidecar
-    carries templates)."""
+    """The LOOP wrapper a sidecar describes (with its box and pose stages when ``pose`` and the
+    sidecar carries them)."""
     classes = [ClassInfo(**c) for c in meta["classes"]]
     codec = AngleCodec(len(classes), step_deg=meta["codec"]["step_deg"],
                        symmetry=meta["codec"]["symmetry"])
     wrapper = make_wrapper(classes, codec, meta["wrapper"], shape_modes=meta.get("shape_modes"))
     if pose and meta.get("pose") is not None:
         wrapper.attach_pose(meta["pose"])
+    if pose and meta.get("boxes") is not None:
+        wrapper.attach_boxes(meta["boxes"])
     return wrapper
 
 
 def postprocess(boxes, labels, scores, meta: dict, image: np.ndarray | None = None) -> dict:
     """Raw ONNX outputs of one image -> oriented predictions (the LOOP wrapper's decode, and
-    the pose stage when ``image`` is given and ``meta`` carries templates). One view: the
+    the box and pose stages when ``image`` is given and ``meta`` carries them). One view: the
     outputs of the image itself (:func:`onnx_predictor` runs the wrapper's ``views`` too)."""
     wrapper = sidecar_wrapper(meta, pose=image is not None)
     return wrapper.decode(np.asarray(boxes), np.asarray(labels), np.asarray(scores), image=image)

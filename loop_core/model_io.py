@@ -51,8 +51,9 @@ def make_wrapper(classes: list[ClassInfo], codec: AngleCodec, wrapper_cfg=None,
 
     base, over = to_plain(wrapper_cfg), to_plain(overrides)
     config = {**base, **over}
-    if isinstance(base.get("pose"), dict) and isinstance(over.get("pose"), dict):
-        config["pose"] = {**base["pose"], **over["pose"]}  # `wrapper.pose.enabled=false` keeps the rest
+    for stage in ("pose", "boxes"):  # `wrapper.pose.enabled=false` keeps the rest of the node
+        if isinstance(base.get(stage), dict) and isinstance(over.get(stage), dict):
+            config[stage] = {**base[stage], **over[stage]}
     try:
         wrapper_config = WrapperConfig(**config)
     except (TypeError, ValueError) as exc:
@@ -133,7 +134,7 @@ def read_checkpoint(path: str | Path, keys=("model", "meta")) -> dict:
 
 def load_model(checkpoint: str | Path, wrapper_overrides=None, device=None):
     """``(model in eval mode, wrapper, meta)`` from a checkpoint written by ``loop train``
-    (the wrapper carries the checkpoint's pose stage when it has one).
+    (the wrapper carries the checkpoint's box and pose stages when it has them).
 
     :param wrapper_overrides: wrapper options to change at inference (e.g. ``{"nms":
         "per_expanded_class"}`` for the ablation); the rest come from the checkpoint.
@@ -168,6 +169,14 @@ def load_model(checkpoint: str | Path, wrapper_overrides=None, device=None):
                                   f"`loop train` writes; train the model again, or use another "
                                   f"checkpoint")
     wrapper.attach_pose(pose)
+    if ckpt.get("boxes") is not None:
+        try:
+            wrapper.attach_boxes(ckpt["boxes"])
+        except ValueError as exc:
+            raise CheckpointError(f"{path}: its box stage ('boxes') {exc}: not what `loop train` "
+                                  f"writes; train the model again, or use another checkpoint"
+                                  ) from None
+        wrapper.boxes.to(devices.resolve(device))
     # the starting weights a detector was trained from (``init_weights``) are replaced by the
     # checkpoint's: not read again (the file may be gone)
     model = build_detector({k: v for k, v in meta["detector"].items() if k != "init_weights"},

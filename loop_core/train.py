@@ -42,6 +42,7 @@ from loop_core.io import (atomic_save_torch, atomic_write_json, json_default, re
 from loop_core import contracts
 from loop_core.shape_modes import ShapeModes
 from loop_core.views_check import DEFAULT_MIN_GAIN as DEFAULT_VIEWS_MIN_GAIN
+from loop_core.box_stage.check import DEFAULT_MIN_GAIN as DEFAULT_BOX_MIN_GAIN
 from loop_core.wrapper import LoopWrapper
 from loop_core.inference import (  # noqa: F401  (re-exported)
     bgr_to_tensor, predict_oriented, predict_oriented_ways, read_image)
@@ -113,6 +114,12 @@ class TrainConfig:
         validation frames and let the checkpoint run on each frame alone when they add less
         than ``views_min_gain`` of mAP (:func:`check_views`, :mod:`loop_core.views_check`).
     :param views_min_gain: the validation mAP the views must add to be kept.
+    :param box_stage: at the end, learn the box stage (:mod:`loop_core.box_stage`) from the
+        training frames' labels and check it on the validation frames: kept switched off when
+        it adds less than ``box_stage_min_gain`` of mAP there (:func:`learn_box_stage`).
+    :param box_stage_samples: the crops it learns from, or ``auto`` (16 a labelled part, within
+        20000-80000: :func:`loop_core.box_stage.learn.resolve_samples`).
+    :param box_stage_min_gain: the validation mAP the box stage must add to be kept on.
     :param threshold: the score threshold a checkpoint stores for ``loop predict``:
         ``validation`` (the F-best on the validation frames, the training tables') or
         ``other_tables`` (at the end, the F-best on the validation frames' parts moved onto
@@ -150,6 +157,9 @@ class TrainConfig:
     pose_check_other_tables: bool = False
     views_check: bool = True
     views_min_gain: float = DEFAULT_VIEWS_MIN_GAIN
+    box_stage: bool = False
+    box_stage_samples: int | str = "auto"
+    box_stage_min_gain: float = DEFAULT_BOX_MIN_GAIN
     threshold: str = "validation"
     augment: dict | None = field(default_factory=dict)
     scene_balance: bool = False
@@ -193,12 +203,15 @@ class TrainConfig:
             if not is_int(getattr(self, key)) or getattr(self, key) < low:
                 bad(key, f"a whole number >= {low}")
         for key in ("lr", "weight_decay", "grad_clip", "min_lr_factor", "val_fraction",
-                    "visibility_threshold", "views_min_gain"):
+                    "visibility_threshold", "views_min_gain", "box_stage_min_gain"):
             if not is_num(getattr(self, key)) or getattr(self, key) < 0:
                 bad(key, "a finite number >= 0")
         if not self.lr > 0:
             bad("lr", "a positive number, e.g. 1e-3")
-        for key in ("pose_check", "pose_check_other_tables", "views_check"):
+        if not (self.box_stage_samples == "auto" or (is_int(self.box_stage_samples)
+                                                     and self.box_stage_samples >= 1)):
+            bad("box_stage_samples", "auto or a whole number >= 1 (crops to learn from)")
+        for key in ("pose_check", "pose_check_other_tables", "views_check", "box_stage"):
             if not isinstance(getattr(self, key), bool):
                 bad(key, "true or false")
         if self.threshold not in ("validation", "other_tables"):
@@ -1058,7 +1071,9 @@ def train_model(dataset: Dataset, detector_cfg, codec_cfg, wrapper_cfg, train_cf
     state = fit(model, wrapper, dataset, cfg, out_dir, meta, seed=seed, resume=resume,
                 progress=progress, log=log, extras=extras, device=device)
     if int(os.environ.get("RANK", "0")) == 0 and not state.capped:  # a capped run is not done
-        # the views first: the pose check and the threshold then measure the model as it runs
+        # the box stage, then the views: the pose check and the threshold then measure the
+        # model as it runs
+        learn_box_stage(out_dir, dataset, cfg, log, device=device, seed=seed, progress=progress)
         check_views(out_dir, dataset, cfg, log, device=device)
         # the validation parts on new tables, made once for both
         views = other_table_views(dataset, cfg, seed) if (
@@ -1105,6 +1120,56 @@ def check_views(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
     meta = {**ckpt["meta"], "views_check": record}
     meta["wrapper"] = {**meta["wrapper"], "views": list(views) if record["kept"] else []}
     ckpt["meta"] = meta
+    atomic_save_torch(ckpt, best)
+    log(summary(record))
+    return record
+
+
+def learn_box_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
+                    log: Callable[[str], None] = print, device=None, seed: int = 0,
+                    progress: bool = True) -> dict | None:
+    """The box stage of ``out_dir/best.ckpt`` (:mod:`loop_core.box_stage`) learnt from the
+    training frames' labels (``train.box_stage_samples`` crops; the scenes in equal shares with
+    ``train.scene_balance``), then checked on the validation frames: the detector's mAP without
+    the pose stage, with the checkpoint's views, with its own boxes and with the stage's. The
+    checkpoint keeps the stage (``ckpt["boxes"]``), switched off (``wrapper.boxes.enabled:
+    false``) when it adds less than ``train.box_stage_min_gain``; ``meta["box_check"]`` keeps
+    the record (:func:`loop_core.box_stage.check.record`). A rerun learns it again. Returns the
+    record; ``None`` without ``train.box_stage``."""
+    from loop_core.box_stage import BoxStage, LearnConfig, learn_box_net
+    from loop_core.box_stage.check import record as box_record, summary
+    from loop_core.model_io import load_model, read_checkpoint
+
+    best = Path(out_dir) / CHECKPOINT_BEST
+    if not cfg.box_stage or not best.is_file():
+        return None
+    train_items, val_items = split_frames(dataset, cfg.val_fraction, cfg.val_max_frames)
+    frames = [dataset.scenes[si].frames[fi].visible(cfg.visibility_threshold)
+              for si, fi in train_items]
+    net, learnt = learn_box_net(frames, [si for si, _ in train_items],
+                                lambda frame: read_image(dataset.image_path(frame)),
+                                LearnConfig(samples=cfg.box_stage_samples),
+                                balance=cfg.scene_balance, seed=seed, log=log, progress=progress,
+                                device=devices.resolve(device))
+    stage = BoxStage(net, record=learnt)
+    maps = (None, None)
+    if val_items:
+        model, wrapper, _ = load_model(best, device=device)
+        wrapper.boxes = None  # the detector's own boxes (a rerun's checkpoint has a stage)
+        frames = [dataset.scenes[si].frames[fi].visible(cfg.visibility_threshold)
+                  for si, fi in val_items]
+        images = [read_image(dataset.image_path(f)) for f in frames]
+        own = predict_oriented(model, wrapper, images, cfg.batch_size, refine=False)
+        wrapper.boxes = stage
+        moved = [wrapper.move_boxes(pred, image) for pred, image in zip(own, images)]
+        maps = tuple(score_frames(dataset, wrapper, frames, preds)["mAP"] for preds in (own, moved))
+    record = box_record(*maps, len(val_items), cfg.box_stage_min_gain, learnt)
+    ckpt = read_checkpoint(best)
+    meta = {**ckpt["meta"], "box_check": record}
+    meta["wrapper"] = {**meta["wrapper"], "boxes": {**dict(meta["wrapper"].get("boxes") or {}),
+                                                    "enabled": record["kept"]}}
+    ckpt["meta"] = meta
+    ckpt["boxes"] = stage.to("cpu").state()
     atomic_save_torch(ckpt, best)
     log(summary(record))
     return record

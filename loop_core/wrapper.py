@@ -6,6 +6,9 @@
   circular mean of the suppressed neighbours' angles within +-``refine_bins`` bins of the keeper,
   for sub-bin accuracy; then ``u2o`` rebuilds the OBB from the AABB, the angle and the class ratio.
 * ``nms="per_expanded_class"`` reproduces the paper's behaviour (no refinement), for comparison.
+* Box stage (``boxes``, when the model carries one and :meth:`LoopWrapper.decode` gets the
+  image): every detection moved onto its part by a network reading the image in its frame
+  (``loop_core.box_stage``), before the pose stage.
 * Pose stage (``pose``, when the model carries templates and :meth:`LoopWrapper.decode` gets the
   image): every detection aligned to its part's template for a sub-pixel centre and a
   sub-degree heading that cannot stay flipped (``loop_core.pose``).
@@ -57,6 +60,7 @@ class WrapperConfig:
         the frame alone. Run by :func:`loop_core.inference.predict_oriented` (every command's
         prediction); :meth:`LoopWrapper.decode` itself decodes one view.
     :param view_iou: OBB IoU above which two views' detections of one part are fused.
+    :param boxes: :class:`loop_core.box_stage.BoxConfig` fields (the box stage).
     :param pose: :class:`loop_core.pose.PoseConfig` fields (the pose stage).
     """
 
@@ -72,6 +76,7 @@ class WrapperConfig:
     box_angle: bool = False
     views: tuple = ("rot90", "rot180", "rot270")
     view_iou: float = 0.4
+    boxes: dict = field(default_factory=dict)
     pose: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -82,8 +87,11 @@ class WrapperConfig:
         self.views = check_views(self.views)
         if not 0.0 <= float(self.view_iou) < 1.0:
             raise ValueError(f"wrapper.view_iou must be in [0, 1), got {self.view_iou!r}")
+        from loop_core.box_stage.stage import BoxConfig
         from loop_core.pose.stage import PoseConfig
 
+        self.boxes = dict(self.boxes or {})
+        BoxConfig.from_mapping(self.boxes)  # a wrong box stage option is an error that names it
         self.pose = dict(self.pose or {})
         PoseConfig.from_mapping(self.pose)  # a wrong pose option is an error that names it
 
@@ -117,6 +125,7 @@ class LoopWrapper:
             raise ValueError(f"{len(self.ratios)} ratios for a codec of {codec.num_classes} classes")
         self.shape_modes = shape_modes
         self.pose = None
+        self.boxes = None
 
     @property
     def shape_modes(self) -> ShapeModes | None:
@@ -138,6 +147,28 @@ class LoopWrapper:
         self.pose = None if state is None else PoseRefiner.from_state(
             state, self.codec.symmetry, self.config.pose)
 
+    def attach_boxes(self, state: dict | None) -> None:
+        """Give the wrapper the box stage of a model (a checkpoint's ``boxes`` entry,
+        :meth:`loop_core.box_stage.BoxStage.state`); ``None`` detaches it."""
+        from loop_core.box_stage.stage import BoxStage
+
+        self.boxes = None if state is None else BoxStage.from_state(state, self.config.boxes)
+
+    @property
+    def refines_boxes(self) -> bool:
+        """Whether :meth:`decode` with an image runs the box stage."""
+        return self.boxes is not None and self.boxes.config.enabled
+
+    def move_boxes(self, pred: dict, image: np.ndarray | None) -> dict:
+        """``pred`` (one image's oriented predictions) through the box stage, when ``image`` is
+        given and the stage is attached and enabled (each box's AABB and expanded class
+        recomputed); else ``pred`` itself."""
+        if image is None or not self.refines_boxes or len(pred["obb"]) == 0:
+            return pred
+        obb = self.boxes.refine_boxes(image, pred["obb"])
+        aabb, expanded = o2u(obb, pred["cls"], self.codec)
+        return {**pred, "obb": obb, "aabb": aabb, "expanded": expanded}
+
     @property
     def refines_poses(self) -> bool:
         """Whether :meth:`decode` with an image runs the pose stage."""
@@ -156,12 +187,13 @@ class LoopWrapper:
 
         :param boxes: ``(M, 4)`` xyxy pixels. :param labels: ``(M,)`` expanded classes.
         :param scores: ``(M,)``.
-        :param image: the ``(H, W, 3)`` uint8 BGR frame; with it (and a pose stage attached and
-            enabled) every detection is refined, see :mod:`loop_core.pose`.
+        :param image: the ``(H, W, 3)`` uint8 BGR frame; with it (and a box or pose stage attached
+            and enabled) every detection is moved and refined, see :mod:`loop_core.box_stage`
+            and :mod:`loop_core.pose`.
         :return: ``{"obb": (K,5), "cls": (K,), "score": (K,), "aabb": (K,4), "expanded": (K,)}``
             sorted by descending score (plus ``pose_ncc``, ``pose_ok`` when refined).
         """
-        pred = self._decode(boxes, labels, scores)
+        pred = self.move_boxes(self._decode(boxes, labels, scores), image)
         return self.refine(pred, image)
 
     def refine(self, pred: dict, image: np.ndarray | None) -> dict:
@@ -181,7 +213,8 @@ class LoopWrapper:
             ``views``; ``()``: each image alone). Each view's boxes are mapped back to the image
             and fused with its own (:meth:`fuse_views`); then the pose stage refines them on the
             image itself.
-        :param refines: with (``True``) and / or without (``False``) the pose stage.
+        :param refines: with (``True``) and / or without (``False``) the pose stage (the box
+            stage runs either way: it is part of where the detector's boxes lie).
         :returns: ``{refine: one prediction dict per image}``.
         """
         views = self.config.views if views is None else check_views(views)
@@ -192,7 +225,8 @@ class LoopWrapper:
                 height, width = image.shape[:2]
                 pred = self._decode(*raw)
                 mine.append({**pred, "obb": obbs_from_view(pred["obb"], name, width, height)})
-        fused = [mine[0] if len(mine) == 1 else self.fuse_views(mine) for mine in seen]
+        fused = [self.move_boxes(mine[0] if len(mine) == 1 else self.fuse_views(mine), image)
+                 for mine, image in zip(seen, images)]
         return {refine: [self.refine(pred, image if refine else None)
                          for image, pred in zip(images, fused)] for refine in refines}
 

@@ -226,6 +226,22 @@ def test_a_crafted_pose_entry_is_one_error_naming_the_checkpoint(training_toy, t
     _assert_crafted_is_refused(training_toy, tmp_path, craft, "its pose templates ('pose') ", words)
 
 
+@pytest.mark.parametrize("craft, words", [
+    (lambda state: state["weights"].update({"out.weight": torch.zeros(2, 2)}),
+     "holds weights that are not the box stage's network"),
+    (lambda state: state.update(version=9), "has version 9, not 1"),
+    (lambda state: state["weights"]["out.bias"].fill_(float("inf")), "holds weights that are not finite"),
+])
+def test_a_crafted_box_stage_is_one_error_naming_the_checkpoint(training_toy, tmp_path, craft,
+                                                                words):
+    from tests.box_stage.test_stage import random_stage
+
+    def put(ckpt):
+        ckpt["boxes"] = random_stage().state()
+        craft(ckpt["boxes"])
+    _assert_crafted_is_refused(training_toy, tmp_path, put, "its box stage ('boxes') ", words)
+
+
 def _assert_crafted_is_refused(training_toy, tmp_path, craft, starts: str, words: str) -> None:
     """A trained checkpoint changed by ``craft(ckpt)`` fails to load with one line naming the
     file (then ``starts``), ``words`` and the fix."""

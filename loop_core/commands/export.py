@@ -75,8 +75,8 @@ def set_difference(obb_a, cls_a, obb_b, cls_b) -> float:
 
 
 def main(cfg) -> int:
-    from loop_core.export import (INPUT_HW, export_onnx, graph_views, pose_path, sidecar_path,
-                                  traced_input_hw)
+    from loop_core.export import (INPUT_HW, boxes_path, export_onnx, graph_views, pose_path,
+                                  sidecar_path, traced_input_hw)
     from loop_core.model_io import load_model
 
     from loop_core.device import announce
@@ -84,8 +84,9 @@ def main(cfg) -> int:
     announce()
     model, wrapper, meta = load_model(cfg.checkpoint)
     pose = None if wrapper.pose is None else wrapper.pose.state()
+    boxes = None if wrapper.boxes is None else wrapper.boxes.state()
     path = export_onnx(model, meta, cfg.out, int(cfg.height), int(cfg.width), int(cfg.opset),
-                       pose=pose)
+                       pose=pose, boxes=boxes)
     print(f"wrote {path} and {sidecar_path(path)}")
     runs = graph_views({INPUT_HW: traced_input_hw(model, int(cfg.height), int(cfg.width))},
                        wrapper.config.views)
@@ -97,6 +98,10 @@ def main(cfg) -> int:
     if pose is not None:
         print(f"wrote {pose_path(path)} (the pose stage's templates: pass image= to "
               f"loop_core.export.postprocess)")
+    if boxes is not None:
+        print(f"wrote {boxes_path(path)} (the box stage's network: it runs in PyTorch with "
+              f"image= in loop_core.export.postprocess"
+              f"{'' if wrapper.refines_boxes else '; switched off, as in the checkpoint'})")
     if cfg.check:
         from loop_core.export import load_sidecar
 

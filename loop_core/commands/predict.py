@@ -208,6 +208,7 @@ def main(cfg) -> int:
     from loop_core.model_health import warning
     from loop_core.model_io import classes_of
     from loop_core.views_check import note as views_note
+    from loop_core.box_stage.check import note as box_note
 
     from loop_core.device import announce
 
@@ -219,6 +220,9 @@ def main(cfg) -> int:
     threshold, how = resolve_threshold(cfg.score_threshold, meta)
     print(f"score_threshold {threshold:g} ({how})")
     print(views_note(getattr(predictor, "views", ()), meta.get("views_check")))
+    boxes = box_note(getattr(predictor, "moves_boxes", False), meta.get("box_check"))
+    if boxes:
+        print(boxes)
     weak = warning(meta)
     if weak:
         print(weak)

@@ -194,13 +194,16 @@ def train_cell(dataset_root: str, out: Path, step: float, cfg, log, detector=Non
 
 def eval_wrapper(checkpoint, wrapper_cfg) -> dict:
     """The wrapper options a comparison evaluates the model it trained with: those it trained
-    with, less the views when the training's views check decided them
-    (:func:`loop_core.views_check.training_overrides`)."""
+    with, less the views and the box stage's switch when the training's checks decided them
+    (:func:`loop_core.views_check.training_overrides`,
+    :func:`loop_core.box_stage.check.training_overrides`)."""
+    from loop_core.box_stage.check import training_overrides as box_overrides
     from loop_core.model_io import read_checkpoint
     from loop_core.views_check import training_overrides
 
     meta = read_checkpoint(checkpoint)["meta"]
-    return training_overrides(to_plain(wrapper_cfg), meta.get("views_check"))
+    return box_overrides(training_overrides(to_plain(wrapper_cfg), meta.get("views_check")),
+                         meta.get("box_check"))
 
 
 def eval_cell(predictor, dataset: Dataset, out: Path, name: str, cfg) -> dict:

@@ -249,6 +249,25 @@ def test_predict_says_which_views_each_image_is_seen_in(tmp_path, compose, monke
     assert "also seen rot180 (wrapper.views) (validation mAP +0.067 with them), its boxes" in out
 
 
+def test_predict_says_whether_the_box_stage_moves_the_boxes(tmp_path, compose, monkeypatch,
+                                                              capsys):
+    from loop_core.box_stage.check import record
+
+    out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto", META, _FakePredictor())
+    assert "box stage" not in out  # a model without one: nothing said
+    predictor = _FakePredictor()
+    predictor.moves_boxes = True
+    out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto",
+                          {**META, "box_check": record(0.716, 0.726, 100)}, predictor)
+    assert ("box stage: each detection moved onto its part (+0.010 validation mAP at training); "
+            "+wrapper.boxes.enabled=false to skip it") in out
+    predictor = _FakePredictor()
+    predictor.moves_boxes = False
+    out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto",
+                          {**META, "box_check": record(0.716, 0.7, 100)}, predictor)
+    assert "box stage: off (-0.016 validation mAP at training); +wrapper.boxes.enabled=true" in out
+
+
 def test_predict_runs_the_model_once_an_image_when_the_check_ends_inside_a_batch(
         tmp_path, compose, monkeypatch, capsys):
     """``self_check=1`` with batches of 2: the first batch writes the check's prediction of its

@@ -10,6 +10,8 @@ defaults:
 epochs: auto
 schedule_on: steps
 time_budget_min: 180
+box_stage: true           # each detection moved onto its part by a network learnt from the labels (Rokey photographs:
+                          # test mAP 0.67 -> see BENCHMARKS.md; docs/boxes.md), kept where it helps the validation frames
 threshold: other_tables   # loop predict's threshold chosen on the validation frames' parts on new tables
 scene_balance: true       # each scene (video, shoot) in an equal share of every epoch: a short video of other
                           # tables counts as much as a long one (Rokey photographs: test mAP 0.50 against 0.39, one ratio a class)

@@ -31,6 +31,10 @@ pose_check_other_tables: false  # true: that check also on the validation frames
 views_check: true         # at the end, the wrapper's views measured on the validation frames: the model runs on
                           # each frame alone when they add < views_min_gain mAP there (loop_core.views_check)
 views_min_gain: 0.02      # the views cost the detector's time once more each (docs/codec.md, "Views of one frame")
+box_stage: false          # true: at the end, the box stage learnt from the training labels (a network that moves each
+                          # detection onto its part, loop_core.box_stage) and checked on the validation frames ...
+box_stage_samples: auto   # ... from this many crops (auto: 16 a labelled part, 20000-80000) ...
+box_stage_min_gain: 0.0   # ... kept off where it adds less validation mAP (0: where it costs; docs/boxes.md)
 threshold: validation     # the threshold loop predict uses: validation (the training tables') or other_tables
                           # (the validation frames' parts moved onto new tables, loop_core.other_tables)
 scene_balance: false      # true: each epoch draws from the training scenes in equal shares (a short video counts

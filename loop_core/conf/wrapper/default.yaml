@@ -13,6 +13,11 @@ views: [rot90, rot180, rot270]   # the detector also sees each frame turned (loo
                          # loop train keeps them in a checkpoint only where they add train.views_min_gain validation mAP
 view_iou: 0.4            # OBB IoU above which two views' detections of one part are fused
 box_angle: false         # true: each box's heading fitted to its AABB's extents too, within one angle step (docs/codec.md: measured, not the default)
+boxes:                   # the box stage (loop_core/box_stage, docs/boxes.md): each detection moved onto its part
+  enabled: true          # learnt by `loop train` with train.box_stage (the default preset's), kept on where it helps
+  iterations: 1          # crops read per detection, each from the box the last one gave (Rokey test mAP 0.850 with 1, 0.828 with 2)
+  mirrors: true          # each crop also read mirrored three ways, the four answers averaged
+  batch: 64              # crops per network call
 pose:                    # the pose stage (loop_core/pose, docs/pose.md): each detection aligned to its part's template
   enabled: true          # templates are learnt by `loop train` from the training labels and saved with the model
   min_score: 0.0         # detections scoring less are passed through unrefined (0: all that the wrapper keeps)

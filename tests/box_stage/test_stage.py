@@ -1,0 +1,94 @@
+"""loop_core.box_stage.stage: the stage's state, its refusals, and what it does to boxes."""
+
+import numpy as np
+import pytest
+import torch
+
+from loop_core.box_stage.crops import MIRROR_SIGNS, crops
+from loop_core.box_stage.net import BoxNet
+from loop_core.box_stage.stage import BoxConfig, BoxStage, state_problem
+
+
+def random_stage(seed=0, **config) -> BoxStage:
+    torch.manual_seed(seed)
+    net = BoxNet()
+    with torch.no_grad():  # an untrained net's outputs, made large enough to move boxes
+        net.out.weight.mul_(20.0)
+    return BoxStage(net, config)
+
+
+def textured(seed=0, shape=(240, 320, 3)):
+    return np.random.default_rng(seed).integers(0, 255, shape, dtype=np.uint8)
+
+
+def test_the_state_round_trips_and_gives_the_same_boxes():
+    stage = random_stage()
+    state = stage.state()
+    assert set(state) == {"version", "crop", "weights", "record"}
+    again = BoxStage.from_state(state)
+    image = textured()
+    boxes = np.array([[160.0, 120, 90, 30, 0.4], [80.0, 60, 40, 20, -2.0]])
+    np.testing.assert_array_equal(stage.refine_boxes(image, boxes),
+                                  again.refine_boxes(image, boxes))
+
+
+@pytest.mark.parametrize("mutate, problem", [
+    (lambda s: s.update(version=7), "version 7"),
+    (lambda s: s.update(crop=[64, 64]), "crops of"),
+    (lambda s: s.pop("weights"), "no weights"),
+    (lambda s: s["weights"].pop("out.bias"), "not the box stage's network"),
+    (lambda s: s["weights"].update({"out.weight": torch.zeros(3, 3)}), "not the box stage's network"),
+    (lambda s: s["weights"]["out.bias"].fill_(float("nan")), "not finite"),
+])
+def test_a_state_that_is_not_the_stage_s_is_refused(mutate, problem):
+    state = random_stage().state()
+    mutate(state)
+    with pytest.raises(ValueError, match=problem):
+        BoxStage.from_state(state)
+    assert state_problem([1, 2]) == "is a list, not a mapping"
+
+
+def test_a_net_that_says_stay_leaves_the_boxes_and_a_degenerate_box_is_never_moved():
+    stage = random_stage()
+    with torch.no_grad():
+        stage.net.out.weight.zero_()
+        stage.net.out.bias.zero_()
+    image = textured()
+    boxes = np.array([[160.0, 120, 90, 30, 0.4], [100.0, 100, 0, 30, 0.0],
+                      [50.0, 50, 20, 10, np.nan]])
+    np.testing.assert_allclose(stage.refine_boxes(image, boxes)[:2], boxes[:2], atol=1e-12)
+    moved = random_stage().refine_boxes(image, boxes)
+    assert not np.allclose(moved[0], boxes[0])
+    np.testing.assert_array_equal(moved[1], boxes[1])
+    assert np.isnan(moved[2, 4])
+
+
+def test_the_mirrored_reads_make_the_answer_mirror_with_the_crop():
+    """With ``mirrors`` the deltas of a crop mirrored left-right are its own times
+    ``MIRROR_SIGNS["x"]`` (and so on), whatever the network: the four reads average over them."""
+    image = textured(3)
+    batch = crops(image, np.array([[160.0, 120, 120, 40, 0.3], [100.0, 90, 60, 30, 2.0]]))
+    stage = random_stage(1)
+    d = stage.deltas(batch)
+    for key, flipped in (("x", batch[:, :, ::-1]), ("y", batch[:, ::-1]), ("xy", batch[:, ::-1, ::-1])):
+        np.testing.assert_allclose(stage.deltas(np.ascontiguousarray(flipped)), d * MIRROR_SIGNS[key],
+                                   atol=1e-5)
+    plain = random_stage(1, mirrors=False).deltas(batch)
+    assert not np.allclose(plain, d)
+
+
+def test_the_heading_s_end_is_kept():
+    boxes = np.array([[160.0, 120, 120, 40, 0.3], [160.0, 120, 120, 40, 0.3 + np.pi]])
+    moved = random_stage(2, iterations=3).refine_boxes(textured(4), boxes)
+    for before, after in zip(boxes[:, 4], moved[:, 4]):
+        assert abs(after - before) < np.pi / 2
+
+
+def test_options_are_checked():
+    assert BoxConfig.from_mapping({}) == BoxConfig()
+    with pytest.raises(ValueError, match="unknown box stage option"):
+        BoxConfig.from_mapping({"iteration": 2})
+    with pytest.raises(ValueError, match="boxes.iterations"):
+        BoxConfig.from_mapping({"iterations": 0})
+    with pytest.raises(ValueError, match="boxes.enabled"):
+        BoxConfig.from_mapping({"enabled": "yes"})
