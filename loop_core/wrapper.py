@@ -162,10 +162,14 @@ class LoopWrapper:
     def move_boxes(self, pred: dict, image: np.ndarray | None) -> dict:
         """``pred`` (one image's oriented predictions) through the box stage, when ``image`` is
         given and the stage is attached and enabled (each box's AABB and expanded class
-        recomputed); else ``pred`` itself."""
+        recomputed; those scoring under ``boxes.min_score`` keep theirs); else ``pred`` itself."""
         if image is None or not self.refines_boxes or len(pred["obb"]) == 0:
             return pred
-        obb = self.boxes.refine_boxes(image, pred["obb"])
+        moves = np.asarray(pred["score"]) >= self.boxes.config.min_score
+        if not moves.any():
+            return pred
+        obb = np.array(pred["obb"], dtype=np.float64)
+        obb[moves] = self.boxes.refine_boxes(image, obb[moves])
         aabb, expanded = o2u(obb, pred["cls"], self.codec)
         return {**pred, "obb": obb, "aabb": aabb, "expanded": expanded}
 

@@ -38,12 +38,16 @@ class BoxConfig:
     :param iterations: crops read per detection, each from the box the last one gave.
     :param mirrors: also read each crop mirrored left-right, top-bottom and both, and average.
     :param batch: crops per network call.
+    :param min_score: detections scoring less keep the detector's boxes (cost control; ``loop
+        predict`` raises it to its threshold: the stage moves each box on its own, so the
+        detections it outputs are the same).
     """
 
     enabled: bool = True
     iterations: int = 1
     mirrors: bool = True
     batch: int = 64
+    min_score: float = 0.0
 
     @classmethod
     def from_mapping(cls, mapping) -> "BoxConfig":
@@ -59,6 +63,10 @@ class BoxConfig:
             value = getattr(config, key)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"boxes.{key}={value!r}: expected a whole number >= 1")
+        score = config.min_score
+        if isinstance(score, bool) or not isinstance(score, (int, float)) or not 0 <= score <= 1:
+            raise ValueError(f"boxes.min_score={score!r}: expected a score in [0, 1]")
+        config.min_score = float(score)
         return config
 
 

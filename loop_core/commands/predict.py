@@ -164,8 +164,9 @@ def image_line(name: str, cls, keep, names: list[str]) -> str:
 
 
 def refine_only_output(predictor, threshold: float) -> None:
-    """Let the model's pose stage refine only the detections that can be output: its
-    ``min_score`` raised to ``threshold``. The poses written are the same (the stage never
+    """Let the model's box and pose stages refine only the detections that can be output: their
+    ``min_score`` raised to ``threshold``. The box stage moves each box on its own, so what is
+    written is the same. The poses written are the same (the pose stage never
     raises a score, and its suppression removes only lower-scoring detections: tests/pose/test_pose.py);
     detections under the threshold go unrefined, so a few that the stage would have dropped are
     counted in the summary's detections under the threshold, and none of them takes the place
@@ -175,6 +176,9 @@ def refine_only_output(predictor, threshold: float) -> None:
     refiner = getattr(predictor, "pose_refiner", None)
     if refiner is not None and threshold > refiner.config.min_score:
         refiner.config = replace(refiner.config, min_score=float(threshold))
+    boxes = getattr(predictor, "box_stage", None)
+    if boxes is not None and threshold > boxes.config.min_score:
+        boxes.config = replace(boxes.config, min_score=float(threshold))
 
 
 def robot_frame(cfg, calib):

@@ -92,3 +92,30 @@ def test_options_are_checked():
         BoxConfig.from_mapping({"iterations": 0})
     with pytest.raises(ValueError, match="boxes.enabled"):
         BoxConfig.from_mapping({"enabled": "yes"})
+
+
+def test_the_wrapper_moves_only_the_boxes_a_prediction_can_output():
+    """``boxes.min_score``: a detection scoring less keeps the detector's box; ``loop predict``
+    raises it to its threshold (``refine_only_output``), never lowers it."""
+    import types
+
+    from loop_core.commands.predict import refine_only_output
+    from loop_core.kit.testing import toy_classes
+    from loop_core.model_io import make_codec, make_wrapper
+
+    classes = toy_classes("pair")
+    codec = make_codec(classes, {"angle_step": 30})
+    wrapper = make_wrapper(classes, codec, {"boxes": {"min_score": 0.5}, "views": []})
+    wrapper.attach_boxes(random_stage(4).state())
+    image = textured(5, (96, 128, 3))
+    raw = (np.array([[20.0, 20, 60, 44], [70, 40, 110, 80]]), np.array([0, 1]), np.array([0.9, 0.2]))
+    own, moved = wrapper.decode(*raw), wrapper.decode(*raw, image=image)
+    assert not np.allclose(moved["obb"][0], own["obb"][0])
+    np.testing.assert_array_equal(moved["obb"][1], own["obb"][1])
+    predictor = types.SimpleNamespace(box_stage=wrapper.boxes, pose_refiner=None)
+    refine_only_output(predictor, 0.7)
+    assert wrapper.boxes.config.min_score == 0.7
+    refine_only_output(predictor, 0.3)
+    assert wrapper.boxes.config.min_score == 0.7
+    with pytest.raises(ValueError, match="boxes.min_score"):
+        BoxConfig.from_mapping({"min_score": 2})
