@@ -50,9 +50,12 @@ def crop_matrices(obb: np.ndarray) -> np.ndarray:
 
 
 def crops(image: np.ndarray, obb: np.ndarray) -> np.ndarray:
-    """``(H, W, 3)`` uint8 image, ``(N, 5)`` start boxes -> ``(N, CROP_H, CROP_W, 3)`` uint8
-    crops (the image's border repeated where a crop leaves it)."""
-    out = np.empty((len(obb), CROP_H, CROP_W, image.shape[2]), dtype=np.uint8)
+    """``(H, W, 3)`` uint8 (or float32) image, ``(N, 5)`` start boxes -> ``(N, CROP_H, CROP_W,
+    3)`` float32 crops (the image's border repeated where a crop leaves it). Interpolated in
+    float, not rounded to uint8: a crop moved by a thousandth of a pixel changes by as little
+    (rounded, an ONNX graph's boxes 3e-4 px off PyTorch's came out of the box stage 0.025 px off)."""
+    image = np.asarray(image, dtype=np.float32)
+    out = np.empty((len(obb), CROP_H, CROP_W, image.shape[2]), dtype=np.float32)
     for k, matrix in enumerate(crop_matrices(obb)):
         out[k] = cv2.warpAffine(image, matrix, (CROP_W, CROP_H),
                                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,

@@ -58,7 +58,7 @@ def resolve_samples(samples, parts: int) -> int:
 def relight(crop: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A crop under another light: gain, offset, colour cast, sometimes blur, sensor noise
     (float32, same shape)."""
-    x = crop.astype(np.float32) * rng.uniform(0.6, 1.4) + rng.uniform(-40, 40)
+    x = np.asarray(crop, dtype=np.float32) * rng.uniform(0.6, 1.4) + rng.uniform(-40, 40)
     x = x * rng.uniform(0.85, 1.15, size=3).astype(np.float32)
     if rng.random() < 0.3:
         x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.5, 1.5))
@@ -96,7 +96,7 @@ def sample_batch(frames, usable, weights, read, rng: np.random.Generator):
         picks = rng.choice(usable[i], PARTS_PER_FRAME)
         truth = frame.obb[picks]
         start = jitter(truth, rng)
-        image = read(frame)
+        image = read(frame).astype(np.float32)
         deltas = encode(start, truth)
         for crop, delta in zip(crops(image, start), deltas):
             crop = relight(crop, rng)

@@ -50,6 +50,6 @@ class BoxNet(nn.Module):
 
 
 def normalise(crops) -> torch.Tensor:
-    """``(N, CROP_H, CROP_W, 3)`` uint8 (or float) BGR crops -> the network's float input."""
+    """``(N, CROP_H, CROP_W, 3)`` float (or uint8) BGR crops -> the network's float input."""
     x = torch.as_tensor(crops).float()
     return x.permute(0, 3, 1, 2).sub(128.0).div(64.0).contiguous()

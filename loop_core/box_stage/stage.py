@@ -113,7 +113,8 @@ class BoxStage:
 
     @torch.inference_mode()
     def deltas(self, crop_batch: np.ndarray) -> np.ndarray:
-        """``(N, CROP_H, CROP_W, 3)`` uint8 crops -> ``(N, 5)`` deltas."""
+        """``(N, CROP_H, CROP_W, 3)`` float32 crops (:func:`~loop_core.box_stage.crops.crops`)
+        -> ``(N, 5)`` deltas."""
         out = np.zeros((len(crop_batch), 5))
         step = self.config.batch
         for start in range(0, len(crop_batch), step):
@@ -131,6 +132,7 @@ class BoxStage:
         heading's end kept: a box is turned by under a quarter turn; a box without area or
         with a value that is not finite stays as it is)."""
         obb = np.asarray(obb, dtype=np.float64).reshape(-1, 5)
+        image = np.asarray(image, dtype=np.float32)  # once for every read (crops interpolate in float)
         ok = (obb[:, 2] > 0) & (obb[:, 3] > 0) & np.isfinite(obb).all(axis=1)
         if not ok.any():
             return obb

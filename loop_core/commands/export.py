@@ -16,13 +16,18 @@ def compare_with_onnxruntime(model, onnx_path, meta, height: int, width: int,
         decode, so that a sidecar or templates file that is not the model's shows as a
         difference; ``None``: the PyTorch side is decoded with ``meta`` too (the graphs alone
         are compared).
+
+    The box stage is compared on its own: both sides decode without it, and the sidecar's stage
+    moves the PyTorch side's boxes as the checkpoint's does (to rounding). Through it the graph's
+    boxes would differ by more than the graph's own rounding: it reads a crop that is several
+    image pixels a crop pixel, so 3e-4 px in a box is up to 0.04 px out of it.
     """
     import numpy as np
     import onnxruntime as ort
     import torch
 
     from loop_core.device import model_device
-    from loop_core.export import postprocess
+    from loop_core.export import sidecar_wrapper
 
     bgr = None
     if image_path is not None:
@@ -42,13 +47,26 @@ def compare_with_onnxruntime(model, onnx_path, meta, height: int, width: int,
     if len(boxes) != len(ref["boxes"]):
         return float("inf"), len(ref["boxes"])
     # on a real frame the pose stage runs too (templates from the sidecar's .pose.npz)
-    a = postprocess(boxes, labels, scores, meta, image=bgr)
-    raw = (ref["boxes"].numpy(), ref["labels"].numpy(), ref["scores"].numpy())
-    b = (postprocess(*raw, meta, image=bgr) if wrapper is None
-         else wrapper.decode(*raw, image=bgr))
+    exported = sidecar_wrapper(meta, pose=bgr is not None)
+    reference = exported if wrapper is None else wrapper
+    theirs, mine = exported.boxes, reference.boxes
+    exported.boxes = reference.boxes = None
+    try:
+        a = exported.decode(boxes, labels, scores, image=bgr)
+        raw = (ref["boxes"].numpy(), ref["labels"].numpy(), ref["scores"].numpy())
+        b = reference.decode(*raw, image=bgr)
+    finally:
+        exported.boxes, reference.boxes = theirs, mine
     if len(a["obb"]) != len(b["obb"]):
         return float("inf"), len(b["obb"])
-    return set_difference(a["obb"], a["cls"], b["obb"], b["cls"]), len(b["obb"])
+    diff = set_difference(a["obb"], a["cls"], b["obb"], b["cls"])
+    if wrapper is not None and bgr is not None and len(b["obb"]):
+        if (theirs is None) != (mine is None):
+            return float("inf"), len(b["obb"])  # one side has a box stage, the other none
+        if theirs is not None:
+            diff = max(diff, float(np.abs(theirs.refine_boxes(bgr, b["obb"])
+                                          - mine.refine_boxes(bgr, b["obb"])).max()))
+    return diff, len(b["obb"])
 
 
 def set_difference(obb_a, cls_a, obb_b, cls_b) -> float:

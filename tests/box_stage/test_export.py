@@ -63,3 +63,29 @@ def test_a_crafted_box_file_is_one_error_naming_it(tmp_path, crafted, problem):
     np.savez(boxes_path(path), **crafted)
     with pytest.raises(CheckpointError, match=f"^{boxes_path(path)}: .*{problem}.*export the model again"):
         read_box_stage(path)
+
+
+def test_the_export_check_compares_the_box_stage_on_its_own(tmp_path):
+    """``loop export check=true``: the graph and decode compared without the box stage, then the
+    sidecar's stage against the checkpoint's on the same boxes: the same network passes, another
+    one or none fails."""
+    import cv2
+
+    from loop_core.commands.export import compare_with_onnxruntime
+    from loop_core.export import export_onnx, load_sidecar, sidecar_wrapper
+
+    path, frame = tmp_path / "model.onnx", tmp_path / "frame.png"
+    cv2.imwrite(str(frame), np.random.default_rng(1).integers(0, 255, (32, 48, 3), dtype=np.uint8))
+    export_onnx(_Fixed(), META, path, height=32, width=48, boxes=random_stage(5).state())
+
+    def check(wrapper):
+        return compare_with_onnxruntime(_Fixed(), path, load_sidecar(path), 32, 48,
+                                        image_path=frame, wrapper=wrapper)
+
+    same = sidecar_wrapper(load_sidecar(path))
+    assert check(same) == (0.0, 1)
+    other = sidecar_wrapper(load_sidecar(path))
+    other.attach_boxes(random_stage(6).state())
+    assert check(other)[0] > 1e-3
+    other.boxes = None
+    assert check(other)[0] == float("inf")
