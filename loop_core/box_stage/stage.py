@@ -8,7 +8,7 @@ network (:class:`~loop_core.box_stage.net.BoxNet`, learnt from the labels by
 :mod:`loop_core.box_stage.learn`) says where the part's box lies in the crop; the box moves
 there (again from the new crop, ``iterations`` times in all: one by default, since each read
 from a box already near the part moved it off again on the Rokey photographs, 0.850 test mAP
-with one read, 0.828 with two, 0.704 with three). With ``mirrors`` the crop is also read
+with one read, 0.828 with two, 0.704 with three: the uint8 crops' version). With ``mirrors`` the crop is also read
 mirrored three ways and the four answers averaged. Scores, classes and which end is the head
 are kept; the pose stage, when there is one, then refines the moved boxes.
 """
