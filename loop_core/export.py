@@ -87,21 +87,22 @@ def export_onnx(model: torch.nn.Module, meta: dict, path: str | Path, height: in
                               dynamic_axes={"image": {1: "height", 2: "width"},
                                             "boxes": {0: "detections"}, "labels": {0: "detections"},
                                             "scores": {0: "detections"}})
-    if pose is not None:
-        templates = write_pose_templates(path, pose)
-        record = {"file": templates.name, "blake2b": _file_digest(templates)}
-    else:
-        pose_path(path).unlink(missing_ok=True)
-        record = None
-    if boxes is not None:
-        weights = write_box_stage(path, boxes)
-        box_record = {"file": weights.name, "blake2b": _file_digest(weights)}
-    else:
-        boxes_path(path).unlink(missing_ok=True)
-        box_record = None
-    atomic_write_json(sidecar_path(path), {**meta, POSE_RECORD: record, BOXES_RECORD: box_record,
+    records = {POSE_RECORD: _write_beside(path, pose, write_pose_templates, pose_path),
+               BOXES_RECORD: _write_beside(path, boxes, write_box_stage, boxes_path)}
+    atomic_write_json(sidecar_path(path), {**meta, **records,
                                            INPUT_HW: traced_input_hw(model, height, width)})
     return path
+
+
+def _write_beside(onnx_path: Path, state, write, file_path) -> dict | None:
+    """The sidecar's record of a file written beside the graph: ``write(onnx_path, state)``'s
+    name and digest; ``None`` without a ``state``, another model's file at ``file_path``
+    removed."""
+    if state is None:
+        file_path(onnx_path).unlink(missing_ok=True)
+        return None
+    written = write(onnx_path, state)
+    return {"file": written.name, "blake2b": _file_digest(written)}
 
 
 def traced_input_hw(model: torch.nn.Module, height: int, width: int) -> list[int] | None:
@@ -219,47 +220,36 @@ def read_pose_templates(onnx_path: str | Path, num_classes: int) -> dict | None:
     """The inverse of :func:`write_pose_templates` (``None`` when the model has none); a file
     that is not one (not a ``.npz``, members missing or of the wrong shape, values not finite:
     :func:`loop_core.model_io.pose_state_problem`) is a :class:`CheckpointError` naming it."""
-    import zipfile
-
-    from loop_core.errors import CheckpointError
     from loop_core.model_io import pose_state_problem
 
     path = pose_path(onnx_path)
     if not path.is_file():
         return None
+    refuse = _refuser(path, onnx_path, "the pose templates")
 
-    def refuse(problem: str) -> CheckpointError:
-        return CheckpointError(f"{path}: {problem}: not the pose templates `loop export` writes; "
-                               f"export the model again (loop export checkpoint=... "
-                               f"out={Path(onnx_path)})")
+    def parse(data) -> dict:
+        names = set(data.files)
+        wanted = ["version"] + [f"{c}/{k}" for c in range(num_classes) if f"{c}/top" in names
+                                for k in ("intensity", "edges", "w_intensity", "w_edges")]
+        missing = [k for k in wanted if k not in names]
+        if missing:
+            raise refuse(f"it has no member {', '.join(map(repr, missing[:4]))}")
+        parts = []
+        for c in range(num_classes):
+            if f"{c}/top" not in names:
+                parts.append(None)
+                continue
+            top = data[f"{c}/top"]
+            part = {**{k: data[f"{c}/{k}"] for k in ("intensity", "edges", "w_intensity",
+                                                     "w_edges")},
+                    "top_w": float(top[0]), "top_h": float(top[1])}
+            if f"{c}/length_px" in data:
+                part["length_px"] = float(data[f"{c}/length_px"])
+            parts.append(part)
+        off = [int(c) for c in data["off"].ravel()] if "off" in names else []
+        return {"version": int(data["version"]), "templates": parts, "off": off}
 
-    try:
-        check_npz_size(path, pose_file_limit(num_classes), refuse)
-        with np.load(path, allow_pickle=False) as data:
-            names = set(data.files)
-            wanted = ["version"] + [f"{c}/{k}" for c in range(num_classes) if f"{c}/top" in names
-                                    for k in ("intensity", "edges", "w_intensity", "w_edges")]
-            missing = [k for k in wanted if k not in names]
-            if missing:
-                raise refuse(f"it has no member {', '.join(map(repr, missing[:4]))}")
-            parts = []
-            for c in range(num_classes):
-                if f"{c}/top" not in names:
-                    parts.append(None)
-                    continue
-                top = data[f"{c}/top"]
-                part = {**{k: data[f"{c}/{k}"] for k in ("intensity", "edges", "w_intensity",
-                                                         "w_edges")},
-                        "top_w": float(top[0]), "top_h": float(top[1])}
-                if f"{c}/length_px" in data:
-                    part["length_px"] = float(data[f"{c}/length_px"])
-                parts.append(part)
-            off = [int(c) for c in data["off"].ravel()] if "off" in names else []
-            state = {"version": int(data["version"]), "templates": parts, "off": off}
-    except CheckpointError:
-        raise
-    except (KeyError, ValueError, TypeError, IndexError, OSError, EOFError, zipfile.BadZipFile) as exc:
-        raise refuse(f"it cannot be read as one ({type(exc).__name__}: {exc})") from None
+    state = _read_npz(path, pose_file_limit(num_classes), refuse, parse)
     problem = pose_state_problem(state, num_classes)
     if problem:
         raise refuse(f"its templates {problem}")
@@ -275,6 +265,35 @@ def pose_file_limit(num_classes: int) -> int:
 
     per_class = (2 * len(LEVELS) + 2) * 4 * MAX_TEMPLATE_SIDE ** 2
     return max(1, int(num_classes)) * per_class + (1 << 20)
+
+
+def _refuser(path: Path, onnx_path, what: str):
+    """``refuse(problem) -> CheckpointError`` for a file beside an export: it names the file,
+    the problem, ``what`` it should be and the fix."""
+    from loop_core.errors import CheckpointError
+
+    def refuse(problem: str) -> CheckpointError:
+        return CheckpointError(f"{path}: {problem}: not {what} `loop export` writes; export the "
+                               f"model again (loop export checkpoint=... out={Path(onnx_path)})")
+    return refuse
+
+
+def _read_npz(path: Path, limit: int, refuse, parse):
+    """``parse(data)`` of the ``.npz`` at ``path`` (read without pickles, refused before it is
+    decompressed when over ``limit`` bytes, :func:`check_npz_size`); a file that cannot be
+    read so is ``refuse``'s error."""
+    import zipfile
+
+    from loop_core.errors import CheckpointError
+
+    try:
+        check_npz_size(path, limit, refuse)
+        with np.load(path, allow_pickle=False) as data:
+            return parse(data)
+    except CheckpointError:
+        raise
+    except (KeyError, ValueError, TypeError, IndexError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise refuse(f"it cannot be read as one ({type(exc).__name__}: {exc})") from None
 
 
 def check_npz_size(path: Path, limit: int, refuse) -> None:
@@ -320,30 +339,19 @@ def write_box_stage(onnx_path: str | Path, state: dict) -> Path:
 def read_box_stage(onnx_path: str | Path) -> dict | None:
     """The inverse of :func:`write_box_stage` (``None`` when there is no file); one that is not
     such a file is a :class:`CheckpointError` naming it."""
-    import zipfile
-
     from loop_core.box_stage.stage import BoxStage
-    from loop_core.errors import CheckpointError
 
     path = boxes_path(onnx_path)
     if not path.is_file():
         return None
+    refuse = _refuser(path, onnx_path, "the box stage")
 
-    def refuse(problem: str) -> CheckpointError:
-        return CheckpointError(f"{path}: {problem}: not the box stage `loop export` writes; "
-                               f"export the model again (loop export checkpoint=... "
-                               f"out={Path(onnx_path)})")
+    def parse(data) -> dict:
+        return {"version": int(data["version"]), "crop": [int(v) for v in data["crop"]],
+                "weights": {k[len("weights/"):]: torch.from_numpy(data[k].copy())
+                            for k in data.files if k.startswith("weights/")}}
 
-    try:
-        check_npz_size(path, BOXES_FILE_LIMIT, refuse)
-        with np.load(path, allow_pickle=False) as data:
-            state = {"version": int(data["version"]), "crop": [int(v) for v in data["crop"]],
-                     "weights": {k[len("weights/"):]: torch.from_numpy(data[k].copy())
-                                 for k in data.files if k.startswith("weights/")}}
-    except CheckpointError:
-        raise
-    except (KeyError, ValueError, TypeError, IndexError, OSError, EOFError, zipfile.BadZipFile) as exc:
-        raise refuse(f"it cannot be read as one ({type(exc).__name__}: {exc})") from None
+    state = _read_npz(path, BOXES_FILE_LIMIT, refuse, parse)
     try:
         BoxStage.from_state(state)
     except ValueError as exc:

@@ -4,8 +4,6 @@ each frame alone, and the record says why."""
 
 from __future__ import annotations
 
-import sys
-
 import pytest
 
 from loop_core.views_check import DEFAULT_MIN_GAIN, note, record, summary
@@ -41,26 +39,11 @@ def test_the_note_names_the_views_a_prediction_uses():
 @pytest.fixture()
 def trained(tmp_path):
     """A one-epoch fixture FCOS on a toy dataset, its wrapper with the default views."""
-    from tests import FIXTURE_PLUGIN
+    from loop_core.model_io import load_model
+    from tests.fcos_tiny import train_one_epoch
 
-    sys.path.insert(0, str(FIXTURE_PLUGIN))
-    import torch
-    from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny
-
-    from tests.fcos_tiny import fcos_tiny_setup, register_fcos_tiny
-
-    from loop_core import train
-    from loop_core.kit.testing import make_toy_dataset
-
-    register_fcos_tiny("fcos_tiny_views")
-    toy = make_toy_dataset(tmp_path / "toy", frames=6, layout="pair")
-    codec, wrapper, meta = fcos_tiny_setup(toy, "fcos_tiny_views", 30.0)
-    assert wrapper.config.views == ("rot90", "rot180", "rot270")
-    cfg = train.TrainConfig(epochs=1, batch_size=2, val_fraction=0.5, val_max_frames=2)
-    torch.manual_seed(0)
-    model = build_fcos_tiny(codec.num_expanded, CONFIG)
-    out = tmp_path / "model"
-    train.fit(model, wrapper, toy, cfg, out, meta, progress=False, log=lambda *_: None)
+    toy, cfg, out = train_one_epoch(tmp_path, "fcos_tiny_views")
+    assert load_model(out / "best.ckpt")[1].config.views == ("rot90", "rot180", "rot270")
     return toy, cfg, out
 
 

@@ -54,7 +54,8 @@ def note(runs: bool, check: dict | None) -> str | None:
     measured = "" if check.get("gain") is None else \
         f" ({check['gain']:+.3f} validation mAP at training)"
     if runs:
-        return f"box stage: each detection moved onto its part{measured}; +wrapper.boxes.enabled=false to skip it"
+        return (f"box stage: each detection moved onto its part{measured}; "
+                f"+wrapper.boxes.enabled=false to skip it")
     return f"box stage: off{measured}; +wrapper.boxes.enabled=true to use it"
 
 

@@ -92,7 +92,8 @@ def decode(start: np.ndarray, deltas: np.ndarray) -> np.ndarray:
     start = np.asarray(start, dtype=np.float64).reshape(-1, 5)
     d = np.clip(np.asarray(deltas, dtype=np.float64).reshape(-1, 5), -MAX_STEP, MAX_STEP)
     u, v = _axes(start[:, 4])
-    centre = start[:, :2] + u * (d[:, 0] * start[:, 2])[:, None] + v * (d[:, 1] * start[:, 3])[:, None]
+    centre = (start[:, :2] + u * (d[:, 0] * start[:, 2])[:, None]
+              + v * (d[:, 1] * start[:, 3])[:, None])
     return np.concatenate([centre, start[:, 2:3] * np.exp(d[:, 2:3]),
                            start[:, 3:4] * np.exp(d[:, 3:4]), start[:, 4:5] + d[:, 4:5]], axis=1)
 

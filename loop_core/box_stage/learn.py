@@ -109,7 +109,8 @@ def sample_batch(frames, usable, weights, read, rng: np.random.Generator):
     return np.stack(xs), np.stack(ds)
 
 
-def learn_box_net(frames: Sequence, groups: Sequence[int], read: Callable, config: LearnConfig | None = None, balance: bool = True, seed: int = 0,
+def learn_box_net(frames: Sequence, groups: Sequence[int], read: Callable,
+                  config: LearnConfig | None = None, balance: bool = True, seed: int = 0,
                   log: Callable[[str], None] = print, progress: bool = True,
                   device=None) -> tuple[BoxNet, dict]:
     """Train a :class:`BoxNet` on the labelled parts of ``frames`` (each frame's ``obb``;
@@ -153,8 +154,10 @@ def learn_box_net(frames: Sequence, groups: Sequence[int], read: Callable, confi
             bar.set_postfix(loss=f"{np.mean(recent):.3f}")
         bar.close()
     net.eval()
-    record = {"samples": steps * per_step, "steps": steps, "parts": int(sum(len(u) for u in usable)),
-              "seconds": round(time.perf_counter() - started, 1), "loss": round(float(np.mean(recent)), 4)}
+    record = {"samples": steps * per_step, "steps": steps,
+              "parts": int(sum(len(u) for u in usable)),
+              "seconds": round(time.perf_counter() - started, 1),
+              "loss": round(float(np.mean(recent)), 4)}
     log(f"box stage: learnt from {record['parts']} labelled parts, {record['samples']} crops in "
         f"{record['seconds']:.0f} s (loss {record['loss']:.3f})")
     return net, record

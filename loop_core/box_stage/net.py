@@ -41,8 +41,8 @@ class BoxNet(nn.Module):
         down = 1
         for stride in STRIDES:
             down *= stride
-        self.hidden = nn.Sequential(nn.Flatten(), nn.Linear(cin * (CROP_H // down) * (CROP_W // down),
-                                                            HIDDEN), nn.ReLU(inplace=True))
+        flat = cin * (CROP_H // down) * (CROP_W // down)
+        self.hidden = nn.Sequential(nn.Flatten(), nn.Linear(flat, HIDDEN), nn.ReLU(inplace=True))
         self.out = nn.Linear(HIDDEN, 5)
 
     def forward(self, crops: torch.Tensor) -> torch.Tensor:

@@ -8,9 +8,10 @@ network (:class:`~loop_core.box_stage.net.BoxNet`, learnt from the labels by
 :mod:`loop_core.box_stage.learn`) says where the part's box lies in the crop; the box moves
 there (again from the new crop, ``iterations`` times in all: one by default, since each read
 from a box already near the part moved it off again on the Rokey photographs, 0.850 test mAP
-with one read, 0.828 with two, 0.704 with three: the uint8 crops' version). With ``mirrors`` the crop is also read
-mirrored three ways and the four answers averaged. Scores, classes and which end is the head
-are kept; the pose stage, when there is one, then refines the moved boxes.
+with one read, 0.828 with two, 0.704 with three, in the uint8 crops' version). With
+``mirrors`` the crop is also read mirrored three ways and the four answers averaged. Scores,
+classes and which end is the head are kept; the pose stage, when there is one, then refines
+the moved boxes.
 """
 
 from __future__ import annotations
@@ -132,7 +133,7 @@ class BoxStage:
         heading's end kept: a box is turned by under a quarter turn; a box without area or
         with a value that is not finite stays as it is)."""
         obb = np.asarray(obb, dtype=np.float64).reshape(-1, 5)
-        image = np.asarray(image, dtype=np.float32)  # once for every read (crops interpolate in float)
+        image = np.asarray(image, dtype=np.float32)  # once for every read (crops are float)
         ok = (obb[:, 2] > 0) & (obb[:, 3] > 0) & np.isfinite(obb).all(axis=1)
         if not ok.any():
             return obb

@@ -3,8 +3,6 @@ stage and keeps it on only where it adds ``train.box_stage_min_gain`` of validat
 
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 import pytest
 
@@ -49,28 +47,10 @@ def test_a_comparison_defers_to_the_checkpoint_s_decision():
 
 @pytest.fixture()
 def trained(tmp_path):
-    """A one-epoch fixture FCOS on a toy dataset."""
-    from tests import FIXTURE_PLUGIN
+    """A one-epoch fixture FCOS on a toy dataset, learning a box stage of 64 crops."""
+    from tests.fcos_tiny import train_one_epoch
 
-    sys.path.insert(0, str(FIXTURE_PLUGIN))
-    import torch
-    from loop_fcos_tiny.plugin import CONFIG, build_fcos_tiny
-
-    from tests.fcos_tiny import fcos_tiny_setup, register_fcos_tiny
-
-    from loop_core import train
-    from loop_core.kit.testing import make_toy_dataset
-
-    register_fcos_tiny("fcos_tiny_boxes")
-    toy = make_toy_dataset(tmp_path / "toy", frames=6, layout="pair")
-    codec, wrapper, meta = fcos_tiny_setup(toy, "fcos_tiny_boxes", 30.0)
-    cfg = train.TrainConfig(epochs=1, batch_size=2, val_fraction=0.5, val_max_frames=2,
-                            box_stage=True, box_stage_samples=64)
-    torch.manual_seed(0)
-    model = build_fcos_tiny(codec.num_expanded, CONFIG)
-    out = tmp_path / "model"
-    train.fit(model, wrapper, toy, cfg, out, meta, progress=False, log=lambda *_: None)
-    return toy, cfg, out
+    return train_one_epoch(tmp_path, "fcos_tiny_boxes", box_stage=True, box_stage_samples=64)
 
 
 @pytest.mark.parametrize("gain, kept", [(0.05, True), (-0.001, False)])
