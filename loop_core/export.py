@@ -327,7 +327,8 @@ def boxes_path(onnx_path: str | Path) -> Path:
 
 def write_box_stage(onnx_path: str | Path, state: dict) -> Path:
     """The box stage's weights beside the ONNX model, as a plain ``.npz`` (no pickle)."""
-    arrays = {"version": np.asarray(state["version"]), "crop": np.asarray(state["crop"])}
+    arrays = {"version": np.asarray(state["version"]), "crop": np.asarray(state["crop"]),
+              "classes": np.asarray(int(state.get("classes", 0)))}
     for key, value in state["weights"].items():
         arrays[f"weights/{key}"] = torch.as_tensor(value).cpu().numpy()
     path = boxes_path(onnx_path)
@@ -348,6 +349,7 @@ def read_box_stage(onnx_path: str | Path) -> dict | None:
 
     def parse(data) -> dict:
         return {"version": int(data["version"]), "crop": [int(v) for v in data["crop"]],
+                "classes": int(data["classes"]) if "classes" in data.files else 0,
                 "weights": {k[len("weights/"):]: torch.from_numpy(data[k].copy())
                             for k in data.files if k.startswith("weights/")}}
 

@@ -1150,7 +1150,7 @@ def learn_box_stage(out_dir: str | Path, dataset: Dataset, cfg: TrainConfig,
                                 lambda frame: read_image(dataset.image_path(frame)),
                                 LearnConfig(samples=cfg.box_stage_samples),
                                 balance=cfg.scene_balance, seed=seed, log=log, progress=progress,
-                                device=devices.resolve(device))
+                                device=devices.resolve(device), num_classes=dataset.num_classes)
     stage = BoxStage(net, record=learnt)
     maps = (None, None)
     if val_items:

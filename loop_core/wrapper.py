@@ -161,17 +161,26 @@ class LoopWrapper:
 
     def move_boxes(self, pred: dict, image: np.ndarray | None) -> dict:
         """``pred`` (one image's oriented predictions) through the box stage, when ``image`` is
-        given and the stage is attached and enabled (each box's AABB and expanded class
-        recomputed; those scoring under ``boxes.min_score`` keep theirs); else ``pred`` itself."""
+        given and the stage is attached and enabled: each box moved (its AABB and expanded
+        class recomputed) and, with a class head, its score times ``p(class | crop) **
+        boxes.class_weight``, sorted again; those scoring under ``boxes.min_score`` keep theirs.
+        Else ``pred`` itself."""
         if image is None or not self.refines_boxes or len(pred["obb"]) == 0:
             return pred
         moves = np.asarray(pred["score"]) >= self.boxes.config.min_score
         if not moves.any():
             return pred
         obb = np.array(pred["obb"], dtype=np.float64)
-        obb[moves] = self.boxes.refine_boxes(image, obb[moves])
+        score = np.array(pred["score"], dtype=np.float64)
+        obb[moves], probs = self.boxes.refine(image, obb[moves], np.asarray(pred["cls"])[moves])
+        weight = self.boxes.config.class_weight
+        if probs is not None and weight > 0:
+            score[moves] *= np.clip(probs, 0.0, 1.0) ** weight
         aabb, expanded = o2u(obb, pred["cls"], self.codec)
-        return {**pred, "obb": obb, "aabb": aabb, "expanded": expanded}
+        out = {**pred, "obb": obb, "score": score, "aabb": aabb, "expanded": expanded}
+        order = np.argsort(-score, kind="stable")
+        return {k: (np.asarray(v)[order] if isinstance(v, np.ndarray) and len(v) == len(order)
+                    else v) for k, v in out.items()}
 
     @property
     def refines_poses(self) -> bool:

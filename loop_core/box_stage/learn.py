@@ -6,8 +6,9 @@ Each step draws :data:`FRAMES_PER_STEP` training frames (the scenes in equal sha
 of its labelled parts (with repeats), each from a start box drawn around its true one as a
 detector places boxes (:func:`~loop_core.box_stage.crops.jitter`); the crop is then lit,
 blurred and noised at random and mirrored (its deltas mirrored with it). The network learns
-``delta / DELTA_SCALE`` under a smooth L1 loss (AdamW, one-cycle learning rate). The labels
-alone train it: no detector is needed, so it serves any detector plugin.
+``delta / DELTA_SCALE`` under a smooth L1 loss and, with ``num_classes``, the part's class
+from the same crop under a cross-entropy (label smoothing 0.1; AdamW, one-cycle learning rate).
+The labels alone train it: no detector is needed, so it serves any detector plugin.
 """
 
 from __future__ import annotations
@@ -89,8 +90,9 @@ def frame_weights(groups: Sequence[int], usable: Sequence[np.ndarray], balance: 
 
 
 def sample_batch(frames, usable, weights, read, rng: np.random.Generator):
-    """One step's crops: ``(crops (N, CROP_H, CROP_W, 3) float32, deltas (N, 5))``."""
-    xs, ds = [], []
+    """One step's crops: ``(crops (N, CROP_H, CROP_W, 3) float32, deltas (N, 5), classes
+    (N,))``."""
+    xs, ds, cs = [], [], []
     for i in rng.choice(len(frames), FRAMES_PER_STEP, p=weights):
         frame = frames[i]
         picks = rng.choice(usable[i], PARTS_PER_FRAME)
@@ -106,16 +108,18 @@ def sample_batch(frames, usable, weights, read, rng: np.random.Generator):
                 crop, delta = crop[::-1], delta * MIRROR_SIGNS["y"]
             xs.append(crop)
             ds.append(delta)
-    return np.stack(xs), np.stack(ds)
+        cs.append(np.asarray(frame.cls)[picks])
+    return np.stack(xs), np.stack(ds), np.concatenate(cs)
 
 
 def learn_box_net(frames: Sequence, groups: Sequence[int], read: Callable,
                   config: LearnConfig | None = None, balance: bool = True, seed: int = 0,
                   log: Callable[[str], None] = print, progress: bool = True,
-                  device=None) -> tuple[BoxNet, dict]:
-    """Train a :class:`BoxNet` on the labelled parts of ``frames`` (each frame's ``obb``;
-    ``read(frame)`` its BGR uint8 image; ``groups`` its scene).
+                  device=None, num_classes: int = 0) -> tuple[BoxNet, dict]:
+    """Train a :class:`BoxNet` on the labelled parts of ``frames`` (each frame's ``obb`` and
+    ``cls``; ``read(frame)`` its BGR uint8 image; ``groups`` its scene).
 
+    :param num_classes: with a class head for that many classes (0: the deltas alone).
     :param device: where the network learns (default: the CPU); it is returned there.
     :returns: the network in eval mode, and a record: samples, steps, seconds, the last
         steps' mean loss.
@@ -133,7 +137,7 @@ def learn_box_net(frames: Sequence, groups: Sequence[int], read: Callable,
     scale = torch.tensor(DELTA_SCALE, dtype=torch.float32, device=device)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        net = BoxNet().to(device)
+        net = BoxNet(num_classes).to(device)
         optimizer = torch.optim.AdamW(net.parameters(), config.lr, weight_decay=config.weight_decay)
         schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, config.lr, total_steps=steps)
         net.train()
@@ -141,10 +145,14 @@ def learn_box_net(frames: Sequence, groups: Sequence[int], read: Callable,
         bar = tqdm(total=steps, desc="box stage", disable=not progress, leave=False,
                    dynamic_ncols=True)
         for _ in range(steps):
-            x, d = sample_batch(frames, usable, weights, read, rng)
+            x, d, c = sample_batch(frames, usable, weights, read, rng)
             target = torch.from_numpy(d.astype(np.float32)).to(device) / scale
             out = net(normalise(x).to(device))
-            loss = torch.nn.functional.smooth_l1_loss(out, target, beta=0.5)
+            loss = torch.nn.functional.smooth_l1_loss(out[:, :5], target, beta=0.5)
+            if num_classes:
+                loss = loss + torch.nn.functional.cross_entropy(
+                    out[:, 5:], torch.from_numpy(c.astype(np.int64)).to(device),
+                    label_smoothing=0.1)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

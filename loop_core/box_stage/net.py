@@ -2,10 +2,11 @@
 
 A small convolutional network over a ``(3, CROP_H, CROP_W)`` crop (:mod:`loop_core.box_stage.
 crops`); the features keep their layout (flattened, not pooled: where the part's ends and sides
-lie in the crop is the answer). The network is blind to the detection's class, so one network
-serves every part and any class table: on the Rokey photographs a class embedding beside the
-features did no better (test mAP 0.824 against 0.848, one-off runs). About 1.2 M parameters,
-4.7 MB in float32.
+lie in the crop is the answer). The deltas are blind to the detection's class (a class
+embedding beside the features did no better on the Rokey photographs: test mAP 0.824 against
+0.848, one-off runs). With ``num_classes`` the same features also say which class the crop
+shows (logits after the deltas), which the stage uses to rescore each detection. About 1.2 M
+parameters, 4.7 MB in float32.
 """
 
 from __future__ import annotations
@@ -28,11 +29,13 @@ def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
 
 
 class BoxNet(nn.Module):
-    """``(N, 3, CROP_H, CROP_W)`` float crops (:func:`normalise`) -> ``(N, 5)`` deltas in
-    units of :data:`DELTA_SCALE`."""
+    """``(N, 3, CROP_H, CROP_W)`` float crops (:func:`normalise`) -> ``(N, 5 + num_classes)``:
+    the deltas in units of :data:`DELTA_SCALE`, then the class logits (none when
+    ``num_classes`` is 0)."""
 
-    def __init__(self):
+    def __init__(self, num_classes: int = 0):
         super().__init__()
+        self.num_classes = int(num_classes)
         layers, cin = [], 3
         for cout, stride in zip(CHANNELS, STRIDES):
             layers.append(_block(cin, cout, stride))
@@ -43,7 +46,7 @@ class BoxNet(nn.Module):
             down *= stride
         flat = cin * (CROP_H // down) * (CROP_W // down)
         self.hidden = nn.Sequential(nn.Flatten(), nn.Linear(flat, HIDDEN), nn.ReLU(inplace=True))
-        self.out = nn.Linear(HIDDEN, 5)
+        self.out = nn.Linear(HIDDEN, 5 + self.num_classes)
 
     def forward(self, crops: torch.Tensor) -> torch.Tensor:
         return self.out(self.hidden(self.features(crops)))

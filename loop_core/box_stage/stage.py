@@ -9,9 +9,11 @@ network (:class:`~loop_core.box_stage.net.BoxNet`, learnt from the labels by
 there (again from the new crop, ``iterations`` times in all: one by default, since each read
 from a box already near the part moved it off again on the Rokey photographs, 0.850 test mAP
 with one read, 0.828 with two, 0.704 with three, in the uint8 crops' version). With
-``mirrors`` the crop is also read mirrored three ways and the four answers averaged. Scores,
-classes and which end is the head are kept; the pose stage, when there is one, then refines
-the moved boxes.
+``mirrors`` the crop is also read mirrored three ways and the four answers averaged. A network
+with a class head also says which class the crop shows: each detection's score is multiplied
+by ``p(its class | its crop) ** class_weight`` (on the Rokey photographs most false positives
+are a part called by another class). Classes and which end is the head are kept; the pose
+stage, when there is one, then refines the moved boxes.
 """
 
 from __future__ import annotations
@@ -39,9 +41,11 @@ class BoxConfig:
     :param iterations: crops read per detection, each from the box the last one gave.
     :param mirrors: also read each crop mirrored left-right, top-bottom and both, and average.
     :param batch: crops per network call.
-    :param min_score: detections scoring less keep the detector's boxes (cost control; ``loop
-        predict`` raises it to its threshold: the stage moves each box on its own, so the
-        detections it outputs are the same).
+    :param min_score: detections scoring less keep the detector's boxes and scores (cost
+        control; ``loop predict`` raises it to its threshold: the stage moves each box on its
+        own and never raises a score, so the detections it outputs are the same).
+    :param class_weight: the exponent of the crop's class probability in the rescoring (0: the
+        scores are kept; a network without a class head keeps them too).
     """
 
     enabled: bool = True
@@ -49,6 +53,7 @@ class BoxConfig:
     mirrors: bool = True
     batch: int = 64
     min_score: float = 0.0
+    class_weight: float = 0.5
 
     @classmethod
     def from_mapping(cls, mapping) -> "BoxConfig":
@@ -68,6 +73,10 @@ class BoxConfig:
         if isinstance(score, bool) or not isinstance(score, (int, float)) or not 0 <= score <= 1:
             raise ValueError(f"boxes.min_score={score!r}: expected a score in [0, 1]")
         config.min_score = float(score)
+        weight = config.class_weight
+        if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0 <= weight <= 4:
+            raise ValueError(f"boxes.class_weight={weight!r}: expected a number in [0, 4]")
+        config.class_weight = float(weight)
         return config
 
 
@@ -92,6 +101,7 @@ class BoxStage:
     def state(self) -> dict:
         """What a checkpoint keeps (``ckpt["boxes"]``): tensors and plain values only."""
         return {"version": STATE_VERSION, "crop": [CROP_W, CROP_H],
+                "classes": self.net.num_classes,
                 "weights": {k: v.detach().cpu().clone() for k, v in self.net.state_dict().items()},
                 "record": dict(self.record)}
 
@@ -101,7 +111,7 @@ class BoxStage:
         problem = state_problem(state)
         if problem:
             raise ValueError(problem)
-        net = BoxNet()
+        net = BoxNet(int(state.get("classes", 0)))
         try:
             net.load_state_dict({k: torch.as_tensor(v) for k, v in state["weights"].items()})
         except RuntimeError as exc:
@@ -112,37 +122,64 @@ class BoxStage:
                 raise ValueError("holds weights that are not finite")
         return cls(net, config, state.get("record"))
 
-    @torch.inference_mode()
-    def deltas(self, crop_batch: np.ndarray) -> np.ndarray:
-        """``(N, CROP_H, CROP_W, 3)`` float32 crops (:func:`~loop_core.box_stage.crops.crops`)
-        -> ``(N, 5)`` deltas."""
-        out = np.zeros((len(crop_batch), 5))
-        step = self.config.batch
-        for start in range(0, len(crop_batch), step):
-            x = normalise(crop_batch[start:start + step]).to(self.device)
-            d = self.net(x).double().cpu().numpy()
-            if self.config.mirrors:
-                for dims, signs in MIRRORS:
-                    d = d + self.net(x.flip(dims)).double().cpu().numpy() * signs
-                d = d / (1 + len(MIRRORS))
-            out[start:start + step] = d * self._scale
-        return out
+    @property
+    def num_classes(self) -> int:
+        """The classes its class head tells apart (0: none)."""
+        return self.net.num_classes
 
-    def refine_boxes(self, image: np.ndarray, obb: np.ndarray) -> np.ndarray:
-        """``(H, W, 3)`` uint8 BGR image, ``(N, 5)`` boxes -> ``(N, 5)`` moved boxes (the
-        heading's end kept: a box is turned by under a quarter turn; a box without area or
-        with a value that is not finite stays as it is)."""
+    @torch.inference_mode()
+    def read(self, crop_batch: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(N, CROP_H, CROP_W, 3)`` float32 crops (:func:`~loop_core.box_stage.crops.crops`)
+        -> ``(N, 5)`` deltas and ``(N, num_classes)`` class probabilities (``None`` without a
+        class head), each the mean of the crop's mirrored reads with ``mirrors``."""
+        n, k = len(crop_batch), self.num_classes
+        deltas, probs = np.zeros((n, 5)), (np.zeros((n, k)) if k else None)
+        step = self.config.batch
+        ways = ((None, np.ones(5)),) + (MIRRORS if self.config.mirrors else ())
+        for start in range(0, n, step):
+            x = normalise(crop_batch[start:start + step]).to(self.device)
+            for dims, signs in ways:
+                out = self.net(x if dims is None else x.flip(dims)).double()
+                deltas[start:start + step] += out[:, :5].cpu().numpy() * signs
+                if k:
+                    probs[start:start + step] += torch.softmax(out[:, 5:], 1).cpu().numpy()
+        deltas *= self._scale / len(ways)
+        return deltas, (None if probs is None else probs / len(ways))
+
+    def deltas(self, crop_batch: np.ndarray) -> np.ndarray:
+        """``(N, CROP_H, CROP_W, 3)`` float32 crops -> ``(N, 5)`` deltas (:meth:`read`)."""
+        return self.read(crop_batch)[0]
+
+    def refine(self, image: np.ndarray, obb: np.ndarray, cls: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(H, W, 3)`` uint8 BGR image, ``(N, 5)`` boxes, ``(N,)`` classes -> ``(N, 5)``
+        moved boxes and ``(N,)`` each one's class probability from its first crop (``None``
+        without a class head). The heading's end is kept: a box is turned by under a quarter
+        turn; a box without area or with a value that is not finite stays as it is (its
+        probability 1)."""
         obb = np.asarray(obb, dtype=np.float64).reshape(-1, 5)
+        cls = np.asarray(cls, dtype=np.int64).reshape(-1)
         image = np.asarray(image, dtype=np.float32)  # once for every read (crops are float)
         ok = (obb[:, 2] > 0) & (obb[:, 3] > 0) & np.isfinite(obb).all(axis=1)
+        probs = np.ones(len(obb)) if self.num_classes else None
         if not ok.any():
-            return obb
+            return obb, probs
         out = obb.copy()
         moved = obb[ok]
-        for _ in range(self.config.iterations):
-            moved = decode(moved, self.deltas(crops(image, moved)))
+        for i in range(self.config.iterations):
+            deltas, p = self.read(crops(image, moved))
+            if i == 0 and p is not None:
+                known = (cls[ok] >= 0) & (cls[ok] < self.num_classes)
+                probs[np.flatnonzero(ok)[known]] = p[known, cls[ok][known]]
+            moved = decode(moved, deltas)
         out[ok] = moved
-        return out
+        return out, probs
+
+    def refine_boxes(self, image: np.ndarray, obb: np.ndarray) -> np.ndarray:
+        """``(H, W, 3)`` uint8 BGR image, ``(N, 5)`` boxes -> ``(N, 5)`` moved boxes
+        (:meth:`refine` without the classes)."""
+        obb = np.asarray(obb, dtype=np.float64).reshape(-1, 5)
+        return self.refine(image, obb, np.full(len(obb), -1))[0]
 
 
 def state_problem(state) -> str | None:
@@ -151,6 +188,9 @@ def state_problem(state) -> str | None:
         return f"is a {type(state).__name__}, not a mapping"
     if state.get("version") != STATE_VERSION:
         return f"has version {state.get('version')!r}, not {STATE_VERSION}"
+    classes = state.get("classes", 0)
+    if isinstance(classes, bool) or not isinstance(classes, int) or classes < 0:
+        return f"has classes={classes!r}, not a whole number >= 0"
     if list(state.get("crop") or []) != [CROP_W, CROP_H]:
         return f"has crops of {state.get('crop')!r}, not {[CROP_W, CROP_H]}"
     if not isinstance(state.get("weights"), dict):

@@ -103,13 +103,20 @@ def test_learn_box_stage_on_a_real_prediction(trained):
     raw = (np.array([[20.0, 20, 60, 44], [70, 40, 110, 80]]), np.array([0, 5]), np.array([0.9, 0.5]))
     own = wrapper.decode(*raw)  # no image: the detector's boxes
     moved = wrapper.decode(*raw, image=image)
-    np.testing.assert_allclose(moved["obb"], wrapper.boxes.refine_boxes(image, own["obb"]))
-    assert not np.allclose(moved["obb"], own["obb"])
-    np.testing.assert_array_equal(moved["score"], own["score"])
+    boxes, probs = wrapper.boxes.refine(image, own["obb"], own["cls"])
+    assert wrapper.boxes.num_classes == toy.num_classes and np.all((probs > 0) & (probs < 1))
+    rescored = own["score"] * probs ** 0.5  # boxes.class_weight
+    order = np.argsort(-rescored, kind="stable")
+    np.testing.assert_allclose(moved["obb"], boxes[order])
+    np.testing.assert_allclose(moved["score"], rescored[order])
+    np.testing.assert_array_equal(moved["cls"], own["cls"][order])
+    assert not np.allclose(moved["obb"], own["obb"][order])
     # the views' path moves the fused boxes the same way, with and without the pose stage
     both = wrapper.predict_views([image], lambda images: [raw for _ in images], views=(),
                                  refines=(False,))
     np.testing.assert_allclose(both[False][0]["obb"], moved["obb"])
+    wrapper.boxes.config.class_weight = 0.0  # the scores kept
+    np.testing.assert_array_equal(wrapper.decode(*raw, image=image)["score"], own["score"])
     wrapper.boxes.config.enabled = False
     np.testing.assert_array_equal(wrapper.decode(*raw, image=image)["obb"], own["obb"])
 

@@ -16,7 +16,7 @@ from tests.test_export import META, _Fixed
 def test_the_exported_box_stage_moves_the_boxes_as_the_checkpoint_s(tmp_path):
     from loop_core.export import boxes_path, export_onnx, load_sidecar, postprocess, sidecar_wrapper
 
-    stage = random_stage(5)
+    stage = random_stage(5, classes=1)
     path = tmp_path / "model.onnx"
     export_onnx(_Fixed(), META, path, height=32, width=48, boxes=stage.state())
     assert json.loads((tmp_path / "model.loop.json").read_text())["box_stage"]["file"] \
@@ -31,7 +31,7 @@ def test_the_exported_box_stage_moves_the_boxes_as_the_checkpoint_s(tmp_path):
     assert not np.allclose(moved["obb"], own["obb"])
     off = {**meta, "wrapper": {"boxes": {"enabled": False}}}
     np.testing.assert_array_equal(postprocess(*raw, off, image=image)["obb"], own["obb"])
-    assert sidecar_wrapper(meta).refines_boxes
+    assert sidecar_wrapper(meta).refines_boxes and sidecar_wrapper(meta).boxes.num_classes == 1
 
 
 def test_an_export_without_a_box_stage_drops_another_model_s_and_a_changed_file_is_refused(tmp_path):

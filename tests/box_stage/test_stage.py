@@ -9,9 +9,9 @@ from loop_core.box_stage.net import BoxNet
 from loop_core.box_stage.stage import BoxConfig, BoxStage, state_problem
 
 
-def random_stage(seed=0, **config) -> BoxStage:
+def random_stage(seed=0, classes=0, **config) -> BoxStage:
     torch.manual_seed(seed)
-    net = BoxNet()
+    net = BoxNet(classes)
     with torch.no_grad():  # an untrained net's outputs, made large enough to move boxes
         net.out.weight.mul_(20.0)
     return BoxStage(net, config)
@@ -24,7 +24,7 @@ def textured(seed=0, shape=(240, 320, 3)):
 def test_the_state_round_trips_and_gives_the_same_boxes():
     stage = random_stage()
     state = stage.state()
-    assert set(state) == {"version", "crop", "weights", "record"}
+    assert set(state) == {"version", "crop", "classes", "weights", "record"}
     again = BoxStage.from_state(state)
     image = textured()
     boxes = np.array([[160.0, 120, 90, 30, 0.4], [80.0, 60, 40, 20, -2.0]])
@@ -119,3 +119,27 @@ def test_the_wrapper_moves_only_the_boxes_a_prediction_can_output():
     assert wrapper.boxes.config.min_score == 0.7
     with pytest.raises(ValueError, match="boxes.min_score"):
         BoxConfig.from_mapping({"min_score": 2})
+    with pytest.raises(ValueError, match="boxes.class_weight"):
+        BoxConfig.from_mapping({"class_weight": -1})
+
+
+def test_the_class_head_s_probability_is_the_mean_of_the_mirrored_reads_and_round_trips():
+    stage = random_stage(7, classes=3)
+    image = textured(8)
+    boxes = np.array([[160.0, 120, 90, 30, 0.4], [80.0, 60, 40, 20, -2.0]])
+    moved, p = stage.refine(image, boxes, np.array([2, 0]))
+    batch = crops(image, boxes)
+    x = torch.as_tensor(batch).permute(0, 3, 1, 2).sub(128).div(64)
+    with torch.no_grad():
+        mean = sum(torch.softmax(stage.net(x.flip(d) if d else x)[:, 5:].double(), 1)
+                   for d in (None, [3], [2], [2, 3])) / 4
+    np.testing.assert_allclose(p, [mean[0, 2].item(), mean[1, 0].item()], rtol=1e-6)
+    np.testing.assert_allclose(moved, stage.refine_boxes(image, boxes))
+    again = BoxStage.from_state(stage.state())
+    assert again.num_classes == 3
+    np.testing.assert_allclose(again.refine(image, boxes, np.array([2, 0]))[1], p)
+    assert random_stage().refine(image, boxes, np.array([0, 0]))[1] is None  # no class head
+    state = stage.state()
+    state["classes"] = -1
+    with pytest.raises(ValueError, match="classes=-1"):
+        BoxStage.from_state(state)
