@@ -3,8 +3,9 @@
 The checkpoint (``LOOP_BOX_CHECKPOINT``, default the transfer benchmark's
 ``runs/transfer/loop_10/best.ckpt``: a model whose end of training learnt a box stage) predicts
 the test shoot once with its own views; then the fused detections are scored as they are, moved
-by the stage with one read and with two (``wrapper.boxes.iterations``), each without the pose
-stage (the stage's own share). Its time is measured on the same detections: ms per photograph and
+by the stage with one read and with two (``wrapper.boxes.iterations``), and moved without the
+class head's rescoring (``class_weight: 0``), each without the pose stage (the stage's own
+share). Its time is measured on the same detections: ms per photograph and
 per detection on 1 and 2 threads (the median of three passes over the photographs). The benchmark
 exists only when the checkpoint carries a box stage and the Rokey data is converted
 (``LOOP_TRANSFER_DATA``, default ``data/rokey``).
@@ -33,7 +34,8 @@ def _has_box_stage(path: Path) -> bool:
 
 if _has_box_stage(CHECKPOINT) and (DATA / "dataset.yaml").is_file():
     @benchmark("box_stage", "the box stage on the Rokey test photographs: mAP without it, with one "
-                            "read and two, ms per photograph and per detection on 1 and 2 threads")
+                            "read and two, without rescoring; ms per photograph and per "
+                            "detection on 1 and 2 threads")
     def box_stage(quick: bool) -> dict:
         import numpy as np
         import torch
@@ -56,11 +58,13 @@ if _has_box_stage(CHECKPOINT) and (DATA / "dataset.yaml").is_file():
                    "detections_per_photograph": round(float(np.mean([len(p["obb"]) for p in own])), 1),
                    "check": meta.get("box_check", {}).get("gain"),
                    "mAP.detector": round(score(dataset, frames, own)["mAP"], 4)}
-        for reads in (1, 2):
-            stage.config.iterations = reads
+        weight = stage.config.class_weight
+        for name, reads, rescore in (("reads_1", 1, weight), ("reads_2", 2, weight),
+                                     ("reads_1_not_rescored", 1, 0.0)):
+            stage.config.iterations, stage.config.class_weight = reads, rescore
             moved = [wrapper.move_boxes(p, im) for p, im in zip(own, images)]
-            figures[f"mAP.reads_{reads}"] = round(score(dataset, frames, moved)["mAP"], 4)
-        stage.config.iterations = 1
+            figures[f"mAP.{name}"] = round(score(dataset, frames, moved)["mAP"], 4)
+        stage.config.iterations, stage.config.class_weight = 1, weight
         detections = sum(len(p["obb"]) for p in own)
         before = torch.get_num_threads()
         try:

@@ -14,8 +14,8 @@ from __future__ import annotations
 DEFAULT_MIN_GAIN = 0.0
 """The validation mAP the box stage must add to be kept on: none, it must only not cost any.
 The validation frames are the training scenes' own, where the detector's boxes are already
-good: on the Rokey photographs the stage added +0.010 to +0.029 there and +0.18 on the test
-shoot's other table (docs/boxes.md)."""
+good: on the Rokey photographs the stage added +0.060 there and +0.21 on the test shoot's other
+table (docs/boxes.md)."""
 
 
 def record(without_map: float | None, with_map: float | None, frames: int,

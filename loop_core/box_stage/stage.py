@@ -53,7 +53,7 @@ class BoxConfig:
     mirrors: bool = True
     batch: int = 64
     min_score: float = 0.0
-    class_weight: float = 0.5
+    class_weight: float = 0.25
 
     @classmethod
     def from_mapping(cls, mapping) -> "BoxConfig":

@@ -105,7 +105,7 @@ def test_learn_box_stage_on_a_real_prediction(trained):
     moved = wrapper.decode(*raw, image=image)
     boxes, probs = wrapper.boxes.refine(image, own["obb"], own["cls"])
     assert wrapper.boxes.num_classes == toy.num_classes and np.all((probs > 0) & (probs < 1))
-    rescored = own["score"] * probs ** 0.5  # boxes.class_weight
+    rescored = own["score"] * probs ** 0.25  # boxes.class_weight
     order = np.argsort(-rescored, kind="stable")
     np.testing.assert_allclose(moved["obb"], boxes[order])
     np.testing.assert_allclose(moved["score"], rescored[order])

@@ -19,7 +19,7 @@ boxes:                   # the box stage (loop_core/box_stage, docs/boxes.md): e
   mirrors: true          # each crop also read mirrored three ways, the four answers averaged
   batch: 64              # crops per network call
   min_score: 0.0         # detections scoring less keep the detector's boxes (loop predict: its threshold)
-  class_weight: 0.5      # each score times p(its class | its crop) ** this, from the stage's class head (0: scores kept)
+  class_weight: 0.25     # each score times p(its class | its crop) ** this, from the stage's class head (0: scores kept)
 pose:                    # the pose stage (loop_core/pose, docs/pose.md): each detection aligned to its part's template
   enabled: true          # templates are learnt by `loop train` from the training labels and saved with the model
   min_score: 0.0         # detections scoring less are passed through unrefined (0: all that the wrapper keeps)
