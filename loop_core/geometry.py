@@ -70,6 +70,14 @@ def angle_difference(a, b, period: float | np.ndarray = TWO_PI) -> np.ndarray:
     return np.minimum(d, np.where(period > 0, period - d, 0.0))
 
 
+def signed_angle_difference(a, b, period: float = TWO_PI) -> np.ndarray:
+    """``a - b`` modulo ``period`` (> 0), in ``[-period/2, period/2)`` (radians): how far to
+    turn ``b`` to reach ``a``, the shorter way."""
+    half = 0.5 * float(period)
+    return np.mod(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64) + half,
+                  float(period)) - half
+
+
 def rotation_matrices(theta) -> np.ndarray:
     """``R(theta) = [[cos, -sin], [sin, cos]]`` for each angle: ``(N,)`` -> ``(N, 2, 2)``."""
     theta = np.asarray(theta, dtype=np.float64).reshape(-1)

@@ -43,7 +43,7 @@ def loop_predictor(checkpoint: str | Path, batch_size: int = 8, wrapper_override
     # predicted pose to check against the image (the servo's track, loop_core.servo.detectors)
     predict.pose_refiner = wrapper.pose if wrapper.refines_poses else None
     predict.views = wrapper.config.views  # the views each image is also seen in (loop_core.views)
-    predict.moves_boxes = wrapper.refines_boxes  # whether the box stage runs (loop_core.box_stage)
+    # the model's box stage (None without one, or when switched off: loop_core.box_stage)
     predict.box_stage = wrapper.boxes if wrapper.refines_boxes else None
     return predict, meta
 

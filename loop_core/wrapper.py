@@ -178,8 +178,8 @@ class LoopWrapper:
             score[moves] *= np.clip(probs, 0.0, 1.0) ** weight
         aabb, expanded = o2u(obb, pred["cls"], self.codec)
         out = {**pred, "obb": obb, "score": score, "aabb": aabb, "expanded": expanded}
-        order = np.argsort(-score, kind="stable")
-        return {k: (np.asarray(v)[order] if isinstance(v, np.ndarray) and len(v) == len(order)
+        order = np.argsort(-score, kind="stable")  # every per-detection array alike
+        return {k: (v[order] if isinstance(v, np.ndarray) and v.ndim and len(v) == len(order)
                     else v) for k, v in out.items()}
 
     @property

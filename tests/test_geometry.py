@@ -419,3 +419,18 @@ def test_huge_boxes_are_refused_by_the_metrics():
     huge = np.array([[1e155, 1e155, 1e155, 1e155, 0.0]])
     with pytest.raises(ValueError, match="too large"):
         iou_matrix(huge, huge)
+
+
+def test_signed_angle_difference_turns_the_shorter_way():
+    from loop_core.geometry import signed_angle_difference
+
+    np.testing.assert_allclose(signed_angle_difference(0.1, 2 * np.pi - 0.1), 0.2, atol=1e-12)
+    np.testing.assert_allclose(signed_angle_difference(2 * np.pi - 0.1, 0.1), -0.2, atol=1e-12)
+    # modulo a half turn: a box turned over is the same box
+    np.testing.assert_allclose(signed_angle_difference(np.pi + 0.3, 0.0, np.pi), 0.3, atol=1e-12)
+    assert signed_angle_difference(np.pi / 2, 0.0, np.pi) == -np.pi / 2  # [-p/2, p/2)
+    rng = np.random.default_rng(0)
+    a, b = rng.uniform(-10, 10, 100), rng.uniform(-10, 10, 100)
+    d = signed_angle_difference(a, b)
+    assert np.all((d >= -np.pi) & (d < np.pi))
+    np.testing.assert_allclose(np.abs(d), geometry.angle_difference(a, b), atol=1e-9)

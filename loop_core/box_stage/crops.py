@@ -17,6 +17,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from loop_core.geometry import rotation_matrices, signed_angle_difference
+
 #: Size of a crop, pixels (along the heading, across it).
 CROP_W, CROP_H = 128, 64
 #: A crop spans ``max(LENGTH_MARGIN * w, SIDE_FLOOR * h)`` along the heading and
@@ -39,14 +41,10 @@ def crop_matrices(obb: np.ndarray) -> np.ndarray:
     """``(N, 5) -> (N, 2, 3)``: for each start box, the affine map from its crop's pixel
     coordinates to the image's (what ``cv2.warpAffine`` takes with ``WARP_INVERSE_MAP``)."""
     obb = np.asarray(obb, dtype=np.float64).reshape(-1, 5)
-    extent = crop_extent(obb)
-    cos, sin = np.cos(obb[:, 4]), np.sin(obb[:, 4])
-    sx, sy = extent[:, 0] / CROP_W, extent[:, 1] / CROP_H
-    u = np.stack([cos, sin], axis=1) * sx[:, None]  # image step per crop pixel along x
-    v = np.stack([-sin, cos], axis=1) * sy[:, None]  # ... along y
-    origin = obb[:, :2] - u * (CROP_W / 2 - 0.5) - v * (CROP_H / 2 - 0.5)
-    return np.stack([np.stack([u[:, 0], v[:, 0], origin[:, 0]], axis=1),
-                     np.stack([u[:, 1], v[:, 1], origin[:, 1]], axis=1)], axis=1)
+    # columns: the image step per crop pixel along the crop's x (the heading) and its y
+    linear = rotation_matrices(obb[:, 4]) * (crop_extent(obb) / [CROP_W, CROP_H])[:, None, :]
+    origin = obb[:, :2] - linear @ np.array([CROP_W / 2 - 0.5, CROP_H / 2 - 0.5])
+    return np.concatenate([linear, origin[:, :, None]], axis=2)
 
 
 def crops(image: np.ndarray, obb: np.ndarray) -> np.ndarray:
@@ -64,13 +62,9 @@ def crops(image: np.ndarray, obb: np.ndarray) -> np.ndarray:
 
 
 def _axes(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    cos, sin = np.cos(theta), np.sin(theta)
-    return np.stack([cos, sin], axis=1), np.stack([-sin, cos], axis=1)
-
-
-def half_turn_difference(a, b) -> np.ndarray:
-    """``a - b`` modulo a half turn, in ``[-pi/2, pi/2)`` (radians)."""
-    return np.mod(np.asarray(a, float) - np.asarray(b, float) + np.pi / 2, np.pi) - np.pi / 2
+    """``(N,)`` headings -> the ``(N, 2)`` unit vectors along them and across them."""
+    rotation = rotation_matrices(theta)
+    return rotation[:, :, 0], rotation[:, :, 1]
 
 
 def encode(start: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -83,7 +77,7 @@ def encode(start: np.ndarray, target: np.ndarray) -> np.ndarray:
                      np.sum(shift * v, axis=1) / start[:, 3],
                      np.log(target[:, 2] / start[:, 2]),
                      np.log(target[:, 3] / start[:, 3]),
-                     half_turn_difference(target[:, 4], start[:, 4])], axis=1)
+                     signed_angle_difference(target[:, 4], start[:, 4], np.pi)], axis=1)
 
 
 def decode(start: np.ndarray, deltas: np.ndarray) -> np.ndarray:

@@ -146,10 +146,6 @@ class BoxStage:
         deltas *= self._scale / len(ways)
         return deltas, (None if probs is None else probs / len(ways))
 
-    def deltas(self, crop_batch: np.ndarray) -> np.ndarray:
-        """``(N, CROP_H, CROP_W, 3)`` float32 crops -> ``(N, 5)`` deltas (:meth:`read`)."""
-        return self.read(crop_batch)[0]
-
     def refine(self, image: np.ndarray, obb: np.ndarray, cls: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray | None]:
         """``(H, W, 3)`` uint8 BGR image, ``(N, 5)`` boxes, ``(N,)`` classes -> ``(N, 5)``

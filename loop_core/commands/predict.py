@@ -224,7 +224,7 @@ def main(cfg) -> int:
     threshold, how = resolve_threshold(cfg.score_threshold, meta)
     print(f"score_threshold {threshold:g} ({how})")
     print(views_note(getattr(predictor, "views", ()), meta.get("views_check")))
-    boxes = box_note(getattr(predictor, "moves_boxes", False), meta.get("box_check"))
+    boxes = box_note(getattr(predictor, "box_stage", None) is not None, meta.get("box_check"))
     if boxes:
         print(boxes)
     weak = warning(meta)

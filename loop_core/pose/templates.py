@@ -18,6 +18,7 @@ from typing import Iterable
 import cv2
 import numpy as np
 
+from loop_core.geometry import signed_angle_difference
 from loop_core.pose.align import LEVELS, Template, align, channels, normalise
 from loop_core.pose.warp import params_from_obb, sample
 
@@ -147,8 +148,7 @@ def _correction(p_label: np.ndarray, p_fit: np.ndarray) -> np.ndarray:
     d = np.array([p_fit[2] - tx, p_fit[3] - ty])
     # A^-1 d with A = [[a, -b], [b, a]]
     du, dv = (a * d[0] + b * d[1]) / s2, (-b * d[0] + a * d[1]) / s2
-    dtheta = np.arctan2(p_fit[1], p_fit[0]) - np.arctan2(b, a)
-    dtheta = (dtheta + np.pi) % (2 * np.pi) - np.pi
+    dtheta = float(signed_angle_difference(np.arctan2(p_fit[1], p_fit[0]), np.arctan2(b, a)))
     dlog = 0.5 * np.log((p_fit[0] ** 2 + p_fit[1] ** 2) / s2)
     return np.array([du, dv, dtheta, dlog])
 

@@ -84,7 +84,7 @@ def test_learn_box_stage_keeps_the_stage_on_or_off_in_the_checkpoint(trained, mo
     assert wrapper.boxes is not None and wrapper.refines_boxes is kept
     predictor, _ = loop_predictor(out / "best.ckpt",
                                   wrapper_overrides={"boxes": {"enabled": not kept}})
-    assert predictor.moves_boxes is (not kept)
+    assert (predictor.box_stage is not None) is (not kept)
     assert train.learn_box_stage(out, toy, train.TrainConfig(box_stage=False)) is None
 
 

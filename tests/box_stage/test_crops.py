@@ -7,9 +7,12 @@ import pytest
 
 from loop_core.box_stage.crops import (CROP_H, CROP_W, JITTER, JITTER_SCALES, LENGTH_MARGIN,
                                        MAX_STEP, MIRROR_SIGNS, WIDTH_MARGIN, crop_extent,
-                                       crop_matrices, crops, decode, encode, half_turn_difference,
-                                       jitter)
-from loop_core.geometry import corners_to_obb, iou_matrix, obb_to_corners
+                                       crop_matrices, crops, decode, encode, jitter)
+from loop_core.geometry import corners_to_obb, iou_matrix, obb_to_corners, signed_angle_difference
+
+
+def half_turn_difference(a, b):
+    return signed_angle_difference(a, b, np.pi)
 
 
 def random_boxes(rng, n=200):

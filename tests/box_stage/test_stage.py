@@ -69,11 +69,11 @@ def test_the_mirrored_reads_make_the_answer_mirror_with_the_crop():
     image = textured(3)
     batch = crops(image, np.array([[160.0, 120, 120, 40, 0.3], [100.0, 90, 60, 30, 2.0]]))
     stage = random_stage(1)
-    d = stage.deltas(batch)
+    d = stage.read(batch)[0]
     for key, flipped in (("x", batch[:, :, ::-1]), ("y", batch[:, ::-1]), ("xy", batch[:, ::-1, ::-1])):
-        np.testing.assert_allclose(stage.deltas(np.ascontiguousarray(flipped)), d * MIRROR_SIGNS[key],
+        np.testing.assert_allclose(stage.read(np.ascontiguousarray(flipped))[0], d * MIRROR_SIGNS[key],
                                    atol=1e-5)
-    plain = random_stage(1, mirrors=False).deltas(batch)
+    plain = random_stage(1, mirrors=False).read(batch)[0]
     assert not np.allclose(plain, d)
 
 

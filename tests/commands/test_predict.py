@@ -251,18 +251,21 @@ def test_predict_says_which_views_each_image_is_seen_in(tmp_path, compose, monke
 
 def test_predict_says_whether_the_box_stage_moves_the_boxes(tmp_path, compose, monkeypatch,
                                                               capsys):
+    import types
+
     from loop_core.box_stage.check import record
+    from loop_core.box_stage.stage import BoxConfig
 
     out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto", META, _FakePredictor())
     assert "box stage" not in out  # a model without one: nothing said
     predictor = _FakePredictor()
-    predictor.moves_boxes = True
+    predictor.box_stage = types.SimpleNamespace(config=BoxConfig())  # a stage that runs
     out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto",
                           {**META, "box_check": record(0.716, 0.726, 100)}, predictor)
     assert ("box stage: each detection moved onto its part (+0.010 validation mAP at training); "
             "+wrapper.boxes.enabled=false to skip it") in out
     predictor = _FakePredictor()
-    predictor.moves_boxes = False
+    predictor.box_stage = None  # switched off
     out, _ = _run_predict(tmp_path, compose, monkeypatch, capsys, "auto",
                           {**META, "box_check": record(0.716, 0.7, 100)}, predictor)
     assert "box stage: off (-0.016 validation mAP at training); +wrapper.boxes.enabled=true" in out
