@@ -340,8 +340,6 @@ def write_box_stage(onnx_path: str | Path, state: dict) -> Path:
 def read_box_stage(onnx_path: str | Path) -> dict | None:
     """The inverse of :func:`write_box_stage` (``None`` when there is no file); one that is not
     such a file is a :class:`CheckpointError` naming it."""
-    from loop_core.box_stage.stage import BoxStage
-
     path = boxes_path(onnx_path)
     if not path.is_file():
         return None
@@ -355,7 +353,7 @@ def read_box_stage(onnx_path: str | Path) -> dict | None:
 
     state = _read_npz(path, BOXES_FILE_LIMIT, refuse, parse)
     try:
-        BoxStage.from_state(state)
+        _built_box_stage(state)  # checked by building it, once: sidecar_wrapper reuses it
     except ValueError as exc:
         raise refuse(f"it {exc}") from None
     return state
@@ -409,8 +407,28 @@ def sidecar_wrapper(meta: dict, pose: bool = True):
     if pose and meta.get("pose") is not None:
         wrapper.attach_pose(meta["pose"])
     if pose and meta.get("boxes") is not None:
-        wrapper.attach_boxes(meta["boxes"])
+        wrapper.boxes = _built_box_stage(meta["boxes"]).configured(wrapper.config.boxes)
     return wrapper
+
+
+#: Box stages built from sidecars' states, by the state's identity, with the state itself (so
+#: that its id is not reused while the entry lives): :func:`postprocess` and
+#: :func:`predict_image` build a sidecar's wrapper for every image, and the network took 12 ms
+#: to build, against 0.4 ms for the rest of the wrapper.
+_BOX_STAGES: dict[int, tuple[dict, object]] = {}
+_BOX_STAGES_KEPT = 4
+
+
+def _built_box_stage(state: dict):
+    """The :class:`~loop_core.box_stage.BoxStage` of a sidecar's box state, built once."""
+    from loop_core.box_stage.stage import BoxStage
+
+    entry = _BOX_STAGES.get(id(state))
+    if entry is None or entry[0] is not state:
+        while len(_BOX_STAGES) >= _BOX_STAGES_KEPT:
+            _BOX_STAGES.pop(next(iter(_BOX_STAGES)))
+        entry = _BOX_STAGES[id(state)] = (state, BoxStage.from_state(state))
+    return entry[1]
 
 
 def postprocess(boxes, labels, scores, meta: dict, image: np.ndarray | None = None) -> dict:

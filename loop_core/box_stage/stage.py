@@ -122,6 +122,10 @@ class BoxStage:
                 raise ValueError("holds weights that are not finite")
         return cls(net, config, state.get("record"))
 
+    def configured(self, config=None) -> "BoxStage":
+        """This stage's network (shared, not copied) under other options."""
+        return BoxStage(self.net, config, self.record)
+
     @property
     def num_classes(self) -> int:
         """The classes its class head tells apart (0: none)."""

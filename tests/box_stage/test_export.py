@@ -89,3 +89,21 @@ def test_the_export_check_compares_the_box_stage_on_its_own(tmp_path):
     assert check(other)[0] > 1e-3
     other.boxes = None
     assert check(other)[0] == float("inf")
+
+
+def test_a_sidecar_s_box_network_is_built_once_and_each_wrapper_keeps_its_options(tmp_path):
+    """``postprocess`` and ``predict_image`` build the sidecar's wrapper for every image: the
+    network is built once per sidecar state, each wrapper's options its own."""
+    from loop_core.export import export_onnx, load_sidecar, sidecar_wrapper
+
+    path = tmp_path / "model.onnx"
+    export_onnx(_Fixed(), META, path, height=32, width=48, boxes=random_stage(5).state())
+    meta = load_sidecar(path)
+    first, second = sidecar_wrapper(meta), sidecar_wrapper(meta)
+    assert first.boxes.net is second.boxes.net
+    first.boxes.config.iterations = 3
+    assert second.boxes.config.iterations == 1
+    off = sidecar_wrapper({**meta, "wrapper": {"boxes": {"enabled": False}}})
+    assert off.boxes.net is first.boxes.net and not off.refines_boxes
+    other = load_sidecar(path)  # the same file read again: another state, its own network
+    assert sidecar_wrapper(other).boxes.net is not first.boxes.net
